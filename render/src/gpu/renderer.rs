@@ -1,0 +1,462 @@
+//! Batched offscreen rendering: many camera poses per submit.
+//!
+//! A batch is drawn into one atlas texture (one viewport per view) so a
+//! whole batch is one render pass, one submit and one readback copy per
+//! observation, instead of one of each per view.
+
+use super::frame::{Frame, Outputs};
+use super::upload::{vertex_layout, GpuScene};
+use super::Gpu;
+use crate::camera::{Camera, Pose};
+use crate::scene::Scene;
+use anyhow::{bail, Context, Result};
+use std::sync::Arc;
+
+/// One view of a batch: which scene, from where.
+#[derive(Clone, Copy)]
+pub struct View<'a> {
+    pub scene: &'a GpuScene,
+    pub pose: Pose,
+}
+
+const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
+/// Linear depth is written as the bits of an f32 into an integer target:
+/// GLES drivers need an extension to render to R32Float, not to R32Uint.
+const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
+const MASK_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
+const ZBUF_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ViewUniform {
+    view: [[f32; 4]; 4],
+    proj: [[f32; 4]; 4],
+}
+
+/// Render targets and readback buffers for one atlas size, reused across calls.
+struct Atlas {
+    tile: (u32, u32),
+    cols: u32,
+    rows: u32,
+    color: wgpu::Texture,
+    depth: wgpu::Texture,
+    mask: wgpu::Texture,
+    views: [wgpu::TextureView; 4],
+    /// Readback for colour, depth, mask (all 4 bytes per pixel).
+    readback: [wgpu::Buffer; 3],
+    padded_row: u32,
+}
+
+impl Atlas {
+    fn new(device: &wgpu::Device, tile: (u32, u32), cols: u32, rows: u32) -> Atlas {
+        let size = wgpu::Extent3d {
+            width: tile.0 * cols,
+            height: tile.1 * rows,
+            depth_or_array_layers: 1,
+        };
+        let target = |label, format, extra: wgpu::TextureUsages| {
+            device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(label),
+                size,
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format,
+                usage: wgpu::TextureUsages::RENDER_ATTACHMENT | extra,
+                view_formats: &[],
+            })
+        };
+        let src = wgpu::TextureUsages::COPY_SRC;
+        let color = target("colour", COLOR_FORMAT, src);
+        let depth = target("depth", DEPTH_FORMAT, src);
+        let mask = target("mask", MASK_FORMAT, src);
+        let zbuf = target("z-buffer", ZBUF_FORMAT, wgpu::TextureUsages::empty());
+        let views = [&color, &depth, &mask, &zbuf].map(|t| t.create_view(&Default::default()));
+        let align = wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
+        let padded_row = (size.width * 4).div_ceil(align) * align;
+        let readback = ["colour readback", "depth readback", "mask readback"].map(|label| {
+            device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(label),
+                size: padded_row as u64 * size.height as u64,
+                usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
+                mapped_at_creation: false,
+            })
+        });
+        Atlas {
+            tile,
+            cols,
+            rows,
+            color,
+            depth,
+            mask,
+            views,
+            readback,
+            padded_row,
+        }
+    }
+}
+
+/// Owns the pipeline and reusable targets; renders batches of views.
+pub struct Renderer {
+    gpu: Arc<Gpu>,
+    /// Back faces culled (glTF single-sided materials), and not culled.
+    pipeline_culled: wgpu::RenderPipeline,
+    pipeline_double: wgpu::RenderPipeline,
+    view_layout: wgpu::BindGroupLayout,
+    texture_layout: wgpu::BindGroupLayout,
+    /// Per-view uniforms at a dynamic offset: (buffer, bind group, capacity).
+    uniforms: Option<(wgpu::Buffer, wgpu::BindGroup, usize)>,
+    uniform_stride: u64,
+    atlas: Option<Atlas>,
+}
+
+impl Renderer {
+    pub fn new(gpu: Arc<Gpu>) -> Renderer {
+        let device = &gpu.device;
+        let shader = device.create_shader_module(wgpu::include_wgsl!("shader.wgsl"));
+        let view_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("view"),
+            entries: &[wgpu::BindGroupLayoutEntry {
+                binding: 0,
+                visibility: wgpu::ShaderStages::VERTEX,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Uniform,
+                    has_dynamic_offset: true,
+                    min_binding_size: wgpu::BufferSize::new(
+                        std::mem::size_of::<ViewUniform>() as u64
+                    ),
+                },
+                count: None,
+            }],
+        });
+        let texture_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("texture"),
+            entries: &[
+                wgpu::BindGroupLayoutEntry {
+                    binding: 0,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Float { filterable: true },
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                        multisampled: false,
+                    },
+                    count: None,
+                },
+                wgpu::BindGroupLayoutEntry {
+                    binding: 1,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering),
+                    count: None,
+                },
+            ],
+        });
+        let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("scene"),
+            bind_group_layouts: &[Some(&view_layout), Some(&texture_layout)],
+            immediate_size: 0,
+        });
+        let target = |format| {
+            Some(wgpu::ColorTargetState {
+                format,
+                blend: None,
+                write_mask: wgpu::ColorWrites::ALL,
+            })
+        };
+        let pipeline = |cull_mode| {
+            device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                label: Some("scene"),
+                layout: Some(&layout),
+                vertex: wgpu::VertexState {
+                    module: &shader,
+                    entry_point: Some("vs_main"),
+                    compilation_options: Default::default(),
+                    buffers: &[Some(vertex_layout())],
+                },
+                primitive: wgpu::PrimitiveState {
+                    cull_mode,
+                    ..Default::default()
+                },
+                depth_stencil: Some(wgpu::DepthStencilState {
+                    format: ZBUF_FORMAT,
+                    depth_write_enabled: Some(true),
+                    depth_compare: Some(wgpu::CompareFunction::Less),
+                    stencil: Default::default(),
+                    bias: Default::default(),
+                }),
+                multisample: Default::default(),
+                fragment: Some(wgpu::FragmentState {
+                    module: &shader,
+                    entry_point: Some("fs_main"),
+                    compilation_options: Default::default(),
+                    targets: &[
+                        target(COLOR_FORMAT),
+                        target(DEPTH_FORMAT),
+                        target(MASK_FORMAT),
+                    ],
+                }),
+                multiview_mask: None,
+                cache: None,
+            })
+        };
+        // glTF: single-sided materials are culled; it also halves the
+        // triangles a CPU rasteriser must set up inside closed rooms.
+        let pipeline_culled = pipeline(Some(wgpu::Face::Back));
+        let pipeline_double = pipeline(None);
+        let align = gpu.limits.min_uniform_buffer_offset_alignment as u64;
+        let uniform_stride = (std::mem::size_of::<ViewUniform>() as u64).div_ceil(align) * align;
+        Renderer {
+            gpu,
+            pipeline_culled,
+            pipeline_double,
+            view_layout,
+            texture_layout,
+            uniforms: None,
+            uniform_stride,
+            atlas: None,
+        }
+    }
+
+    pub fn gpu(&self) -> &Gpu {
+        &self.gpu
+    }
+
+    /// Uploads a scene once; any number of views may then share it.
+    pub fn upload(&self, scene: &Scene) -> GpuScene {
+        GpuScene::new(&self.gpu, &self.texture_layout, scene)
+    }
+
+    /// Renders every view with the same camera intrinsics, in order.
+    pub fn render(&mut self, camera: &Camera, views: &[View], out: Outputs) -> Result<Vec<Frame>> {
+        camera.validate().map_err(anyhow::Error::msg)?;
+        let max = self.gpu.limits.max_texture_dimension_2d;
+        let (w, h) = (camera.width, camera.height);
+        if w > max || h > max {
+            bail!("camera {w}x{h} exceeds this GPU's texture limit {max}");
+        }
+        let per_atlas = ((max / w) * (max / h)).max(1) as usize;
+        let mut frames = Vec::with_capacity(views.len());
+        for chunk in views.chunks(per_atlas) {
+            frames.extend(self.render_atlas(camera, chunk, out)?);
+        }
+        Ok(frames)
+    }
+
+    fn ensure_uniforms(&mut self, n: usize) {
+        if self.uniforms.as_ref().is_some_and(|u| u.2 >= n) {
+            return;
+        }
+        let capacity = n.next_power_of_two().max(16);
+        let buffer = self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("views"),
+            size: self.uniform_stride * capacity as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let group = self
+            .gpu
+            .device
+            .create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("views"),
+                layout: &self.view_layout,
+                entries: &[wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &buffer,
+                        offset: 0,
+                        size: wgpu::BufferSize::new(std::mem::size_of::<ViewUniform>() as u64),
+                    }),
+                }],
+            });
+        self.uniforms = Some((buffer, group, capacity));
+    }
+
+    /// A near-square grid of tiles that fits the texture limit.
+    fn ensure_atlas(&mut self, tile: (u32, u32), n: usize) {
+        let max = self.gpu.limits.max_texture_dimension_2d;
+        let cols = ((n as f64).sqrt().ceil() as u32).clamp(1, max / tile.0);
+        let rows = (n as u32).div_ceil(cols);
+        let fits = self
+            .atlas
+            .as_ref()
+            .is_some_and(|a| a.tile == tile && a.cols == cols && a.rows == rows);
+        if !fits {
+            self.atlas = Some(Atlas::new(&self.gpu.device, tile, cols, rows));
+        }
+    }
+
+    fn render_atlas(
+        &mut self,
+        camera: &Camera,
+        views: &[View],
+        out: Outputs,
+    ) -> Result<Vec<Frame>> {
+        let (w, h) = (camera.width, camera.height);
+        self.ensure_uniforms(views.len());
+        self.ensure_atlas((w, h), views.len());
+        let (ubuf, ugroup, _) = self.uniforms.as_ref().unwrap();
+        let atlas = self.atlas.as_ref().unwrap();
+        let gpu = &self.gpu;
+
+        let proj = camera.projection().to_cols_array_2d();
+        let mut bytes = vec![0u8; self.uniform_stride as usize * views.len()];
+        for (i, v) in views.iter().enumerate() {
+            let u = ViewUniform {
+                view: camera.view(&v.pose).to_cols_array_2d(),
+                proj,
+            };
+            let at = i * self.uniform_stride as usize;
+            bytes[at..at + std::mem::size_of::<ViewUniform>()]
+                .copy_from_slice(bytemuck::bytes_of(&u));
+        }
+        gpu.queue.write_buffer(ubuf, 0, &bytes);
+
+        let mut encoder = gpu.device.create_command_encoder(&Default::default());
+        {
+            let attach = |view, c| {
+                Some(wgpu::RenderPassColorAttachment {
+                    view,
+                    depth_slice: None,
+                    resolve_target: None,
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(c),
+                        store: wgpu::StoreOp::Store,
+                    },
+                })
+            };
+            let none = wgpu::Color::TRANSPARENT;
+            let attachments = [
+                attach(&atlas.views[0], wgpu::Color::BLACK),
+                attach(&atlas.views[1], none),
+                attach(&atlas.views[2], none),
+            ];
+            let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("views"),
+                color_attachments: &attachments,
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &atlas.views[3],
+                    depth_ops: Some(wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(1.0),
+                        store: wgpu::StoreOp::Discard,
+                    }),
+                    stencil_ops: None,
+                }),
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            let mut bound: Option<*const GpuScene> = None;
+            for (i, v) in views.iter().enumerate() {
+                let (x, y) = ((i as u32 % atlas.cols) * w, (i as u32 / atlas.cols) * h);
+                pass.set_viewport(x as f32, y as f32, w as f32, h as f32, 0.0, 1.0);
+                pass.set_scissor_rect(x, y, w, h);
+                pass.set_bind_group(0, ugroup, &[(i as u64 * self.uniform_stride) as u32]);
+                if bound != Some(v.scene as *const _) {
+                    pass.set_vertex_buffer(0, v.scene.vertices.slice(..));
+                    pass.set_index_buffer(v.scene.indices.slice(..), wgpu::IndexFormat::Uint32);
+                    bound = Some(v.scene as *const _);
+                }
+                let mut culled = None;
+                for &(double, group, first, count) in &v.scene.draws {
+                    if culled != Some(!double) {
+                        pass.set_pipeline(if double {
+                            &self.pipeline_double
+                        } else {
+                            &self.pipeline_culled
+                        });
+                        culled = Some(!double);
+                    }
+                    pass.set_bind_group(1, &v.scene.bind_groups[group], &[]);
+                    pass.draw_indexed(first..first + count, 0, 0..1);
+                }
+            }
+        }
+        let wanted = [out.rgb, out.depth, out.mask];
+        let textures = [&atlas.color, &atlas.depth, &atlas.mask];
+        let size = wgpu::Extent3d {
+            width: w * atlas.cols,
+            height: h * atlas.rows,
+            depth_or_array_layers: 1,
+        };
+        for k in (0..3).filter(|&k| wanted[k]) {
+            encoder.copy_texture_to_buffer(
+                textures[k].as_image_copy(),
+                wgpu::TexelCopyBufferInfo {
+                    buffer: &atlas.readback[k],
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset: 0,
+                        bytes_per_row: Some(atlas.padded_row),
+                        rows_per_image: Some(size.height),
+                    },
+                },
+                size,
+            );
+        }
+        gpu.queue.submit([encoder.finish()]);
+        for k in (0..3).filter(|&k| wanted[k]) {
+            atlas.readback[k]
+                .slice(..)
+                .map_async(wgpu::MapMode::Read, |r| {
+                    if let Err(e) = r {
+                        log::error!("readback failed: {e}");
+                    }
+                });
+        }
+        gpu.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .context("waiting for the GPU")?;
+
+        let mut frames: Vec<Frame> = (0..views.len())
+            .map(|_| Frame {
+                width: w,
+                height: h,
+                ..Default::default()
+            })
+            .collect();
+        for k in (0..3).filter(|&k| wanted[k]) {
+            let buf = &atlas.readback[k];
+            {
+                let data = buf.get_mapped_range(..).context("mapping readback")?;
+                for (i, frame) in frames.iter_mut().enumerate() {
+                    let (x, y) = ((i as u32 % atlas.cols) * w, (i as u32 / atlas.cols) * h);
+                    let rows = (0..h).map(|r| {
+                        let at = ((y + r) * atlas.padded_row + x * 4) as usize;
+                        &data[at..at + (w * 4) as usize]
+                    });
+                    match k {
+                        0 => {
+                            let mut rgb = Vec::with_capacity((w * h * 3) as usize);
+                            for row in rows {
+                                for px in row.chunks_exact(4) {
+                                    rgb.extend_from_slice(&px[..3]);
+                                }
+                            }
+                            frame.rgb = Some(rgb);
+                        }
+                        1 => {
+                            let mut d = Vec::with_capacity((w * h) as usize);
+                            for row in rows {
+                                d.extend(
+                                    row.chunks_exact(4)
+                                        .map(|b| f32::from_le_bytes(b.try_into().unwrap())),
+                                );
+                            }
+                            frame.depth = Some(d);
+                        }
+                        _ => {
+                            let mut m = Vec::with_capacity((w * h) as usize);
+                            for row in rows {
+                                m.extend(
+                                    row.chunks_exact(4)
+                                        .map(|b| u32::from_le_bytes(b.try_into().unwrap())),
+                                );
+                            }
+                            frame.mask = Some(m);
+                        }
+                    }
+                }
+            }
+            buf.unmap();
+        }
+        Ok(frames)
+    }
+}

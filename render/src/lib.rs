@@ -1,0 +1,12 @@
+//! The Habitat-like simulator: glTF scenes (loaded or procedurally
+//! generated) and the headless wgpu renderer that turns camera poses into
+//! RGB, metric depth and instance masks.
+
+pub mod camera;
+pub mod gpu;
+pub mod scene;
+
+pub use camera::{Camera, Pose};
+pub use scene::{load_scene, Scene, SceneError};
+pub mod bench;
+pub mod tour;

@@ -1,0 +1,77 @@
+//! `aap`: the command line. Parses arguments and calls the crates; no logic
+//! of its own lives here.
+
+mod bench;
+mod render_cmd;
+mod scenes;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(
+    name = "aap",
+    version,
+    about = "Action Adaptive Policy: navigation robust to action drift"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Generate or inspect scenes.
+    #[command(subcommand)]
+    Scenes(scenes::ScenesCmd),
+    /// Render one view of a scene to PNG files.
+    Render(render_cmd::RenderArgs),
+    /// Look around every room of a scene (the default job for now).
+    Tour(render_cmd::TourArgs),
+    /// Benchmarks (numbers are measured in the run that prints them).
+    #[command(subcommand)]
+    Bench(bench::BenchCmd),
+}
+
+/// The shipped assets: `./assets` when run from the repository, else the
+/// copy next to the sources this binary was built from.
+pub fn assets_dir() -> PathBuf {
+    let local = PathBuf::from("assets");
+    if local.join("scenes").is_dir() {
+        local
+    } else {
+        PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/assets"))
+    }
+}
+
+/// The first shipped training scene (sorted by name).
+pub fn default_scene() -> Result<PathBuf> {
+    let dir = assets_dir().join("scenes/train");
+    let mut scenes: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "glb"))
+        .collect();
+    scenes.sort();
+    scenes
+        .into_iter()
+        .next()
+        .ok_or_else(|| anyhow::anyhow!("{}: no .glb scenes", dir.display()))
+}
+
+fn main() -> Result<()> {
+    env_logger::Builder::from_env(
+        env_logger::Env::default().default_filter_or("info,wgpu_core=warn,wgpu_hal=warn,naga=warn"),
+    )
+    .format_timestamp(None)
+    .init();
+    let cli = Cli::parse();
+    match cli.command {
+        None => render_cmd::tour(render_cmd::TourArgs::default()),
+        Some(Command::Scenes(cmd)) => scenes::run(cmd),
+        Some(Command::Render(args)) => render_cmd::render(args),
+        Some(Command::Tour(args)) => render_cmd::tour(args),
+        Some(Command::Bench(cmd)) => bench::run(cmd),
+    }
+}
