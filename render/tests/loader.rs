@@ -190,7 +190,8 @@ fn hand_broken_files_name_the_element() {
     assert_eq!(s.instances[0].category, "Wall");
     assert_eq!(s.instances[0].id, 1);
 
-    let cases: Vec<(&str, Box<dyn Fn(&mut serde_json::Value)>, &str)> = vec![
+    type Edit = Box<dyn Fn(&mut serde_json::Value)>;
+    let cases: Vec<(&str, Edit, &str)> = vec![
         (
             "uri escaping the folder",
             Box::new(|j| j["buffers"][0]["uri"] = json!("../scene/scene.bin")),

@@ -30,8 +30,14 @@ fn rank(info: &wgpu::AdapterInfo) -> u32 {
         wgpu::DeviceType::Cpu => 1,
         wgpu::DeviceType::Other => 0,
     };
-    // Same kind: prefer Vulkan, whose driver path is the better tuned one.
-    kind * 2 + u32::from(info.backend == wgpu::Backend::Vulkan)
+    // Same kind: on GPUs prefer Vulkan; on CPU rasterisers prefer GL, which
+    // measured ~5-10% faster than lavapipe here (docs/BENCHMARKS.md).
+    let preferred = if info.device_type == wgpu::DeviceType::Cpu {
+        wgpu::Backend::Gl
+    } else {
+        wgpu::Backend::Vulkan
+    };
+    kind * 2 + u32::from(info.backend == preferred)
 }
 
 impl Gpu {

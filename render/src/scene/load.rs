@@ -520,7 +520,7 @@ fn category_of(node: &gltf::Node) -> Option<String> {
 fn triangulate(mode: Mode, idx: &[u32]) -> Result<Vec<[u32; 3]>, String> {
     match mode {
         Mode::Triangles => {
-            if idx.len() % 3 != 0 {
+            if !idx.len().is_multiple_of(3) {
                 return Err(format!("TRIANGLES with {} indices, not a multiple of 3", idx.len()));
             }
             Ok(idx.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())

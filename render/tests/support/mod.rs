@@ -30,7 +30,7 @@ pub fn srgb_to_linear(c: u8) -> f32 {
 
 impl GltfBuilder {
     fn view(&mut self, bytes: &[u8]) -> usize {
-        while self.bin.len() % 4 != 0 {
+        while !self.bin.len().is_multiple_of(4) {
             self.bin.push(0);
         }
         self.views

@@ -1,0 +1,234 @@
+//! End-to-end: the `aap` binary as a user runs it.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn aap(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_aap"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .expect("running aap")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = aap(args);
+    assert!(
+        out.status.success(),
+        "aap {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn fails(args: &[&str]) -> String {
+    let out = aap(args);
+    assert!(!out.status.success(), "aap {args:?} should fail");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+const TARGETS: [&str; 12] = [
+    "AlarmClock",
+    "Apple",
+    "BaseballBat",
+    "BasketBall",
+    "Bowl",
+    "GarbageCan",
+    "HousePlant",
+    "Laptop",
+    "Mug",
+    "SprayBottle",
+    "Television",
+    "Vase",
+];
+
+#[test]
+fn generate_info_render_and_refuse_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).to_string_lossy().into_owned();
+    ok(&[
+        "scenes",
+        "generate",
+        "--out",
+        &d("a"),
+        "--count",
+        "2",
+        "--seed",
+        "9",
+    ]);
+    ok(&[
+        "scenes",
+        "generate",
+        "--out",
+        &d("b"),
+        "--count",
+        "2",
+        "--seed",
+        "9",
+    ]);
+    for name in ["house_9_000.glb", "house_9_001.glb"] {
+        let a = std::fs::read(dir.path().join("a").join(name)).unwrap();
+        let b = std::fs::read(dir.path().join("b").join(name)).unwrap();
+        assert!(a == b, "{name} differs between two runs with the same seed");
+    }
+    let scene = d("a/house_9_000.glb");
+    let info: serde_json::Value =
+        serde_json::from_str(&ok(&["scenes", "info", &scene, "--json"])).unwrap();
+    assert!(info["triangles"].as_u64().unwrap() > 500);
+    for t in TARGETS {
+        assert!(
+            info["categories"][t].as_u64().unwrap_or(0) >= 1,
+            "no {t} in {info}"
+        );
+    }
+    // Stand in the first room's centre.
+    let rooms = info["instances"].as_array().unwrap();
+    assert!(!rooms.is_empty());
+    let b = &info["bounds"];
+    let x = (
+        (b["min"][0].as_f64().unwrap() + 1.0).to_string(),
+        (b["min"][2].as_f64().unwrap() + 1.0).to_string(),
+    );
+    ok(&[
+        "render",
+        &scene,
+        "--x",
+        &x.0,
+        "--z",
+        &x.1,
+        "--yaw",
+        "-45",
+        "--width",
+        "80",
+        "--height",
+        "60",
+        "--hfov",
+        "90",
+        "--rgb",
+        &d("rgb.png"),
+        "--depth",
+        &d("depth.png"),
+        "--mask",
+        &d("mask.png"),
+    ]);
+    let rgb = image::open(d("rgb.png")).unwrap();
+    assert_eq!((rgb.width(), rgb.height()), (80, 60));
+    let depth = image::open(d("depth.png")).unwrap();
+    assert!(
+        matches!(depth, image::DynamicImage::ImageLuma16(_)),
+        "depth is 16-bit millimetres"
+    );
+    let max_mm = depth.to_luma16().pixels().map(|p| p.0[0]).max().unwrap();
+    assert!(max_mm > 300 && max_mm < 20_000, "max depth {max_mm} mm");
+    assert!(Path::new(&d("mask.png")).exists());
+
+    // Bad input: clear errors naming the problem, no panic.
+    let err = fails(&[
+        "render",
+        &d("nothere.glb"),
+        "--x",
+        "0",
+        "--z",
+        "0",
+        "--rgb",
+        &d("x.png"),
+    ]);
+    assert!(err.contains("nothere.glb"), "{err}");
+    let err = fails(&[
+        "render",
+        &scene,
+        "--x",
+        "1",
+        "--z",
+        "1",
+        "--hfov",
+        "0",
+        "--rgb",
+        &d("x.png"),
+    ]);
+    assert!(err.contains("hfov"), "{err}");
+    let err = fails(&["render", &scene, "--x", "1", "--z", "1"]);
+    assert!(err.contains("--rgb"), "{err}");
+    std::fs::write(
+        dir.path().join("broken.glb"),
+        b"glTF\x02\x00\x00\x00garbage",
+    )
+    .unwrap();
+    let err = fails(&["scenes", "info", &d("broken.glb")]);
+    assert!(err.contains("broken.glb"), "{err}");
+    let err = fails(&[
+        "scenes",
+        "generate",
+        "--out",
+        &d("c"),
+        "--min-rooms",
+        "3",
+        "--max-rooms",
+        "2",
+    ]);
+    assert!(err.contains("rooms"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn bench_and_tour_write_machine_readable_summaries() {
+    let out = ok(&["bench", "render", "--seconds", "0.05", "--json"]);
+    let report: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(!report["adapter"].as_str().unwrap().is_empty());
+    let rows = report["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 6);
+    for r in rows {
+        assert!(r["views_per_second"].as_f64().unwrap() > 0.0);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("tour");
+    let printed = ok(&[
+        "tour",
+        "--out",
+        out_dir.to_str().unwrap(),
+        "--turns",
+        "4",
+        "--width",
+        "32",
+        "--height",
+        "32",
+    ]);
+    assert!(printed.trim_end().ends_with("tour.png"), "{printed}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("tour.json")).unwrap()).unwrap();
+    let n = summary["poses"].as_array().unwrap().len();
+    assert!(n >= 4 && n.is_multiple_of(4));
+    assert!(out_dir.join("frames/000_depth.png").exists());
+}
+
+#[test]
+fn shipped_scenes_load_hold_every_target_and_splits_are_disjoint() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/scenes");
+    let mut seeds = std::collections::BTreeMap::new();
+    for split in ["train", "val", "test"] {
+        let mut n = 0;
+        for entry in std::fs::read_dir(root.join(split)).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_none_or(|e| e != "glb") {
+                continue;
+            }
+            let scene = render::load_scene(&path).unwrap();
+            let info = scene.info();
+            for t in TARGETS {
+                assert!(
+                    info.categories.contains_key(t),
+                    "{}: no {t}",
+                    path.display()
+                );
+            }
+            let seed = scene.extras.as_ref().unwrap()["seed"].as_u64().unwrap();
+            assert!(
+                seeds.insert(seed, split).is_none(),
+                "seed {seed} shipped twice"
+            );
+            n += 1;
+        }
+        assert!(n >= 2, "{split}: {n} scenes");
+    }
+}
