@@ -17,6 +17,17 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Simulator steps/s: navigation without and with rendering, particle env.
+    Sim {
+        /// Default: the first shipped training scene.
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        /// Seconds measured per row.
+        #[arg(long, default_value_t = 2.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn run(cmd: BenchCmd) -> Result<()> {
@@ -52,6 +63,30 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
                         r.speedup_vs_single
                     );
                 }
+            }
+            Ok(())
+        }
+        BenchCmd::Sim {
+            scene,
+            seconds,
+            json,
+        } => {
+            let path = match scene {
+                Some(p) => p,
+                None => crate::default_scene()?,
+            };
+            let report = render::bench::bench_sim(&path, seconds)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!("{} — {}", report.adapter, report.scene);
+                for r in &report.navigation {
+                    println!(
+                        "  navigation {:<14} envs {:>3}  {:>10.0} steps/s",
+                        r.mode, r.envs, r.steps_per_second
+                    );
+                }
+                println!("  particle: {}", serde_json::to_string(&report.particle)?);
             }
             Ok(())
         }

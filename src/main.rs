@@ -2,6 +2,7 @@
 //! of its own lives here.
 
 mod bench;
+mod episodes;
 mod render_cmd;
 mod scenes;
 
@@ -29,6 +30,11 @@ enum Command {
     Render(render_cmd::RenderArgs),
     /// Look around every room of a scene (the default job for now).
     Tour(render_cmd::TourArgs),
+    /// Sample episode specs.
+    #[command(subcommand)]
+    Episodes(episodes::EpisodesCmd),
+    /// Play an action sequence; writes frames and a top-down map.
+    Play(episodes::PlayArgs),
     /// Benchmarks (numbers are measured in the run that prints them).
     #[command(subcommand)]
     Bench(bench::BenchCmd),
@@ -72,6 +78,8 @@ fn main() -> Result<()> {
         Some(Command::Scenes(cmd)) => scenes::run(cmd),
         Some(Command::Render(args)) => render_cmd::render(args),
         Some(Command::Tour(args)) => render_cmd::tour(args),
+        Some(Command::Episodes(cmd)) => episodes::run(cmd),
+        Some(Command::Play(args)) => episodes::play(args),
         Some(Command::Bench(cmd)) => bench::run(cmd),
     }
 }

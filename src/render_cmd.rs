@@ -19,6 +19,9 @@ pub struct CameraArgs {
     /// Camera height above the floor, metres.
     #[arg(long, default_value_t = 1.5)]
     pub eye_height: f32,
+    /// Degrees the camera looks down from horizontal.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub pitch: f32,
 }
 
 impl CameraArgs {
@@ -28,6 +31,7 @@ impl CameraArgs {
             height: self.height,
             hfov: self.hfov,
             eye_height: self.eye_height,
+            pitch: self.pitch,
             ..Camera::default()
         }
     }
@@ -111,6 +115,7 @@ impl Default for TourArgs {
                 height: 224,
                 hfov: 79.0,
                 eye_height: 1.5,
+                pitch: 0.0,
             },
         }
     }

@@ -115,3 +115,109 @@ pub fn bench_render(
         rows,
     })
 }
+
+#[derive(Debug, Serialize)]
+pub struct SimBenchRow {
+    /// "no rendering", or the rendered resolution.
+    pub mode: String,
+    pub envs: usize,
+    pub steps: u64,
+    pub seconds: f64,
+    pub steps_per_second: f64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct SimBenchReport {
+    pub adapter: String,
+    pub scene: String,
+    pub navigation: Vec<SimBenchRow>,
+    pub particle: crate::envs::particle::ParticleBench,
+}
+
+/// `aap bench sim`: navigation steps/s without rendering, with RGB
+/// rendering at 64² and 128² for 1 and 16 environments, and the particle
+/// environment. Random actions (never `End`), episodes of up to 500 steps
+/// reset from a cycle of sampled specs (their geodesic fields are cached
+/// after the first pass, as in training).
+pub fn bench_sim(scene_path: &std::path::Path, seconds: f64) -> Result<SimBenchReport> {
+    use crate::envs::nav::VecNavEnv;
+    use crate::tasks::{sampler, NavSim, SceneAssets, TaskConfig};
+    let cfg = TaskConfig::default();
+    let name = scene_path.display().to_string();
+    let assets = Arc::new(SceneAssets::load(scene_path, &cfg)?);
+    let specs = sampler::sample_pointnav(
+        &assets,
+        &name,
+        32,
+        1,
+        &Default::default(),
+        &sampler::DriftDist::fixed(0.1, 15.0),
+        0,
+    )?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let mut rows = Vec::new();
+
+    let cfg_arc = Arc::new(cfg.clone());
+    let mut k = 0;
+    let mut sim = NavSim::new(assets.clone(), specs[0].clone(), cfg_arc.clone())?;
+    let budget = Duration::from_secs_f64(seconds);
+    let start = Instant::now();
+    let mut steps = 0u64;
+    while start.elapsed() < budget {
+        for _ in 0..1000 {
+            let (_, t, u, _) = sim.step(rng.random_range(0..crate::sim::END));
+            steps += 1;
+            if t || u {
+                k = (k + 1) % specs.len();
+                sim = NavSim::new(assets.clone(), specs[k].clone(), cfg_arc.clone())?;
+            }
+        }
+    }
+    let secs = start.elapsed().as_secs_f64();
+    rows.push(SimBenchRow {
+        mode: "no rendering".into(),
+        envs: 1,
+        steps,
+        seconds: secs,
+        steps_per_second: steps as f64 / secs,
+    });
+
+    let gpu = Arc::new(Gpu::new()?);
+    for res in [64u32, 128] {
+        for envs in [1usize, 16] {
+            let stream = specs.clone().into_iter().cycle();
+            let mut env = VecNavEnv::new(
+                gpu.clone(),
+                envs,
+                cfg.clone(),
+                Camera::with_size(res, res),
+                false,
+                stream,
+            )?;
+            env.reset()?;
+            let start = Instant::now();
+            let mut steps = 0u64;
+            while start.elapsed() < budget {
+                let actions: Vec<usize> = (0..envs)
+                    .map(|_| rng.random_range(0..crate::sim::END))
+                    .collect();
+                env.step(&actions)?;
+                steps += envs as u64;
+            }
+            let secs = start.elapsed().as_secs_f64();
+            rows.push(SimBenchRow {
+                mode: format!("RGB {res}x{res}"),
+                envs,
+                steps,
+                seconds: secs,
+                steps_per_second: steps as f64 / secs,
+            });
+        }
+    }
+    Ok(SimBenchReport {
+        adapter: gpu.describe(),
+        scene: name,
+        navigation: rows,
+        particle: crate::envs::particle::bench_particle(seconds)?,
+    })
+}

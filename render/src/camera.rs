@@ -37,6 +37,10 @@ pub struct Camera {
     pub hfov: f32,
     /// Eye height above the floor in metres.
     pub eye_height: f32,
+    /// Degrees the camera looks down from horizontal (AI2-THOR's "horizon";
+    /// ObjectNav needs ~30 to see objects on the floor within 1 m).
+    #[serde(default)]
+    pub pitch: f32,
     pub near: f32,
     pub far: f32,
 }
@@ -48,6 +52,7 @@ impl Default for Camera {
             height: 128,
             hfov: 79.0,
             eye_height: 1.5,
+            pitch: 0.0,
             near: 0.05,
             far: 100.0,
         }
@@ -73,8 +78,15 @@ impl Camera {
         Vec3::new(pose.x, self.eye_height, pose.z)
     }
 
+    /// Unit viewing direction: the pose's heading tilted down by `pitch`.
+    pub fn direction(&self, pose: &Pose) -> Vec3 {
+        let (s, c) = self.pitch.to_radians().sin_cos();
+        let f = pose.forward();
+        Vec3::new(f.x * c, -s, f.z * c)
+    }
+
     pub fn view(&self, pose: &Pose) -> Mat4 {
-        Mat4::look_to_rh(self.eye(pose), pose.forward(), Vec3::Y)
+        Mat4::look_to_rh(self.eye(pose), self.direction(pose), Vec3::Y)
     }
 
     /// Projection with wgpu's [0, 1] depth range.
@@ -99,6 +111,12 @@ impl Camera {
             return Err(format!(
                 "camera hfov must be in (0, 180) degrees, got {}",
                 self.hfov
+            ));
+        }
+        if self.pitch.is_nan() || self.pitch.abs() >= 89.0 {
+            return Err(format!(
+                "camera pitch must be in (-89, 89) degrees, got {}",
+                self.pitch
             ));
         }
         if !self.eye_height.is_finite() {
@@ -131,6 +149,19 @@ mod tests {
         let cam = Camera::default();
         let pose = Pose::new(1.0, 2.0, 30.0);
         let p = cam.eye(&pose) + pose.forward() * 3.0;
+        let clip = cam.projection() * cam.view(&pose) * p.extend(1.0);
+        assert!(clip.x.abs() / clip.w < 1e-5 && clip.y.abs() / clip.w < 1e-5);
+    }
+
+    #[test]
+    fn pitch_looks_down() {
+        let cam = Camera {
+            pitch: 30.0,
+            ..Camera::default()
+        };
+        let pose = Pose::new(0.0, 0.0, 0.0);
+        // The floor point 1.5 / tan 30° ahead is at the image centre.
+        let p = Vec3::new(0.0, 0.0, -1.5 / 30f32.to_radians().tan());
         let clip = cam.projection() * cam.view(&pose) * p.extend(1.0);
         assert!(clip.x.abs() / clip.w < 1e-5 && clip.y.abs() / clip.w < 1e-5);
     }

@@ -216,28 +216,11 @@ fn batches_equal_single_views_and_reruns_are_byte_identical() {
             .render(&cam, std::slice::from_ref(v), Outputs::ALL)
             .unwrap()
             .remove(0);
-        // RGB and mask are exact; depth is interpolated from window
-        // coordinates, which differ per atlas tile, so it may move by an ulp.
-        assert_eq!(
-            single.rgb, batch[i].rgb,
-            "view {i}: RGB differs between batch and single"
-        );
-        assert_eq!(
-            single.mask, batch[i].mask,
-            "view {i}: mask differs between batch and single"
-        );
-        let (d1, d2) = (
-            single.depth.as_ref().unwrap(),
-            batch[i].depth.as_ref().unwrap(),
-        );
-        let worst = d1
-            .iter()
-            .zip(d2)
-            .map(|(a, b)| (a - b).abs() / a.max(1.0))
-            .fold(0f32, f32::max);
+        // Every view is drawn at the same window coordinates whatever the
+        // batch, so batched and single views agree to the byte.
         assert!(
-            worst < 1e-5,
-            "view {i}: depth differs by {worst} (relative) between batch and single"
+            single == batch[i],
+            "view {i} differs between batch and single"
         );
     }
     // Different views really differ (the atlas is not showing one tile 17 times).

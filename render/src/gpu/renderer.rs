@@ -1,8 +1,11 @@
 //! Batched offscreen rendering: many camera poses per submit.
 //!
-//! A batch is drawn into one atlas texture (one viewport per view) so a
-//! whole batch is one render pass, one submit and one readback copy per
-//! observation, instead of one of each per view.
+//! A batch draws each view into its own layer of array textures, all in one
+//! command buffer: one submit and one readback copy per observation for the
+//! whole batch. Every view is drawn at the same window coordinates as a
+//! single view would be, so a view's pixels do not depend on the batch it
+//! was rendered in (an atlas of viewports shifts the rasteriser's
+//! arithmetic and moved texture samples by a rounding step).
 
 use super::frame::{Frame, Outputs};
 use super::upload::{vertex_layout, GpuScene};
@@ -33,31 +36,33 @@ struct ViewUniform {
     proj: [[f32; 4]; 4],
 }
 
-/// Render targets and readback buffers for one atlas size, reused across calls.
-struct Atlas {
+/// Render targets (one array layer per view) and readback buffers for one
+/// view size and batch size, reused across calls.
+struct Layers {
     tile: (u32, u32),
-    cols: u32,
-    rows: u32,
+    count: u32,
     color: wgpu::Texture,
     depth: wgpu::Texture,
     mask: wgpu::Texture,
-    views: [wgpu::TextureView; 4],
+    /// Per layer: colour, depth, mask attachment views.
+    views: Vec<[wgpu::TextureView; 3]>,
+    /// One z-buffer, cleared by every view's pass.
+    zbuf: wgpu::TextureView,
     /// Readback for colour, depth, mask (all 4 bytes per pixel).
     readback: [wgpu::Buffer; 3],
     padded_row: u32,
 }
 
-impl Atlas {
-    fn new(device: &wgpu::Device, tile: (u32, u32), cols: u32, rows: u32) -> Atlas {
-        let size = wgpu::Extent3d {
-            width: tile.0 * cols,
-            height: tile.1 * rows,
-            depth_or_array_layers: 1,
-        };
-        let target = |label, format, extra: wgpu::TextureUsages| {
+impl Layers {
+    fn new(device: &wgpu::Device, tile: (u32, u32), count: u32) -> Layers {
+        let target = |label, format, extra: wgpu::TextureUsages, layers| {
             device.create_texture(&wgpu::TextureDescriptor {
                 label: Some(label),
-                size,
+                size: wgpu::Extent3d {
+                    width: tile.0,
+                    height: tile.1,
+                    depth_or_array_layers: layers,
+                },
                 mip_level_count: 1,
                 sample_count: 1,
                 dimension: wgpu::TextureDimension::D2,
@@ -67,29 +72,40 @@ impl Atlas {
             })
         };
         let src = wgpu::TextureUsages::COPY_SRC;
-        let color = target("colour", COLOR_FORMAT, src);
-        let depth = target("depth", DEPTH_FORMAT, src);
-        let mask = target("mask", MASK_FORMAT, src);
-        let zbuf = target("z-buffer", ZBUF_FORMAT, wgpu::TextureUsages::empty());
-        let views = [&color, &depth, &mask, &zbuf].map(|t| t.create_view(&Default::default()));
+        let color = target("colour", COLOR_FORMAT, src, count);
+        let depth = target("depth", DEPTH_FORMAT, src, count);
+        let mask = target("mask", MASK_FORMAT, src, count);
+        let zbuf = target("z-buffer", ZBUF_FORMAT, wgpu::TextureUsages::empty(), 1)
+            .create_view(&Default::default());
+        let layer = |t: &wgpu::Texture, i| {
+            t.create_view(&wgpu::TextureViewDescriptor {
+                dimension: Some(wgpu::TextureViewDimension::D2),
+                base_array_layer: i,
+                array_layer_count: Some(1),
+                ..Default::default()
+            })
+        };
+        let views = (0..count)
+            .map(|i| [layer(&color, i), layer(&depth, i), layer(&mask, i)])
+            .collect();
         let align = wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
-        let padded_row = (size.width * 4).div_ceil(align) * align;
+        let padded_row = (tile.0 * 4).div_ceil(align) * align;
         let readback = ["colour readback", "depth readback", "mask readback"].map(|label| {
             device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some(label),
-                size: padded_row as u64 * size.height as u64,
+                size: padded_row as u64 * tile.1 as u64 * count as u64,
                 usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
                 mapped_at_creation: false,
             })
         });
-        Atlas {
+        Layers {
             tile,
-            cols,
-            rows,
+            count,
             color,
             depth,
             mask,
             views,
+            zbuf,
             readback,
             padded_row,
         }
@@ -107,7 +123,7 @@ pub struct Renderer {
     /// Per-view uniforms at a dynamic offset: (buffer, bind group, capacity).
     uniforms: Option<(wgpu::Buffer, wgpu::BindGroup, usize)>,
     uniform_stride: u64,
-    atlas: Option<Atlas>,
+    layers: Option<Layers>,
 }
 
 impl Renderer {
@@ -212,7 +228,7 @@ impl Renderer {
             texture_layout,
             uniforms: None,
             uniform_stride,
-            atlas: None,
+            layers: None,
         }
     }
 
@@ -233,10 +249,10 @@ impl Renderer {
         if w > max || h > max {
             bail!("camera {w}x{h} exceeds this GPU's texture limit {max}");
         }
-        let per_atlas = ((max / w) * (max / h)).max(1) as usize;
+        let per_batch = self.gpu.limits.max_texture_array_layers.clamp(1, 256) as usize;
         let mut frames = Vec::with_capacity(views.len());
-        for chunk in views.chunks(per_atlas) {
-            frames.extend(self.render_atlas(camera, chunk, out)?);
+        for chunk in views.chunks(per_batch) {
+            frames.extend(self.render_batch(camera, chunk, out)?);
         }
         Ok(frames)
     }
@@ -270,21 +286,17 @@ impl Renderer {
         self.uniforms = Some((buffer, group, capacity));
     }
 
-    /// A near-square grid of tiles that fits the texture limit.
-    fn ensure_atlas(&mut self, tile: (u32, u32), n: usize) {
-        let max = self.gpu.limits.max_texture_dimension_2d;
-        let cols = ((n as f64).sqrt().ceil() as u32).clamp(1, max / tile.0);
-        let rows = (n as u32).div_ceil(cols);
+    fn ensure_layers(&mut self, tile: (u32, u32), n: usize) {
         let fits = self
-            .atlas
+            .layers
             .as_ref()
-            .is_some_and(|a| a.tile == tile && a.cols == cols && a.rows == rows);
+            .is_some_and(|l| l.tile == tile && l.count as usize >= n);
         if !fits {
-            self.atlas = Some(Atlas::new(&self.gpu.device, tile, cols, rows));
+            self.layers = Some(Layers::new(&self.gpu.device, tile, n as u32));
         }
     }
 
-    fn render_atlas(
+    fn render_batch(
         &mut self,
         camera: &Camera,
         views: &[View],
@@ -292,9 +304,9 @@ impl Renderer {
     ) -> Result<Vec<Frame>> {
         let (w, h) = (camera.width, camera.height);
         self.ensure_uniforms(views.len());
-        self.ensure_atlas((w, h), views.len());
+        self.ensure_layers((w, h), views.len());
         let (ubuf, ugroup, _) = self.uniforms.as_ref().unwrap();
-        let atlas = self.atlas.as_ref().unwrap();
+        let layers = self.layers.as_ref().unwrap();
         let gpu = &self.gpu;
 
         let proj = camera.projection().to_cols_array_2d();
@@ -311,29 +323,30 @@ impl Renderer {
         gpu.queue.write_buffer(ubuf, 0, &bytes);
 
         let mut encoder = gpu.device.create_command_encoder(&Default::default());
-        {
-            let attach = |view, c| {
-                Some(wgpu::RenderPassColorAttachment {
-                    view,
-                    depth_slice: None,
-                    resolve_target: None,
-                    ops: wgpu::Operations {
-                        load: wgpu::LoadOp::Clear(c),
-                        store: wgpu::StoreOp::Store,
-                    },
-                })
-            };
-            let none = wgpu::Color::TRANSPARENT;
+        let attach = |view, c| {
+            Some(wgpu::RenderPassColorAttachment {
+                view,
+                depth_slice: None,
+                resolve_target: None,
+                ops: wgpu::Operations {
+                    load: wgpu::LoadOp::Clear(c),
+                    store: wgpu::StoreOp::Store,
+                },
+            })
+        };
+        let none = wgpu::Color::TRANSPARENT;
+        for (i, v) in views.iter().enumerate() {
+            let [color, depth, mask] = &layers.views[i];
             let attachments = [
-                attach(&atlas.views[0], wgpu::Color::BLACK),
-                attach(&atlas.views[1], none),
-                attach(&atlas.views[2], none),
+                attach(color, wgpu::Color::BLACK),
+                attach(depth, none),
+                attach(mask, none),
             ];
             let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
-                label: Some("views"),
+                label: Some("view"),
                 color_attachments: &attachments,
                 depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
-                    view: &atlas.views[3],
+                    view: &layers.zbuf,
                     depth_ops: Some(wgpu::Operations {
                         load: wgpu::LoadOp::Clear(1.0),
                         store: wgpu::StoreOp::Discard,
@@ -344,48 +357,39 @@ impl Renderer {
                 occlusion_query_set: None,
                 multiview_mask: None,
             });
-            let mut bound: Option<*const GpuScene> = None;
-            for (i, v) in views.iter().enumerate() {
-                let (x, y) = ((i as u32 % atlas.cols) * w, (i as u32 / atlas.cols) * h);
-                pass.set_viewport(x as f32, y as f32, w as f32, h as f32, 0.0, 1.0);
-                pass.set_scissor_rect(x, y, w, h);
-                pass.set_bind_group(0, ugroup, &[(i as u64 * self.uniform_stride) as u32]);
-                if bound != Some(v.scene as *const _) {
-                    pass.set_vertex_buffer(0, v.scene.vertices.slice(..));
-                    pass.set_index_buffer(v.scene.indices.slice(..), wgpu::IndexFormat::Uint32);
-                    bound = Some(v.scene as *const _);
+            pass.set_bind_group(0, ugroup, &[(i as u64 * self.uniform_stride) as u32]);
+            pass.set_vertex_buffer(0, v.scene.vertices.slice(..));
+            pass.set_index_buffer(v.scene.indices.slice(..), wgpu::IndexFormat::Uint32);
+            let mut culled = None;
+            for &(double, group, first, count) in &v.scene.draws {
+                if culled != Some(!double) {
+                    pass.set_pipeline(if double {
+                        &self.pipeline_double
+                    } else {
+                        &self.pipeline_culled
+                    });
+                    culled = Some(!double);
                 }
-                let mut culled = None;
-                for &(double, group, first, count) in &v.scene.draws {
-                    if culled != Some(!double) {
-                        pass.set_pipeline(if double {
-                            &self.pipeline_double
-                        } else {
-                            &self.pipeline_culled
-                        });
-                        culled = Some(!double);
-                    }
-                    pass.set_bind_group(1, &v.scene.bind_groups[group], &[]);
-                    pass.draw_indexed(first..first + count, 0, 0..1);
-                }
+                pass.set_bind_group(1, &v.scene.bind_groups[group], &[]);
+                pass.draw_indexed(first..first + count, 0, 0..1);
             }
         }
         let wanted = [out.rgb, out.depth, out.mask];
-        let textures = [&atlas.color, &atlas.depth, &atlas.mask];
+        let textures = [&layers.color, &layers.depth, &layers.mask];
         let size = wgpu::Extent3d {
-            width: w * atlas.cols,
-            height: h * atlas.rows,
-            depth_or_array_layers: 1,
+            width: w,
+            height: h,
+            depth_or_array_layers: views.len() as u32,
         };
         for k in (0..3).filter(|&k| wanted[k]) {
             encoder.copy_texture_to_buffer(
                 textures[k].as_image_copy(),
                 wgpu::TexelCopyBufferInfo {
-                    buffer: &atlas.readback[k],
+                    buffer: &layers.readback[k],
                     layout: wgpu::TexelCopyBufferLayout {
                         offset: 0,
-                        bytes_per_row: Some(atlas.padded_row),
-                        rows_per_image: Some(size.height),
+                        bytes_per_row: Some(layers.padded_row),
+                        rows_per_image: Some(h),
                     },
                 },
                 size,
@@ -393,7 +397,7 @@ impl Renderer {
         }
         gpu.queue.submit([encoder.finish()]);
         for k in (0..3).filter(|&k| wanted[k]) {
-            atlas.readback[k]
+            layers.readback[k]
                 .slice(..)
                 .map_async(wgpu::MapMode::Read, |r| {
                     if let Err(e) = r {
@@ -413,13 +417,12 @@ impl Renderer {
             })
             .collect();
         for k in (0..3).filter(|&k| wanted[k]) {
-            let buf = &atlas.readback[k];
+            let buf = &layers.readback[k];
             {
                 let data = buf.get_mapped_range(..).context("mapping readback")?;
                 for (i, frame) in frames.iter_mut().enumerate() {
-                    let (x, y) = ((i as u32 % atlas.cols) * w, (i as u32 / atlas.cols) * h);
                     let rows = (0..h).map(|r| {
-                        let at = ((y + r) * atlas.padded_row + x * 4) as usize;
+                        let at = ((i as u32 * h + r) * layers.padded_row) as usize;
                         &data[at..at + (w * 4) as usize]
                     });
                     match k {

@@ -1,0 +1,276 @@
+//! Visual navigation environments: one (`NavEnv`, the `Env` trait) or many
+//! stepping together (`VecNavEnv`) with one batched render per step.
+
+use super::{Env, Step};
+use crate::camera::Camera;
+use crate::gpu::{Gpu, GpuScene, Outputs, Renderer, View};
+use crate::sim::{EpisodeSpec, TaskKind};
+use crate::tasks::{NavInfo, NavSim, SceneCache, TaskConfig};
+use anyhow::{anyhow, Result};
+use rayon::prelude::*;
+use std::collections::HashMap;
+use std::sync::Arc;
+
+/// What the agent perceives.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NavObs {
+    /// sRGB RGB8, `camera.width * camera.height * 3`.
+    pub rgb: Vec<u8>,
+    /// Metres along the optical axis, if the environment renders depth.
+    pub depth: Option<Vec<f32>>,
+    /// PointNav GPS+compass (ρ metres, φ radians, positive to the right).
+    pub gps_compass: [f32; 2],
+    /// ObjectNav target category index.
+    pub target: Option<u8>,
+}
+
+/// Scene uploads and the renderer, shared by the environments of a run.
+struct Eyes {
+    renderer: Renderer,
+    camera: Camera,
+    depth: bool,
+    uploads: HashMap<String, GpuScene>,
+}
+
+impl Eyes {
+    fn upload(&mut self, sim: &NavSim) {
+        if !self.uploads.contains_key(&sim.spec.scene) {
+            let g = self.renderer.upload(&sim.assets.scene);
+            self.uploads.insert(sim.spec.scene.clone(), g);
+        }
+    }
+
+    /// Renders every sim in one batch and returns their observations.
+    fn observe(&mut self, sims: &mut [&mut NavSim]) -> Result<Vec<NavObs>> {
+        for s in sims.iter() {
+            self.upload(s);
+        }
+        let mask = sims.iter().any(|s| s.spec.task == TaskKind::ObjectNav);
+        let outputs = Outputs {
+            rgb: true,
+            depth: self.depth,
+            mask,
+        };
+        let views: Vec<View> = sims
+            .iter()
+            .map(|s| View {
+                scene: &self.uploads[&s.spec.scene],
+                pose: s.pose,
+            })
+            .collect();
+        let frames = self.renderer.render(&self.camera, &views, outputs)?;
+        Ok(sims
+            .iter_mut()
+            .zip(frames)
+            .map(|(s, f)| {
+                if let Some(m) = &f.mask {
+                    s.observe_mask(m);
+                }
+                NavObs {
+                    rgb: f.rgb.unwrap_or_default(),
+                    depth: f.depth,
+                    gps_compass: s.gps_compass(),
+                    target: s.target(),
+                }
+            })
+            .collect())
+    }
+}
+
+/// N environments stepped together: physics in parallel, one render batch,
+/// automatic reset from a stream of episode specs.
+pub struct VecNavEnv {
+    eyes: Eyes,
+    cfg: Arc<TaskConfig>,
+    scenes: SceneCache,
+    sims: Vec<Option<NavSim>>,
+    specs: Box<dyn Iterator<Item = EpisodeSpec> + Send>,
+}
+
+impl VecNavEnv {
+    /// `depth`: also render depth into the observations.
+    pub fn new(
+        gpu: Arc<Gpu>,
+        num_envs: usize,
+        cfg: TaskConfig,
+        camera: Camera,
+        depth: bool,
+        specs: impl IntoIterator<Item = EpisodeSpec, IntoIter: Send + 'static>,
+    ) -> Result<VecNavEnv> {
+        cfg.validate().map_err(|e| anyhow!(e))?;
+        camera.validate().map_err(|e| anyhow!(e))?;
+        if num_envs == 0 {
+            return Err(anyhow!("num_envs must be at least 1"));
+        }
+        Ok(VecNavEnv {
+            eyes: Eyes {
+                renderer: Renderer::new(gpu),
+                camera,
+                depth,
+                uploads: HashMap::new(),
+            },
+            cfg: Arc::new(cfg),
+            scenes: SceneCache::default(),
+            sims: (0..num_envs).map(|_| None).collect(),
+            specs: Box::new(specs.into_iter()),
+        })
+    }
+
+    pub fn num_envs(&self) -> usize {
+        self.sims.len()
+    }
+
+    /// The running episodes (None where the spec stream has run dry).
+    pub fn sims(&self) -> impl Iterator<Item = Option<&NavSim>> {
+        self.sims.iter().map(Option::as_ref)
+    }
+
+    fn next_sim(&mut self) -> Result<Option<NavSim>> {
+        match self.specs.next() {
+            None => Ok(None),
+            Some(spec) => {
+                let assets = self.scenes.get(&spec.scene, &self.cfg)?;
+                NavSim::new(assets, spec, self.cfg.clone()).map(Some)
+            }
+        }
+    }
+
+    fn observe_all(&mut self) -> Result<Vec<Option<NavObs>>> {
+        let mut active: Vec<&mut NavSim> = self.sims.iter_mut().flatten().collect();
+        let mut obs = self.eyes.observe(&mut active)?.into_iter();
+        Ok(self
+            .sims
+            .iter()
+            .map(|s| s.as_ref().and_then(|_| obs.next()))
+            .collect())
+    }
+
+    /// Starts an episode in every environment. A slot is None once the spec
+    /// stream is exhausted.
+    pub fn reset(&mut self) -> Result<Vec<Option<NavObs>>> {
+        for k in 0..self.sims.len() {
+            self.sims[k] = self.next_sim()?;
+        }
+        self.observe_all()
+    }
+
+    /// Steps every running environment with its action (idle slots ignore
+    /// theirs). An environment whose episode ended is reset at once: its
+    /// step holds the final `info.episode` and the new episode's first
+    /// observation.
+    pub fn step(&mut self, actions: &[usize]) -> Result<Vec<Option<Step<NavObs, NavInfo>>>> {
+        if actions.len() != self.sims.len() {
+            return Err(anyhow!(
+                "{} actions for {} environments",
+                actions.len(),
+                self.sims.len()
+            ));
+        }
+        let results: Vec<Option<(f32, bool, bool, NavInfo)>> = self
+            .sims
+            .par_iter_mut()
+            .zip(actions.par_iter())
+            .map(|(sim, &a)| sim.as_mut().map(|s| s.step(a)))
+            .collect();
+        for (k, r) in results.iter().enumerate() {
+            if matches!(r, Some((_, t, u, _)) if *t || *u) {
+                self.sims[k] = self.next_sim()?;
+            }
+        }
+        let obs = self.observe_all()?;
+        Ok(results
+            .into_iter()
+            .zip(obs)
+            .map(|(r, o)| match (r, o) {
+                (Some((reward, terminated, truncated, info)), Some(obs)) => Some(Step {
+                    obs,
+                    reward,
+                    terminated,
+                    truncated,
+                    info,
+                }),
+                // The last episode of a dry stream: its final step has no next observation.
+                (Some((reward, terminated, truncated, info)), None) => Some(Step {
+                    obs: NavObs {
+                        rgb: Vec::new(),
+                        depth: None,
+                        gps_compass: [0.0; 2],
+                        target: None,
+                    },
+                    reward,
+                    terminated,
+                    truncated,
+                    info,
+                }),
+                (None, _) => None,
+            })
+            .collect())
+    }
+}
+
+/// One visual environment behind the Gymnasium-shaped `Env` trait.
+pub struct NavEnv {
+    eyes: Eyes,
+    cfg: Arc<TaskConfig>,
+    scenes: SceneCache,
+    sim: Option<NavSim>,
+}
+
+impl NavEnv {
+    pub fn new(gpu: Arc<Gpu>, cfg: TaskConfig, camera: Camera, depth: bool) -> Result<NavEnv> {
+        cfg.validate().map_err(|e| anyhow!(e))?;
+        camera.validate().map_err(|e| anyhow!(e))?;
+        Ok(NavEnv {
+            eyes: Eyes {
+                renderer: Renderer::new(gpu),
+                camera,
+                depth,
+                uploads: HashMap::new(),
+            },
+            cfg: Arc::new(cfg),
+            scenes: SceneCache::default(),
+            sim: None,
+        })
+    }
+
+    pub fn sim(&self) -> Option<&NavSim> {
+        self.sim.as_ref()
+    }
+}
+
+impl Env for NavEnv {
+    type Spec = EpisodeSpec;
+    type Obs = NavObs;
+    type Info = NavInfo;
+
+    fn num_actions(&self) -> usize {
+        crate::sim::NUM_ACTIONS
+    }
+
+    fn reset(&mut self, spec: &EpisodeSpec) -> Result<NavObs> {
+        let assets = self.scenes.get(&spec.scene, &self.cfg)?;
+        let sim = self
+            .sim
+            .insert(NavSim::new(assets, spec.clone(), self.cfg.clone())?);
+        Ok(self.eyes.observe(&mut [sim])?.remove(0))
+    }
+
+    fn step(&mut self, action: usize) -> Result<Step<NavObs, NavInfo>> {
+        let sim = self
+            .sim
+            .as_mut()
+            .ok_or_else(|| anyhow!("step before reset"))?;
+        if sim.is_done() {
+            return Err(anyhow!("episode {} has ended: reset first", sim.spec.id));
+        }
+        let (reward, terminated, truncated, info) = sim.step(action);
+        let obs = self.eyes.observe(&mut [sim])?.remove(0);
+        Ok(Step {
+            obs,
+            reward,
+            terminated,
+            truncated,
+            info,
+        })
+    }
+}

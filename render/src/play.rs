@@ -1,0 +1,147 @@
+//! `aap play`: run a fixed action sequence in a scene and write what the
+//! agent saw plus a top-down map of where it went, so a person can check
+//! what the simulator did.
+
+use crate::camera::{Camera, Pose};
+use crate::envs::nav::NavEnv;
+use crate::envs::Env;
+use crate::gpu::Gpu;
+use crate::nav::NavGrid;
+use crate::sim::{Action, EpisodeSpec, Motion};
+use crate::tasks::{EpisodeMetrics, TaskConfig};
+use anyhow::{Context, Result};
+use image::{Rgb, RgbImage};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Debug, Serialize)]
+pub struct PlayStep {
+    pub step: usize,
+    pub action: usize,
+    pub action_name: String,
+    pub pose: Pose,
+    pub motion: Motion,
+    pub reward: f32,
+    pub distance: f32,
+}
+
+#[derive(Debug, Serialize)]
+pub struct PlaySummary {
+    pub spec: EpisodeSpec,
+    pub steps: Vec<PlayStep>,
+    pub episode: Option<EpisodeMetrics>,
+    pub map: PathBuf,
+    pub frames: PathBuf,
+}
+
+/// Plays `actions` from the spec's start (stopping early if the episode
+/// ends) and writes `frames/NNN.png`, `map.png` and `play.json` into `out`.
+pub fn play(
+    spec: &EpisodeSpec,
+    actions: &[usize],
+    camera: &Camera,
+    cfg: TaskConfig,
+    out: &Path,
+) -> Result<PlaySummary> {
+    let frames = out.join("frames");
+    std::fs::create_dir_all(&frames).with_context(|| format!("creating {}", frames.display()))?;
+    let mut env = NavEnv::new(Arc::new(Gpu::new()?), cfg, *camera, false)?;
+    let save = |i: usize, rgb: &[u8]| -> Result<()> {
+        let p = frames.join(format!("{i:03}.png"));
+        RgbImage::from_raw(camera.width, camera.height, rgb.to_vec())
+            .context("frame size")?
+            .save(&p)
+            .with_context(|| format!("writing {}", p.display()))
+    };
+    let obs = env.reset(spec)?;
+    save(0, &obs.rgb)?;
+    let mut poses = vec![spec.start];
+    let mut steps = Vec::new();
+    let mut episode = None;
+    for (i, &a) in actions.iter().enumerate() {
+        if a >= crate::sim::NUM_ACTIONS {
+            anyhow::bail!("action {a} at position {i} is out of range 0..16");
+        }
+        let s = env.step(a)?;
+        save(i + 1, &s.obs.rgb)?;
+        poses.push(s.info.pose);
+        steps.push(PlayStep {
+            step: i + 1,
+            action: a,
+            action_name: Action::name(a),
+            pose: s.info.pose,
+            motion: s.info.motion,
+            reward: s.reward,
+            distance: s.info.distance,
+        });
+        if s.done() {
+            episode = s.info.episode;
+            break;
+        }
+    }
+    let grid = &env.sim().expect("reset").assets.grid;
+    let map = out.join("map.png");
+    draw_map(grid, &poses, spec, &map)?;
+    let summary = PlaySummary {
+        spec: spec.clone(),
+        steps,
+        episode,
+        map,
+        frames,
+    };
+    std::fs::write(out.join("play.json"), serde_json::to_vec_pretty(&summary)?)?;
+    Ok(summary)
+}
+
+/// The grid from above with the path (blue), headings, start (green) and goal (red).
+pub fn draw_map(grid: &NavGrid, poses: &[Pose], spec: &EpisodeSpec, path: &Path) -> Result<()> {
+    let ppc = 4;
+    let mut img = grid.top_down(ppc);
+    let px = |x: f32, z: f32| grid.to_pixel(x, z, ppc);
+    for w in poses.windows(2) {
+        let (a, b) = (px(w[0].x, w[0].z), px(w[1].x, w[1].z));
+        line(&mut img, a, b, Rgb([40, 90, 230]));
+    }
+    for p in poses {
+        let (x, y) = px(p.x, p.z);
+        let f = p.forward();
+        let tip = px(p.x + f.x * 0.15, p.z + f.z * 0.15);
+        line(&mut img, (x, y), tip, Rgb([20, 20, 120]));
+    }
+    dot(&mut img, px(spec.start.x, spec.start.z), Rgb([30, 170, 60]));
+    if let crate::sim::Goal::Point { x, z } = spec.goal {
+        dot(&mut img, px(x, z), Rgb([220, 40, 40]));
+    }
+    img.save(path)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
+    if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
+        img.put_pixel(x as u32, y as u32, c);
+    }
+}
+
+fn line(img: &mut RgbImage, a: (f32, f32), b: (f32, f32), c: Rgb<u8>) {
+    let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
+    for k in 0..=n {
+        let t = k as f32 / n as f32;
+        put(
+            img,
+            (a.0 + (b.0 - a.0) * t) as i64,
+            (a.1 + (b.1 - a.1) * t) as i64,
+            c,
+        );
+    }
+}
+
+fn dot(img: &mut RgbImage, (x, y): (f32, f32), c: Rgb<u8>) {
+    for dy in -3..=3i64 {
+        for dx in -3..=3i64 {
+            if dx * dx + dy * dy <= 9 {
+                put(img, x as i64 + dx, y as i64 + dy, c);
+            }
+        }
+    }
+}

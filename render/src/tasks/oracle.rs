@@ -1,0 +1,166 @@
+//! A drift-aware shortest-path oracle: it knows the episode's true drift
+//! and disabled actions and greedily descends the geodesic field. It shows
+//! the simulator and evaluator are right (it should succeed ~always) and is
+//! the expert of the dataset's behaviour policy.
+
+use super::NavSim;
+use crate::camera::Pose;
+use crate::sim::{Action, Goal, END, NUM_ACTIONS};
+
+/// Where `action` takes `pose` under the drift, without noise.
+fn predict(sim: &NavSim, pose: Pose, action: usize) -> Pose {
+    let (drift_m, drift_r) = sim.spec.drift_at(sim.steps());
+    let mut p = pose;
+    if sim.spec.disabled & (1 << action) != 0 {
+        return p;
+    }
+    let none = crate::sim::Noise {
+        move_std: 0.0,
+        rotate_std: 0.0,
+    };
+    let grid = &sim.assets.grid;
+    // Noise is zero, so the generator's values never matter.
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+    crate::sim::apply_action(
+        &mut p,
+        action,
+        crate::sim::Drift::new(drift_m, drift_r),
+        &none,
+        &mut rng,
+        |x, z| grid.is_free(x, z),
+    );
+    p
+}
+
+/// Metres a step must gain to be worth it: breaks ties towards shorter
+/// sequences (a sequence that starts with a no-op must not win).
+const STEP_COST: f32 = 0.01;
+
+/// The smallest `distance + STEP_COST · steps` reachable from `pose` within
+/// `depth` more steps, `steps` being the count of the next one.
+fn closest(sim: &NavSim, pose: Pose, depth: usize, steps: usize) -> f32 {
+    if depth == 0 {
+        return f32::INFINITY;
+    }
+    (0..END)
+        .map(|a| {
+            let p = predict(sim, pose, a);
+            let d = sim.field().at(p.x, p.z) + STEP_COST * steps as f32;
+            d.min(closest(sim, p, depth - 1, steps + 1))
+        })
+        .fold(f32::INFINITY, f32::min)
+}
+
+fn is_move(a: usize) -> bool {
+    matches!(Action::from_index(a), Some(Action::Move(_)))
+}
+
+/// The oracle's next action for the episode `sim` is running.
+pub fn oracle_action(sim: &NavSim) -> usize {
+    let field = sim.field();
+    let pose = sim.pose;
+    let here = field.at(pose.x, pose.z);
+    match &sim.spec.goal {
+        Goal::Point { .. } if here <= 0.9 * sim.config().pointnav_success_distance => return END,
+        Goal::Object { category }
+            if sim.assets.distance_to_category(category, pose.x, pose.z)
+                <= 0.95 * sim.config().objectnav_success_distance =>
+        {
+            if sim.target_visible() {
+                return END;
+            }
+            // In reach but not in view: turn towards the nearest instance.
+            let target = sim
+                .assets
+                .instances_of(category)
+                .map(|i| {
+                    (
+                        (i.aabb.min[0] + i.aabb.max[0]) * 0.5,
+                        (i.aabb.min[2] + i.aabb.max[2]) * 0.5,
+                    )
+                })
+                .min_by(|a, b| {
+                    let d = |p: &(f32, f32)| (p.0 - pose.x).powi(2) + (p.1 - pose.z).powi(2);
+                    d(a).total_cmp(&d(b))
+                });
+            if let Some((tx, tz)) = target {
+                let want = (tx - pose.x).atan2(-(tz - pose.z)).to_degrees();
+                let err = |a| crate::sim::angle_diff(predict(sim, pose, a).yaw, want).abs();
+                let turn = (0..NUM_ACTIONS)
+                    .filter(|&a| !is_move(a) && a != END)
+                    .min_by(|&a, &b| err(a).total_cmp(&err(b)))
+                    .unwrap_or(3);
+                if err(turn) + 1.0 < crate::sim::angle_diff(pose.yaw, want).abs() {
+                    return turn;
+                }
+                // Facing it and still not in view: step closer if a move
+                // gets closer, else look around.
+                let near = |a| {
+                    let p = predict(sim, pose, a);
+                    sim.assets.distance_to_category(category, p.x, p.z)
+                };
+                let here_obj = near(3);
+                return (0..3)
+                    .filter(|&m| near(m) < here_obj - 0.02)
+                    .min_by(|&a, &b| near(a).total_cmp(&near(b)))
+                    .unwrap_or(4);
+            }
+        }
+        _ => {}
+    }
+    // The first action of the sequence that gets closest within a short
+    // horizon (three steps near the goal, where drifted moves overshoot).
+    let depth = if here < 1.0 { 3 } else { 2 };
+    let mut best = (f32::INFINITY, f32::INFINITY, 3usize);
+    for first in 0..END {
+        let p1 = predict(sim, pose, first);
+        let now = field.at(p1.x, p1.z);
+        let reach = (now + STEP_COST).min(closest(sim, p1, depth - 1, 2));
+        if (reach, now) < (best.0 - 1e-4, best.1) || (reach < best.0 + 1e-4 && now < best.1 - 1e-4)
+        {
+            best = (reach, now, first);
+        }
+    }
+    if best.0 - STEP_COST < here - 1e-3 {
+        return best.2;
+    }
+    // Stuck in a pocket of the drifted action lattice (e.g. every move
+    // overshoots): search breadth-first for the shortest detour that ends
+    // clearly closer.
+    detour(sim, pose, here).unwrap_or(best.2)
+}
+
+/// First action of the shortest action sequence from `pose` to a pose at
+/// least 5 cm closer to the goal (or within success range), if one exists
+/// within a bounded search.
+fn detour(sim: &NavSim, pose: Pose, here: f32) -> Option<usize> {
+    use std::collections::{HashSet, VecDeque};
+    let field = sim.field();
+    let target = here - 0.05;
+    let key = |p: &Pose| {
+        (
+            (p.x / 0.02).round() as i32,
+            (p.z / 0.02).round() as i32,
+            (p.yaw / 2.0).round() as i32,
+        )
+    };
+    let mut seen = HashSet::from([key(&pose)]);
+    let mut queue = VecDeque::from([(pose, usize::MAX)]);
+    while let Some((p, first)) = queue.pop_front() {
+        if seen.len() > 20_000 {
+            return None;
+        }
+        for a in 0..END {
+            let q = predict(sim, p, a);
+            if !seen.insert(key(&q)) {
+                continue;
+            }
+            let f = if first == usize::MAX { a } else { first };
+            if field.at(q.x, q.z) <= target {
+                return Some(f);
+            }
+            queue.push_back((q, f));
+        }
+    }
+    None
+}

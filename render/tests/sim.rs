@@ -1,0 +1,365 @@
+//! The simulator end to end on shipped houses: free space is never left,
+//! episodes replay exactly, rewards and success follow the rules, the
+//! vectorised env equals single envs, and an oracle that knows the drift
+//! succeeds while a random policy does not.
+
+use rand::{Rng, SeedableRng};
+use render::camera::Camera;
+use render::envs::nav::{NavEnv, VecNavEnv};
+use render::envs::Env;
+use render::gpu::Gpu;
+use render::sim::{EpisodeSpec, Goal, TaskKind, CLOCKWISE_ROTATIONS, END};
+use render::tasks::oracle::oracle_action;
+use render::tasks::sampler::{sample_objectnav, sample_pointnav, DriftDist, SamplerConfig};
+use render::tasks::{NavSim, SceneAssets, TaskConfig};
+use std::sync::Arc;
+
+fn scene(name: &str) -> String {
+    format!("{}/../assets/scenes/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+fn assets(name: &str) -> Arc<SceneAssets> {
+    Arc::new(SceneAssets::load(std::path::Path::new(&scene(name)), &TaskConfig::default()).unwrap())
+}
+
+fn pointnav(
+    a: &SceneAssets,
+    name: &str,
+    n: usize,
+    seed: u64,
+    drift: DriftDist,
+) -> Vec<EpisodeSpec> {
+    sample_pointnav(
+        a,
+        &scene(name),
+        n,
+        seed,
+        &SamplerConfig::default(),
+        &drift,
+        0,
+    )
+    .unwrap()
+}
+
+#[test]
+fn random_actions_under_random_drift_never_leave_free_space() {
+    let cfg = Arc::new(TaskConfig::default());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let mut steps = 0;
+    for name in [
+        "train/house_1_000.glb",
+        "val/house_2_001.glb",
+        "test/house_3_002.glb",
+    ] {
+        let a = assets(name);
+        for mut spec in pointnav(&a, name, 40, 3, DriftDist::NONE) {
+            for _ in 0..10 {
+                spec.drift_m = rng.random_range(-0.3..0.5);
+                spec.drift_r = rng.random_range(-180.0..180.0);
+                spec.disabled = rng.random::<u16>() & 0x7fff;
+                spec.noise_seed = rng.random();
+                let mut sim = NavSim::new(a.clone(), spec.clone(), cfg.clone()).unwrap();
+                for _ in 0..60 {
+                    sim.step(rng.random_range(0..END));
+                    steps += 1;
+                    assert!(
+                        a.grid.is_free(sim.pose.x, sim.pose.z),
+                        "left free space at {:?}",
+                        sim.pose
+                    );
+                }
+            }
+        }
+    }
+    assert!(steps >= 70_000, "{steps} steps");
+}
+
+#[test]
+fn specs_and_episodes_replay_exactly() {
+    let name = "train/house_1_002.glb";
+    let a = assets(name);
+    let d = DriftDist {
+        drift_m: (-0.05, 0.05),
+        drift_r: (-15.0, 15.0),
+        disabled: 0,
+    };
+    let specs = pointnav(&a, name, 12, 5, d);
+    assert_eq!(specs, pointnav(&a, name, 12, 5, d));
+    assert_ne!(specs, pointnav(&a, name, 12, 6, d));
+    assert!(specs
+        .iter()
+        .all(|s| s.geodesic >= 1.0 && s.geodesic <= 30.0));
+    let run = |spec: &EpisodeSpec| {
+        let mut sim =
+            NavSim::new(a.clone(), spec.clone(), Arc::new(TaskConfig::default())).unwrap();
+        let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        (0..100)
+            .map(|_| (sim.step(r.random_range(0..END)).0, sim.pose))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(run(&specs[0]), run(&specs[0]));
+    let mut other = specs[0].clone();
+    other.noise_seed ^= 1;
+    assert_ne!(run(&specs[0]), run(&other), "the noise seed matters");
+}
+
+#[test]
+fn reward_success_and_disabled_action_accounting() {
+    let name = "train/house_1_000.glb";
+    let a = assets(name);
+    let cfg = Arc::new(TaskConfig::default());
+    let mut spec = pointnav(&a, name, 1, 9, DriftDist::NONE).remove(0);
+    spec.noise_seed = 4;
+    let mut sim = NavSim::new(a.clone(), spec.clone(), cfg.clone()).unwrap();
+    let d0 = sim.distance();
+    let (r, t, u, info) = sim.step(2);
+    assert!(
+        (r - (-0.01 + d0 - info.distance)).abs() < 1e-5,
+        "reward {r}"
+    );
+    assert!(!t && !u && info.episode.is_none());
+    // End far from the goal: terminated, no success.
+    let (r, t, _, info) = sim.step(END);
+    assert!(t && !info.success && (r - (-0.01)).abs() < 1e-5);
+    let m = info.episode.unwrap();
+    assert_eq!((m.success, m.spl, m.episode_length), (false, 0.0, 2));
+
+    // Start on the goal: End succeeds with +10 and SPL 1.
+    let Goal::Point { x, z } = spec.goal else {
+        unreachable!()
+    };
+    let mut at_goal = spec.clone();
+    at_goal.start.x = x;
+    at_goal.start.z = z;
+    at_goal.geodesic = 0.0;
+    let mut sim = NavSim::new(a.clone(), at_goal, cfg.clone()).unwrap();
+    let (r, _, _, info) = sim.step(END);
+    assert!(info.success && (r - 9.99).abs() < 1e-4, "{r}");
+
+    // Disabled actions: nothing moves, each use is counted.
+    let mut dis = spec.clone();
+    dis.disabled = CLOCKWISE_ROTATIONS;
+    let mut sim = NavSim::new(a.clone(), dis, cfg.clone()).unwrap();
+    let before = sim.pose;
+    for act in [5, 5, 6] {
+        let (_, _, _, info) = sim.step(act);
+        assert_eq!(info.pose, before);
+    }
+    let m = sim.step(END).3.episode.unwrap();
+    assert_eq!((m.disabled_uses, m.max_disabled_uses), (3, 2));
+
+    // Bad specs are refused with the episode named.
+    let mut bad = spec.clone();
+    bad.start.x = -50.0;
+    let err = NavSim::new(a.clone(), bad, cfg.clone())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("episode 0") && err.contains("free space"),
+        "{err}"
+    );
+    let mut bad = spec.clone();
+    bad.goal = Goal::Point { x: -50.0, z: 0.0 };
+    assert!(NavSim::new(a.clone(), bad, cfg.clone()).is_err());
+    let mut bad = spec;
+    bad.task = TaskKind::ObjectNav;
+    assert!(
+        NavSim::new(a, bad, cfg).is_err(),
+        "task and goal must agree"
+    );
+}
+
+#[test]
+fn oracle_succeeds_under_unseen_drift_and_random_policy_does_not() {
+    let name = "test/house_3_000.glb";
+    let a = assets(name);
+    let cfg = Arc::new(TaskConfig::default());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    for drift in [
+        DriftDist::fixed(0.0, 0.0),
+        DriftDist::fixed(-0.1, 0.0),
+        DriftDist::fixed(0.4, 0.0),
+        DriftDist::fixed(0.0, 135.0),
+        DriftDist {
+            disabled: CLOCKWISE_ROTATIONS,
+            ..DriftDist::fixed(0.2, 0.0)
+        },
+    ] {
+        let specs = pointnav(&a, name, 12, 21, drift);
+        let (mut oracle, mut random) = (0, 0);
+        for spec in &specs {
+            let mut sim = NavSim::new(a.clone(), spec.clone(), cfg.clone()).unwrap();
+            while !sim.is_done() {
+                let act = oracle_action(&sim);
+                if let (
+                    _,
+                    _,
+                    _,
+                    NavInfo {
+                        episode: Some(m), ..
+                    },
+                ) = sim.step(act)
+                {
+                    oracle += m.success as usize;
+                }
+            }
+            let mut sim = NavSim::new(a.clone(), spec.clone(), cfg.clone()).unwrap();
+            while !sim.is_done() {
+                if let Some(m) = sim.step(rng.random_range(0..16)).3.episode {
+                    random += m.success as usize;
+                }
+            }
+        }
+        assert!(oracle >= 11, "{drift:?}: oracle succeeded {oracle}/12");
+        assert!(random <= 2, "{drift:?}: random succeeded {random}/12");
+    }
+}
+
+use render::tasks::NavInfo;
+
+#[test]
+fn objectnav_success_needs_visibility_and_distance() {
+    let name = "train/house_1_001.glb";
+    let a = assets(name);
+    let specs = sample_objectnav(
+        &a,
+        &scene(name),
+        6,
+        3,
+        &SamplerConfig::default(),
+        &DriftDist::NONE,
+        0,
+    )
+    .unwrap();
+    let gpu = Arc::new(Gpu::new().unwrap());
+    // Looking 30° down, as AI2-THOR's ObjectNav agents do, so that objects
+    // within 1 m are in view.
+    let cam = Camera {
+        pitch: 30.0,
+        ..Camera::with_size(64, 64)
+    };
+    let mut env = NavEnv::new(gpu, TaskConfig::default(), cam, false).unwrap();
+    let (mut successes, mut checked_far, mut checked_hidden) = (0, 0, 0);
+    for spec in specs {
+        let Goal::Object { category } = &spec.goal else {
+            unreachable!()
+        };
+        // Walk the oracle to the object: it Ends only when in reach and in view.
+        env.reset(&spec).unwrap();
+        loop {
+            let sim = env.sim().unwrap();
+            let act = oracle_action(sim);
+            if act == END {
+                let sim = env.sim().unwrap();
+                assert!(sim.target_visible());
+                assert!(a.distance_to_category(category, sim.pose.x, sim.pose.z) <= 1.0);
+            }
+            let s = env.step(act).unwrap();
+            if s.done() {
+                successes += s.info.success as usize;
+                break;
+            }
+        }
+        // Same place, turned around: in reach but (usually) not in view.
+        let sim = env.sim().unwrap();
+        let mut turned = spec.clone();
+        turned.start = sim.pose;
+        turned.start.yaw = (sim.pose.yaw + 180.0) % 360.0;
+        let obs = env.reset(&turned).unwrap();
+        assert_eq!(obs.target, render::tasks::category_index(category));
+        if !env.sim().unwrap().target_visible() {
+            checked_hidden += 1;
+            assert!(
+                !env.step(END).unwrap().info.success,
+                "ended without seeing the {category}"
+            );
+        }
+        // Back at the start (geodesic ≥ 1 m away): End fails even if the object is in view.
+        env.reset(&spec).unwrap();
+        if a.distance_to_category(category, spec.start.x, spec.start.z) > 1.0 {
+            checked_far += 1;
+            assert!(!env.step(END).unwrap().info.success);
+        }
+    }
+    assert!(successes >= 5, "oracle ObjectNav successes {successes}/6");
+    assert!(
+        checked_hidden >= 2 && checked_far >= 3,
+        "hidden {checked_hidden} far {checked_far}"
+    );
+}
+
+#[test]
+fn vec_env_matches_single_envs_and_resets_from_the_stream() {
+    let name = "train/house_1_003.glb";
+    let a = assets(name);
+    let specs = pointnav(&a, name, 5, 8, DriftDist::fixed(0.05, 10.0));
+    let gpu = Arc::new(Gpu::new().unwrap());
+    let cam = Camera::with_size(32, 32);
+    let mut vec = VecNavEnv::new(
+        gpu.clone(),
+        3,
+        TaskConfig {
+            max_steps: 12,
+            ..Default::default()
+        },
+        cam,
+        true,
+        specs.clone(),
+    )
+    .unwrap();
+    let first = vec.reset().unwrap();
+    let mut singles: Vec<NavEnv> = (0..3)
+        .map(|_| {
+            NavEnv::new(
+                gpu.clone(),
+                TaskConfig {
+                    max_steps: 12,
+                    ..Default::default()
+                },
+                cam,
+                true,
+            )
+            .unwrap()
+        })
+        .collect();
+    for (k, env) in singles.iter_mut().enumerate() {
+        let o = env.reset(&specs[k]).unwrap();
+        assert!(
+            Some(&o.rgb) == first[k].as_ref().map(|o| &o.rgb),
+            "env {k}: first frames differ"
+        );
+    }
+    let mut finished = Vec::new();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+    for t in 0..40 {
+        let actions: Vec<usize> = (0..3).map(|_| rng.random_range(0..END)).collect();
+        let steps = vec.step(&actions).unwrap();
+        for (k, s) in steps.into_iter().enumerate() {
+            let Some(s) = s else { continue };
+            if t < 11 {
+                // Before any reset, env k runs spec k exactly as a single env does.
+                let single = singles[k].step(actions[k]).unwrap();
+                assert_eq!(
+                    (s.reward, s.info.pose),
+                    (single.reward, single.info.pose),
+                    "env {k} step {t}"
+                );
+                assert!(
+                    s.obs.rgb == single.obs.rgb,
+                    "env {k} step {t}: frames differ"
+                );
+            }
+            if let Some(m) = s.info.episode {
+                finished.push(m.id);
+            }
+        }
+    }
+    finished.sort();
+    assert_eq!(
+        finished,
+        vec![0, 1, 2, 3, 4],
+        "every spec of the stream ran once"
+    );
+    assert!(vec.sims().all(|s| s.is_none()));
+}
