@@ -232,3 +232,95 @@ fn shipped_scenes_load_hold_every_target_and_splits_are_disjoint() {
         assert!(n >= 2, "{split}: {n} scenes");
     }
 }
+
+#[test]
+fn episodes_play_and_bench_sim() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).to_string_lossy().into_owned();
+    let scenes = format!("{}/assets/scenes/val", env!("CARGO_MANIFEST_DIR"));
+    for task in ["pointnav", "objectnav"] {
+        let out = d(&format!("{task}.jsonl"));
+        ok(&[
+            "episodes",
+            "sample",
+            "--scenes",
+            &scenes,
+            "--task",
+            task,
+            "--count",
+            "6",
+            "--seed",
+            "3",
+            "--out",
+            &out,
+            "--drift-m",
+            "0.1",
+        ]);
+        let text = std::fs::read_to_string(&out).unwrap();
+        let specs: Vec<serde_json::Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(specs.len(), 6);
+        assert!(specs
+            .iter()
+            .all(|s| s["task"] == task && s["drift_m"] == 0.1));
+        let g = specs[0]["geodesic"].as_f64().unwrap();
+        assert!((1.0..=30.0).contains(&g), "geodesic {g}");
+    }
+    let err = fails(&[
+        "episodes",
+        "sample",
+        "--scenes",
+        &scenes,
+        "--task",
+        "fly",
+        "--out",
+        &d("x.jsonl"),
+    ]);
+    assert!(err.contains("fly"), "{err}");
+
+    let scene = format!("{scenes}/house_2_000.glb");
+    let printed = ok(&[
+        "play",
+        &scene,
+        "--actions",
+        "2,2,5,2,14,0,15",
+        "--drift-m",
+        "0.1",
+        "--drift-r",
+        "-10",
+        "--width",
+        "32",
+        "--height",
+        "32",
+        "--out",
+        &d("play"),
+    ]);
+    assert!(printed.trim_end().ends_with("map.png"), "{printed}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d("play/play.json")).unwrap()).unwrap();
+    let steps = summary["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), 7);
+    assert_eq!(steps[6]["action_name"], "End");
+    assert!(summary["episode"]["episode_length"] == 7);
+    // Rotate(60) with d_r = -10 turns 50 degrees (plus noise).
+    let turn = steps[2]["motion"]["delta"][2].as_f64().unwrap();
+    assert!((turn - 50.0).abs() < 3.0, "turn {turn}");
+    assert!(std::path::Path::new(&d("play/frames/007.png")).exists());
+    let map = image::open(d("play/map.png")).unwrap();
+    assert!(map.width() > 50 && map.height() > 50);
+    let err = fails(&["play", &scene, "--actions", "2,99", "--out", &d("play2")]);
+    assert!(err.contains("99"), "{err}");
+
+    let report: serde_json::Value =
+        serde_json::from_str(&ok(&["bench", "sim", "--seconds", "0.05", "--json"])).unwrap();
+    assert_eq!(report["navigation"].as_array().unwrap().len(), 5);
+    assert!(
+        report["navigation"][0]["steps_per_second"]
+            .as_f64()
+            .unwrap()
+            > 0.0
+    );
+    assert!(!report["particle"]["rows"].as_array().unwrap().is_empty());
+}

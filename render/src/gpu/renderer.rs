@@ -115,9 +115,11 @@ impl Layers {
 /// Owns the pipeline and reusable targets; renders batches of views.
 pub struct Renderer {
     gpu: Arc<Gpu>,
-    /// Back faces culled (glTF single-sided materials), and not culled.
-    pipeline_culled: wgpu::RenderPipeline,
-    pipeline_double: wgpu::RenderPipeline,
+    /// `[writes][double_sided]`: `writes` has bit 0 for depth and bit 1 for
+    /// the mask (colour is always written); skipping the stores of what is
+    /// not read back is measurable on a CPU rasteriser. Single-sided
+    /// (glTF's default) cull back faces.
+    pipelines: Vec<[wgpu::RenderPipeline; 2]>,
     view_layout: wgpu::BindGroupLayout,
     texture_layout: wgpu::BindGroupLayout,
     /// Per-view uniforms at a dynamic offset: (buffer, bind group, capacity).
@@ -171,14 +173,18 @@ impl Renderer {
             bind_group_layouts: &[Some(&view_layout), Some(&texture_layout)],
             immediate_size: 0,
         });
-        let target = |format| {
+        let target = |format, on: bool| {
             Some(wgpu::ColorTargetState {
                 format,
                 blend: None,
-                write_mask: wgpu::ColorWrites::ALL,
+                write_mask: if on {
+                    wgpu::ColorWrites::ALL
+                } else {
+                    wgpu::ColorWrites::empty()
+                },
             })
         };
-        let pipeline = |cull_mode| {
+        let pipeline = |cull_mode, writes: usize| {
             device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
                 label: Some("scene"),
                 layout: Some(&layout),
@@ -205,9 +211,9 @@ impl Renderer {
                     entry_point: Some("fs_main"),
                     compilation_options: Default::default(),
                     targets: &[
-                        target(COLOR_FORMAT),
-                        target(DEPTH_FORMAT),
-                        target(MASK_FORMAT),
+                        target(COLOR_FORMAT, true),
+                        target(DEPTH_FORMAT, writes & 1 != 0),
+                        target(MASK_FORMAT, writes & 2 != 0),
                     ],
                 }),
                 multiview_mask: None,
@@ -216,14 +222,14 @@ impl Renderer {
         };
         // glTF: single-sided materials are culled; it also halves the
         // triangles a CPU rasteriser must set up inside closed rooms.
-        let pipeline_culled = pipeline(Some(wgpu::Face::Back));
-        let pipeline_double = pipeline(None);
+        let pipelines = (0..4)
+            .map(|w| [pipeline(Some(wgpu::Face::Back), w), pipeline(None, w)])
+            .collect();
         let align = gpu.limits.min_uniform_buffer_offset_alignment as u64;
         let uniform_stride = (std::mem::size_of::<ViewUniform>() as u64).div_ceil(align) * align;
         Renderer {
             gpu,
-            pipeline_culled,
-            pipeline_double,
+            pipelines,
             view_layout,
             texture_layout,
             uniforms: None,
@@ -322,6 +328,7 @@ impl Renderer {
         }
         gpu.queue.write_buffer(ubuf, 0, &bytes);
 
+        let pipelines = &self.pipelines[out.depth as usize | (out.mask as usize) << 1];
         let mut encoder = gpu.device.create_command_encoder(&Default::default());
         let attach = |view, c| {
             Some(wgpu::RenderPassColorAttachment {
@@ -363,11 +370,7 @@ impl Renderer {
             let mut culled = None;
             for &(double, group, first, count) in &v.scene.draws {
                 if culled != Some(!double) {
-                    pass.set_pipeline(if double {
-                        &self.pipeline_double
-                    } else {
-                        &self.pipeline_culled
-                    });
+                    pass.set_pipeline(&pipelines[double as usize]);
                     culled = Some(!double);
                 }
                 pass.set_bind_group(1, &v.scene.bind_groups[group], &[]);
