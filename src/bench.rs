@@ -17,6 +17,16 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Dataset generation frames/s vs rendering alone, and peak memory.
+    Dataset {
+        /// Default: the shipped assets/configs/dataset.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value_t = 32)]
+        episodes: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Simulator steps/s: navigation without and with rendering, particle env.
     Sim {
         /// Default: the first shipped training scene.
@@ -61,6 +71,30 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
                         r.views_per_submit,
                         r.views_per_second,
                         r.speedup_vs_single
+                    );
+                }
+            }
+            Ok(())
+        }
+        BenchCmd::Dataset {
+            config,
+            episodes,
+            json,
+        } => {
+            let path = config.unwrap_or_else(|| crate::assets_dir().join("configs/dataset.toml"));
+            let cfg = dataset::config::DatasetConfig::load(&path)?;
+            let scratch =
+                std::env::temp_dir().join(format!("aap-bench-dataset-{}", std::process::id()));
+            let report = dataset::bench::bench_dataset(&cfg, &[64, 128], episodes, &scratch)?;
+            let _ = std::fs::remove_dir_all(&scratch);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!("{} — {} envs per batch", report.adapter, report.num_envs);
+                for r in &report.rows {
+                    println!(
+                        "  {0}x{0} {1:>4} episodes {2:>6} frames  {3:>7.0} frames/s  render-only {4:>6.0}/s  ratio {5:.2}  peak RSS {6:.0} MB  {7:.0} B/frame",
+                        r.resolution, r.episodes, r.frames, r.frames_per_second, r.render_only_views_per_second, r.ratio_to_rendering, r.peak_rss_mb, r.bytes_per_frame
                     );
                 }
             }

@@ -1,12 +1,12 @@
 //! `aap episodes sample` and `aap play`.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::{Args, Subcommand};
 use render::sim::{write_specs, EpisodeSpec, Goal, TaskKind};
 use render::tasks::sampler::{sample_episodes, sample_pointnav, DriftDist, SamplerConfig};
 use render::tasks::{SceneAssets, TaskConfig};
 use render::{Camera, Pose};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 #[derive(Subcommand)]
@@ -33,23 +33,6 @@ pub enum EpisodesCmd {
     },
 }
 
-/// Scene files under `path` (sorted), or `path` itself.
-pub fn scene_files(path: &Path) -> Result<Vec<PathBuf>> {
-    if path.is_file() {
-        return Ok(vec![path.to_path_buf()]);
-    }
-    let mut v: Vec<PathBuf> = std::fs::read_dir(path)
-        .with_context(|| format!("reading {}", path.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "glb" || x == "gltf"))
-        .collect();
-    v.sort();
-    if v.is_empty() {
-        anyhow::bail!("{}: no .glb or .gltf scenes", path.display());
-    }
-    Ok(v)
-}
-
 pub fn run(cmd: EpisodesCmd) -> Result<()> {
     match cmd {
         EpisodesCmd::Sample {
@@ -62,7 +45,7 @@ pub fn run(cmd: EpisodesCmd) -> Result<()> {
             drift_r,
         } => {
             let cfg = TaskConfig::default();
-            let assets = scene_files(&scenes)?
+            let assets = render::scene::scene_files(&scenes)?
                 .into_iter()
                 .map(|p| {
                     Ok((

@@ -2,6 +2,7 @@
 //! of its own lives here.
 
 mod bench;
+mod dataset_cmd;
 mod episodes;
 mod render_cmd;
 mod scenes;
@@ -30,6 +31,9 @@ enum Command {
     Render(render_cmd::RenderArgs),
     /// Look around every room of a scene (the default job for now).
     Tour(render_cmd::TourArgs),
+    /// Offline datasets: generate, merge, splits, inspect, validate.
+    #[command(subcommand)]
+    Dataset(dataset_cmd::DatasetCmd),
     /// Sample episode specs.
     #[command(subcommand)]
     Episodes(episodes::EpisodesCmd),
@@ -78,6 +82,7 @@ fn main() -> Result<()> {
         Some(Command::Scenes(cmd)) => scenes::run(cmd),
         Some(Command::Render(args)) => render_cmd::render(args),
         Some(Command::Tour(args)) => render_cmd::tour(args),
+        Some(Command::Dataset(cmd)) => dataset_cmd::run(cmd),
         Some(Command::Episodes(cmd)) => episodes::run(cmd),
         Some(Command::Play(args)) => episodes::play(args),
         Some(Command::Bench(cmd)) => bench::run(cmd),

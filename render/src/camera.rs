@@ -30,6 +30,7 @@ impl Pose {
 
 /// Intrinsics of the agent's camera. Any resolution and horizontal FOV.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct Camera {
     pub width: u32,
     pub height: u32,
@@ -39,7 +40,6 @@ pub struct Camera {
     pub eye_height: f32,
     /// Degrees the camera looks down from horizontal (AI2-THOR's "horizon";
     /// ObjectNav needs ~30 to see objects on the floor within 1 m).
-    #[serde(default)]
     pub pitch: f32,
     pub near: f32,
     pub far: f32,

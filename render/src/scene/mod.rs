@@ -162,6 +162,24 @@ pub struct SceneInfo {
     pub instances: Vec<Instance>,
 }
 
+/// Scene files (.glb, .gltf) in a folder, sorted; or the path itself if it is a file.
+pub fn scene_files(path: &std::path::Path) -> anyhow::Result<Vec<PathBuf>> {
+    use anyhow::Context;
+    if path.is_file() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let mut v: Vec<PathBuf> = std::fs::read_dir(path)
+        .with_context(|| format!("reading {}", path.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "glb" || x == "gltf"))
+        .collect();
+    v.sort();
+    if v.is_empty() {
+        anyhow::bail!("{}: no .glb or .gltf scenes", path.display());
+    }
+    Ok(v)
+}
+
 impl Scene {
     pub fn triangle_count(&self) -> usize {
         self.indices.len() / 3

@@ -84,6 +84,16 @@ pub fn gaussian(rng: &mut impl Rng) -> f32 {
     (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
+/// `std · N(0, 1)`; no draw at all when `std` is 0, so noiseless
+/// predictions (the oracle's) cost no random numbers.
+fn draw(std: f32, rng: &mut impl Rng) -> f32 {
+    if std == 0.0 {
+        0.0
+    } else {
+        std * gaussian(rng)
+    }
+}
+
 /// The true effect of one step, in the frame of the pose before it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Motion {
@@ -147,7 +157,7 @@ pub fn apply_action(
     }
     match Action::from_index(i) {
         Some(Action::Move(d)) => {
-            let total = d + drift.m + noise.move_std * gaussian(rng);
+            let total = d + drift.m + draw(noise.move_std, rng);
             let n = (total.abs() / SUB_STEP).ceil().max(1.0) as usize;
             let step = total / n as f32;
             let f = before.forward();
@@ -162,7 +172,7 @@ pub fn apply_action(
             }
         }
         Some(Action::Rotate(t)) => {
-            pose.yaw = wrap_degrees(pose.yaw + t + drift.r + noise.rotate_std * gaussian(rng));
+            pose.yaw = wrap_degrees(pose.yaw + t + drift.r + draw(noise.rotate_std, rng));
         }
         Some(Action::End) | None => {}
     }

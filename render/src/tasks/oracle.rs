@@ -19,8 +19,8 @@ fn predict(sim: &NavSim, pose: Pose, action: usize) -> Pose {
         rotate_std: 0.0,
     };
     let grid = &sim.assets.grid;
-    // Noise is zero, so the generator's values never matter.
-    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+    // Noise is zero, so no random number is ever drawn.
+    let mut rng = NoDraws;
     crate::sim::apply_action(
         &mut p,
         action,
@@ -32,21 +32,40 @@ fn predict(sim: &NavSim, pose: Pose, action: usize) -> Pose {
     p
 }
 
+/// The generator passed to noiseless predictions: never drawn from.
+struct NoDraws;
+
+impl rand::RngCore for NoDraws {
+    fn next_u32(&mut self) -> u32 {
+        unreachable!("noiseless predictions draw no random numbers")
+    }
+    fn next_u64(&mut self) -> u64 {
+        unreachable!("noiseless predictions draw no random numbers")
+    }
+    fn fill_bytes(&mut self, _: &mut [u8]) {
+        unreachable!("noiseless predictions draw no random numbers")
+    }
+}
+
 /// Metres a step must gain to be worth it: breaks ties towards shorter
 /// sequences (a sequence that starts with a no-op must not win).
 const STEP_COST: f32 = 0.01;
 
 /// The smallest `distance + STEP_COST · steps` reachable from `pose` within
-/// `depth` more steps, `steps` being the count of the next one.
-fn closest(sim: &NavSim, pose: Pose, depth: usize, steps: usize) -> f32 {
+/// `depth` more steps, `steps` being the count of the next one. Only
+/// positions matter, so a rotation is never followed by another rotation and
+/// never ends a sequence (neither can bring the agent closer): this keeps
+/// the search at a few hundred predictions.
+fn closest(sim: &NavSim, pose: Pose, depth: usize, steps: usize, after_rotation: bool) -> f32 {
     if depth == 0 {
         return f32::INFINITY;
     }
     (0..END)
+        .filter(|&a| is_move(a) || (!after_rotation && depth > 1))
         .map(|a| {
             let p = predict(sim, pose, a);
             let d = sim.field().at(p.x, p.z) + STEP_COST * steps as f32;
-            d.min(closest(sim, p, depth - 1, steps + 1))
+            d.min(closest(sim, p, depth - 1, steps + 1, !is_move(a)))
         })
         .fold(f32::INFINITY, f32::min)
 }
@@ -115,7 +134,7 @@ pub fn oracle_action(sim: &NavSim) -> usize {
     for first in 0..END {
         let p1 = predict(sim, pose, first);
         let now = field.at(p1.x, p1.z);
-        let reach = (now + STEP_COST).min(closest(sim, p1, depth - 1, 2));
+        let reach = (now + STEP_COST).min(closest(sim, p1, depth - 1, 2, !is_move(first)));
         if (reach, now) < (best.0 - 1e-4, best.1) || (reach < best.0 + 1e-4 && now < best.1 - 1e-4)
         {
             best = (reach, now, first);

@@ -1,0 +1,164 @@
+//! `dataset.toml`: everything that determines a dataset. The shipped
+//! default (`assets/configs/dataset.toml`) works with no edits.
+
+use crate::schema::{FrameEncoding, FrameSpec};
+use anyhow::{bail, Context, Result};
+use render::sim::TaskKind;
+use render::tasks::sampler::DriftDist;
+use render::Camera;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The behaviour policy: the drift-aware shortest-path expert, mixed with
+/// random actions and "probing" bursts that try every action, so Δs is
+/// observed for all actions under many drifts.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BehaviourConfig {
+    /// Probability of a random (non-End) action instead of the expert's.
+    pub epsilon: f32,
+    /// Probability, per step, of starting a burst of `probe_len` random actions.
+    pub probe_prob: f32,
+    pub probe_len: usize,
+    /// Try every non-End action once (in random order) at the start of each episode.
+    pub probe_all_at_start: bool,
+}
+
+impl Default for BehaviourConfig {
+    fn default() -> Self {
+        BehaviourConfig {
+            epsilon: 0.15,
+            probe_prob: 0.03,
+            probe_len: 3,
+            probe_all_at_start: true,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DatasetConfig {
+    pub seed: u64,
+    pub episodes: usize,
+    /// Episodes per shard (a shard is the unit of resume and scale-out).
+    pub episodes_per_shard: usize,
+    /// Rows per parquet row group: bounds the writer's memory.
+    pub row_group_rows: usize,
+    /// Scene files or folders of them.
+    pub scenes: Vec<PathBuf>,
+    /// Split name written in every row.
+    pub split: String,
+    pub task: TaskKind,
+    /// Movement drift range in metres, rotation drift range in degrees.
+    pub drift_m: (f32, f32),
+    pub drift_r: (f32, f32),
+    /// Bitmask of disabled actions.
+    pub disabled: u16,
+    /// Episode length cap for the dataset (the task's own cap is 500).
+    pub max_steps: u32,
+    /// Environments rendered per batch.
+    pub num_envs: usize,
+    pub camera: Camera,
+    pub encoding: FrameEncoding,
+    pub depth: bool,
+    pub behaviour: BehaviourConfig,
+}
+
+impl Default for DatasetConfig {
+    fn default() -> Self {
+        DatasetConfig {
+            seed: 0,
+            episodes: 64,
+            episodes_per_shard: 16,
+            row_group_rows: 1024,
+            scenes: vec![PathBuf::from("assets/scenes/train")],
+            split: "train".into(),
+            task: TaskKind::PointNav,
+            // SPEC.md's training ranges.
+            drift_m: (-0.05, 0.05),
+            drift_r: (-15.0, 15.0),
+            disabled: 0,
+            max_steps: 150,
+            num_envs: 8,
+            camera: Camera::with_size(64, 64),
+            encoding: FrameEncoding::Png,
+            depth: false,
+            behaviour: BehaviourConfig::default(),
+        }
+    }
+}
+
+impl DatasetConfig {
+    /// Reads a TOML config; unknown or invalid fields are errors naming the file and field.
+    pub fn load(path: &Path) -> Result<DatasetConfig> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let cfg: DatasetConfig = toml::from_str(&text)
+            .with_context(|| format!("{}: invalid dataset config", path.display()))?;
+        cfg.validate()
+            .with_context(|| format!("{}: invalid dataset config", path.display()))?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.episodes == 0 {
+            bail!("episodes must be at least 1");
+        }
+        if self.episodes_per_shard == 0 {
+            bail!("episodes_per_shard must be at least 1");
+        }
+        if self.row_group_rows == 0 {
+            bail!("row_group_rows must be at least 1");
+        }
+        if self.num_envs == 0 {
+            bail!("num_envs must be at least 1");
+        }
+        if self.max_steps == 0 {
+            bail!("max_steps must be at least 1");
+        }
+        if self.scenes.is_empty() {
+            bail!("scenes must name at least one scene file or folder");
+        }
+        for (name, (lo, hi)) in [("drift_m", self.drift_m), ("drift_r", self.drift_r)] {
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                bail!(
+                    "{name} must be a finite range [low, high] with low <= high, got [{lo}, {hi}]"
+                );
+            }
+        }
+        let b = &self.behaviour;
+        for (name, p) in [
+            ("behaviour.epsilon", b.epsilon),
+            ("behaviour.probe_prob", b.probe_prob),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                bail!("{name} must be in [0, 1], got {p}");
+            }
+        }
+        self.camera
+            .validate()
+            .map_err(|e| anyhow::anyhow!("camera: {e}"))?;
+        Ok(())
+    }
+
+    pub fn frame_spec(&self) -> FrameSpec {
+        FrameSpec {
+            width: self.camera.width,
+            height: self.camera.height,
+            encoding: self.encoding,
+            depth: self.depth,
+        }
+    }
+
+    pub fn drift_dist(&self) -> DriftDist {
+        DriftDist {
+            drift_m: self.drift_m,
+            drift_r: self.drift_r,
+            disabled: self.disabled,
+        }
+    }
+
+    pub fn num_shards(&self) -> usize {
+        self.episodes.div_ceil(self.episodes_per_shard)
+    }
+}

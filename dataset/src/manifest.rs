@@ -1,0 +1,119 @@
+//! `manifest.json`: what a dataset holds, shard by shard, with checksums,
+//! so a reader knows what to expect and a rerun knows what is complete.
+
+use crate::config::DatasetConfig;
+use crate::schema::{FrameSpec, SCHEMA_VERSION};
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::io::{Read, Write};
+use std::path::Path;
+
+pub const MANIFEST: &str = "manifest.json";
+
+/// One complete shard.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShardInfo {
+    /// File name inside the dataset folder.
+    pub file: String,
+    pub index: usize,
+    pub rows: u64,
+    pub episodes: u64,
+    pub first_episode: u64,
+    pub bytes: u64,
+    pub sha256: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub schema_version: u32,
+    pub frames: FrameSpec,
+    pub config: DatasetConfig,
+    /// `git rev-parse HEAD` of the tree that generated it, if known.
+    pub git_revision: Option<String>,
+    /// Shards the config plans in total.
+    pub planned_shards: usize,
+    pub shards: Vec<ShardInfo>,
+    pub total_rows: u64,
+    pub total_episodes: u64,
+    pub total_bytes: u64,
+}
+
+impl Manifest {
+    pub fn new(config: &DatasetConfig, mut shards: Vec<ShardInfo>) -> Manifest {
+        shards.sort_by_key(|s| s.index);
+        Manifest {
+            schema_version: SCHEMA_VERSION,
+            frames: config.frame_spec(),
+            config: config.clone(),
+            git_revision: git_revision(),
+            planned_shards: config.num_shards(),
+            total_rows: shards.iter().map(|s| s.rows).sum(),
+            total_episodes: shards.iter().map(|s| s.episodes).sum(),
+            total_bytes: shards.iter().map(|s| s.bytes).sum(),
+            shards,
+        }
+    }
+
+    /// Whether every planned shard is present.
+    pub fn is_complete(&self) -> bool {
+        self.shards.len() == self.planned_shards
+    }
+}
+
+/// Reads `dir/manifest.json`, refusing other schema versions.
+pub fn read_manifest(dir: &Path) -> Result<Manifest> {
+    read_manifest_file(&dir.join(MANIFEST))
+}
+
+pub fn read_manifest_file(path: &Path) -> Result<Manifest> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let m: Manifest = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: not a dataset manifest", path.display()))?;
+    if m.schema_version != SCHEMA_VERSION {
+        bail!(
+            "{}: schema_version {} but this build reads {}",
+            path.display(),
+            m.schema_version,
+            SCHEMA_VERSION
+        );
+    }
+    Ok(m)
+}
+
+/// Writes JSON atomically: temporary name, fsync, rename.
+pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    {
+        let mut f =
+            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        f.write_all(&serde_json::to_vec_pretty(value)?)?;
+        f.write_all(b"\n")?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))
+}
+
+pub fn sha256_file(path: &Path) -> Result<String> {
+    let mut f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+fn git_revision() -> Option<String> {
+    let out = std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .output()
+        .ok()?;
+    out.status
+        .success()
+        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+}

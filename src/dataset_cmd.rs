@@ -1,0 +1,179 @@
+//! `aap dataset generate|merge|splits|inspect|validate`.
+
+use anyhow::Result;
+use clap::Subcommand;
+use dataset::config::DatasetConfig;
+use dataset::generate::{generate, merge, GenerateOptions};
+use dataset::splits::{write_splits, SplitsConfig};
+use render::sim::TaskKind;
+use std::path::PathBuf;
+
+#[derive(Subcommand)]
+pub enum DatasetCmd {
+    /// Render drifted trajectories into parquet shards (resumes if rerun).
+    Generate {
+        /// Default: the shipped assets/configs/dataset.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        /// Override the config's episode count.
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Override the config's seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// This worker's slice of shards (for job arrays).
+        #[arg(long, default_value_t = 0)]
+        shard_index: usize,
+        #[arg(long, default_value_t = 1)]
+        num_shards: usize,
+    },
+    /// Join the part manifests of workers into DIR[0]/manifest.json.
+    Merge { dirs: Vec<PathBuf> },
+    /// Rows, episodes, action and drift histograms, bytes per frame.
+    Inspect {
+        dir: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Checksums, schema, row counts, every frame decodes; names what fails.
+    Validate {
+        dir: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write the episode-spec files of every split.
+    Splits {
+        #[arg(long, default_value = "assets/scenes")]
+        scenes: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "pointnav")]
+        task: TaskKind,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 1000)]
+        train_episodes: usize,
+        #[arg(long, default_value_t = 100)]
+        val_episodes: usize,
+        /// Episodes in each test split.
+        #[arg(long, default_value_t = 100)]
+        test_episodes: usize,
+    },
+}
+
+pub fn run(cmd: DatasetCmd) -> Result<()> {
+    match cmd {
+        DatasetCmd::Generate {
+            config,
+            out,
+            episodes,
+            seed,
+            shard_index,
+            num_shards,
+        } => {
+            let path = config.unwrap_or_else(|| crate::assets_dir().join("configs/dataset.toml"));
+            let mut cfg = DatasetConfig::load(&path)?;
+            if let Some(n) = episodes {
+                cfg.episodes = n;
+            }
+            if let Some(s) = seed {
+                cfg.seed = s;
+            }
+            let opts = GenerateOptions {
+                shard_index,
+                num_shards,
+                progress: true,
+            };
+            let m = generate(&cfg, &out, &opts)?;
+            println!(
+                "{} shards, {} episodes, {} rows, {:.1} MB -> {}",
+                m.shards.len(),
+                m.total_episodes,
+                m.total_rows,
+                m.total_bytes as f64 / 1e6,
+                out.join(dataset::generate::manifest_name(&opts)).display()
+            );
+            Ok(())
+        }
+        DatasetCmd::Inspect { dir, json } => {
+            let r = dataset::validate::inspect(&dir)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{}: {} shards, {} episodes, {} rows, {:.1} MB",
+                    dir.display(),
+                    r.shards,
+                    r.episodes,
+                    r.rows,
+                    r.bytes as f64 / 1e6
+                );
+                println!(
+                    "  {:.0} bytes per frame, {}x{} {:?}",
+                    r.rgb_bytes_per_frame, r.frames.width, r.frames.height, r.frames.encoding
+                );
+                println!("  actions {:?}", r.action_histogram);
+                println!("  (--json for the drift histograms and the rest)");
+            }
+            Ok(())
+        }
+        DatasetCmd::Validate { dir, json } => {
+            let r = dataset::validate::validate(&dir)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                for p in r.problems() {
+                    println!("{p}");
+                }
+                println!(
+                    "{}: {}",
+                    dir.display(),
+                    if r.ok() { "ok" } else { "FAILED" }
+                );
+            }
+            if !r.ok() {
+                anyhow::bail!("{}: {} problem(s)", dir.display(), r.problems().len());
+            }
+            Ok(())
+        }
+        DatasetCmd::Merge { dirs } => {
+            let m = merge(&dirs)?;
+            println!(
+                "{} shards, {} episodes, complete: {}",
+                m.shards.len(),
+                m.total_episodes,
+                m.is_complete()
+            );
+            Ok(())
+        }
+        DatasetCmd::Splits {
+            scenes,
+            out,
+            task,
+            seed,
+            train_episodes,
+            val_episodes,
+            test_episodes,
+        } => {
+            let cfg = SplitsConfig {
+                task,
+                seed,
+                train_episodes,
+                val_episodes,
+                test_episodes,
+            };
+            let s = write_splits(&scenes, &out, &cfg)?;
+            for split in &s.splits {
+                println!(
+                    "{:<22} {:>5} episodes  {}",
+                    split.name,
+                    split.episodes,
+                    split.file.display()
+                );
+            }
+            Ok(())
+        }
+    }
+}

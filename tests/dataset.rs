@@ -1,0 +1,291 @@
+//! The dataset pipeline as a user runs it: a generation killed mid-way and
+//! rerun gives exactly the bytes of an uninterrupted run; corruption is
+//! reported by name; splits cover the protocol.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn aap() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_aap"));
+    c.env("RUST_LOG", "warn").env_remove("RUST_BACKTRACE");
+    c
+}
+
+fn run_ok(args: &[&str]) -> String {
+    let out = aap().args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "aap {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| {
+            let p = e.unwrap().path();
+            (
+                p.file_name().unwrap().to_string_lossy().into_owned(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn killed_generation_resumes_to_identical_bytes_and_corruption_is_named() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "episodes = 24\nepisodes_per_shard = 3\nrow_group_rows = 64\nmax_steps = 60\nnum_envs = 3\nscenes = [\"{root}/assets/scenes/val\"]\n[camera]\nwidth = 96\nheight = 96\n"
+        ),
+    )
+    .unwrap();
+    let cfg = config.to_str().unwrap();
+    let a = dir.path().join("a");
+    let b = dir.path().join("b");
+    run_ok(&[
+        "dataset",
+        "generate",
+        "--config",
+        cfg,
+        "--out",
+        a.to_str().unwrap(),
+    ]);
+
+    // Kill a second run once its second shard is complete, mid-way through the rest.
+    let mut child = aap()
+        .args([
+            "dataset",
+            "generate",
+            "--config",
+            cfg,
+            "--out",
+            b.to_str().unwrap(),
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while !b.join("shard-00001.parquet.json").exists() {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no shard appeared"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "generation finished before it could be killed"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(
+        !b.join("manifest.json").exists(),
+        "killed before the end, so no manifest"
+    );
+    assert!(
+        !b.join("shard-00007.parquet").exists(),
+        "killed before the last shard"
+    );
+    // Also damage a complete shard: the rerun must notice by checksum and redo it.
+    let s0 = b.join("shard-00000.parquet");
+    let mut bytes = std::fs::read(&s0).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&s0, bytes).unwrap();
+
+    run_ok(&[
+        "dataset",
+        "generate",
+        "--config",
+        cfg,
+        "--out",
+        b.to_str().unwrap(),
+    ]);
+    let (fa, fb) = (files(&a), files(&b));
+    assert_eq!(
+        fa.iter().map(|f| &f.0).collect::<Vec<_>>(),
+        fb.iter().map(|f| &f.0).collect::<Vec<_>>()
+    );
+    for ((name, x), (_, y)) in fa.iter().zip(&fb) {
+        assert!(
+            x == y,
+            "{name} differs between the uninterrupted and the resumed run"
+        );
+    }
+    assert!(run_ok(&["dataset", "validate", b.to_str().unwrap()]).contains("ok"));
+
+    // A corrupted shard is named by validate, and validate fails.
+    let mut bytes = std::fs::read(b.join("shard-00003.parquet")).unwrap();
+    let n = bytes.len();
+    bytes.truncate(n / 2);
+    std::fs::write(b.join("shard-00003.parquet"), bytes).unwrap();
+    let out = aap()
+        .args(["dataset", "validate", b.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    assert!(text.contains("shard-00003.parquet"), "{text}");
+    // The reader refuses it too, naming it.
+    let err = dataset::reader::DatasetReader::open(&b)
+        .err()
+        .map(|e| format!("{e:#}"))
+        .unwrap_or_default();
+    assert!(
+        err.contains("shard-00003.parquet"),
+        "reader accepted a truncated shard: {err}"
+    );
+}
+
+#[test]
+fn scale_out_workers_merge_into_one_dataset() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(
+        &config,
+        format!("episodes = 6\nepisodes_per_shard = 2\nmax_steps = 20\nscenes = [\"{root}/assets/scenes/val\"]\n"),
+    )
+    .unwrap();
+    let cfg = config.to_str().unwrap();
+    let whole = dir.path().join("whole");
+    let (w0, w1) = (dir.path().join("w0"), dir.path().join("w1"));
+    run_ok(&[
+        "dataset",
+        "generate",
+        "--config",
+        cfg,
+        "--out",
+        whole.to_str().unwrap(),
+    ]);
+    for (i, w) in [&w0, &w1].iter().enumerate() {
+        let i = i.to_string();
+        run_ok(&[
+            "dataset",
+            "generate",
+            "--config",
+            cfg,
+            "--out",
+            w.to_str().unwrap(),
+            "--shard-index",
+            &i,
+            "--num-shards",
+            "2",
+        ]);
+    }
+    run_ok(&[
+        "dataset",
+        "merge",
+        w0.to_str().unwrap(),
+        w1.to_str().unwrap(),
+    ]);
+    let m0: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(w0.join("manifest.json")).unwrap()).unwrap();
+    let mw: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(whole.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        m0["shards"], mw["shards"],
+        "the merged shards equal a single run's"
+    );
+    assert!(run_ok(&["dataset", "validate", w0.to_str().unwrap()]).contains("ok"));
+    // Bad config values are named.
+    std::fs::write(&config, "episodes = 0\n").unwrap();
+    let out = aap()
+        .args([
+            "dataset",
+            "generate",
+            "--config",
+            cfg,
+            "--out",
+            "/tmp/never",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("tiny.toml") && err.contains("episodes"),
+        "{err}"
+    );
+    std::fs::write(&config, "episode = 3\n").unwrap();
+    let out = aap()
+        .args([
+            "dataset",
+            "generate",
+            "--config",
+            cfg,
+            "--out",
+            "/tmp/never",
+        ])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("episode"));
+}
+
+#[test]
+fn splits_cover_the_protocol_on_disjoint_scenes() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("splits");
+    run_ok(&[
+        "dataset",
+        "splits",
+        "--scenes",
+        &format!("{root}/assets/scenes"),
+        "--out",
+        out.to_str().unwrap(),
+        "--train-episodes",
+        "8",
+        "--val-episodes",
+        "4",
+        "--test-episodes",
+        "4",
+    ]);
+    let read = |name: &str| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(out.join(format!("{name}.jsonl")))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    for s in read("test_dm_+0.4") {
+        assert_eq!(
+            (
+                s["drift_m"].as_f64().unwrap() as f32,
+                s["drift_r"].as_f64().unwrap()
+            ),
+            (0.4, 0.0)
+        );
+        assert!(s["scene"].as_str().unwrap().contains("/test/"));
+    }
+    for s in read("test_dr_+180") {
+        assert_eq!(s["drift_r"], 180.0);
+    }
+    for s in read("test_disabled_left") {
+        assert_eq!(s["disabled"], 0b11111 << 10);
+        assert!((s["drift_m"].as_f64().unwrap() - 0.2).abs() < 1e-6);
+    }
+    assert!(read("test_drift_change")
+        .iter()
+        .all(|s| s["drift_change"]["step"].as_u64().is_some()));
+    assert!(read("train")
+        .iter()
+        .all(|s| s["scene"].as_str().unwrap().contains("/train/")));
+    assert!(read("val")
+        .iter()
+        .all(|s| s["scene"].as_str().unwrap().contains("/val/")));
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("splits.json")).unwrap()).unwrap();
+    assert_eq!(summary["splits"].as_array().unwrap().len(), 22);
+}
