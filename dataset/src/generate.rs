@@ -21,7 +21,7 @@ use render::gpu::Gpu;
 use render::sim::{EpisodeSpec, TaskKind, END};
 use render::tasks::oracle::oracle_action;
 use render::tasks::sampler::{sample_episodes, SamplerConfig};
-use render::tasks::{NavSim, SceneAssets, TaskConfig};
+use render::tasks::{NavSim, SceneCache, TaskConfig};
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -58,13 +58,18 @@ pub fn manifest_name(opts: &GenerateOptions) -> String {
     }
 }
 
-/// Every episode of the dataset, in id order (deterministic from the config).
-pub fn plan_episodes(cfg: &DatasetConfig, task: &TaskConfig) -> Result<Vec<EpisodeSpec>> {
+/// Every episode of the dataset, in id order (deterministic from the
+/// config). Scenes are loaded into `cache`, which the simulator reuses.
+pub fn plan_episodes(
+    cfg: &DatasetConfig,
+    task: &TaskConfig,
+    cache: &SceneCache,
+) -> Result<Vec<EpisodeSpec>> {
     let mut scenes = Vec::new();
     for path in &cfg.scenes {
         for file in render::scene::scene_files(path)? {
-            let assets = SceneAssets::load(&file, task)?;
-            scenes.push((file.display().to_string(), Arc::new(assets)));
+            let name = file.display().to_string();
+            scenes.push((name.clone(), cache.get(&name, task)?));
         }
     }
     sample_episodes(
@@ -104,21 +109,19 @@ pub fn generate(cfg: &DatasetConfig, out: &Path, opts: &GenerateOptions) -> Resu
         }
     }
     if !todo.is_empty() {
-        let specs = plan_episodes(cfg, &task)?;
+        let scenes = Arc::new(SceneCache::default());
+        let specs = plan_episodes(cfg, &task, &scenes)?;
         let bars = Bars::new(opts.progress, &todo, cfg, &specs);
-        let gpu = Arc::new(Gpu::new()?);
+        let sim = Sim {
+            cfg,
+            task: &task,
+            gpu: Arc::new(Gpu::new()?),
+            scenes,
+        };
         for &k in &todo {
             let lo = k * cfg.episodes_per_shard;
             let hi = ((k + 1) * cfg.episodes_per_shard).min(specs.len());
-            let info = generate_shard(
-                cfg,
-                &task,
-                gpu.clone(),
-                out,
-                k,
-                specs[lo..hi].to_vec(),
-                &bars,
-            )?;
+            let info = generate_shard(&sim, out, k, specs[lo..hi].to_vec(), &bars)?;
             write_json_atomic(&out.join(sidecar_name(k)), &info)?;
             done.push(info);
         }
@@ -203,15 +206,22 @@ struct RawStep {
     depth: Option<Vec<f32>>,
 }
 
-fn generate_shard(
-    cfg: &DatasetConfig,
-    task: &TaskConfig,
+/// What running episodes needs, shared by every shard of a run.
+struct Sim<'a> {
+    cfg: &'a DatasetConfig,
+    task: &'a TaskConfig,
     gpu: Arc<Gpu>,
+    scenes: Arc<SceneCache>,
+}
+
+fn generate_shard(
+    sim: &Sim,
     out: &Path,
     k: usize,
     specs: Vec<EpisodeSpec>,
     bars: &Bars,
 ) -> Result<ShardInfo> {
+    let cfg = sim.cfg;
     let frames = cfg.frame_spec();
     let writer = ShardWriter::create(out, k, &frames, cfg.row_group_rows)?;
     let first_id = specs.first().map_or(0, |s| s.id);
@@ -236,7 +246,7 @@ fn generate_shard(
         }
         writer.finish()
     });
-    let produced = run_episodes(cfg, task, gpu, specs, &tx, bars);
+    let produced = run_episodes(sim, specs, &tx, bars);
     drop(tx);
     let info = writer_thread
         .join()
@@ -286,15 +296,22 @@ fn png_depth(w: u32, h: u32, mm: Vec<u16>) -> Result<Vec<u8>> {
 /// Runs the episodes through the vectorised simulator and sends each
 /// finished episode's steps to the writer.
 fn run_episodes(
-    cfg: &DatasetConfig,
-    task: &TaskConfig,
-    gpu: Arc<Gpu>,
+    sim: &Sim,
     specs: Vec<EpisodeSpec>,
     tx: &crossbeam_channel::Sender<Vec<RawStep>>,
     bars: &Bars,
 ) -> Result<()> {
+    let cfg = sim.cfg;
     let n = cfg.num_envs.min(specs.len()).max(1);
-    let mut env = VecNavEnv::new(gpu, n, task.clone(), cfg.camera, cfg.depth, specs)?;
+    let mut env = VecNavEnv::with_scenes(
+        sim.gpu.clone(),
+        n,
+        sim.task.clone(),
+        cfg.camera,
+        cfg.depth,
+        specs,
+        sim.scenes.clone(),
+    )?;
     let mut obs: Vec<Option<NavObs>> = env.reset()?;
     let mut behaviour: HashMap<u64, Behaviour> = HashMap::new();
     let mut episodes: HashMap<u64, Vec<RawStep>> = HashMap::new();

@@ -82,7 +82,7 @@ impl Eyes {
 pub struct VecNavEnv {
     eyes: Eyes,
     cfg: Arc<TaskConfig>,
-    scenes: SceneCache,
+    scenes: Arc<SceneCache>,
     sims: Vec<Option<NavSim>>,
     specs: Box<dyn Iterator<Item = EpisodeSpec> + Send>,
 }
@@ -97,6 +97,21 @@ impl VecNavEnv {
         depth: bool,
         specs: impl IntoIterator<Item = EpisodeSpec, IntoIter: Send + 'static>,
     ) -> Result<VecNavEnv> {
+        Self::with_scenes(gpu, num_envs, cfg, camera, depth, specs, Arc::default())
+    }
+
+    /// Like `new`, sharing loaded scenes (and their cached geodesic fields)
+    /// with whoever else holds `scenes`. The cache must have been filled
+    /// with the same `cfg`.
+    pub fn with_scenes(
+        gpu: Arc<Gpu>,
+        num_envs: usize,
+        cfg: TaskConfig,
+        camera: Camera,
+        depth: bool,
+        specs: impl IntoIterator<Item = EpisodeSpec, IntoIter: Send + 'static>,
+        scenes: Arc<SceneCache>,
+    ) -> Result<VecNavEnv> {
         cfg.validate().map_err(|e| anyhow!(e))?;
         camera.validate().map_err(|e| anyhow!(e))?;
         if num_envs == 0 {
@@ -110,7 +125,7 @@ impl VecNavEnv {
                 uploads: HashMap::new(),
             },
             cfg: Arc::new(cfg),
-            scenes: SceneCache::default(),
+            scenes,
             sims: (0..num_envs).map(|_| None).collect(),
             specs: Box::new(specs.into_iter()),
         })
