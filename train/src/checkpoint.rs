@@ -1,0 +1,75 @@
+//! Checkpoints: weights as safetensors plus a JSON file that fully
+//! rebuilds the model (its name and `ModelConfig`), both written atomically.
+
+use crate::models::ModelConfig;
+use anyhow::{bail, Context, Result};
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+pub const FORMAT_VERSION: u32 = 1;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    pub format_version: u32,
+    /// "aap", "embclip", ... — the model the weights belong to.
+    pub model: String,
+    pub config: ModelConfig,
+    /// Optimiser steps taken when it was written.
+    pub step: u64,
+}
+
+/// `dir/model.safetensors` and `dir/model.json`.
+pub fn paths(dir: &Path) -> (PathBuf, PathBuf) {
+    (dir.join("model.safetensors"), dir.join("model.json"))
+}
+
+pub fn save(dir: &Path, varmap: &VarMap, meta: &CheckpointMeta) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let (weights, json) = paths(dir);
+    let tmp_w = weights.with_extension("safetensors.tmp");
+    varmap
+        .save(&tmp_w)
+        .with_context(|| format!("writing {}", tmp_w.display()))?;
+    std::fs::File::open(&tmp_w)?.sync_all()?;
+    let tmp_j = json.with_extension("json.tmp");
+    std::fs::write(&tmp_j, serde_json::to_vec_pretty(meta)?)?;
+    std::fs::File::open(&tmp_j)?.sync_all()?;
+    std::fs::rename(&tmp_w, &weights)?;
+    std::fs::rename(&tmp_j, &json)?;
+    Ok(())
+}
+
+/// Reads the metadata and refuses a checkpoint of another model or format.
+pub fn read_meta(dir: &Path, expected_model: &str) -> Result<CheckpointMeta> {
+    let (_, json) = paths(dir);
+    let bytes = std::fs::read(&json).with_context(|| format!("reading {}", json.display()))?;
+    let meta: CheckpointMeta = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: not a checkpoint description", json.display()))?;
+    if meta.format_version != FORMAT_VERSION {
+        bail!(
+            "{}: format_version {} but this build reads {FORMAT_VERSION}",
+            json.display(),
+            meta.format_version
+        );
+    }
+    if meta.model != expected_model {
+        bail!(
+            "{}: a checkpoint of model {:?}, not {expected_model:?}",
+            json.display(),
+            meta.model
+        );
+    }
+    meta.config
+        .validate()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", json.display()))?;
+    Ok(meta)
+}
+
+/// Loads weights into a `VarMap` whose variables the model already created.
+pub fn load_weights(dir: &Path, varmap: &mut VarMap) -> Result<()> {
+    let (weights, _) = paths(dir);
+    varmap
+        .load(&weights)
+        .with_context(|| format!("loading {}", weights.display()))
+}

@@ -1,0 +1,8 @@
+//! Models and learning: the Action Adaptive Policy and its parts in candle,
+//! checkpoints, and (with later issues) forward-loss pretraining and PPO.
+//! Depends on `dataset` and `render`; nothing depends on it but `eval`.
+
+pub mod checkpoint;
+pub mod models;
+pub mod nn;
+pub mod policy;

@@ -1,0 +1,146 @@
+//! The one config struct that fully rebuilds a model (saved next to every
+//! checkpoint as JSON). Sizes default to a CPU-friendly AAP; SPEC.md's
+//! paper sizes are noted where they differ.
+
+use serde::{Deserialize, Serialize};
+
+/// What the agent observes besides the goal.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InputKind {
+    /// RGB frames, `[3, height, width]`, values in [0, 1].
+    Visual { width: usize, height: usize },
+    /// A state vector (the particle environments).
+    State { dim: usize },
+}
+
+/// How the goal is given.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GoalKind {
+    /// GPS+compass (ρ, φ).
+    PointNav,
+    /// A category index.
+    ObjectNav { categories: usize },
+    /// The goal is part of the state vector.
+    None,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    pub input: InputKind,
+    pub goal: GoalKind,
+    pub num_actions: usize,
+    /// The `End` action, whose embedding is a learned constant (None: no such action).
+    pub end_action: Option<usize>,
+    /// Visual feature size r_t (paper: CLIP ResNet-50, 1024 after pooling).
+    pub visual_features: usize,
+    /// Conv channels of the CPU-sized visual encoder.
+    pub conv_channels: [usize; 3],
+    /// State-encoder MLP width for state inputs (paper: 64).
+    pub state_hidden: usize,
+    /// Goal embedding size (paper: 8 for PointNav).
+    pub goal_dim: usize,
+    /// Policy GRU hidden size: the belief b_t (paper: 512).
+    pub belief: usize,
+    /// State-change feature size l (paper: 512 for PointNav).
+    pub state_change: usize,
+    /// Action-impact GRU hidden size = action embedding size (paper: 128).
+    pub impact: usize,
+    /// Order-invariant head: layers, heads, feed-forward width (paper: 6, 16, 512; d = impact).
+    pub oi_layers: usize,
+    pub oi_heads: usize,
+    pub oi_ff: usize,
+    /// Size of the state change the forward head predicts (Δs: 3 for navigation, 4 for particles).
+    pub forward_out: usize,
+    pub forward_hidden: usize,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            input: InputKind::Visual {
+                width: 64,
+                height: 64,
+            },
+            goal: GoalKind::PointNav,
+            num_actions: 16,
+            end_action: Some(15),
+            visual_features: 256,
+            conv_channels: [32, 64, 64],
+            state_hidden: 64,
+            goal_dim: 8,
+            belief: 256,
+            state_change: 256,
+            impact: 128,
+            oi_layers: 2,
+            oi_heads: 8,
+            oi_ff: 256,
+            forward_out: 3,
+            forward_hidden: 128,
+        }
+    }
+}
+
+impl ModelConfig {
+    /// SPEC.md's particle sizes: MLP state encoder of 64, GRUs of 64.
+    pub fn particle(state_dim: usize) -> ModelConfig {
+        ModelConfig {
+            input: InputKind::State { dim: state_dim },
+            goal: GoalKind::None,
+            num_actions: 12,
+            end_action: None,
+            visual_features: 64,
+            state_hidden: 64,
+            belief: 64,
+            state_change: 64,
+            impact: 64,
+            oi_layers: 2,
+            oi_heads: 4,
+            oi_ff: 128,
+            forward_out: 4,
+            forward_hidden: 64,
+            ..ModelConfig::default()
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.num_actions == 0 {
+            return Err("model.num_actions must be at least 1".into());
+        }
+        if let Some(e) = self.end_action {
+            if e >= self.num_actions {
+                return Err(format!(
+                    "model.end_action {e} must be below num_actions {}",
+                    self.num_actions
+                ));
+            }
+        }
+        if self.oi_heads == 0 || !self.impact.is_multiple_of(self.oi_heads) {
+            return Err(format!(
+                "model.impact ({}) must be a multiple of model.oi_heads ({})",
+                self.impact, self.oi_heads
+            ));
+        }
+        for (name, v) in [
+            ("visual_features", self.visual_features),
+            ("belief", self.belief),
+            ("state_change", self.state_change),
+            ("impact", self.impact),
+            ("forward_out", self.forward_out),
+        ] {
+            if v == 0 {
+                return Err(format!("model.{name} must be at least 1"));
+            }
+        }
+        if let InputKind::Visual { width, height } = self.input {
+            if width < 36 || height < 36 {
+                return Err(format!(
+                    "model.input {width}x{height}: the CNN needs at least 36x36"
+                ));
+            }
+        }
+        Ok(())
+    }
+}

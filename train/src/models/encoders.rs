@@ -1,0 +1,116 @@
+//! The state encoder: `VisualEncoder` (a small CNN on the frame, or an MLP
+//! on a state vector) and `GoalEmbedder`, concatenated into h_t.
+
+use super::config::{GoalKind, InputKind, ModelConfig};
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{conv2d, embedding, linear, Conv2d, Conv2dConfig, Embedding, Linear, VarBuilder};
+
+/// r_t: a CNN for frames (Nature-DQN-like, sized for 64×64 on a CPU; the
+/// paper uses frozen CLIP), or a 3-layer MLP for state vectors.
+pub struct VisualEncoder {
+    convs: Vec<Conv2d>,
+    mlp: Vec<Linear>,
+    out: Linear,
+}
+
+fn conv_out(n: usize, k: usize, s: usize) -> usize {
+    (n - k) / s + 1
+}
+
+impl VisualEncoder {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        match cfg.input {
+            InputKind::Visual { width, height } => {
+                let [c0, c1, c2] = cfg.conv_channels;
+                let spec = [(3, c0, 8, 4), (c0, c1, 4, 2), (c1, c2, 3, 1)];
+                let mut convs = Vec::new();
+                let (mut w, mut h) = (width, height);
+                for (i, &(cin, cout, k, s)) in spec.iter().enumerate() {
+                    let c = Conv2dConfig {
+                        stride: s,
+                        ..Default::default()
+                    };
+                    convs.push(conv2d(cin, cout, k, c, vb.pp(format!("conv{i}")))?);
+                    w = conv_out(w, k, s);
+                    h = conv_out(h, k, s);
+                }
+                let out = linear(c2 * w * h, cfg.visual_features, vb.pp("fc"))?;
+                Ok(VisualEncoder {
+                    convs,
+                    mlp: vec![],
+                    out,
+                })
+            }
+            InputKind::State { dim } => {
+                let hdim = cfg.state_hidden;
+                let mlp = vec![
+                    linear(dim, hdim, vb.pp("mlp0"))?,
+                    linear(hdim, hdim, vb.pp("mlp1"))?,
+                ];
+                let out = linear(hdim, cfg.visual_features, vb.pp("fc"))?;
+                Ok(VisualEncoder {
+                    convs: vec![],
+                    mlp,
+                    out,
+                })
+            }
+        }
+    }
+
+    /// `[N, 3, H, W]` frames in [0, 1] (or `[N, dim]` states) → `[N, features]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut x = x.clone();
+        for c in &self.convs {
+            x = c.forward(&x)?.relu()?;
+        }
+        if !self.convs.is_empty() {
+            x = x.flatten_from(1)?;
+        }
+        for l in &self.mlp {
+            x = l.forward(&x)?.relu()?;
+        }
+        self.out.forward(&x)?.relu()
+    }
+}
+
+/// g_t: an MLP on (ρ, cos φ, sin φ) for PointNav, a category embedding for
+/// ObjectNav, nothing when the goal is part of the state.
+pub enum GoalEmbedder {
+    Point(Linear),
+    Object(Embedding),
+    None,
+}
+
+impl GoalEmbedder {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        Ok(match cfg.goal {
+            GoalKind::PointNav => GoalEmbedder::Point(linear(3, cfg.goal_dim, vb.pp("point"))?),
+            GoalKind::ObjectNav { categories } => {
+                GoalEmbedder::Object(embedding(categories, cfg.goal_dim, vb.pp("object"))?)
+            }
+            GoalKind::None => GoalEmbedder::None,
+        })
+    }
+
+    pub fn dim(cfg: &ModelConfig) -> usize {
+        match cfg.goal {
+            GoalKind::None => 0,
+            _ => cfg.goal_dim,
+        }
+    }
+
+    /// PointNav: `[N, 2]` (ρ, φ); ObjectNav: `[N]` u32 category indices.
+    pub fn forward(&self, goal: Option<&Tensor>) -> Result<Option<Tensor>> {
+        match (self, goal) {
+            (GoalEmbedder::None, _) => Ok(None),
+            (GoalEmbedder::Point(l), Some(g)) => {
+                let rho = g.narrow(D::Minus1, 0, 1)?;
+                let phi = g.narrow(D::Minus1, 1, 1)?;
+                let feat = Tensor::cat(&[rho, phi.cos()?, phi.sin()?], D::Minus1)?;
+                Ok(Some(l.forward(&feat)?.relu()?))
+            }
+            (GoalEmbedder::Object(e), Some(g)) => Ok(Some(e.forward(g)?)),
+            (_, None) => candle_core::bail!("this model needs a goal input"),
+        }
+    }
+}

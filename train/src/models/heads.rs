@@ -1,0 +1,107 @@
+//! The `OrderInvariantHead` (Sec. 4.2) and the `ForwardHead` (Sec. 4.1).
+
+use super::config::ModelConfig;
+use crate::nn::TransformerEncoder;
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
+
+/// A transformer encoder with no positional encoding and no mask over the
+/// action embeddings plus one belief token; one shared linear maps every
+/// action token to its logit and the belief token to the value, so
+/// permuting the actions permutes the logits and leaves the value alone.
+pub struct OrderInvariantHead {
+    belief_proj: Linear,
+    /// Without positions the belief token could not be told from the action
+    /// tokens; one learned type vector marks it (SPEC.md calibration notes).
+    belief_type: Tensor,
+    encoder: TransformerEncoder,
+    logit: Linear,
+    value: Linear,
+}
+
+impl OrderInvariantHead {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let d = cfg.impact;
+        Ok(OrderInvariantHead {
+            belief_proj: linear(cfg.belief, d, vb.pp("belief_proj"))?,
+            belief_type: vb.get_with_hints(
+                d,
+                "belief_type",
+                candle_nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.1,
+                },
+            )?,
+            encoder: TransformerEncoder::new(
+                vb.pp("encoder"),
+                cfg.oi_layers,
+                d,
+                cfg.oi_heads,
+                cfg.oi_ff,
+            )?,
+            // No bias: a bias shared by every logit cancels in the softmax
+            // and would never receive a gradient.
+            logit: linear_no_bias(d, 1, vb.pp("logit"))?,
+            value: linear(d, 1, vb.pp("value"))?,
+        })
+    }
+
+    /// `emb` `[B, A, d]`, `belief` `[B, belief]` → (logits `[B, A]`, value `[B]`).
+    pub fn forward(&self, emb: &Tensor, belief: &Tensor) -> Result<(Tensor, Tensor)> {
+        let a = emb.dim(1)?;
+        let b_tok = self
+            .belief_proj
+            .forward(belief)?
+            .broadcast_add(&self.belief_type)?
+            .unsqueeze(1)?;
+        let tokens = Tensor::cat(&[emb, &b_tok], 1)?;
+        let out = self.encoder.forward(&tokens)?;
+        let logits = self
+            .logit
+            .forward(&out.narrow(1, 0, a)?)?
+            .squeeze(D::Minus1)?;
+        let value = self
+            .value
+            .forward(&out.narrow(1, a, 1)?.squeeze(1)?)?
+            .squeeze(D::Minus1)?;
+        Ok((logits, value))
+    }
+}
+
+/// A shared MLP on each action embedding predicting the state change that
+/// action causes; trained with MSE on the action taken (masked at `End`).
+pub struct ForwardHead {
+    hidden: Linear,
+    out: Linear,
+}
+
+impl ForwardHead {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        Ok(ForwardHead {
+            hidden: linear(cfg.impact, cfg.forward_hidden, vb.pp("hidden"))?,
+            out: linear(cfg.forward_hidden, cfg.forward_out, vb.pp("out"))?,
+        })
+    }
+
+    /// `[B, A, d]` → predicted state change per action `[B, A, k]`.
+    pub fn forward(&self, emb: &Tensor) -> Result<Tensor> {
+        self.out.forward(&self.hidden.forward(emb)?.relu()?)
+    }
+
+    /// Mean squared error of the taken action's prediction against `target`
+    /// (`[B, k]`), over rows where `mask` (`[B]`, 0 at `End`) is 1.
+    pub fn loss(
+        &self,
+        pred: &Tensor,
+        actions: &Tensor,
+        target: &Tensor,
+        mask: &Tensor,
+    ) -> Result<Tensor> {
+        let a = pred.dim(1)?;
+        let pick = super::impact::one_hot(actions, a, pred.dtype())?.unsqueeze(2)?;
+        let taken = pred.broadcast_mul(&pick)?.sum(1)?; // [B, k]
+        let err = (taken - target)?.sqr()?.mean(D::Minus1)?; // [B]
+        let n = mask.sum_all()?.maximum(1.0)?;
+        (err * mask)?.sum_all()?.broadcast_div(&n)
+    }
+}

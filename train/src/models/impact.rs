@@ -1,0 +1,111 @@
+//! The paper's core module (Sec. 4.1): the `ActionImpactEncoder` turns the
+//! observed state change into an embedding *per action*. One GRU is shared
+//! by all actions but each action has its own memory row, and after taking
+//! a_{t-1} = a^i only row i is updated — so an action's embedding describes
+//! what that action did, not which action it is. At t = 0 every row is the
+//! same (zero); `End` gets a learned constant instead (the action-order
+//! encoder's embedding).
+
+use super::config::ModelConfig;
+use super::encoders::GoalEmbedder;
+use crate::nn::GruCell;
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::{linear, Linear, VarBuilder};
+
+pub struct ActionImpactEncoder {
+    /// f_t's first part: Linear([r_t, r_{t-1}]) → l.
+    state_change: Linear,
+    gru: GruCell,
+    end_embedding: Option<Tensor>,
+    end_action: Option<usize>,
+    num_actions: usize,
+}
+
+impl ActionImpactEncoder {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let f_dim = cfg.state_change + GoalEmbedder::dim(cfg);
+        Ok(ActionImpactEncoder {
+            state_change: linear(
+                2 * cfg.visual_features,
+                cfg.state_change,
+                vb.pp("state_change"),
+            )?,
+            gru: GruCell::new(vb.pp("gru"), f_dim, cfg.impact)?,
+            end_embedding: match cfg.end_action {
+                Some(_) => Some(vb.get_with_hints(
+                    cfg.impact,
+                    "end_embedding",
+                    candle_nn::Init::Randn {
+                        mean: 0.0,
+                        stdev: 0.1,
+                    },
+                )?),
+                None => None,
+            },
+            end_action: cfg.end_action,
+            num_actions: cfg.num_actions,
+        })
+    }
+
+    /// f_t = [Linear([r_t, r_{t-1}]), g_t], `[N, l + goal]`.
+    pub fn state_change_feature(
+        &self,
+        r_t: &Tensor,
+        r_prev: &Tensor,
+        goal: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let sc = self
+            .state_change
+            .forward(&Tensor::cat(&[r_t, r_prev], D::Minus1)?)?
+            .relu()?;
+        match goal {
+            Some(g) => Tensor::cat(&[&sc, g], D::Minus1),
+            None => Ok(sc),
+        }
+    }
+
+    /// Updates memory row `prev_action[b]` of `mem` (`[B, A, H]`) with the
+    /// shared GRU on `f` (`[B, F]`); rows where `valid[b]` is 0 (the first
+    /// step of an episode) are left alone. Read and write go through a
+    /// one-hot blend: candle's scatter backward is wrong (STACK.md).
+    pub fn update(
+        &self,
+        mem: &Tensor,
+        f: &Tensor,
+        prev_action: &Tensor,
+        valid: &Tensor,
+    ) -> Result<Tensor> {
+        let onehot = one_hot(prev_action, self.num_actions, mem.dtype())?; // [B, A]
+        let pick = onehot.unsqueeze(2)?; // [B, A, 1]
+        let row = mem.broadcast_mul(&pick)?.sum(1)?; // [B, H]
+        let new_row = self.gru.forward(f, &row)?;
+        let write = pick.broadcast_mul(&valid.unsqueeze(1)?.unsqueeze(2)?)?; // [B, A, 1]
+        let keep = write.affine(-1.0, 1.0)?;
+        mem.broadcast_mul(&keep)? + new_row.unsqueeze(1)?.broadcast_mul(&write)?
+    }
+
+    /// The action embeddings the head sees: the memory, with `End`'s row
+    /// replaced by its learned constant.
+    pub fn embeddings(&self, mem: &Tensor) -> Result<Tensor> {
+        let (Some(end), Some(e)) = (&self.end_embedding, self.end_action) else {
+            return Ok(mem.clone());
+        };
+        let (b, a, h) = mem.dims3()?;
+        let mut mask = vec![1f32; a];
+        mask[e] = 0.0;
+        let keep = Tensor::from_vec(mask, (1, a, 1), mem.device())?.to_dtype(mem.dtype())?;
+        let end_rows = keep
+            .affine(-1.0, 1.0)?
+            .broadcast_mul(&end.reshape((1, 1, h))?)?;
+        mem.broadcast_mul(&keep)?
+            .broadcast_add(&end_rows)?
+            .contiguous()?
+            .reshape((b, a, h))
+    }
+}
+
+/// `[B]` u32 indices → `[B, n]` one-hot in `dtype` (no gradient needed).
+pub fn one_hot(idx: &Tensor, n: usize, dtype: DType) -> Result<Tensor> {
+    let range = Tensor::arange(0u32, n as u32, idx.device())?.unsqueeze(0)?;
+    idx.unsqueeze(1)?.broadcast_eq(&range)?.to_dtype(dtype)
+}

@@ -1,0 +1,260 @@
+//! The properties the paper's argument rests on, checked on the real model.
+
+use super::*;
+use crate::nn;
+use crate::policy::{Obs, Policy};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+
+fn small() -> ModelConfig {
+    ModelConfig {
+        input: InputKind::Visual {
+            width: 40,
+            height: 40,
+        },
+        conv_channels: [8, 8, 8],
+        visual_features: 32,
+        belief: 32,
+        state_change: 32,
+        impact: 16,
+        oi_layers: 1,
+        oi_heads: 2,
+        oi_ff: 32,
+        forward_hidden: 16,
+        ..ModelConfig::default()
+    }
+}
+
+fn build(cfg: &ModelConfig, seed: u64) -> (VarMap, Aap) {
+    let (varmap, vb) = nn::seeded_var_builder(seed, &Device::Cpu);
+    let model = Aap::new(vb, cfg).unwrap();
+    (varmap, model)
+}
+
+fn frames(b: usize, cfg: &ModelConfig, seed: u64) -> Tensor {
+    let InputKind::Visual { width, height } = cfg.input else {
+        unreachable!()
+    };
+    let n = b * 3 * width * height;
+    let v: Vec<f32> = (0..n)
+        .map(|i| (((i as u64 * 2654435761 + seed * 97) % 1000) as f32) / 1000.0)
+        .collect();
+    Tensor::from_vec(v, (b, 3, height, width), &Device::Cpu).unwrap()
+}
+
+fn goal(b: usize) -> Tensor {
+    Tensor::from_vec(
+        (0..2 * b).map(|i| 0.5 + i as f32 * 0.1).collect::<Vec<_>>(),
+        (b, 2),
+        &Device::Cpu,
+    )
+    .unwrap()
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn permuting_action_embeddings_permutes_logits_and_keeps_the_value() {
+    let cfg = small();
+    let (_vm, model) = build(&cfg, 1);
+    let (b, a, d) = (3, cfg.num_actions, cfg.impact);
+    let det = |n: usize, k: u64| -> Vec<f32> {
+        (0..n)
+            .map(|i| (((i as u64 * 7919 + k) % 200) as f32) / 100.0 - 1.0)
+            .collect()
+    };
+    let emb = Tensor::from_vec(det(b * a * d, 3), (b, a, d), &Device::Cpu).unwrap();
+    let belief = Tensor::from_vec(det(b * cfg.belief, 5), (b, cfg.belief), &Device::Cpu).unwrap();
+    let (logits, value) = model.head.forward(&emb, &belief).unwrap();
+    let perm: Vec<u32> = (0..a as u32).rev().map(|i| (i * 7) % a as u32).collect();
+    let mut seen = perm.clone();
+    seen.sort();
+    assert_eq!(seen, (0..a as u32).collect::<Vec<_>>(), "a permutation");
+    let idx = Tensor::new(perm.as_slice(), &Device::Cpu).unwrap();
+    let (l2, v2) = model
+        .head
+        .forward(&emb.index_select(&idx, 1).unwrap(), &belief)
+        .unwrap();
+    assert!(max_diff(&l2, &logits.index_select(&idx, 1).unwrap()) < 1e-5);
+    assert!(max_diff(&v2, &value) < 1e-5);
+}
+
+#[test]
+fn only_the_taken_actions_embedding_changes_and_all_start_equal() {
+    let cfg = small();
+    let (_vm, model) = build(&cfg, 2);
+    let b = 2;
+    let g = goal(b);
+    let s0 = model.initial_state(b).unwrap();
+    let (out0, mut s1) = model
+        .step(
+            &Obs {
+                input: &frames(b, &cfg, 0),
+                goal: Some(&g),
+            },
+            &s0,
+        )
+        .unwrap();
+    // t = 0: every action (but End's learned constant) has the same embedding.
+    let emb0 = out0.embeddings.unwrap();
+    let rows: Vec<Tensor> = (0..15).map(|i| emb0.narrow(1, i, 1).unwrap()).collect();
+    for r in &rows[1..] {
+        assert!(max_diff(r, &rows[0]) < 1e-7);
+    }
+    // Take action 4 in env 0 and action 9 in env 1.
+    let taken = [4u32, 9];
+    model
+        .record_actions(&mut s1, &Tensor::new(&taken, &Device::Cpu).unwrap())
+        .unwrap();
+    let (out1, _) = model
+        .step(
+            &Obs {
+                input: &frames(b, &cfg, 1),
+                goal: Some(&g),
+            },
+            &s1,
+        )
+        .unwrap();
+    let emb1 = out1.embeddings.unwrap();
+    for (env, &took) in taken.iter().enumerate() {
+        for i in 0..cfg.num_actions {
+            let d = max_diff(
+                &emb0.get(env).unwrap().get(i).unwrap(),
+                &emb1.get(env).unwrap().get(i).unwrap(),
+            );
+            if i as u32 == took {
+                assert!(
+                    d > 1e-4,
+                    "env {env}: the taken action {i}'s embedding did not change"
+                );
+            } else {
+                assert!(
+                    d < 1e-7,
+                    "env {env}: action {i} was not taken but changed by {d}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn every_parameter_receives_a_gradient() {
+    let cfg = small();
+    let (varmap, model) = build(&cfg, 3);
+    let b = 2;
+    let g = goal(b);
+    let mut s = model.initial_state(b).unwrap();
+    let mut loss = Tensor::new(0f32, &Device::Cpu).unwrap();
+    for t in 0..3 {
+        let (out, next) = model
+            .step(
+                &Obs {
+                    input: &frames(b, &cfg, t),
+                    goal: Some(&g),
+                },
+                &s,
+            )
+            .unwrap();
+        // Repeat actions, so memory rows are updated from non-zero states.
+        let actions = Tensor::new(
+            &[[2u32, 2, 5][t as usize], [15u32, 3, 3][t as usize]],
+            &Device::Cpu,
+        )
+        .unwrap();
+        let target = Tensor::ones((b, cfg.forward_out), DType::F32, &Device::Cpu).unwrap();
+        let mask = Tensor::new(&[1f32, if t == 0 { 0.0 } else { 1.0 }], &Device::Cpu).unwrap();
+        let fl = model
+            .forward_head
+            .loss(out.forward.as_ref().unwrap(), &actions, &target, &mask)
+            .unwrap();
+        let logp = candle_nn::ops::log_softmax(&out.logits, 1).unwrap();
+        loss =
+            (loss + fl + logp.mean_all().unwrap() + out.value.sqr().unwrap().mean_all().unwrap())
+                .unwrap();
+        s = next;
+        model.record_actions(&mut s, &actions).unwrap();
+    }
+    let grads = loss.backward().unwrap();
+    let missing = nn::grads_all_nonzero(&grads, &varmap);
+    assert!(
+        missing.is_empty(),
+        "parameters without gradient: {missing:?}"
+    );
+}
+
+#[test]
+fn save_load_gives_identical_outputs_and_refuses_another_model() {
+    let cfg = small();
+    let (varmap, model) = build(&cfg, 4);
+    let dir = tempfile::tempdir().unwrap();
+    let meta = crate::checkpoint::CheckpointMeta {
+        format_version: crate::checkpoint::FORMAT_VERSION,
+        model: "aap".into(),
+        config: cfg.clone(),
+        step: 7,
+    };
+    crate::checkpoint::save(dir.path(), &varmap, &meta).unwrap();
+    let read = crate::checkpoint::read_meta(dir.path(), "aap").unwrap();
+    assert_eq!(read, meta);
+    let (mut vm2, model2) = build(&read.config, 99);
+    crate::checkpoint::load_weights(dir.path(), &mut vm2).unwrap();
+    let g = goal(2);
+    let x = frames(2, &cfg, 5);
+    let (a, _) = model
+        .step(
+            &Obs {
+                input: &x,
+                goal: Some(&g),
+            },
+            &model.initial_state(2).unwrap(),
+        )
+        .unwrap();
+    let (b, _) = model2
+        .step(
+            &Obs {
+                input: &x,
+                goal: Some(&g),
+            },
+            &model2.initial_state(2).unwrap(),
+        )
+        .unwrap();
+    assert_eq!(max_diff(&a.logits, &b.logits), 0.0);
+    let err = crate::checkpoint::read_meta(dir.path(), "embclip")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("aap") && err.contains("embclip"), "{err}");
+}
+
+#[test]
+fn particle_sizes_run_on_state_vectors() {
+    let cfg = ModelConfig::particle(6);
+    let (_vm, model) = build(&cfg, 5);
+    let x = Tensor::from_vec(
+        (0..24).map(|i| i as f32 / 24.0).collect::<Vec<_>>(),
+        (4, 6),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let (out, _) = model
+        .step(
+            &Obs {
+                input: &x,
+                goal: None,
+            },
+            &model.initial_state(4).unwrap(),
+        )
+        .unwrap();
+    assert_eq!(out.logits.dims(), &[4, 12]);
+    assert_eq!(out.forward.unwrap().dims(), &[4, 12, 4]);
+}

@@ -1,0 +1,166 @@
+//! Gradient utilities candle lacks: global-norm clipping over a `GradStore`, and the
+//! "every parameter got a gradient" check that catches candle ops which silently drop
+//! gradients (candle_nn::LayerNorm, ops::layer_norm/rms_norm/softmax_last_dim/sdpa).
+
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Result, Var};
+use candle_nn::VarMap;
+
+/// Squared L2 norm of one tensor, accumulated in f64.
+fn sq_norm(t: &candle_core::Tensor) -> Result<f64> {
+    t.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()
+}
+
+/// PyTorch's `clip_grad_norm_`: scales every gradient of `vars` by
+/// `max_norm / (total + 1e-6)` when the global L2 norm `total` exceeds `max_norm`.
+/// Returns `total` (before clipping). Vars without a gradient are skipped.
+/// A non-finite total is returned unchanged and nothing is scaled (the caller should
+/// skip the step); PyTorch would instead poison every gradient with NaN.
+pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Result<f64> {
+    let mut parts = Vec::with_capacity(vars.len());
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            parts.push(sq_norm(g)?);
+        }
+    }
+    // Sorting makes the sum independent of the order of `vars` (e.g. a HashMap's
+    // `all_vars`), so clipped gradients are bit-reproducible across runs.
+    parts.sort_by(f64::total_cmp);
+    let total = parts.iter().sum::<f64>().sqrt();
+    if total.is_finite() && total > max_norm {
+        let coef = max_norm / (total + 1e-6);
+        for v in vars {
+            if let Some(g) = grads.get(v.as_tensor()) {
+                let scaled = g.affine(coef, 0.0)?;
+                grads.insert(v.as_tensor(), scaled);
+            }
+        }
+    }
+    Ok(total)
+}
+
+/// Names (sorted) of the parameters in `varmap` whose gradient is missing from `grads`
+/// or exactly zero everywhere. Empty ⇒ every parameter receives a gradient.
+///
+/// Note: some parameters are zero-gradient by mathematics, not by bug — e.g. the key
+/// part of an attention in-projection bias (softmax is shift-invariant). Such slices are
+/// fine as long as the whole tensor is not zero, which is what this checks.
+pub fn grads_all_nonzero(grads: &GradStore, varmap: &VarMap) -> Vec<String> {
+    let data = varmap.data().lock().unwrap();
+    let mut bad: Vec<String> = data
+        .iter()
+        .filter(|(_, v)| match grads.get(v.as_tensor()) {
+            None => true,
+            Some(g) => g
+                .to_dtype(DType::F64)
+                .and_then(|g| g.abs()?.max_all()?.to_scalar::<f64>())
+                .map(|m| m == 0.0 || !m.is_finite())
+                .unwrap_or(true),
+        })
+        .map(|(k, _)| k.clone())
+        .collect();
+    bad.sort();
+    bad
+}
+
+/// Test helper: compare the analytic gradient of a scalar `loss` w.r.t. `var` against
+/// central finite differences (f64 vars). Returns the worst `|a-n| / (1 + |n|)`.
+#[cfg(test)]
+pub(crate) fn max_fd_error(
+    var: &Var,
+    loss: &dyn Fn() -> Result<candle_core::Tensor>,
+    eps: f64,
+) -> Result<f64> {
+    let analytic = loss()?.backward()?;
+    let analytic = match analytic.get(var.as_tensor()) {
+        Some(g) => g.flatten_all()?.to_vec1::<f64>()?,
+        None => candle_core::bail!("no gradient for var"),
+    };
+    let shape = var.shape().clone();
+    let base = var.as_tensor().flatten_all()?.to_vec1::<f64>()?;
+    let mut worst = 0f64;
+    for i in 0..base.len() {
+        let mut p = base.clone();
+        p[i] += eps;
+        var.set(&candle_core::Tensor::from_vec(
+            p.clone(),
+            shape.clone(),
+            var.device(),
+        )?)?;
+        let lp = loss()?.to_scalar::<f64>()?;
+        p[i] -= 2.0 * eps;
+        var.set(&candle_core::Tensor::from_vec(
+            p,
+            shape.clone(),
+            var.device(),
+        )?)?;
+        let lm = loss()?.to_scalar::<f64>()?;
+        let num = (lp - lm) / (2.0 * eps);
+        worst = worst.max((analytic[i] - num).abs() / (1.0 + num.abs()));
+    }
+    var.set(&candle_core::Tensor::from_vec(base, shape, var.device())?)?;
+    Ok(worst)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::seeded_var_builder;
+    use candle_core::{Device, Tensor};
+    use candle_nn::Init;
+
+    #[test]
+    fn clip_scales_to_max_norm_and_returns_total() -> Result<()> {
+        let a = Var::from_tensor(&Tensor::new(&[1f32, 2.], &Device::Cpu)?)?;
+        let b = Var::from_tensor(&Tensor::new(&[[3f32], [4.]], &Device::Cpu)?)?;
+        // loss = 3·Σa + 4·Σb... gradients [3,3] and [[4],[4]] -> norm sqrt(18+32)
+        let loss = ((a.as_tensor().sum_all()? * 3.0)? + (b.as_tensor().sum_all()? * 4.0)?)?;
+        let mut g = loss.backward()?;
+        let vars = vec![a.clone(), b.clone()];
+        let total = clip_grad_norm(&mut g, &vars, 0.5)?;
+        assert!((total - 50f64.sqrt()).abs() < 1e-6);
+        let after = (sq_norm(g.get(&a).unwrap())? + sq_norm(g.get(&b).unwrap())?).sqrt();
+        assert!((after - 0.5).abs() < 1e-5, "norm after clip {after}");
+        // direction is preserved
+        let ga = g.get(&a).unwrap().to_vec1::<f32>()?;
+        assert!((ga[0] - ga[1]).abs() < 1e-7);
+        // below the threshold nothing changes
+        let total2 = clip_grad_norm(&mut g, &vars, 10.0)?;
+        assert!((total2 - 0.5).abs() < 1e-5);
+        assert_eq!(g.get(&a).unwrap().to_vec1::<f32>()?, ga);
+        Ok(())
+    }
+
+    #[test]
+    fn reports_unused_and_zero_grad_params() -> Result<()> {
+        let (vm, vb) = seeded_var_builder(0, &Device::Cpu);
+        let used = vb.get_with_hints(3, "used", Init::Const(1.0))?;
+        let zero = vb.get_with_hints(3, "zero", Init::Const(1.0))?;
+        let _unused = vb.get_with_hints(3, "unused", Init::Const(1.0))?;
+        let loss = (used.sum_all()? + (zero * 0.0)?.sum_all()?)?;
+        let g = loss.backward()?;
+        assert_eq!(
+            grads_all_nonzero(&g, &vm),
+            vec!["unused".to_string(), "zero".to_string()]
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn detects_candle_layer_norm_dropping_gradients() -> Result<()> {
+        // The STACK note this module exists for: candle_nn::LayerNorm::forward (contiguous
+        // input, with bias) has no backward. If candle fixes it, this test tells us.
+        let (vm, vb) = seeded_var_builder(0, &Device::Cpu);
+        let ln = candle_nn::layer_norm(4, 1e-5, vb.pp("ln"))?;
+        let x = Tensor::new(&[[1f32, 2., 3., 5.], [0., -1., 2., 1.]], &Device::Cpu)?;
+        let c = Tensor::new(&[[1f32, -2., 3., 0.5], [0.3, 1., -1., 2.]], &Device::Cpu)?;
+        let y = candle_core::Module::forward(&ln, &x)?;
+        let g = (y * c)?.sum_all()?.backward()?;
+        let bad = grads_all_nonzero(&g, &vm);
+        assert!(
+            !bad.is_empty(),
+            "candle's LayerNorm now has gradients: {bad:?}"
+        );
+        Ok(())
+    }
+}

@@ -1,0 +1,31 @@
+//! Neural-network building blocks on candle 0.11 (CPU) that every model in `train`
+//! shares, written so that gradients actually flow (see STACK.md "candle 0.11 (CPU)").
+//!
+//! - [`LayerNorm`]: composed from differentiable ops (candle's fused one has no backward).
+//! - [`MultiHeadSelfAttention`], [`TransformerEncoderLayer`], [`TransformerEncoder`]:
+//!   PyTorch layout and names, post-norm, no mask, no positional encoding.
+//! - [`GruCell`]: PyTorch `GRUCell` layout, with the input projection split out.
+//! - [`Linear`]: PyTorch default init, rank-N input via one 2-D matmul.
+//! - [`seeded_var_builder`] / [`seed_varmap`]: reproducible initial weights from our own
+//!   ChaCha RNG (candle's init uses its own, unseedable one).
+//! - [`clip_grad_norm`], [`grads_all_nonzero`]: gradient utilities candle lacks.
+//!
+//! Conventions: `new(vb, ...)` then `forward`; f32 unless a builder with another dtype
+//! is used; all shapes are batch-first.
+
+pub mod attention;
+pub mod grad;
+pub mod gru;
+pub mod init;
+pub mod norm;
+pub mod reseed;
+
+pub use attention::{MultiHeadSelfAttention, TransformerEncoder, TransformerEncoderLayer};
+pub use grad::{clip_grad_norm, grads_all_nonzero};
+pub use gru::GruCell;
+pub use init::{
+    pytorch_linear_init, seeded_var_builder, seeded_var_builder_with_dtype, sorted_vars,
+    xavier_uniform, Linear,
+};
+pub use norm::{LayerNorm, LAYER_NORM_EPS};
+pub use reseed::seed_varmap;
