@@ -4,6 +4,7 @@
 mod bench;
 mod dataset_cmd;
 mod episodes;
+mod pretrain_cmd;
 mod render_cmd;
 mod scenes;
 
@@ -39,6 +40,8 @@ enum Command {
     Episodes(episodes::EpisodesCmd),
     /// Play an action sequence; writes frames and a top-down map.
     Play(episodes::PlayArgs),
+    /// Pretrain the action-impact encoder on the forward loss from shards.
+    Pretrain(pretrain_cmd::PretrainArgs),
     /// Benchmarks (numbers are measured in the run that prints them).
     #[command(subcommand)]
     Bench(bench::BenchCmd),
@@ -85,6 +88,7 @@ fn main() -> Result<()> {
         Some(Command::Dataset(cmd)) => dataset_cmd::run(cmd),
         Some(Command::Episodes(cmd)) => episodes::run(cmd),
         Some(Command::Play(args)) => episodes::play(args),
+        Some(Command::Pretrain(args)) => pretrain_cmd::run(args),
         Some(Command::Bench(cmd)) => bench::run(cmd),
     }
 }

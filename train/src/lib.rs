@@ -6,3 +6,4 @@ pub mod checkpoint;
 pub mod models;
 pub mod nn;
 pub mod policy;
+pub mod pretrain;

@@ -21,6 +21,8 @@ pub struct RecState {
     pub memory: Tensor,
     /// The previous visual feature r_{t-1}, `[B, F]`.
     pub prev_feature: Tensor,
+    /// The previous raw PointNav goal reading (ρ, φ), `[B, 2]` (zeros otherwise).
+    pub prev_goal: Tensor,
     /// a_{t-1}, `[B]` u32.
     pub prev_action: Tensor,
     /// 1 where a previous step exists in this episode, `[B]` f32.
@@ -37,6 +39,7 @@ impl RecState {
         let k2 = keep.unsqueeze(1)?;
         self.belief = self.belief.broadcast_mul(&k2)?;
         self.prev_feature = self.prev_feature.broadcast_mul(&k2)?;
+        self.prev_goal = self.prev_goal.broadcast_mul(&k2)?;
         self.memory = self.memory.broadcast_mul(&k2.unsqueeze(2)?)?;
         self.valid = (&self.valid * &keep)?;
         Ok(())

@@ -39,34 +39,46 @@ impl Aap {
     }
 }
 
-impl Policy for Aap {
-    fn initial_state(&self, b: usize) -> Result<RecState> {
-        let c = &self.cfg;
-        Ok(RecState {
-            belief: Tensor::zeros((b, c.belief), DType::F32, &self.device)?,
-            memory: Tensor::zeros((b, c.num_actions, c.impact), DType::F32, &self.device)?,
-            prev_feature: Tensor::zeros((b, c.visual_features), DType::F32, &self.device)?,
-            prev_action: Tensor::zeros(b, DType::U32, &self.device)?,
-            valid: Tensor::zeros(b, DType::F32, &self.device)?,
-        })
+impl Aap {
+    /// r_t and g_t for a batch (run over all T·B steps at once when training:
+    /// only the GRUs need to step through time).
+    pub fn encode(&self, obs: &Obs) -> Result<(Tensor, Option<Tensor>)> {
+        Ok((
+            self.visual.forward(obs.input)?,
+            self.goal.forward(obs.goal)?,
+        ))
     }
 
-    fn step(&self, obs: &Obs, s: &RecState) -> Result<(PolicyOutput, RecState)> {
-        let r_t = self.visual.forward(obs.input)?;
-        let g = self.goal.forward(obs.goal)?;
-        // On an episode's first step there is no r_{t-1}: use r_t itself.
+    /// One step from already encoded r_t and g_t; `raw_goal` is the
+    /// observation's goal input (PointNav's (ρ, φ) feeds the impact encoder).
+    pub fn step_encoded(
+        &self,
+        r_t: &Tensor,
+        g: Option<&Tensor>,
+        raw_goal: Option<&Tensor>,
+        s: &RecState,
+    ) -> Result<(PolicyOutput, RecState)> {
+        // On an episode's first step there is no t-1: use step t itself.
         let v = s.valid.unsqueeze(1)?;
-        let r_prev =
-            (s.prev_feature.broadcast_mul(&v)? + r_t.broadcast_mul(&v.affine(-1.0, 1.0)?)?)?;
-        let f = self
-            .impact
-            .state_change_feature(&r_t, &r_prev, g.as_ref())?;
+        let blend = |prev: &Tensor, now: &Tensor| -> Result<Tensor> {
+            prev.broadcast_mul(&v)? + now.broadcast_mul(&v.affine(-1.0, 1.0)?)?
+        };
+        let r_prev = blend(&s.prev_feature, r_t)?;
+        let gps = match (self.cfg.goal, raw_goal) {
+            (crate::models::GoalKind::PointNav, Some(now)) => {
+                Some((now.clone(), blend(&s.prev_goal, now)?))
+            }
+            _ => None,
+        };
+        let f =
+            self.impact
+                .state_change_feature(r_t, &r_prev, g, gps.as_ref().map(|(a, b)| (a, b)))?;
         let memory = self
             .impact
             .update(&s.memory, &f, &s.prev_action, &s.valid)?;
         let emb = self.impact.embeddings(&memory)?;
-        let h = match &g {
-            Some(g) => Tensor::cat(&[&r_t, g], D::Minus1)?,
+        let h = match g {
+            Some(g) => Tensor::cat(&[r_t, g], D::Minus1)?,
             None => r_t.clone(),
         };
         let belief = self.policy_gru.forward(&h, &s.belief)?;
@@ -75,7 +87,8 @@ impl Policy for Aap {
         let state = RecState {
             belief,
             memory,
-            prev_feature: r_t,
+            prev_feature: r_t.clone(),
+            prev_goal: gps.map_or_else(|| s.prev_goal.clone(), |(now, _)| now),
             prev_action: s.prev_action.clone(),
             valid: s.valid.clone(),
         };
@@ -88,5 +101,24 @@ impl Policy for Aap {
             },
             state,
         ))
+    }
+}
+
+impl Policy for Aap {
+    fn initial_state(&self, b: usize) -> Result<RecState> {
+        let c = &self.cfg;
+        Ok(RecState {
+            belief: Tensor::zeros((b, c.belief), DType::F32, &self.device)?,
+            memory: Tensor::zeros((b, c.num_actions, c.impact), DType::F32, &self.device)?,
+            prev_feature: Tensor::zeros((b, c.visual_features), DType::F32, &self.device)?,
+            prev_goal: Tensor::zeros((b, 2), DType::F32, &self.device)?,
+            prev_action: Tensor::zeros(b, DType::U32, &self.device)?,
+            valid: Tensor::zeros(b, DType::F32, &self.device)?,
+        })
+    }
+
+    fn step(&self, obs: &Obs, s: &RecState) -> Result<(PolicyOutput, RecState)> {
+        let (r_t, g) = self.encode(obs)?;
+        self.step_encoded(&r_t, g.as_ref(), obs.goal, s)
     }
 }

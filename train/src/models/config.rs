@@ -105,6 +105,23 @@ impl ModelConfig {
         }
     }
 
+    /// A model of a few thousand parameters for tests and smoke runs.
+    pub fn tiny(width: usize, height: usize) -> ModelConfig {
+        ModelConfig {
+            input: InputKind::Visual { width, height },
+            conv_channels: [8, 8, 8],
+            visual_features: 32,
+            belief: 32,
+            state_change: 32,
+            impact: 16,
+            oi_layers: 1,
+            oi_heads: 2,
+            oi_ff: 32,
+            forward_hidden: 16,
+            ..ModelConfig::default()
+        }
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         if self.num_actions == 0 {
             return Err("model.num_actions must be at least 1".into());

@@ -6,7 +6,7 @@
 //! same (zero); `End` gets a learned constant instead (the action-order
 //! encoder's embedding).
 
-use super::config::ModelConfig;
+use super::config::{GoalKind, ModelConfig};
 use super::encoders::GoalEmbedder;
 use crate::nn::GruCell;
 use candle_core::{DType, Module, Result, Tensor, D};
@@ -15,6 +15,10 @@ use candle_nn::{linear, Linear, VarBuilder};
 pub struct ActionImpactEncoder {
     /// f_t's first part: Linear([r_t, r_{t-1}]) → l.
     state_change: Linear,
+    /// PointNav: the reference code's MLP over the agent's own readings
+    /// [(ρ, cos φ, sin φ)_t, (ρ, cos φ, sin φ)_{t-1}] — the change of the
+    /// GPS+compass shows an action's impact directly.
+    agent_state: Option<(Linear, Linear)>,
     gru: GruCell,
     end_embedding: Option<Tensor>,
     end_action: Option<usize>,
@@ -23,23 +27,33 @@ pub struct ActionImpactEncoder {
 
 impl ActionImpactEncoder {
     pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
-        let f_dim = cfg.state_change + GoalEmbedder::dim(cfg);
+        let agent_state = match cfg.goal {
+            GoalKind::PointNav => Some((
+                linear(6, AGENT_STATE, vb.pp("agent_state0"))?,
+                linear(AGENT_STATE, AGENT_STATE, vb.pp("agent_state1"))?,
+            )),
+            _ => None,
+        };
+        let extra = if agent_state.is_some() {
+            AGENT_STATE
+        } else {
+            0
+        };
+        let f_dim = cfg.state_change + GoalEmbedder::dim(cfg) + extra;
+        let end_init = candle_nn::Init::Randn {
+            mean: 0.0,
+            stdev: 0.1,
+        };
         Ok(ActionImpactEncoder {
             state_change: linear(
                 2 * cfg.visual_features,
                 cfg.state_change,
                 vb.pp("state_change"),
             )?,
+            agent_state,
             gru: GruCell::new(vb.pp("gru"), f_dim, cfg.impact)?,
             end_embedding: match cfg.end_action {
-                Some(_) => Some(vb.get_with_hints(
-                    cfg.impact,
-                    "end_embedding",
-                    candle_nn::Init::Randn {
-                        mean: 0.0,
-                        stdev: 0.1,
-                    },
-                )?),
+                Some(_) => Some(vb.get_with_hints(cfg.impact, "end_embedding", end_init)?),
                 None => None,
             },
             end_action: cfg.end_action,
@@ -47,21 +61,27 @@ impl ActionImpactEncoder {
         })
     }
 
-    /// f_t = [Linear([r_t, r_{t-1}]), g_t], `[N, l + goal]`.
+    /// f_t = [Linear([r_t, r_{t-1}]), g_t, MLP(readings_t, readings_{t-1})],
+    /// `[N, l + goal + 64]`; `gps` is the raw (ρ, φ) now and before (PointNav).
     pub fn state_change_feature(
         &self,
         r_t: &Tensor,
         r_prev: &Tensor,
         goal: Option<&Tensor>,
+        gps: Option<(&Tensor, &Tensor)>,
     ) -> Result<Tensor> {
-        let sc = self
+        let mut parts = vec![self
             .state_change
             .forward(&Tensor::cat(&[r_t, r_prev], D::Minus1)?)?
-            .relu()?;
-        match goal {
-            Some(g) => Tensor::cat(&[&sc, g], D::Minus1),
-            None => Ok(sc),
+            .relu()?];
+        if let Some(g) = goal {
+            parts.push(g.clone());
         }
+        if let (Some((l0, l1)), Some((now, before))) = (&self.agent_state, gps) {
+            let x = Tensor::cat(&[readings(now)?, readings(before)?], D::Minus1)?;
+            parts.push(l1.forward(&l0.forward(&x)?.relu()?)?.relu()?);
+        }
+        Tensor::cat(&parts, D::Minus1)
     }
 
     /// Updates memory row `prev_action[b]` of `mem` (`[B, A, H]`) with the
@@ -102,6 +122,16 @@ impl ActionImpactEncoder {
             .contiguous()?
             .reshape((b, a, h))
     }
+}
+
+/// Width of the agent-state MLP (the reference code's 64).
+const AGENT_STATE: usize = 64;
+
+/// (ρ, φ) → (ρ, cos φ, sin φ): continuous across φ = ±π.
+fn readings(gps: &Tensor) -> Result<Tensor> {
+    let rho = gps.narrow(D::Minus1, 0, 1)?;
+    let phi = gps.narrow(D::Minus1, 1, 1)?;
+    Tensor::cat(&[rho, phi.cos()?, phi.sin()?], D::Minus1)
 }
 
 /// `[B]` u32 indices → `[B, n]` one-hot in `dtype` (no gradient needed).

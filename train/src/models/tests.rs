@@ -7,22 +7,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 
 fn small() -> ModelConfig {
-    ModelConfig {
-        input: InputKind::Visual {
-            width: 40,
-            height: 40,
-        },
-        conv_channels: [8, 8, 8],
-        visual_features: 32,
-        belief: 32,
-        state_change: 32,
-        impact: 16,
-        oi_layers: 1,
-        oi_heads: 2,
-        oi_ff: 32,
-        forward_hidden: 16,
-        ..ModelConfig::default()
-    }
+    ModelConfig::tiny(40, 40)
 }
 
 fn build(cfg: &ModelConfig, seed: u64) -> (VarMap, Aap) {

@@ -1,0 +1,451 @@
+//! `aap pretrain`: the action-impact encoder, forward head and visual
+//! encoder trained on the forward loss alone, over episode windows read
+//! from dataset shards. Validation on a held-out-drift dataset, broken down
+//! by drift bucket, against two baselines that ignore the drift: the
+//! overall mean state change and the mean per action ("action semantics").
+//!
+//! Targets are scaled so every component matters at weight 1: Δx, Δz in
+//! decimetres (×10), Δyaw in units of 30° (÷30).
+
+use crate::checkpoint::{self, CheckpointMeta};
+use crate::models::{Aap, ModelConfig};
+use crate::nn;
+use crate::policy::{Obs, Policy};
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use dataset::reader::{DatasetReader, WindowBatch, WindowConfig};
+use render::sim::END;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+pub const TARGET_SCALE: [f32; 3] = [10.0, 10.0, 1.0 / 30.0];
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PretrainConfig {
+    pub data: PathBuf,
+    /// Held-out-drift dataset for validation.
+    pub val: PathBuf,
+    pub out: PathBuf,
+    pub steps: usize,
+    pub batch: usize,
+    pub window: usize,
+    pub lr: f64,
+    pub grad_clip: f64,
+    pub seed: u64,
+    pub eval_every: usize,
+    /// Windows batches used per validation.
+    pub val_batches: usize,
+    pub model: ModelConfig,
+}
+
+/// Validation error in one drift bucket.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct BucketMse {
+    pub bucket: String,
+    pub steps: usize,
+    pub mse: f64,
+    /// Predicting the overall training mean.
+    pub mean_baseline: f64,
+    /// Predicting the training mean of the action taken.
+    pub per_action_baseline: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EvalRecord {
+    pub step: usize,
+    pub train_mse: f64,
+    pub val_mse: f64,
+    pub buckets: Vec<BucketMse>,
+    pub wall_seconds: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PretrainSummary {
+    pub config: PretrainConfig,
+    pub steps: usize,
+    pub wall_seconds: f64,
+    pub last: Option<EvalRecord>,
+}
+
+/// One batch of windows as tensors.
+struct Batch {
+    /// `[T·B, 3, H, W]`, window-major then time: row `w * T + t`.
+    frames: Tensor,
+    gps: Tensor,
+    actions: Vec<u8>,
+    target: Vec<[f32; 3]>,
+    drift: Vec<(f32, f32)>,
+    b: usize,
+    t: usize,
+}
+
+fn to_batch(w: &WindowBatch, dev: &Device) -> Result<Batch> {
+    let (b, t, h, wd) = (w.batch, w.len, w.height as usize, w.width as usize);
+    let rgb = w.rgb.as_ref().context("windows were read without frames")?;
+    let frames = Tensor::from_slice(rgb, (b * t, h, wd, 3), dev)?
+        .permute((0, 3, 1, 2))?
+        .to_dtype(DType::F32)?
+        .affine(1.0 / 255.0, 0.0)?
+        .contiguous()?;
+    let gps: Vec<f32> = w.gps.iter().flatten().copied().collect();
+    let target = w
+        .delta
+        .iter()
+        .map(|d| {
+            [
+                d[0] * TARGET_SCALE[0],
+                d[1] * TARGET_SCALE[1],
+                d[2] * TARGET_SCALE[2],
+            ]
+        })
+        .collect();
+    Ok(Batch {
+        frames,
+        gps: Tensor::from_vec(gps, (b * t, 2), dev)?,
+        actions: w.actions.clone(),
+        target,
+        drift: w
+            .drift_m
+            .iter()
+            .zip(&w.drift_r)
+            .map(|(&m, &r)| (m, r))
+            .collect(),
+        b,
+        t,
+    })
+}
+
+/// Runs the model over a batch of windows; returns the mean forward loss
+/// and the per-step squared errors (for bucketing).
+fn forward_pass(model: &Aap, batch: &Batch, dev: &Device) -> Result<(Tensor, Vec<f32>)> {
+    let (b, t) = (batch.b, batch.t);
+    let obs = Obs {
+        input: &batch.frames,
+        goal: Some(&batch.gps),
+    };
+    let (r_all, g_all) = model.encode(&obs)?;
+    let k = r_all.dim(1)?;
+    let r_all = r_all.reshape((b, t, k))?;
+    let g_all = match g_all {
+        Some(g) => {
+            let d = g.dim(1)?;
+            Some(g.reshape((b, t, d))?)
+        }
+        None => None,
+    };
+    let gps_all = batch.gps.reshape((b, t, 2))?;
+    let mut state = model.initial_state(b)?;
+    let mut losses = Vec::with_capacity(t);
+    let mut errors = vec![0f32; b * t];
+    for step in 0..t {
+        let r = r_all.narrow(1, step, 1)?.squeeze(1)?;
+        let g = match &g_all {
+            Some(g) => Some(g.narrow(1, step, 1)?.squeeze(1)?),
+            None => None,
+        };
+        let gps = gps_all.narrow(1, step, 1)?.squeeze(1)?;
+        let (out, next) = model.step_encoded(&r, g.as_ref(), Some(&gps), &state)?;
+        let idx: Vec<u32> = (0..b).map(|w| batch.actions[w * t + step] as u32).collect();
+        let mask: Vec<f32> = idx
+            .iter()
+            .map(|&a| if a as usize == END { 0.0 } else { 1.0 })
+            .collect();
+        let target: Vec<f32> = (0..b).flat_map(|w| batch.target[w * t + step]).collect();
+        let actions = Tensor::from_vec(idx, b, dev)?;
+        let target = Tensor::from_vec(target, (b, 3), dev)?;
+        let mask_t = Tensor::from_vec(mask.clone(), b, dev)?;
+        let pred = out.forward.as_ref().context("AAP has a forward head")?;
+        losses.push(model.forward_head.loss(pred, &actions, &target, &mask_t)?);
+        // Per-step errors for the drift breakdown (no gradient needed).
+        let pick =
+            crate::models::impact::one_hot(&actions, pred.dim(1)?, DType::F32)?.unsqueeze(2)?;
+        let taken = pred.broadcast_mul(&pick)?.sum(1)?;
+        let e: Vec<f32> = (taken - &target)?.sqr()?.mean(1)?.to_vec1()?;
+        for w in 0..b {
+            errors[w * t + step] = if mask[w] > 0.0 { e[w] } else { f32::NAN };
+        }
+        state = next;
+        model.record_actions(&mut state, &actions)?;
+    }
+    Ok((Tensor::stack(&losses, 0)?.mean_all()?, errors))
+}
+
+/// "|d_r| 15–45°" style labels: rotation buckets, then movement buckets.
+fn buckets(drift_m: f32, drift_r: f32) -> [String; 2] {
+    let r = render::sim::angle_diff(0.0, drift_r).abs();
+    let m = drift_m.abs();
+    let rb = match r {
+        r if r <= 15.0 => "|d_r| 0-15°",
+        r if r <= 45.0 => "|d_r| 15-45°",
+        r if r <= 90.0 => "|d_r| 45-90°",
+        _ => "|d_r| 90-180°",
+    };
+    let mb = match m {
+        m if m <= 0.05 => "|d_m| 0-0.05",
+        m if m <= 0.1 => "|d_m| 0.05-0.1",
+        m if m <= 0.2 => "|d_m| 0.1-0.2",
+        _ => "|d_m| >0.2",
+    };
+    [rb.to_string(), mb.to_string()]
+}
+
+/// Training-set means of the scaled target, overall and per action.
+struct Baselines {
+    mean: [f64; 3],
+    per_action: Vec<[f64; 3]>,
+}
+
+fn baselines(reader: &DatasetReader, cfg: &PretrainConfig, a: usize) -> Result<Baselines> {
+    let wcfg = WindowConfig {
+        len: cfg.window,
+        batch: cfg.batch,
+        seed: cfg.seed,
+        shuffle_buffer: 64,
+        decode_rgb: false,
+    };
+    let (mut sum, mut n) = ([0f64; 3], 0usize);
+    let (mut asum, mut an) = (vec![[0f64; 3]; a], vec![0usize; a]);
+    for w in reader.windows(&wcfg)?.take(200) {
+        let w = w?;
+        for (i, d) in w.delta.iter().enumerate() {
+            let act = w.actions[i] as usize;
+            if act == END {
+                continue;
+            }
+            for k in 0..3 {
+                let v = (d[k] * TARGET_SCALE[k]) as f64;
+                sum[k] += v;
+                asum[act][k] += v;
+            }
+            n += 1;
+            an[act] += 1;
+        }
+    }
+    let mean = sum.map(|s| s / n.max(1) as f64);
+    let per_action = asum
+        .iter()
+        .zip(&an)
+        .map(|(s, &c)| {
+            if c == 0 {
+                mean
+            } else {
+                s.map(|v| v / c as f64)
+            }
+        })
+        .collect();
+    Ok(Baselines { mean, per_action })
+}
+
+fn evaluate(
+    model: &Aap,
+    val: &DatasetReader,
+    cfg: &PretrainConfig,
+    base: &Baselines,
+    dev: &Device,
+) -> Result<(f64, Vec<BucketMse>)> {
+    let wcfg = WindowConfig {
+        len: cfg.window,
+        batch: cfg.batch,
+        seed: 12345,
+        shuffle_buffer: 64,
+        decode_rgb: true,
+    };
+    let mut acc: std::collections::BTreeMap<String, (usize, f64, f64, f64)> = Default::default();
+    let (mut total, mut count) = (0f64, 0usize);
+    for w in val.windows(&wcfg)?.take(cfg.val_batches) {
+        let w = w?;
+        let batch = to_batch(&w, dev)?;
+        let (_, errors) = forward_pass(model, &batch, dev)?;
+        for (i, e) in errors.iter().enumerate() {
+            if e.is_nan() {
+                continue;
+            }
+            let win = i / batch.t;
+            let (dm, dr) = batch.drift[win];
+            let tgt = batch.target[i];
+            let act = batch.actions[i] as usize;
+            let se =
+                |m: &[f64; 3]| (0..3).map(|k| (tgt[k] as f64 - m[k]).powi(2)).sum::<f64>() / 3.0;
+            let (bm, ba) = (se(&base.mean), se(&base.per_action[act]));
+            // The embedding of an action holds information only once that
+            // action has been taken earlier in the window.
+            let s0 = win * batch.t;
+            let seen = batch.actions[s0..i].contains(&batch.actions[i]);
+            let use_key = if seen {
+                "action seen before in window"
+            } else {
+                "first use in window"
+            };
+            for key in buckets(dm, dr)
+                .into_iter()
+                .chain(["all".to_string(), use_key.to_string()])
+            {
+                let entry = acc.entry(key).or_default();
+                entry.0 += 1;
+                entry.1 += *e as f64;
+                entry.2 += bm;
+                entry.3 += ba;
+            }
+            total += *e as f64;
+            count += 1;
+        }
+    }
+    let rows = acc
+        .into_iter()
+        .map(|(bucket, (n, e, bm, ba))| BucketMse {
+            bucket,
+            steps: n,
+            mse: e / n as f64,
+            mean_baseline: bm / n as f64,
+            per_action_baseline: ba / n as f64,
+        })
+        .collect();
+    Ok((total / count.max(1) as f64, rows))
+}
+
+/// Trains (resuming from `out/checkpoint` if it exists) and writes
+/// `out/metrics.jsonl` (one line per evaluation) and `out/pretrain.json`.
+pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary> {
+    if cfg.steps == 0 || cfg.batch == 0 || cfg.window < 2 || cfg.eval_every == 0 {
+        bail!("pretrain needs steps >= 1, batch >= 1, window >= 2 and eval_every >= 1");
+    }
+    let dev = Device::Cpu;
+    let train = DatasetReader::open(&cfg.data)?;
+    let val = DatasetReader::open(&cfg.val)?;
+    for (name, r) in [("--data", &train), ("--val", &val)] {
+        let f = r.frames();
+        if let crate::models::InputKind::Visual { width, height } = cfg.model.input {
+            if (f.width as usize, f.height as usize) != (width, height) {
+                bail!(
+                    "{name}: frames are {}x{} but the model expects {width}x{height}",
+                    f.width,
+                    f.height
+                );
+            }
+        }
+    }
+    std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
+    let ckpt = cfg.out.join("checkpoint");
+    let (mut varmap, vb) = nn::seeded_var_builder(cfg.seed, &dev);
+    let model = Aap::new(vb, &cfg.model)?;
+    let mut start = 0;
+    if checkpoint::paths(&ckpt).1.exists() {
+        let meta = checkpoint::read_meta(&ckpt, "aap")?;
+        if meta.config != cfg.model {
+            bail!(
+                "{}: saved with another model config; use a new --out",
+                ckpt.display()
+            );
+        }
+        checkpoint::load_weights(&ckpt, &mut varmap)?;
+        start = meta.step as usize;
+        log::info!("resuming from {} at step {start}", ckpt.display());
+    }
+    let vars = varmap.all_vars();
+    let mut opt = AdamW::new(
+        vars.clone(),
+        ParamsAdamW {
+            lr: cfg.lr,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    let base = baselines(&train, cfg, cfg.model.num_actions)?;
+    let bar = if progress {
+        indicatif::ProgressBar::new(cfg.steps as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "pretrain {bar:30} {pos}/{len} {msg} {per_sec} eta {eta}",
+        )
+        .unwrap(),
+    );
+    bar.set_position(start as u64);
+    let started = std::time::Instant::now();
+    let mut pass = start as u64;
+    let mut windows = train.windows(&WindowConfig {
+        len: cfg.window,
+        batch: cfg.batch,
+        seed: cfg.seed ^ pass,
+        shuffle_buffer: 64,
+        decode_rgb: true,
+    })?;
+    let mut recent = Vec::new();
+    let mut last = None;
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(cfg.out.join("metrics.jsonl"))?;
+    for step in start..cfg.steps {
+        let w = match windows.next() {
+            Some(w) => w?,
+            None => {
+                pass += 1;
+                windows = train.windows(&WindowConfig {
+                    len: cfg.window,
+                    batch: cfg.batch,
+                    seed: cfg.seed ^ (pass << 20),
+                    shuffle_buffer: 64,
+                    decode_rgb: true,
+                })?;
+                windows.next().context(
+                    "the training dataset yields no windows (episodes shorter than --window?)",
+                )??
+            }
+        };
+        let batch = to_batch(&w, &dev)?;
+        let (loss, _) = forward_pass(&model, &batch, &dev)?;
+        let value = loss.to_scalar::<f32>()? as f64;
+        if !value.is_finite() {
+            bail!(
+                "forward loss is {value} at step {step}; the last good checkpoint is {}",
+                ckpt.display()
+            );
+        }
+        let mut grads = loss.backward()?;
+        nn::clip_grad_norm(&mut grads, &vars, cfg.grad_clip)?;
+        opt.step(&grads)?;
+        recent.push(value);
+        bar.inc(1);
+        bar.set_message(format!("loss {value:.4}"));
+        let done = step + 1;
+        if done % cfg.eval_every == 0 || done == cfg.steps {
+            let (val_mse, buckets) = evaluate(&model, &val, cfg, &base, &dev)?;
+            let rec = EvalRecord {
+                step: done,
+                train_mse: recent.iter().sum::<f64>() / recent.len().max(1) as f64,
+                val_mse,
+                buckets,
+                wall_seconds: started.elapsed().as_secs_f64(),
+            };
+            recent.clear();
+            use std::io::Write;
+            writeln!(metrics, "{}", serde_json::to_string(&rec)?)?;
+            let meta = CheckpointMeta {
+                format_version: checkpoint::FORMAT_VERSION,
+                model: "aap".into(),
+                config: cfg.model.clone(),
+                step: done as u64,
+            };
+            checkpoint::save(&ckpt, &varmap, &meta)?;
+            last = Some(rec);
+        }
+    }
+    bar.finish();
+    let summary = PretrainSummary {
+        config: cfg.clone(),
+        steps: cfg.steps,
+        wall_seconds: started.elapsed().as_secs_f64(),
+        last,
+    };
+    dataset::manifest::write_json_atomic(&cfg.out.join("pretrain.json"), &summary)?;
+    Ok(summary)
+}
+
+/// The folder of a run's checkpoint.
+pub fn checkpoint_dir(run: &Path) -> PathBuf {
+    run.join("checkpoint")
+}
