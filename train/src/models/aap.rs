@@ -3,50 +3,63 @@
 //! logits and value; forward head → predicted state change per action.
 
 use super::config::ModelConfig;
-use super::encoders::{GoalEmbedder, VisualEncoder};
-use super::heads::{ForwardHead, OrderInvariantHead};
+use super::encoders::StateEncoder;
+use super::heads::{ForwardHead, LinearActorCritic, OrderInvariantHead};
 use super::impact::ActionImpactEncoder;
-use crate::nn::GruCell;
 use crate::policy::{Obs, Policy, PolicyOutput, RecState};
-use candle_core::{DType, Device, Result, Tensor, D};
+use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
+
+/// How the action embeddings and the belief become logits and a value.
+pub enum ActorCriticHead {
+    /// The AAP's order-invariant transformer head.
+    OrderInvariant(OrderInvariantHead),
+    /// The LAC ablation: a linear head on [b_t, flattened embeddings].
+    Linear(LinearActorCritic),
+}
 
 pub struct Aap {
     pub cfg: ModelConfig,
-    visual: VisualEncoder,
-    goal: GoalEmbedder,
-    policy_gru: GruCell,
+    state: StateEncoder,
     pub impact: ActionImpactEncoder,
-    pub head: OrderInvariantHead,
+    pub head: ActorCriticHead,
     pub forward_head: ForwardHead,
     device: Device,
 }
 
 impl Aap {
     pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Aap> {
+        let head = ActorCriticHead::OrderInvariant(OrderInvariantHead::new(vb.pp("head"), cfg)?);
+        Self::with_head(vb, cfg, head)
+    }
+
+    /// The LAC ablation: the AAP with a linear actor-critic head.
+    pub fn lac(vb: VarBuilder, cfg: &ModelConfig) -> Result<Aap> {
+        let input = cfg.belief + cfg.num_actions * cfg.impact;
+        let head = ActorCriticHead::Linear(LinearActorCritic::new(
+            vb.pp("head"),
+            input,
+            cfg.num_actions,
+        )?);
+        Self::with_head(vb, cfg, head)
+    }
+
+    fn with_head(vb: VarBuilder, cfg: &ModelConfig, head: ActorCriticHead) -> Result<Aap> {
         cfg.validate().map_err(candle_core::Error::msg)?;
-        let h_dim = cfg.visual_features + GoalEmbedder::dim(cfg);
         Ok(Aap {
             cfg: cfg.clone(),
-            visual: VisualEncoder::new(vb.pp("visual"), cfg)?,
-            goal: GoalEmbedder::new(vb.pp("goal"), cfg)?,
-            policy_gru: GruCell::new(vb.pp("policy_gru"), h_dim, cfg.belief)?,
+            state: StateEncoder::new(vb.clone(), cfg)?,
             impact: ActionImpactEncoder::new(vb.pp("impact"), cfg)?,
-            head: OrderInvariantHead::new(vb.pp("head"), cfg)?,
+            head,
             forward_head: ForwardHead::new(vb.pp("forward_head"), cfg)?,
             device: vb.device().clone(),
         })
     }
-}
 
-impl Aap {
     /// r_t and g_t for a batch (run over all T·B steps at once when training:
     /// only the GRUs need to step through time).
     pub fn encode(&self, obs: &Obs) -> Result<(Tensor, Option<Tensor>)> {
-        Ok((
-            self.visual.forward(obs.input)?,
-            self.goal.forward(obs.goal)?,
-        ))
+        self.state.encode(obs)
     }
 
     /// One step from already encoded r_t and g_t; `raw_goal` is the
@@ -77,12 +90,13 @@ impl Aap {
             .impact
             .update(&s.memory, &f, &s.prev_action, &s.valid)?;
         let emb = self.impact.embeddings(&memory)?;
-        let h = match g {
-            Some(g) => Tensor::cat(&[r_t, g], D::Minus1)?,
-            None => r_t.clone(),
+        let belief = self.state.belief(r_t, g, &s.belief)?;
+        let (logits, value) = match &self.head {
+            ActorCriticHead::OrderInvariant(h) => h.forward(&emb, &belief)?,
+            ActorCriticHead::Linear(h) => {
+                h.forward(&Tensor::cat(&[&belief, &emb.flatten_from(1)?], 1)?)?
+            }
         };
-        let belief = self.policy_gru.forward(&h, &s.belief)?;
-        let (logits, value) = self.head.forward(&emb, &belief)?;
         let forward = self.forward_head.forward(&emb)?;
         let state = RecState {
             belief,
@@ -104,17 +118,21 @@ impl Aap {
     }
 }
 
+/// Zero recurrent state of the shape every model uses.
+pub fn zero_state(cfg: &ModelConfig, b: usize, device: &Device) -> Result<RecState> {
+    Ok(RecState {
+        belief: Tensor::zeros((b, cfg.belief), DType::F32, device)?,
+        memory: Tensor::zeros((b, cfg.num_actions, cfg.impact), DType::F32, device)?,
+        prev_feature: Tensor::zeros((b, cfg.visual_features), DType::F32, device)?,
+        prev_goal: Tensor::zeros((b, 2), DType::F32, device)?,
+        prev_action: Tensor::zeros(b, DType::U32, device)?,
+        valid: Tensor::zeros(b, DType::F32, device)?,
+    })
+}
+
 impl Policy for Aap {
     fn initial_state(&self, b: usize) -> Result<RecState> {
-        let c = &self.cfg;
-        Ok(RecState {
-            belief: Tensor::zeros((b, c.belief), DType::F32, &self.device)?,
-            memory: Tensor::zeros((b, c.num_actions, c.impact), DType::F32, &self.device)?,
-            prev_feature: Tensor::zeros((b, c.visual_features), DType::F32, &self.device)?,
-            prev_goal: Tensor::zeros((b, 2), DType::F32, &self.device)?,
-            prev_action: Tensor::zeros(b, DType::U32, &self.device)?,
-            valid: Tensor::zeros(b, DType::F32, &self.device)?,
-        })
+        zero_state(&self.cfg, b, &self.device)
     }
 
     fn step(&self, obs: &Obs, s: &RecState) -> Result<(PolicyOutput, RecState)> {

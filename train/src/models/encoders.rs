@@ -114,3 +114,39 @@ impl GoalEmbedder {
         }
     }
 }
+
+/// The state encoder and the policy GRU shared by every model:
+/// h_t = [r_t, g_t] → GRU → belief b_t.
+pub struct StateEncoder {
+    pub visual: VisualEncoder,
+    pub goal: GoalEmbedder,
+    gru: crate::nn::GruCell,
+}
+
+impl StateEncoder {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let h_dim = cfg.visual_features + GoalEmbedder::dim(cfg);
+        Ok(StateEncoder {
+            visual: VisualEncoder::new(vb.pp("visual"), cfg)?,
+            goal: GoalEmbedder::new(vb.pp("goal"), cfg)?,
+            gru: crate::nn::GruCell::new(vb.pp("policy_gru"), h_dim, cfg.belief)?,
+        })
+    }
+
+    /// (r_t, g_t) for a batch of observations.
+    pub fn encode(&self, obs: &crate::policy::Obs) -> Result<(Tensor, Option<Tensor>)> {
+        Ok((
+            self.visual.forward(obs.input)?,
+            self.goal.forward(obs.goal)?,
+        ))
+    }
+
+    /// b_t from r_t, g_t and b_{t-1}.
+    pub fn belief(&self, r_t: &Tensor, g: Option<&Tensor>, prev: &Tensor) -> Result<Tensor> {
+        let h = match g {
+            Some(g) => Tensor::cat(&[r_t, g], D::Minus1)?,
+            None => r_t.clone(),
+        };
+        self.gru.forward(&h, prev)
+    }
+}

@@ -105,3 +105,28 @@ impl ForwardHead {
         (err * mask)?.sum_all()?.broadcast_div(&n)
     }
 }
+
+/// A linear actor-critic: logits and value from one feature vector
+/// (EmbCLIP's head on the belief; LAC's on the belief and the flattened
+/// action embeddings — not order-invariant, which is the ablation's point).
+pub struct LinearActorCritic {
+    actor: Linear,
+    critic: Linear,
+}
+
+impl LinearActorCritic {
+    pub fn new(vb: VarBuilder, input: usize, actions: usize) -> Result<Self> {
+        Ok(LinearActorCritic {
+            actor: linear(input, actions, vb.pp("actor"))?,
+            critic: linear(input, 1, vb.pp("critic"))?,
+        })
+    }
+
+    /// `[B, input]` → (logits `[B, A]`, value `[B]`).
+    pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        Ok((
+            self.actor.forward(x)?,
+            self.critic.forward(x)?.squeeze(D::Minus1)?,
+        ))
+    }
+}

@@ -2,13 +2,37 @@
 //! `new(vb, cfg)` and `forward`, built from `ModelConfig`.
 
 pub mod aap;
+pub mod baselines;
 pub mod config;
 pub mod encoders;
 pub mod heads;
 pub mod impact;
 
-pub use aap::Aap;
+pub use aap::{Aap, ActorCriticHead};
+pub use baselines::{ActionSemantics, EmbClip};
 pub use config::{GoalKind, InputKind, ModelConfig};
+
+use crate::policy::Policy;
+use candle_nn::VarBuilder;
+
+/// Model names as the CLI and checkpoints spell them. Model-Based, Meta-RL
+/// and RMA are not built yet.
+pub const MODEL_NAMES: [&str; 4] = ["aap", "lac", "action-semantics", "embclip"];
+
+/// Builds the model called `name` behind the shared policy interface.
+pub fn build(
+    name: &str,
+    vb: VarBuilder,
+    cfg: &ModelConfig,
+) -> candle_core::Result<Box<dyn Policy>> {
+    Ok(match name {
+        "aap" => Box::new(Aap::new(vb, cfg)?),
+        "lac" => Box::new(Aap::lac(vb, cfg)?),
+        "action-semantics" => Box::new(ActionSemantics::new(vb, cfg)?),
+        "embclip" => Box::new(EmbClip::new(vb, cfg)?),
+        other => candle_core::bail!("unknown model {other:?}; known: {}", MODEL_NAMES.join(", ")),
+    })
+}
 
 #[cfg(test)]
 mod tests;

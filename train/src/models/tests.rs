@@ -61,14 +61,16 @@ fn permuting_action_embeddings_permutes_logits_and_keeps_the_value() {
     };
     let emb = Tensor::from_vec(det(b * a * d, 3), (b, a, d), &Device::Cpu).unwrap();
     let belief = Tensor::from_vec(det(b * cfg.belief, 5), (b, cfg.belief), &Device::Cpu).unwrap();
-    let (logits, value) = model.head.forward(&emb, &belief).unwrap();
+    let ActorCriticHead::OrderInvariant(head) = &model.head else {
+        unreachable!()
+    };
+    let (logits, value) = head.forward(&emb, &belief).unwrap();
     let perm: Vec<u32> = (0..a as u32).rev().map(|i| (i * 7) % a as u32).collect();
     let mut seen = perm.clone();
     seen.sort();
     assert_eq!(seen, (0..a as u32).collect::<Vec<_>>(), "a permutation");
     let idx = Tensor::new(perm.as_slice(), &Device::Cpu).unwrap();
-    let (l2, v2) = model
-        .head
+    let (l2, v2) = head
         .forward(&emb.index_select(&idx, 1).unwrap(), &belief)
         .unwrap();
     assert!(max_diff(&l2, &logits.index_select(&idx, 1).unwrap()) < 1e-5);
@@ -242,4 +244,57 @@ fn particle_sizes_run_on_state_vectors() {
         .unwrap();
     assert_eq!(out.logits.dims(), &[4, 12]);
     assert_eq!(out.forward.unwrap().dims(), &[4, 12, 4]);
+}
+
+#[test]
+fn every_named_model_runs_and_every_parameter_learns() {
+    let cfg = small();
+    for name in MODEL_NAMES {
+        let (varmap, vb) = nn::seeded_var_builder(6, &Device::Cpu);
+        let model = super::build(name, vb, &cfg).unwrap();
+        let b = 2;
+        let g = goal(b);
+        let mut s = model.initial_state(b).unwrap();
+        let mut loss = Tensor::new(0f32, &Device::Cpu).unwrap();
+        for t in 0..3usize {
+            let (out, next) = model
+                .step(
+                    &Obs {
+                        input: &frames(b, &cfg, t as u64),
+                        goal: Some(&g),
+                    },
+                    &s,
+                )
+                .unwrap();
+            assert_eq!(out.logits.dims(), &[b, cfg.num_actions], "{name}");
+            // Pick each logit differently so a shared logit bias would show.
+            let w = Tensor::arange(0f32, cfg.num_actions as f32, &Device::Cpu)
+                .unwrap()
+                .unsqueeze(0)
+                .unwrap();
+            let l = out
+                .logits
+                .broadcast_mul(&w)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .mean_all()
+                .unwrap();
+            let v = out.value.sqr().unwrap().mean_all().unwrap();
+            loss = ((loss + l).unwrap() + v).unwrap();
+            if let Some(f) = &out.forward {
+                loss = (loss + f.sqr().unwrap().mean_all().unwrap()).unwrap();
+            }
+            s = next;
+            let actions = Tensor::new(&[[2u32, 2, 5][t], [7u32, 3, 3][t]], &Device::Cpu).unwrap();
+            model.record_actions(&mut s, &actions).unwrap();
+        }
+        let grads = loss.backward().unwrap();
+        let missing = nn::grads_all_nonzero(&grads, &varmap);
+        assert!(
+            missing.is_empty(),
+            "{name}: parameters without gradient: {missing:?}"
+        );
+    }
+    assert!(super::build("rma", nn::seeded_var_builder(0, &Device::Cpu).1, &cfg).is_err());
 }
