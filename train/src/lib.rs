@@ -5,5 +5,6 @@
 pub mod checkpoint;
 pub mod models;
 pub mod nn;
+pub mod optim;
 pub mod policy;
 pub mod pretrain;

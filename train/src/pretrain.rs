@@ -13,13 +13,15 @@ use crate::nn;
 use crate::policy::{Obs, Policy};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use dataset::reader::{DatasetReader, WindowBatch, WindowConfig};
 use render::sim::END;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 pub const TARGET_SCALE: [f32; 3] = [10.0, 10.0, 1.0 / 30.0];
+
+/// Adam's state, next to the model in the checkpoint folder.
+const OPTIMIZER: &str = "optimizer.safetensors";
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct PretrainConfig {
@@ -342,15 +344,11 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
         start = meta.step as usize;
         log::info!("resuming from {} at step {start}", ckpt.display());
     }
-    let vars = varmap.all_vars();
-    let mut opt = AdamW::new(
-        vars.clone(),
-        ParamsAdamW {
-            lr: cfg.lr,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )?;
+    let mut opt = crate::optim::Adam::new(&varmap, cfg.lr)?;
+    if start > 0 {
+        opt.load(&ckpt.join(OPTIMIZER))?;
+    }
+    let vars = opt.vars();
     let base = baselines(&train, cfg, cfg.model.num_actions)?;
     let bar = if progress {
         indicatif::ProgressBar::new(cfg.steps as u64)
@@ -365,14 +363,30 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
     );
     bar.set_position(start as u64);
     let started = std::time::Instant::now();
-    let mut pass = start as u64;
-    let mut windows = train.windows(&WindowConfig {
-        len: cfg.window,
-        batch: cfg.batch,
-        seed: cfg.seed ^ pass,
-        shuffle_buffer: 64,
-        decode_rgb: true,
-    })?;
+    // The batch stream depends only on the seed and the step: a resumed run
+    // replays (and skips) the batches it already trained on.
+    let stream = |pass: u64| {
+        let seed = cfg.seed ^ (pass << 20);
+        train.windows(&WindowConfig {
+            len: cfg.window,
+            batch: cfg.batch,
+            seed,
+            shuffle_buffer: 64,
+            decode_rgb: true,
+        })
+    };
+    let mut pass = 0u64;
+    let mut windows = stream(pass)?;
+    for _ in 0..start {
+        // Skipping decodes the frames too: simple, and resumes are rare.
+        if windows.next().is_none() {
+            pass += 1;
+            windows = stream(pass)?;
+            windows
+                .next()
+                .context("the training dataset yields no windows")??;
+        }
+    }
     let mut recent = Vec::new();
     let mut last = None;
     let mut metrics = std::fs::OpenOptions::new()
@@ -384,13 +398,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
             Some(w) => w?,
             None => {
                 pass += 1;
-                windows = train.windows(&WindowConfig {
-                    len: cfg.window,
-                    batch: cfg.batch,
-                    seed: cfg.seed ^ (pass << 20),
-                    shuffle_buffer: 64,
-                    decode_rgb: true,
-                })?;
+                windows = stream(pass)?;
                 windows.next().context(
                     "the training dataset yields no windows (episodes shorter than --window?)",
                 )??
@@ -431,6 +439,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
                 step: done as u64,
             };
             checkpoint::save(&ckpt, &varmap, &meta)?;
+            opt.save(&ckpt.join(OPTIMIZER))?;
             last = Some(rec);
         }
     }

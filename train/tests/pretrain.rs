@@ -74,6 +74,35 @@ fn pretrain_runs_resumes_and_refuses_another_config() {
     assert_eq!(steps, vec![2, 4], "the second run resumed at step 2");
     let meta = train::checkpoint::read_meta(&out.join("checkpoint"), "aap").unwrap();
     assert_eq!(meta.step, 4);
+    // The resumed run ends with exactly the weights of an uninterrupted one.
+    let straight = dir.path().join("straight");
+    let mut once = cfg.clone();
+    once.out = straight.clone();
+    pretrain(&once, false).unwrap();
+    let w = |d: &std::path::Path| {
+        let map = candle_core::safetensors::load(
+            d.join("checkpoint/model.safetensors"),
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
+        let mut v: Vec<(String, Vec<f32>)> = map
+            .into_iter()
+            .map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let mut again = once.clone();
+    again.out = dir.path().join("again");
+    pretrain(&again, false).unwrap();
+    assert!(
+        w(&again.out) == w(&straight),
+        "two uninterrupted runs differ"
+    );
+    assert!(
+        w(&out) == w(&straight),
+        "resumed and uninterrupted runs differ"
+    );
     cfg.model.impact = 32;
     cfg.model.oi_heads = 4;
     let err = pretrain(&cfg, false).unwrap_err().to_string();

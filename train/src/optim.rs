@@ -1,0 +1,193 @@
+//! Adam whose state can be saved and restored, so a resumed run continues
+//! exactly where it stopped. Hand-written because candle's `AdamW` keeps
+//! its moments private (nothing to checkpoint); the update is PyTorch's
+//! Adam without weight decay.
+
+use anyhow::{Context, Result};
+use candle_core::backprop::GradStore;
+use candle_core::{Tensor, Var};
+use candle_nn::VarMap;
+use std::collections::HashMap;
+use std::path::Path;
+
+pub struct Adam {
+    /// Parameters sorted by name: a fixed order makes runs repeatable.
+    vars: Vec<(String, Var)>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    pub step: u64,
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+}
+
+impl Adam {
+    pub fn new(varmap: &VarMap, lr: f64) -> Result<Adam> {
+        let mut vars: Vec<(String, Var)> = varmap
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let zeros = |(_, v): &(String, Var)| v.as_tensor().zeros_like();
+        Ok(Adam {
+            m: vars.iter().map(zeros).collect::<candle_core::Result<_>>()?,
+            v: vars.iter().map(zeros).collect::<candle_core::Result<_>>()?,
+            vars,
+            step: 0,
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        })
+    }
+
+    /// The parameters, in the optimiser's order.
+    pub fn vars(&self) -> Vec<Var> {
+        self.vars.iter().map(|(_, v)| v.clone()).collect()
+    }
+
+    /// One update from `grads`; parameters without a gradient are left alone.
+    pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.step += 1;
+        let t = self.step as i32;
+        let (b1, b2) = (self.beta1, self.beta2);
+        let c1 = 1.0 - b1.powi(t);
+        let c2 = 1.0 - b2.powi(t);
+        for (i, (_, var)) in self.vars.iter().enumerate() {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let m = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?;
+            let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            let denom = ((&v / c2)?.sqrt()? + self.eps)?;
+            let update = ((&m / c1)? / denom)?;
+            var.set(&(var.as_tensor() - (update * self.lr)?)?)?;
+            self.m[i] = m;
+            self.v[i] = v;
+        }
+        Ok(())
+    }
+
+    /// Moments as safetensors (`m.NAME`, `v.NAME`) plus the step count.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let mut map: HashMap<String, Tensor> = HashMap::new();
+        for (i, (name, _)) in self.vars.iter().enumerate() {
+            map.insert(format!("m.{name}"), self.m[i].clone());
+            map.insert(format!("v.{name}"), self.v[i].clone());
+        }
+        map.insert(
+            "step".into(),
+            Tensor::new(&[self.step as f32], &candle_core::Device::Cpu)?,
+        );
+        let tmp = path.with_extension("safetensors.tmp");
+        candle_core::safetensors::save(&map, &tmp)
+            .with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::File::open(&tmp)?.sync_all()?;
+        std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))
+    }
+
+    pub fn load(&mut self, path: &Path) -> Result<()> {
+        let map = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+            .with_context(|| format!("loading {}", path.display()))?;
+        for (i, (name, _)) in self.vars.iter().enumerate() {
+            let get = |k: String| {
+                map.get(&k)
+                    .cloned()
+                    .with_context(|| format!("{}: no tensor {k}", path.display()))
+            };
+            self.m[i] = get(format!("m.{name}"))?;
+            self.v[i] = get(format!("v.{name}"))?;
+        }
+        let step = map
+            .get("step")
+            .with_context(|| format!("{}: no step", path.display()))?;
+        self.step = step.to_vec1::<f32>()?[0] as u64;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::Optimizer;
+
+    fn problem(seed: u64) -> (VarMap, ()) {
+        let (vm, vb) = crate::nn::seeded_var_builder(seed, &Device::Cpu);
+        vb.get_with_hints((3, 2), "w", candle_nn::Init::Const(0.5))
+            .unwrap();
+        (vm, ())
+    }
+
+    fn loss(vm: &VarMap) -> Tensor {
+        let w = vm
+            .get(
+                (3, 2),
+                "w",
+                candle_nn::Init::Const(0.0),
+                DType::F32,
+                &Device::Cpu,
+            )
+            .unwrap();
+        let x = Tensor::new(&[[1f32, 2.0, -1.0], [0.5, -0.3, 2.0]], &Device::Cpu).unwrap();
+        (x.matmul(&w).unwrap() - 1.0)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .mean_all()
+            .unwrap()
+    }
+
+    #[test]
+    fn matches_candles_adam_and_resumes_exactly() {
+        let (vm_a, _) = problem(0);
+        let (vm_b, _) = problem(0);
+        let mut ours = Adam::new(&vm_a, 0.05).unwrap();
+        let mut theirs = candle_nn::AdamW::new(
+            vm_b.all_vars(),
+            candle_nn::ParamsAdamW {
+                lr: 0.05,
+                weight_decay: 0.0,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        for _ in 0..5 {
+            ours.step(&loss(&vm_a).backward().unwrap()).unwrap();
+            theirs.step(&loss(&vm_b).backward().unwrap()).unwrap();
+        }
+        let (a, b) = (
+            loss(&vm_a).to_scalar::<f32>().unwrap(),
+            loss(&vm_b).to_scalar::<f32>().unwrap(),
+        );
+        assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+
+        // 3 steps, save, restore into a fresh optimiser, 3 more == 6 straight.
+        let dir = tempfile::tempdir().unwrap();
+        let (vm_c, _) = problem(0);
+        let mut c = Adam::new(&vm_c, 0.05).unwrap();
+        for _ in 0..3 {
+            c.step(&loss(&vm_c).backward().unwrap()).unwrap();
+        }
+        c.save(&dir.path().join("opt.safetensors")).unwrap();
+        let mut c2 = Adam::new(&vm_c, 0.05).unwrap();
+        c2.load(&dir.path().join("opt.safetensors")).unwrap();
+        assert_eq!(c2.step, 3);
+        for _ in 0..3 {
+            c2.step(&loss(&vm_c).backward().unwrap()).unwrap();
+        }
+        let (vm_d, _) = problem(0);
+        let mut d = Adam::new(&vm_d, 0.05).unwrap();
+        for _ in 0..6 {
+            d.step(&loss(&vm_d).backward().unwrap()).unwrap();
+        }
+        assert_eq!(
+            loss(&vm_c).to_scalar::<f32>().unwrap(),
+            loss(&vm_d).to_scalar::<f32>().unwrap()
+        );
+    }
+}
