@@ -28,20 +28,7 @@ fn fails(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
-const TARGETS: [&str; 12] = [
-    "AlarmClock",
-    "Apple",
-    "BaseballBat",
-    "BasketBall",
-    "Bowl",
-    "GarbageCan",
-    "HousePlant",
-    "Laptop",
-    "Mug",
-    "SprayBottle",
-    "Television",
-    "Vase",
-];
+const TARGETS: [&str; 12] = render::tasks::OBJECTNAV_CATEGORIES;
 
 #[test]
 fn generate_info_render_and_refuse_bad_input() {

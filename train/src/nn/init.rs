@@ -152,6 +152,23 @@ pub fn sorted_vars(varmap: &VarMap) -> Vec<(String, Var)> {
     v
 }
 
+/// Every parameter's values, sorted by name: for comparing two models
+/// (e.g. a resumed run against an uninterrupted one).
+pub fn var_values(varmap: &VarMap) -> candle_core::Result<Vec<(String, Vec<f32>)>> {
+    sorted_vars(varmap)
+        .into_iter()
+        .map(|(k, v)| {
+            Ok((
+                k,
+                v.as_tensor()
+                    .flatten_all()?
+                    .to_dtype(candle_core::DType::F32)?
+                    .to_vec1::<f32>()?,
+            ))
+        })
+        .collect()
+}
+
 /// PyTorch's `nn.Linear` default: weight and bias ~ U(-1/√in, 1/√in)
 /// (kaiming_uniform with a = √5 reduces to this bound).
 pub fn pytorch_linear_init(in_dim: usize) -> Init {
@@ -228,19 +245,7 @@ mod tests {
     use candle_core::{Device, Module};
 
     fn flat(varmap: &VarMap) -> Vec<(String, Vec<f32>)> {
-        sorted_vars(varmap)
-            .into_iter()
-            .map(|(k, v)| {
-                (
-                    k,
-                    v.as_tensor()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1::<f32>()
-                        .unwrap(),
-                )
-            })
-            .collect()
+        var_values(varmap).unwrap()
     }
 
     fn build(seed: u64, reversed: bool) -> VarMap {

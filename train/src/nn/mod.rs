@@ -25,7 +25,7 @@ pub use grad::{clip_grad_norm, grads_all_nonzero};
 pub use gru::GruCell;
 pub use init::{
     pytorch_linear_init, seeded_var_builder, seeded_var_builder_with_dtype, sorted_vars,
-    xavier_uniform, Linear,
+    var_values, xavier_uniform, Linear,
 };
 pub use norm::{LayerNorm, LAYER_NORM_EPS};
 pub use reseed::seed_varmap;

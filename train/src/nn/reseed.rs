@@ -85,19 +85,7 @@ mod tests {
     use candle_nn::{Init, VarBuilder};
 
     fn flat(varmap: &VarMap) -> Vec<(String, Vec<f32>)> {
-        sorted_vars(varmap)
-            .into_iter()
-            .map(|(k, v)| {
-                (
-                    k,
-                    v.as_tensor()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1::<f32>()
-                        .unwrap(),
-                )
-            })
-            .collect()
+        crate::nn::var_values(varmap).unwrap()
     }
 
     #[test]
