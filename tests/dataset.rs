@@ -200,37 +200,31 @@ fn scale_out_workers_merge_into_one_dataset() {
         "the merged shards equal a single run's"
     );
     assert!(run_ok(&["dataset", "validate", w0.to_str().unwrap()]).contains("ok"));
-    // Bad config values are named.
-    std::fs::write(&config, "episodes = 0\n").unwrap();
-    let out = aap()
-        .args([
-            "dataset",
-            "generate",
-            "--config",
-            cfg,
-            "--out",
-            "/tmp/never",
-        ])
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
+    // Bad config values are named, with the file.
+    let never = dir.path().join("never");
+    let refused = |text: &str| -> String {
+        std::fs::write(&config, text).unwrap();
+        let out = aap()
+            .args([
+                "dataset",
+                "generate",
+                "--config",
+                cfg,
+                "--out",
+                never.to_str().unwrap(),
+            ])
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{text:?} was accepted");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let err = refused("episodes = 0\n");
     assert!(
-        !out.status.success() && err.contains("tiny.toml") && err.contains("episodes"),
+        err.contains("tiny.toml") && err.contains("episodes"),
         "{err}"
     );
-    std::fs::write(&config, "episode = 3\n").unwrap();
-    let out = aap()
-        .args([
-            "dataset",
-            "generate",
-            "--config",
-            cfg,
-            "--out",
-            "/tmp/never",
-        ])
-        .output()
-        .unwrap();
-    assert!(String::from_utf8_lossy(&out.stderr).contains("episode"));
+    let err = refused("episode = 3\n");
+    assert!(err.contains("episode"), "{err}");
 }
 
 #[test]
