@@ -47,10 +47,7 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             seconds,
             json,
         } => {
-            let path = match scene {
-                Some(p) => p,
-                None => crate::default_scene()?,
-            };
+            let path = crate::scene_or_default(scene)?;
             let scene = render::load_scene(&path)?;
             let report = render::bench::bench_render(&scene, seconds, &[1, 16])?;
             if json {
@@ -105,10 +102,7 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             seconds,
             json,
         } => {
-            let path = match scene {
-                Some(p) => p,
-                None => crate::default_scene()?,
-            };
+            let path = crate::scene_or_default(scene)?;
             let report = render::bench::bench_sim(&path, seconds)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);

@@ -58,6 +58,14 @@ pub fn assets_dir() -> PathBuf {
     }
 }
 
+/// `scene` if given, else the first shipped training scene.
+pub fn scene_or_default(scene: Option<PathBuf>) -> Result<PathBuf> {
+    match scene {
+        Some(p) => Ok(p),
+        None => default_scene(),
+    }
+}
+
 /// The first shipped training scene (sorted by name).
 pub fn default_scene() -> Result<PathBuf> {
     let dir = assets_dir().join("scenes/train");

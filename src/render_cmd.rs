@@ -122,10 +122,7 @@ impl Default for TourArgs {
 }
 
 pub fn tour(args: TourArgs) -> Result<()> {
-    let path = match args.scene {
-        Some(p) => p,
-        None => crate::default_scene()?,
-    };
+    let path = crate::scene_or_default(args.scene)?;
     if args.turns == 0 {
         anyhow::bail!("--turns must be at least 1");
     }

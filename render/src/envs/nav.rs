@@ -33,6 +33,18 @@ struct Eyes {
 }
 
 impl Eyes {
+    /// Checks the task and camera (the message names the field) and opens a renderer.
+    fn new(gpu: Arc<Gpu>, cfg: &TaskConfig, camera: Camera, depth: bool) -> Result<Eyes> {
+        cfg.validate().map_err(|e| anyhow!(e))?;
+        camera.validate().map_err(|e| anyhow!(e))?;
+        Ok(Eyes {
+            renderer: Renderer::new(gpu),
+            camera,
+            depth,
+            uploads: HashMap::new(),
+        })
+    }
+
     fn upload(&mut self, sim: &NavSim) {
         if !self.uploads.contains_key(&sim.spec.scene) {
             let g = self.renderer.upload(&sim.assets.scene);
@@ -112,18 +124,11 @@ impl VecNavEnv {
         specs: impl IntoIterator<Item = EpisodeSpec, IntoIter: Send + 'static>,
         scenes: Arc<SceneCache>,
     ) -> Result<VecNavEnv> {
-        cfg.validate().map_err(|e| anyhow!(e))?;
-        camera.validate().map_err(|e| anyhow!(e))?;
         if num_envs == 0 {
             return Err(anyhow!("num_envs must be at least 1"));
         }
         Ok(VecNavEnv {
-            eyes: Eyes {
-                renderer: Renderer::new(gpu),
-                camera,
-                depth,
-                uploads: HashMap::new(),
-            },
+            eyes: Eyes::new(gpu, &cfg, camera, depth)?,
             cfg: Arc::new(cfg),
             scenes,
             sims: (0..num_envs).map(|_| None).collect(),
@@ -233,15 +238,8 @@ pub struct NavEnv {
 
 impl NavEnv {
     pub fn new(gpu: Arc<Gpu>, cfg: TaskConfig, camera: Camera, depth: bool) -> Result<NavEnv> {
-        cfg.validate().map_err(|e| anyhow!(e))?;
-        camera.validate().map_err(|e| anyhow!(e))?;
         Ok(NavEnv {
-            eyes: Eyes {
-                renderer: Renderer::new(gpu),
-                camera,
-                depth,
-                uploads: HashMap::new(),
-            },
+            eyes: Eyes::new(gpu, &cfg, camera, depth)?,
             cfg: Arc::new(cfg),
             scenes: SceneCache::default(),
             sim: None,
