@@ -73,3 +73,35 @@ pub fn load_weights(dir: &Path, varmap: &mut VarMap) -> Result<()> {
         .load(&weights)
         .with_context(|| format!("loading {}", weights.display()))
 }
+
+/// A model rebuilt from a checkpoint folder: its description and weights.
+pub struct LoadedPolicy {
+    pub meta: CheckpointMeta,
+    pub policy: Box<dyn crate::policy::Policy>,
+    pub varmap: VarMap,
+}
+
+/// Rebuilds whichever model `dir` holds (its `model.json` names it) and
+/// loads its weights.
+pub fn load_policy(dir: &Path, dev: &candle_core::Device) -> Result<LoadedPolicy> {
+    let (_, json) = paths(dir);
+    let bytes = std::fs::read(&json).with_context(|| format!("reading {}", json.display()))?;
+    let name: serde_json::Value = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: not a checkpoint description", json.display()))?;
+    let model = name
+        .get("model")
+        .and_then(|m| m.as_str())
+        .with_context(|| format!("{}: field `model` is missing", json.display()))?
+        .to_string();
+    let meta = read_meta(dir, &model)?;
+    let mut varmap = VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, dev);
+    let policy = crate::models::build(&meta.model, vb, &meta.config)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", json.display()))?;
+    load_weights(dir, &mut varmap)?;
+    Ok(LoadedPolicy {
+        meta,
+        policy,
+        varmap,
+    })
+}

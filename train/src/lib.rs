@@ -5,6 +5,7 @@
 pub mod checkpoint;
 pub mod models;
 pub mod nn;
+pub mod obs;
 pub mod optim;
 pub mod policy;
 pub mod pretrain;

@@ -1,0 +1,89 @@
+//! Environment observations → model input tensors, in one place so the
+//! trainer, the evaluator and pretraining feed models the same way.
+
+use crate::models::{GoalKind, InputKind, ModelConfig};
+use anyhow::{bail, Result};
+use candle_core::{DType, Device, Tensor};
+use render::envs::nav::NavObs;
+
+/// A batch of observations as tensors (`input` `[B, 3, H, W]` in [0, 1]
+/// or `[B, dim]`; `goal` as `Obs::goal` documents).
+pub struct ObsTensors {
+    pub input: Tensor,
+    pub goal: Option<Tensor>,
+}
+
+impl ObsTensors {
+    pub fn as_obs(&self) -> crate::policy::Obs<'_> {
+        crate::policy::Obs {
+            input: &self.input,
+            goal: self.goal.as_ref(),
+        }
+    }
+}
+
+/// RGB8 frames `[B·H·W·3]` (HWC) → `[B, 3, H, W]` f32 in [0, 1].
+pub fn frames_to_tensor(rgb: &[u8], b: usize, h: usize, w: usize, dev: &Device) -> Result<Tensor> {
+    if rgb.len() != b * h * w * 3 {
+        bail!("{} frame bytes for {b} frames of {w}x{h} RGB", rgb.len());
+    }
+    Ok(Tensor::from_slice(rgb, (b, h, w, 3), dev)?
+        .permute((0, 3, 1, 2))?
+        .to_dtype(DType::F32)?
+        .affine(1.0 / 255.0, 0.0)?
+        .contiguous()?)
+}
+
+/// Visual observations for a model of config `cfg`. An empty frame (a
+/// finished slot) is fed as black so batches keep their shape.
+pub fn nav_obs_tensors(obs: &[&NavObs], cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors> {
+    let InputKind::Visual { width, height } = cfg.input else {
+        bail!("navigation observations need a visual model (model.input is a state vector)");
+    };
+    let n = width * height * 3;
+    let mut rgb = Vec::with_capacity(obs.len() * n);
+    for o in obs {
+        match o.rgb.len() {
+            0 => rgb.resize(rgb.len() + n, 0),
+            l if l == n => rgb.extend_from_slice(&o.rgb),
+            l => bail!("a frame of {l} bytes but the model expects {width}x{height} RGB ({n})"),
+        }
+    }
+    let input = frames_to_tensor(&rgb, obs.len(), height, width, dev)?;
+    let goal = match cfg.goal {
+        GoalKind::PointNav => {
+            let g: Vec<f32> = obs.iter().flat_map(|o| o.gps_compass).collect();
+            Some(Tensor::from_vec(g, (obs.len(), 2), dev)?)
+        }
+        GoalKind::ObjectNav { categories } => {
+            let mut g = Vec::with_capacity(obs.len());
+            for o in obs {
+                let t = o.target.map_or(0, u32::from);
+                if t as usize >= categories {
+                    bail!("target category {t} but the model knows {categories}");
+                }
+                g.push(t);
+            }
+            Some(Tensor::from_vec(g, obs.len(), dev)?)
+        }
+        GoalKind::None => None,
+    };
+    Ok(ObsTensors { input, goal })
+}
+
+/// State-vector observations `[B·dim]` row-major.
+pub fn state_obs_tensors(states: &[f32], cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors> {
+    let InputKind::State { dim } = cfg.input else {
+        bail!("state observations need a state-vector model (model.input is visual)");
+    };
+    if states.is_empty() || !states.len().is_multiple_of(dim) {
+        bail!(
+            "{} state values do not split into rows of {dim}",
+            states.len()
+        );
+    }
+    Ok(ObsTensors {
+        input: Tensor::from_slice(states, (states.len() / dim, dim), dev)?,
+        goal: None,
+    })
+}
