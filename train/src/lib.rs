@@ -3,6 +3,7 @@
 //! Depends on `dataset` and `render`; nothing depends on it but `eval`.
 
 pub mod checkpoint;
+pub mod envcfg;
 pub mod models;
 pub mod nn;
 pub mod obs;
