@@ -35,15 +35,81 @@ impl RecState {
         let b = self.valid.dim(0)?;
         let mut keep = vec![1f32; b];
         keep[env] = 0.0;
-        let keep = Tensor::from_vec(keep, b, self.valid.device())?;
+        self.mask(&Tensor::from_vec(keep, b, self.valid.device())?)
+    }
+
+    /// Keeps slot `b` where `keep[b]` is 1 and zeroes it where 0 (`[B]` f32):
+    /// `reset_env` for every env at once, and differentiable.
+    pub fn mask(&mut self, keep: &Tensor) -> Result<()> {
         let k2 = keep.unsqueeze(1)?;
         self.belief = self.belief.broadcast_mul(&k2)?;
         self.prev_feature = self.prev_feature.broadcast_mul(&k2)?;
         self.prev_goal = self.prev_goal.broadcast_mul(&k2)?;
         self.memory = self.memory.broadcast_mul(&k2.unsqueeze(2)?)?;
-        self.valid = (&self.valid * &keep)?;
+        self.valid = (&self.valid * keep)?;
         Ok(())
     }
+
+    /// The same state with every tensor cut from the autograd graph (the
+    /// start of a rollout is a constant for the update).
+    pub fn detach(&self) -> RecState {
+        RecState {
+            belief: self.belief.detach(),
+            memory: self.memory.detach(),
+            prev_feature: self.prev_feature.detach(),
+            prev_goal: self.prev_goal.detach(),
+            prev_action: self.prev_action.detach(),
+            valid: self.valid.detach(),
+        }
+    }
+
+    /// The tensors by name, for saving with a checkpoint.
+    pub fn tensors(&self) -> Vec<(&'static str, Tensor)> {
+        vec![
+            ("belief", self.belief.clone()),
+            ("memory", self.memory.clone()),
+            ("prev_feature", self.prev_feature.clone()),
+            ("prev_goal", self.prev_goal.clone()),
+            ("prev_action", self.prev_action.clone()),
+            ("valid", self.valid.clone()),
+        ]
+    }
+
+    /// Rebuilds a state from `tensors()` output; `None` if a name is missing.
+    pub fn from_tensors(map: &std::collections::HashMap<String, Tensor>) -> Option<RecState> {
+        let get = |k: &str| map.get(k).cloned();
+        Some(RecState {
+            belief: get("belief")?,
+            memory: get("memory")?,
+            prev_feature: get("prev_feature")?,
+            prev_goal: get("prev_goal")?,
+            prev_action: get("prev_action")?,
+            valid: get("valid")?,
+        })
+    }
+}
+
+/// A rollout seen whole for the update: T steps of B environments,
+/// time-major (row `t·B + b`).
+pub struct Sequence<'a> {
+    /// `input` `[T·B, ...]`, `goal` `[T·B, ...]`.
+    pub obs: Obs<'a>,
+    /// a_t taken at step t, `[T, B]` u32.
+    pub actions: &'a Tensor,
+    /// 1 where an episode starts at step t (the state is reset before it), `[T, B]` f32.
+    pub starts: &'a Tensor,
+    pub t: usize,
+    pub b: usize,
+}
+
+/// Outputs over a `Sequence`, row `t·B + b`.
+pub struct SequenceOutput {
+    /// `[T·B, A]`.
+    pub logits: Tensor,
+    /// `[T·B]`.
+    pub value: Tensor,
+    /// `[T·B, A, k]` for models with a forward head.
+    pub forward: Option<Tensor>,
 }
 
 pub struct PolicyOutput {
@@ -68,4 +134,51 @@ pub trait Policy {
         state.valid = state.valid.ones_like()?;
         Ok(())
     }
+
+    /// Replays a whole rollout from `init` with gradients: what `step`
+    /// gives step by step (resetting at `starts`, recording `actions`).
+    /// Models override it to run everything but their recurrences over all
+    /// T·B steps at once; this default is the step-by-step definition.
+    fn evaluate_sequence(&self, seq: &Sequence, init: &RecState) -> Result<SequenceOutput> {
+        step_by_step(self, seq, init)
+    }
+}
+
+/// `Policy::evaluate_sequence`'s definition: `step` T times (overrides are
+/// tested against it).
+pub fn step_by_step<P: Policy + ?Sized>(
+    p: &P,
+    seq: &Sequence,
+    init: &RecState,
+) -> Result<SequenceOutput> {
+    let (t_len, b) = (seq.t, seq.b);
+    let mut state = init.clone();
+    let (mut logits, mut values, mut forward) = (vec![], vec![], vec![]);
+    for t in 0..t_len {
+        let keep = seq.starts.get(t)?.affine(-1.0, 1.0)?;
+        state.mask(&keep)?;
+        let input = seq.obs.input.narrow(0, t * b, b)?;
+        let goal = seq.obs.goal.map(|g| g.narrow(0, t * b, b)).transpose()?;
+        let obs = Obs {
+            input: &input,
+            goal: goal.as_ref(),
+        };
+        let (out, next) = p.step(&obs, &state)?;
+        state = next;
+        p.record_actions(&mut state, &seq.actions.get(t)?)?;
+        logits.push(out.logits);
+        values.push(out.value);
+        if let Some(f) = out.forward {
+            forward.push(f);
+        }
+    }
+    Ok(SequenceOutput {
+        logits: Tensor::cat(&logits, 0)?,
+        value: Tensor::cat(&values, 0)?,
+        forward: if forward.is_empty() {
+            None
+        } else {
+            Some(Tensor::cat(&forward, 0)?)
+        },
+    })
 }

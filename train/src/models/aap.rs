@@ -6,7 +6,7 @@ use super::config::ModelConfig;
 use super::encoders::StateEncoder;
 use super::heads::{ForwardHead, LinearActorCritic, OrderInvariantHead};
 use super::impact::ActionImpactEncoder;
-use crate::policy::{Obs, Policy, PolicyOutput, RecState};
+use crate::policy::{Obs, Policy, PolicyOutput, RecState, Sequence, SequenceOutput};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
@@ -138,5 +138,72 @@ impl Policy for Aap {
     fn step(&self, obs: &Obs, s: &RecState) -> Result<(PolicyOutput, RecState)> {
         let (r_t, g) = self.encode(obs)?;
         self.step_encoded(&r_t, g.as_ref(), obs.goal, s)
+    }
+
+    /// The step-by-step definition, with the encoders, f_t, the heads and
+    /// the GRUs' input projections run over all T·B steps at once.
+    fn evaluate_sequence(&self, seq: &Sequence, init: &RecState) -> Result<SequenceOutput> {
+        let (t_len, b) = (seq.t, seq.b);
+        let (r, g) = self.encode(&seq.obs)?;
+        let keep = seq.starts.affine(-1.0, 1.0)?; // [T, B]
+                                                  // valid_t: a previous step exists (recorded, and no reset at t).
+        let ones = Tensor::ones((t_len.saturating_sub(1), b), DType::F32, &self.device)?;
+        let recorded = Tensor::cat(&[init.valid.unsqueeze(0)?, ones], 0)?;
+        let valid = (&keep * recorded)?;
+        let v = valid.flatten_all()?.unsqueeze(1)?;
+        // x_{t-1} for every step: the state's value at t = 0, else the
+        // previous row; where there is no t-1, step t itself.
+        let shift = |x: &Tensor, first: &Tensor| -> Result<Tensor> {
+            let prev = Tensor::cat(&[first.clone(), x.narrow(0, 0, (t_len - 1) * b)?], 0)?;
+            prev.broadcast_mul(&v)? + x.broadcast_mul(&v.affine(-1.0, 1.0)?)?
+        };
+        let r_prev = shift(&r, &init.prev_feature)?;
+        let gps = match (self.cfg.goal, seq.obs.goal) {
+            (crate::models::GoalKind::PointNav, Some(now)) => {
+                Some((now.clone(), shift(now, &init.prev_goal)?))
+            }
+            _ => None,
+        };
+        let f = self.impact.state_change_feature(
+            &r,
+            &r_prev,
+            g.as_ref(),
+            gps.as_ref().map(|(a, b)| (a, b)),
+        )?;
+        let fp = self.impact.project(&f)?;
+        let prev_actions = Tensor::cat(
+            &[
+                init.prev_action.unsqueeze(0)?,
+                seq.actions.narrow(0, 0, t_len - 1)?,
+            ],
+            0,
+        )?;
+        let mut memory = init.memory.clone();
+        let mut embs = Vec::with_capacity(t_len);
+        for t in 0..t_len {
+            let k = keep.get(t)?.unsqueeze(1)?.unsqueeze(2)?;
+            memory = self.impact.update_projected(
+                &memory.broadcast_mul(&k)?,
+                &fp.narrow(0, t * b, b)?,
+                &prev_actions.get(t)?,
+                &valid.get(t)?,
+            )?;
+            embs.push(self.impact.embeddings(&memory)?);
+        }
+        let emb = Tensor::cat(&embs, 0)?;
+        let belief = self
+            .state
+            .belief_sequence(&r, g.as_ref(), &init.belief, &keep)?;
+        let (logits, value) = match &self.head {
+            ActorCriticHead::OrderInvariant(h) => h.forward(&emb, &belief)?,
+            ActorCriticHead::Linear(h) => {
+                h.forward(&Tensor::cat(&[&belief, &emb.flatten_from(1)?], 1)?)?
+            }
+        };
+        Ok(SequenceOutput {
+            logits,
+            value,
+            forward: Some(self.forward_head.forward(&emb)?),
+        })
     }
 }

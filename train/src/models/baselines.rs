@@ -8,7 +8,7 @@ use super::aap::zero_state;
 use super::config::ModelConfig;
 use super::encoders::StateEncoder;
 use super::heads::{LinearActorCritic, OrderInvariantHead};
-use crate::policy::{Obs, Policy, PolicyOutput, RecState};
+use crate::policy::{Obs, Policy, PolicyOutput, RecState, Sequence, SequenceOutput};
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
@@ -55,6 +55,20 @@ impl Policy for EmbClip {
             state,
         ))
     }
+
+    fn evaluate_sequence(&self, seq: &Sequence, init: &RecState) -> Result<SequenceOutput> {
+        let (r, g) = self.state.encode(&seq.obs)?;
+        let keep = seq.starts.affine(-1.0, 1.0)?;
+        let belief = self
+            .state
+            .belief_sequence(&r, g.as_ref(), &init.belief, &keep)?;
+        let (logits, value) = self.head.forward(&belief)?;
+        Ok(SequenceOutput {
+            logits,
+            value,
+            forward: None,
+        })
+    }
 }
 
 pub struct ActionSemantics {
@@ -91,12 +105,7 @@ impl Policy for ActionSemantics {
     fn step(&self, obs: &Obs, s: &RecState) -> Result<(PolicyOutput, RecState)> {
         let (r, g) = self.state.encode(obs)?;
         let belief = self.state.belief(&r, g.as_ref(), &s.belief)?;
-        let b = belief.dim(0)?;
-        let emb = self
-            .table
-            .unsqueeze(0)?
-            .broadcast_as((b, self.cfg.num_actions, self.cfg.impact))?
-            .contiguous()?;
+        let emb = self.table_for(belief.dim(0)?)?;
         let (logits, value) = self.head.forward(&emb, &belief)?;
         let state = RecState {
             belief,
@@ -112,5 +121,29 @@ impl Policy for ActionSemantics {
             },
             state,
         ))
+    }
+
+    fn evaluate_sequence(&self, seq: &Sequence, init: &RecState) -> Result<SequenceOutput> {
+        let (r, g) = self.state.encode(&seq.obs)?;
+        let keep = seq.starts.affine(-1.0, 1.0)?;
+        let belief = self
+            .state
+            .belief_sequence(&r, g.as_ref(), &init.belief, &keep)?;
+        let emb = self.table_for(belief.dim(0)?)?;
+        let (logits, value) = self.head.forward(&emb, &belief)?;
+        Ok(SequenceOutput {
+            logits,
+            value,
+            forward: None,
+        })
+    }
+}
+
+impl ActionSemantics {
+    fn table_for(&self, n: usize) -> Result<Tensor> {
+        self.table
+            .unsqueeze(0)?
+            .broadcast_as((n, self.cfg.num_actions, self.cfg.impact))?
+            .contiguous()
     }
 }

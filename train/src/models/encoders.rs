@@ -141,6 +141,34 @@ impl StateEncoder {
         ))
     }
 
+    /// b_t for every step of a time-major `[T·B, ...]` sequence: the input
+    /// projection runs once over all steps, only the recurrence loops;
+    /// `keep` `[T, B]` is 0 where the belief resets before step t.
+    pub fn belief_sequence(
+        &self,
+        r: &Tensor,
+        g: Option<&Tensor>,
+        init: &Tensor,
+        keep: &Tensor,
+    ) -> Result<Tensor> {
+        let (t_len, b) = keep.dims2()?;
+        let h = match g {
+            Some(g) => Tensor::cat(&[r, g], D::Minus1)?,
+            None => r.clone(),
+        };
+        let xp = self.gru.project_input(&h)?;
+        let mut belief = init.clone();
+        let mut out = Vec::with_capacity(t_len);
+        for t in 0..t_len {
+            let k = keep.get(t)?.unsqueeze(1)?;
+            belief = self
+                .gru
+                .step(&xp.narrow(0, t * b, b)?, &belief.broadcast_mul(&k)?)?;
+            out.push(belief.clone());
+        }
+        Tensor::cat(&out, 0)
+    }
+
     /// b_t from r_t, g_t and b_{t-1}.
     pub fn belief(&self, r_t: &Tensor, g: Option<&Tensor>, prev: &Tensor) -> Result<Tensor> {
         let h = match g {

@@ -95,10 +95,27 @@ impl ActionImpactEncoder {
         prev_action: &Tensor,
         valid: &Tensor,
     ) -> Result<Tensor> {
+        self.update_projected(mem, &self.project(f)?, prev_action, valid)
+    }
+
+    /// The GRU's input projection of f (`[N, F]` → `[N, 3H]`), one matmul
+    /// for all the steps of a sequence.
+    pub fn project(&self, f: &Tensor) -> Result<Tensor> {
+        self.gru.project_input(f)
+    }
+
+    /// `update` from an already projected f.
+    pub fn update_projected(
+        &self,
+        mem: &Tensor,
+        f_proj: &Tensor,
+        prev_action: &Tensor,
+        valid: &Tensor,
+    ) -> Result<Tensor> {
         let onehot = one_hot(prev_action, self.num_actions, mem.dtype())?; // [B, A]
         let pick = onehot.unsqueeze(2)?; // [B, A, 1]
         let row = mem.broadcast_mul(&pick)?.sum(1)?; // [B, H]
-        let new_row = self.gru.forward(f, &row)?;
+        let new_row = self.gru.step(f_proj, &row)?;
         let write = pick.broadcast_mul(&valid.unsqueeze(1)?.unsqueeze(2)?)?; // [B, A, 1]
         let keep = write.affine(-1.0, 1.0)?;
         mem.broadcast_mul(&keep)? + new_row.unsqueeze(1)?.broadcast_mul(&write)?

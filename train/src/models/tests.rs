@@ -298,3 +298,71 @@ fn every_named_model_runs_and_every_parameter_learns() {
     }
     assert!(super::build("rma", nn::seeded_var_builder(0, &Device::Cpu).1, &cfg).is_err());
 }
+
+#[test]
+fn sequence_evaluation_equals_stepping_for_every_model() {
+    use crate::policy::{step_by_step, Sequence};
+    let (t, b) = (5, 3);
+    for (ci, cfg) in [small(), ModelConfig::particle(6)].into_iter().enumerate() {
+        for (mi, name) in MODEL_NAMES.iter().enumerate() {
+            let (_vm, vb) = nn::seeded_var_builder(10 + mi as u64, &Device::Cpu);
+            let model = super::build(name, vb, &cfg).unwrap();
+            let input = match cfg.input {
+                InputKind::Visual { .. } => frames(t * b, &cfg, 3),
+                InputKind::State { dim } => Tensor::from_vec(
+                    (0..t * b * dim)
+                        .map(|i| ((i * 37 % 100) as f32) / 50.0 - 1.0)
+                        .collect::<Vec<_>>(),
+                    (t * b, dim),
+                    &Device::Cpu,
+                )
+                .unwrap(),
+            };
+            let g = goal(t * b);
+            let goal_in = (cfg.goal == GoalKind::PointNav).then_some(&g);
+            let actions: Vec<u32> = (0..t * b)
+                .map(|i| (i * 5 % cfg.num_actions) as u32)
+                .collect();
+            let actions = Tensor::from_vec(actions, (t, b), &Device::Cpu).unwrap();
+            // Env 1 starts a new episode at t = 2, env 2 at t = 0 and 3.
+            let mut starts = vec![0f32; t * b];
+            starts[2 * b + 1] = 1.0;
+            starts[2] = 1.0;
+            starts[3 * b + 2] = 1.0;
+            let starts = Tensor::from_vec(starts, (t, b), &Device::Cpu).unwrap();
+            // Start mid-episode: a state after two real steps.
+            let mut init = model.initial_state(b).unwrap();
+            for k in 0..2 {
+                let gk = goal_in.map(|g| g.narrow(0, k * b, b).unwrap());
+                let o = Obs {
+                    input: &input.narrow(0, k * b, b).unwrap(),
+                    goal: gk.as_ref(),
+                };
+                init = model.step(&o, &init).unwrap().1;
+                model
+                    .record_actions(&mut init, &actions.get(4 - k).unwrap())
+                    .unwrap();
+            }
+            let seq = Sequence {
+                obs: Obs {
+                    input: &input,
+                    goal: goal_in,
+                },
+                actions: &actions,
+                starts: &starts,
+                t,
+                b,
+            };
+            let fast = model.evaluate_sequence(&seq, &init).unwrap();
+            let slow = step_by_step(model.as_ref(), &seq, &init).unwrap();
+            let what = format!("{name} (config {ci})");
+            assert!(max_diff(&fast.logits, &slow.logits) < 1e-5, "{what} logits");
+            assert!(max_diff(&fast.value, &slow.value) < 1e-5, "{what} value");
+            match (fast.forward, slow.forward) {
+                (Some(a), Some(b)) => assert!(max_diff(&a, &b) < 1e-5, "{what} forward"),
+                (None, None) => {}
+                _ => panic!("{what}: forward present in one evaluation only"),
+            }
+        }
+    }
+}
