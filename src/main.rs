@@ -7,6 +7,7 @@ mod episodes;
 mod pretrain_cmd;
 mod render_cmd;
 mod scenes;
+mod train_cmd;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -42,6 +43,8 @@ enum Command {
     Play(episodes::PlayArgs),
     /// Pretrain the action-impact encoder on the forward loss from shards.
     Pretrain(pretrain_cmd::PretrainArgs),
+    /// Fine-tune with PPO + the forward loss in vectorised environments.
+    Train(train_cmd::TrainArgs),
     /// Benchmarks (numbers are measured in the run that prints them).
     #[command(subcommand)]
     Bench(bench::BenchCmd),
@@ -97,6 +100,7 @@ fn main() -> Result<()> {
         Some(Command::Episodes(cmd)) => episodes::run(cmd),
         Some(Command::Play(args)) => episodes::play(args),
         Some(Command::Pretrain(args)) => pretrain_cmd::run(args),
+        Some(Command::Train(args)) => train_cmd::run(args),
         Some(Command::Bench(cmd)) => bench::run(cmd),
     }
 }

@@ -9,4 +9,5 @@ pub mod nn;
 pub mod obs;
 pub mod optim;
 pub mod policy;
+pub mod ppo;
 pub mod pretrain;

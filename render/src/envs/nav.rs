@@ -174,6 +174,42 @@ impl VecNavEnv {
         self.observe_all()
     }
 
+    /// Puts every slot back where a run left it: slot k restarts episode
+    /// `slots[k].0` and replays its actions `slots[k].1` (the simulator is
+    /// deterministic given the spec, so the state is exactly the one left,
+    /// noise included). Returns the current observations. The spec stream
+    /// continues where the caller positioned it.
+    pub fn restore(
+        &mut self,
+        slots: Vec<(EpisodeSpec, Vec<usize>)>,
+    ) -> Result<Vec<Option<NavObs>>> {
+        if slots.len() != self.sims.len() {
+            return Err(anyhow!(
+                "{} saved slots for {} environments",
+                slots.len(),
+                self.sims.len()
+            ));
+        }
+        for (k, (spec, actions)) in slots.into_iter().enumerate() {
+            let assets = self.scenes.get(&spec.scene, &self.cfg)?;
+            let id = spec.id;
+            let mut sim = NavSim::new(assets, spec, self.cfg.clone())?;
+            for &a in &actions {
+                if a >= crate::sim::NUM_ACTIONS {
+                    return Err(anyhow!("episode {id}: saved action {a} out of range"));
+                }
+                let (_, t, u, _) = sim.step(a);
+                if t || u {
+                    return Err(anyhow!(
+                        "episode {id}: the saved actions end the episode; the snapshot is not from this run"
+                    ));
+                }
+            }
+            self.sims[k] = Some(sim);
+        }
+        self.observe_all()
+    }
+
     /// Steps every running environment with its action (idle slots ignore
     /// theirs). An environment whose episode ended is reset at once: its
     /// step holds the final `info.episode` and the new episode's first

@@ -97,13 +97,25 @@ impl ForwardHead {
         target: &Tensor,
         mask: &Tensor,
     ) -> Result<Tensor> {
-        let a = pred.dim(1)?;
-        let pick = super::impact::one_hot(actions, a, pred.dtype())?.unsqueeze(2)?;
-        let taken = pred.broadcast_mul(&pick)?.sum(1)?; // [B, k]
-        let err = (taken - target)?.sqr()?.mean(D::Minus1)?; // [B]
-        let n = mask.sum_all()?.maximum(1.0)?;
-        (err * mask)?.sum_all()?.broadcast_div(&n)
+        forward_loss(pred, actions, target, mask)
     }
+}
+
+/// The forward loss (Sec. 4.2): MSE of the taken action's predicted state
+/// change (`pred` `[B, A, k]`) against the true one (`target` `[B, k]`),
+/// averaged over rows where `mask` (`[B]`, 0 at `End`) is 1.
+pub fn forward_loss(
+    pred: &Tensor,
+    actions: &Tensor,
+    target: &Tensor,
+    mask: &Tensor,
+) -> Result<Tensor> {
+    let a = pred.dim(1)?;
+    let pick = super::impact::one_hot(actions, a, pred.dtype())?.unsqueeze(2)?;
+    let taken = pred.broadcast_mul(&pick)?.sum(1)?; // [B, k]
+    let err = (taken - target)?.sqr()?.mean(D::Minus1)?; // [B]
+    let n = mask.sum_all()?.maximum(1.0)?;
+    (err * mask)?.sum_all()?.broadcast_div(&n)
 }
 
 /// A linear actor-critic: logits and value from one feature vector

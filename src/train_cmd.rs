@@ -1,0 +1,55 @@
+//! `aap train`.
+
+use anyhow::Result;
+use clap::Args;
+use std::path::PathBuf;
+use train::ppo::{train, TrainConfig, TrainOptions};
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// A training config (see assets/configs/train_*.toml).
+    #[arg(long)]
+    pub config: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Initial weights, e.g. a pretraining run's `checkpoint` folder.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Environment steps (overrides the config's `total_steps`).
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Overrides the config's `seed`.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Overrides the config's `model`.
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Continue the run in `--out` from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+pub fn run(a: TrainArgs) -> Result<()> {
+    let mut cfg = TrainConfig::load(&a.config)?;
+    if let Some(s) = a.steps {
+        cfg.total_steps = s;
+    }
+    if let Some(s) = a.seed {
+        cfg.seed = s;
+    }
+    if let Some(m) = a.model {
+        cfg.model = m;
+    }
+    let summary = train(
+        &cfg,
+        &TrainOptions {
+            out: a.out.clone(),
+            init: a.init,
+            resume: a.resume,
+            progress: true,
+        },
+    )?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    println!("checkpoint: {}", summary.checkpoint.display());
+    Ok(())
+}

@@ -1,0 +1,296 @@
+//! `train.toml`: every hyperparameter of a PPO run in one place. Defaults
+//! are SPEC.md's (the paper's AllenAct settings).
+
+use crate::models::{GoalKind, InputKind, ModelConfig};
+use anyhow::{bail, Context, Result};
+use render::camera::Camera;
+use render::envs::particle::{ParticleConfig, ParticleTask};
+use render::sim::TaskKind;
+use render::tasks::sampler::{DriftDist, SamplerConfig};
+use render::tasks::TaskConfig;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Environments stepped together.
+    pub num_envs: usize,
+    /// Steps per environment in one rollout (T).
+    pub rollout: usize,
+    pub epochs: usize,
+    /// Minibatches per epoch; each holds whole environment sequences (BPTT).
+    pub minibatches: usize,
+    pub lr: f64,
+    /// Decay the learning rate linearly to 0 over `total_steps`.
+    pub anneal_lr: bool,
+    pub gamma: f32,
+    pub gae_lambda: f32,
+    /// ε of the clipped surrogate.
+    pub clip: f32,
+    pub value_coef: f32,
+    pub entropy_coef: f32,
+    pub max_grad_norm: f64,
+    /// α of `L = L_PPO + α L_forward` (models without a forward head ignore it).
+    pub forward_coef: f32,
+    pub normalize_advantages: bool,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            num_envs: 16,
+            rollout: 128,
+            epochs: 4,
+            minibatches: 1,
+            lr: 3e-4,
+            anneal_lr: true,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip: 0.1,
+            value_coef: 0.5,
+            entropy_coef: 0.01,
+            max_grad_norm: 0.5,
+            forward_coef: 1.0,
+            normalize_advantages: true,
+        }
+    }
+}
+
+/// Which environments the run trains in.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "family", rename_all = "snake_case", deny_unknown_fields)]
+pub enum EnvSection {
+    Particle {
+        task: ParticleTask,
+        #[serde(default)]
+        config: ParticleConfig,
+        /// Rotation drift per episode ~ U(lo, hi) degrees (paper: ±90).
+        #[serde(default = "particle_train_drift")]
+        drift_deg: (f32, f32),
+    },
+    Nav {
+        /// A folder of .glb training houses.
+        scenes: PathBuf,
+        task: TaskKind,
+        #[serde(default)]
+        rules: TaskConfig,
+        #[serde(default = "nav_camera")]
+        camera: Camera,
+        /// Drift per episode (paper: d_m ~ U(±0.05) m, d_r ~ U(±15°)).
+        #[serde(default = "nav_train_drift")]
+        drift: DriftDist,
+        #[serde(default)]
+        sampler: SamplerConfig,
+    },
+}
+
+fn particle_train_drift() -> (f32, f32) {
+    render::envs::particle::TRAIN_DRIFT_DEG
+}
+
+fn nav_camera() -> Camera {
+    Camera {
+        width: 64,
+        height: 64,
+        ..Camera::default()
+    }
+}
+
+fn nav_train_drift() -> DriftDist {
+    DriftDist {
+        drift_m: (-0.05, 0.05),
+        drift_r: (-15.0, 15.0),
+        disabled: 0,
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// "aap", "embclip", ... (`models::MODEL_NAMES`).
+    pub model: String,
+    #[serde(default)]
+    pub seed: u64,
+    /// Environment steps to train for (all envs together).
+    pub total_steps: u64,
+    /// Write a checkpoint every this many updates (and at the end).
+    #[serde(default = "default_checkpoint_every")]
+    pub checkpoint_every: u64,
+    pub env: EnvSection,
+    #[serde(default)]
+    pub ppo: PpoConfig,
+    /// Model sizes. Fields left out come from the environment's default
+    /// (`ModelConfig::particle` for particles, the 64² CPU AAP for visual).
+    #[serde(default)]
+    pub model_config: Option<toml::Table>,
+}
+
+fn default_checkpoint_every() -> u64 {
+    10
+}
+
+impl TrainConfig {
+    pub fn load(path: &Path) -> Result<TrainConfig> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let cfg: TrainConfig = toml::from_str(&text)
+            .with_context(|| format!("{}: invalid training config", path.display()))?;
+        cfg.validate()
+            .with_context(|| format!("{}: invalid training config", path.display()))?;
+        Ok(cfg)
+    }
+
+    /// Checks every field a user sets; the message names the field.
+    pub fn validate(&self) -> Result<()> {
+        if !crate::models::MODEL_NAMES.contains(&self.model.as_str()) {
+            bail!(
+                "model {:?} is not one of {}",
+                self.model,
+                crate::models::MODEL_NAMES.join(", ")
+            );
+        }
+        let p = &self.ppo;
+        for (name, v) in [
+            ("ppo.num_envs", p.num_envs),
+            ("ppo.rollout", p.rollout),
+            ("ppo.epochs", p.epochs),
+            ("ppo.minibatches", p.minibatches),
+        ] {
+            if v == 0 {
+                bail!("{name} must be at least 1");
+            }
+        }
+        if !p.num_envs.is_multiple_of(p.minibatches) {
+            bail!(
+                "ppo.minibatches ({}) must divide ppo.num_envs ({}): minibatches hold whole env sequences",
+                p.minibatches,
+                p.num_envs
+            );
+        }
+        if p.rollout < 2 {
+            bail!("ppo.rollout must be at least 2");
+        }
+        if !(p.lr.is_finite() && p.lr > 0.0) {
+            bail!("ppo.lr must be finite and > 0, got {}", p.lr);
+        }
+        for (name, v) in [("ppo.gamma", p.gamma), ("ppo.gae_lambda", p.gae_lambda)] {
+            if !(0.0..=1.0).contains(&v) {
+                bail!("{name} must be in [0, 1], got {v}");
+            }
+        }
+        if !(p.clip > 0.0 && p.clip.is_finite()) {
+            bail!("ppo.clip must be > 0, got {}", p.clip);
+        }
+        for (name, v) in [
+            ("ppo.value_coef", p.value_coef),
+            ("ppo.entropy_coef", p.entropy_coef),
+            ("ppo.forward_coef", p.forward_coef),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("{name} must be finite and >= 0, got {v}");
+            }
+        }
+        if !(p.max_grad_norm > 0.0) {
+            bail!("ppo.max_grad_norm must be > 0");
+        }
+        if self.total_steps == 0 {
+            bail!("total_steps must be at least 1");
+        }
+        if self.checkpoint_every == 0 {
+            bail!("checkpoint_every must be at least 1");
+        }
+        match &self.env {
+            EnvSection::Particle {
+                config, drift_deg, ..
+            } => {
+                config.validate()?;
+                if !(drift_deg.0.is_finite()
+                    && drift_deg.1.is_finite()
+                    && drift_deg.0 <= drift_deg.1)
+                {
+                    bail!("env.drift_deg must be finite with lo <= hi, got {drift_deg:?}");
+                }
+            }
+            EnvSection::Nav {
+                rules,
+                camera,
+                drift,
+                ..
+            } => {
+                rules
+                    .validate()
+                    .map_err(|e| anyhow::anyhow!("env.rules: {e}"))?;
+                camera
+                    .validate()
+                    .map_err(|e| anyhow::anyhow!("env.camera: {e}"))?;
+                for (name, (lo, hi)) in [
+                    ("env.drift.drift_m", drift.drift_m),
+                    ("env.drift.drift_r", drift.drift_r),
+                ] {
+                    if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                        bail!("{name} must be finite with lo <= hi, got ({lo}, {hi})");
+                    }
+                }
+            }
+        }
+        self.model_config().map(|_| ())
+    }
+
+    /// The model's sizes: the environment's default with `model_config`'s
+    /// fields on top.
+    pub fn model_config(&self) -> Result<ModelConfig> {
+        let base = match &self.env {
+            EnvSection::Particle { task, .. } => ModelConfig::particle(task.obs_dim()),
+            EnvSection::Nav { task, camera, .. } => ModelConfig {
+                input: InputKind::Visual {
+                    width: camera.width as usize,
+                    height: camera.height as usize,
+                },
+                goal: match task {
+                    TaskKind::PointNav => GoalKind::PointNav,
+                    TaskKind::ObjectNav => GoalKind::ObjectNav {
+                        categories: render::tasks::OBJECTNAV_CATEGORIES.len(),
+                    },
+                },
+                ..ModelConfig::default()
+            },
+        };
+        let Some(over) = &self.model_config else {
+            return Ok(base);
+        };
+        let mut table = toml::Table::try_from(&base).context("model_config")?;
+        for (k, v) in over {
+            if !table.contains_key(k) {
+                bail!("model_config.{k} is not a model field");
+            }
+            table.insert(k.clone(), v.clone());
+        }
+        let cfg: ModelConfig = table
+            .try_into()
+            .context("model_config: a field has the wrong type")?;
+        cfg.validate().map_err(|e| anyhow::anyhow!(e))?;
+        match (&self.env, cfg.input) {
+            (EnvSection::Nav { camera, .. }, InputKind::Visual { width, height })
+                if (width, height) == (camera.width as usize, camera.height as usize) => {}
+            (EnvSection::Particle { task, .. }, InputKind::State { dim })
+                if dim == task.obs_dim() => {}
+            _ => bail!("model_config.input does not match the environment's observations"),
+        }
+        Ok(cfg)
+    }
+
+    /// What the checkpoint records for evaluation.
+    pub fn env_config(&self) -> crate::envcfg::EnvConfig {
+        match &self.env {
+            EnvSection::Particle { task, config, .. } => crate::envcfg::EnvConfig::Particle {
+                task: *task,
+                config: config.clone(),
+            },
+            EnvSection::Nav { rules, camera, .. } => crate::envcfg::EnvConfig::Nav {
+                task: rules.clone(),
+                camera: *camera,
+            },
+        }
+    }
+}

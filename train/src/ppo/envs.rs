@@ -1,0 +1,450 @@
+//! The trainer's view of an environment family: N envs stepped together,
+//! observations as model tensors, the forward-loss target of every step,
+//! finished-episode metrics, and a snapshot that restores the envs exactly
+//! (each slot's spec and the actions taken in it, replayed on restore).
+
+use super::config::EnvSection;
+use crate::models::ModelConfig;
+use crate::obs::{nav_obs_tensors, state_obs_tensors, ObsTensors};
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use rand::{Rng, SeedableRng};
+use render::envs::nav::{NavObs, VecNavEnv};
+use render::envs::particle::{ParticleEnv, ParticleSpec, ParticleTask};
+use render::sim::{EpisodeSpec, TaskKind, END};
+use render::tasks::sampler::{sample_episodes, DriftDist, SamplerConfig};
+use render::tasks::{SceneAssets, SceneCache, TaskConfig};
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// Forward-loss target scaling: the nav Δs as pretraining scales it; the
+/// particle Δpos/Δvel ×10 (SPEC.md: raw changes ~0.05 barely register).
+pub const PARTICLE_TARGET_SCALE: f32 = 10.0;
+
+/// What a finished episode scored (SPL only where it is defined).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeStats {
+    pub success: bool,
+    pub spl: Option<f32>,
+    pub length: u32,
+    pub reward: f32,
+}
+
+/// One step of all envs.
+pub struct EnvStep {
+    pub rewards: Vec<f32>,
+    /// 1 where the episode ended at this step (the env has already reset).
+    pub dones: Vec<f32>,
+    /// The true state change of this step, scaled, `[B·k]`.
+    pub targets: Vec<f32>,
+    /// 0 where the forward loss must not look (`End`), else 1.
+    pub target_mask: Vec<f32>,
+    pub finished: Vec<EpisodeStats>,
+}
+
+/// Where every env stands, for an exact resume.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum EnvSnapshot {
+    Particle {
+        next_seed: u64,
+        slots: Vec<(ParticleSpec, Vec<usize>)>,
+    },
+    Nav {
+        next_spec: u64,
+        slots: Vec<(EpisodeSpec, Vec<usize>)>,
+    },
+}
+
+pub trait TrainEnvs {
+    fn num_envs(&self) -> usize;
+    fn num_actions(&self) -> usize;
+    /// Width k of the forward-loss target.
+    fn target_dim(&self) -> usize;
+    fn observe(&self, cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors>;
+    fn step(&mut self, actions: &[usize]) -> Result<EnvStep>;
+    fn snapshot(&self) -> EnvSnapshot;
+}
+
+/// Builds the run's envs, fresh (`None`) or from a snapshot.
+pub fn make_envs(
+    env: &EnvSection,
+    num_envs: usize,
+    seed: u64,
+    snapshot: Option<EnvSnapshot>,
+) -> Result<Box<dyn TrainEnvs>> {
+    Ok(match env {
+        EnvSection::Particle {
+            task,
+            config,
+            drift_deg,
+        } => Box::new(ParticleEnvs::new(
+            *task,
+            config.clone(),
+            *drift_deg,
+            num_envs,
+            seed,
+            snapshot,
+        )?),
+        EnvSection::Nav {
+            scenes,
+            task,
+            rules,
+            camera,
+            drift,
+            sampler,
+        } => {
+            let stream = NavSpecStream::new(scenes, *task, rules, sampler.clone(), *drift, seed)?;
+            Box::new(NavEnvs::new(stream, rules, *camera, num_envs, snapshot)?)
+        }
+    })
+}
+
+// ---- particle -------------------------------------------------------------
+
+pub struct ParticleEnvs {
+    task: ParticleTask,
+    drift_deg: (f32, f32),
+    envs: Vec<ParticleEnv>,
+    logs: Vec<Vec<usize>>,
+    next_seed: u64,
+    obs: Vec<f32>,
+}
+
+impl ParticleEnvs {
+    fn new(
+        task: ParticleTask,
+        config: render::envs::particle::ParticleConfig,
+        drift_deg: (f32, f32),
+        n: usize,
+        seed: u64,
+        snapshot: Option<EnvSnapshot>,
+    ) -> Result<Self> {
+        let env = ParticleEnv::new(config)?;
+        let d = task.obs_dim();
+        let mut me = ParticleEnvs {
+            task,
+            drift_deg,
+            envs: vec![env; n],
+            logs: vec![Vec::new(); n],
+            next_seed: seed.wrapping_mul(1_000_003),
+            obs: vec![0.0; n * d],
+        };
+        match snapshot {
+            None => {
+                for i in 0..n {
+                    let spec = me.next_spec();
+                    me.reset(i, &spec)?;
+                }
+            }
+            Some(EnvSnapshot::Particle { next_seed, slots }) => {
+                if slots.len() != n {
+                    bail!("the snapshot holds {} envs, the config {n}", slots.len());
+                }
+                me.next_seed = next_seed;
+                for (i, (spec, actions)) in slots.into_iter().enumerate() {
+                    me.reset(i, &spec)?;
+                    for &a in &actions {
+                        me.envs[i].step_info(a);
+                    }
+                    me.envs[i].write_obs(&mut me.obs[i * d..(i + 1) * d]);
+                    me.logs[i] = actions;
+                }
+            }
+            Some(_) => bail!("the snapshot is of visual envs, the config of particles"),
+        }
+        Ok(me)
+    }
+
+    /// The training episode for the next seed: drift ~ U(drift_deg) drawn
+    /// from the seed itself, so the stream depends only on the run's seed.
+    fn next_spec(&mut self) -> ParticleSpec {
+        let seed = self.next_seed;
+        self.next_seed = self.next_seed.wrapping_add(1);
+        let (lo, hi) = self.drift_deg;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_D41F);
+        let drift = if hi > lo {
+            rng.random_range(lo..hi)
+        } else {
+            lo
+        };
+        ParticleSpec::sample(self.task, drift, seed)
+    }
+
+    fn reset(&mut self, i: usize, spec: &ParticleSpec) -> Result<()> {
+        self.envs[i]
+            .try_reset(spec)
+            .with_context(|| format!("particle episode seed {}", spec.seed))?;
+        let d = self.task.obs_dim();
+        self.envs[i].write_obs(&mut self.obs[i * d..(i + 1) * d]);
+        self.logs[i].clear();
+        Ok(())
+    }
+}
+
+impl TrainEnvs for ParticleEnvs {
+    fn num_envs(&self) -> usize {
+        self.envs.len()
+    }
+    fn num_actions(&self) -> usize {
+        render::envs::particle::NUM_ACTIONS
+    }
+    fn target_dim(&self) -> usize {
+        render::envs::particle::DELTA_DIM
+    }
+    fn observe(&self, cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors> {
+        state_obs_tensors(&self.obs, cfg, dev)
+    }
+    fn step(&mut self, actions: &[usize]) -> Result<EnvStep> {
+        let n = self.envs.len();
+        if actions.len() != n {
+            bail!("{} actions for {n} envs", actions.len());
+        }
+        let k = self.target_dim();
+        let d = self.task.obs_dim();
+        let mut out = EnvStep {
+            rewards: vec![0.0; n],
+            dones: vec![0.0; n],
+            targets: vec![0.0; n * k],
+            target_mask: vec![1.0; n],
+            finished: Vec::new(),
+        };
+        for (i, &a) in actions.iter().enumerate() {
+            let (r, _term, _trunc, info) = self.envs[i].step_info(a);
+            self.logs[i].push(a);
+            out.rewards[i] = r;
+            for (j, v) in info.delta.iter().enumerate() {
+                out.targets[i * k + j] = v * PARTICLE_TARGET_SCALE;
+            }
+            if let Some(ep) = info.episode {
+                out.dones[i] = 1.0;
+                out.finished.push(EpisodeStats {
+                    success: ep.success,
+                    spl: None,
+                    length: ep.steps,
+                    reward: ep.total_reward,
+                });
+                let spec = self.next_spec();
+                self.reset(i, &spec)?;
+            } else {
+                self.envs[i].write_obs(&mut self.obs[i * d..(i + 1) * d]);
+            }
+        }
+        Ok(out)
+    }
+    fn snapshot(&self) -> EnvSnapshot {
+        EnvSnapshot::Particle {
+            next_seed: self.next_seed,
+            slots: self
+                .envs
+                .iter()
+                .zip(&self.logs)
+                .map(|(e, l)| (*e.spec(), l.clone()))
+                .collect(),
+        }
+    }
+}
+
+// ---- visual navigation ----------------------------------------------------
+
+/// Training episodes sampled in chunks on demand (chunk c from the run's
+/// seed and c, shuffled across scenes), ids = position in the stream, so
+/// the stream can be restarted at any position.
+#[derive(Clone)]
+pub struct NavSpecStream {
+    scenes: Vec<(String, Arc<SceneAssets>)>,
+    cache: Arc<SceneCache>,
+    task: TaskKind,
+    sampler: SamplerConfig,
+    drift: DriftDist,
+    seed: u64,
+    next: u64,
+    chunk: Vec<EpisodeSpec>,
+}
+
+const CHUNK: u64 = 64;
+
+impl NavSpecStream {
+    pub fn new(
+        dir: &std::path::Path,
+        task: TaskKind,
+        rules: &TaskConfig,
+        sampler: SamplerConfig,
+        drift: DriftDist,
+        seed: u64,
+    ) -> Result<Self> {
+        let files = render::scene::scene_files(dir)
+            .with_context(|| format!("env.scenes = {}", dir.display()))?;
+        if files.is_empty() {
+            bail!("env.scenes: no .glb scenes in {}", dir.display());
+        }
+        let cache = Arc::new(SceneCache::default());
+        let scenes = files
+            .iter()
+            .map(|p| {
+                let name = p.display().to_string();
+                Ok((name.clone(), cache.get(&name, rules)?))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(NavSpecStream {
+            scenes,
+            cache,
+            task,
+            sampler,
+            drift,
+            seed,
+            next: 0,
+            chunk: Vec::new(),
+        })
+    }
+
+    /// Positions the stream so the next spec has id `pos`.
+    pub fn seek(&mut self, pos: u64) {
+        self.next = pos;
+        self.chunk.clear();
+    }
+
+    fn fill(&mut self) -> Result<()> {
+        let c = self.next / CHUNK;
+        let seed = self.seed ^ c.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let mut specs = sample_episodes(
+            &self.scenes,
+            self.task,
+            CHUNK as usize,
+            seed,
+            &self.sampler,
+            &self.drift,
+        )?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        rand::seq::SliceRandom::shuffle(specs.as_mut_slice(), &mut rng);
+        for (i, s) in specs.iter_mut().enumerate() {
+            s.id = c * CHUNK + i as u64;
+        }
+        let skip = (self.next % CHUNK) as usize;
+        specs.drain(..skip);
+        specs.reverse();
+        self.chunk = specs;
+        Ok(())
+    }
+}
+
+impl Iterator for NavSpecStream {
+    type Item = EpisodeSpec;
+    fn next(&mut self) -> Option<EpisodeSpec> {
+        if self.chunk.is_empty() {
+            if let Err(e) = self.fill() {
+                log::error!("sampling training episodes: {e:#}");
+                return None;
+            }
+        }
+        let s = self.chunk.pop()?;
+        self.next = s.id + 1;
+        Some(s)
+    }
+}
+
+pub struct NavEnvs {
+    env: VecNavEnv,
+    obs: Vec<NavObs>,
+    logs: Vec<Vec<usize>>,
+}
+
+impl NavEnvs {
+    fn new(
+        mut stream: NavSpecStream,
+        rules: &TaskConfig,
+        camera: render::camera::Camera,
+        n: usize,
+        snapshot: Option<EnvSnapshot>,
+    ) -> Result<Self> {
+        let gpu = Arc::new(render::gpu::Gpu::new()?);
+        let cache = stream.cache.clone();
+        let (restore, logs) = match snapshot {
+            None => (None, vec![Vec::new(); n]),
+            Some(EnvSnapshot::Nav { next_spec, slots }) => {
+                stream.seek(next_spec);
+                let logs = slots.iter().map(|(_, a)| a.clone()).collect();
+                (Some(slots), logs)
+            }
+            Some(_) => bail!("the snapshot is of particle envs, the config of visual ones"),
+        };
+        let mut env = VecNavEnv::with_scenes(gpu, n, rules.clone(), camera, false, stream, cache)?;
+        let obs = match restore {
+            None => env.reset()?,
+            Some(slots) => env.restore(slots)?,
+        };
+        let obs = obs
+            .into_iter()
+            .map(|o| o.context("the training episode stream ran dry"))
+            .collect::<Result<_>>()?;
+        Ok(NavEnvs { env, obs, logs })
+    }
+}
+
+impl TrainEnvs for NavEnvs {
+    fn num_envs(&self) -> usize {
+        self.obs.len()
+    }
+    fn num_actions(&self) -> usize {
+        render::sim::NUM_ACTIONS
+    }
+    fn target_dim(&self) -> usize {
+        3
+    }
+    fn observe(&self, cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors> {
+        let refs: Vec<&NavObs> = self.obs.iter().collect();
+        nav_obs_tensors(&refs, cfg, dev)
+    }
+    fn step(&mut self, actions: &[usize]) -> Result<EnvStep> {
+        let n = self.obs.len();
+        let steps = self.env.step(actions)?;
+        let mut out = EnvStep {
+            rewards: vec![0.0; n],
+            dones: vec![0.0; n],
+            targets: vec![0.0; n * 3],
+            target_mask: vec![1.0; n],
+            finished: Vec::new(),
+        };
+        for (i, s) in steps.into_iter().enumerate() {
+            let s = s.context("the training episode stream ran dry")?;
+            out.rewards[i] = s.reward;
+            let scale = crate::pretrain::TARGET_SCALE;
+            for j in 0..3 {
+                out.targets[i * 3 + j] = s.info.motion.delta[j] * scale[j];
+            }
+            if actions[i] == END {
+                out.target_mask[i] = 0.0;
+            }
+            if s.done() {
+                out.dones[i] = 1.0;
+                self.logs[i].clear();
+                if let Some(m) = &s.info.episode {
+                    out.finished.push(EpisodeStats {
+                        success: m.success,
+                        spl: Some(m.spl),
+                        length: m.episode_length,
+                        reward: m.total_reward,
+                    });
+                }
+            } else {
+                self.logs[i].push(actions[i]);
+            }
+            self.obs[i] = s.obs;
+        }
+        Ok(out)
+    }
+    fn snapshot(&self) -> EnvSnapshot {
+        let slots: Vec<(EpisodeSpec, Vec<usize>)> = self
+            .env
+            .sims()
+            .zip(&self.logs)
+            .map(|(s, l)| {
+                (
+                    s.expect("training streams never run dry").spec.clone(),
+                    l.clone(),
+                )
+            })
+            .collect();
+        let next_spec = slots.iter().map(|(s, _)| s.id + 1).max().unwrap_or(0);
+        EnvSnapshot::Nav { next_spec, slots }
+    }
+}

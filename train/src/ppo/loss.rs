@@ -1,0 +1,135 @@
+//! The PPO objective (Schulman et al. 2017) as CleanRL's `ppo.py` writes
+//! it: clipped surrogate, clipped value loss, entropy bonus.
+
+use candle_core::{Result, Tensor, D};
+use candle_nn::ops::log_softmax;
+
+/// The losses of one minibatch (tensors with gradients) and diagnostics.
+pub struct PpoLoss {
+    pub policy: Tensor,
+    pub value: Tensor,
+    pub entropy: Tensor,
+    /// `mean((r - 1) - log r)`, the low-variance KL estimate.
+    pub approx_kl: f32,
+    /// Share of samples whose ratio left `[1 - ε, 1 + ε]`.
+    pub clip_fraction: f32,
+}
+
+/// Inputs over N samples: `logits` `[N, A]`, `values` `[N]` (new, with
+/// gradients); `actions` `[N]` u32; `old_logp`, `old_values`, `advantages`,
+/// `returns` `[N]` (constants from the rollout).
+pub struct PpoBatch<'a> {
+    pub logits: &'a Tensor,
+    pub values: &'a Tensor,
+    pub actions: &'a Tensor,
+    pub old_logp: &'a Tensor,
+    pub old_values: &'a Tensor,
+    pub advantages: &'a Tensor,
+    pub returns: &'a Tensor,
+}
+
+pub fn ppo_loss(b: &PpoBatch, clip: f32) -> Result<PpoLoss> {
+    let logp_all = log_softmax(b.logits, D::Minus1)?;
+    let a = b.logits.dim(1)?;
+    let onehot = crate::models::impact::one_hot(b.actions, a, logp_all.dtype())?;
+    let logp = (&logp_all * &onehot)?.sum(1)?;
+    let log_ratio = (&logp - b.old_logp)?;
+    let ratio = log_ratio.exp()?;
+    let eps = clip as f64;
+    // Policy loss: max(-A·r, -A·clip(r, 1 ± ε)).
+    let pg1 = (b.advantages.neg()? * &ratio)?;
+    let pg2 = (b.advantages.neg()? * ratio.clamp(1.0 - eps, 1.0 + eps)?)?;
+    let policy = pg1.maximum(&pg2)?.mean_all()?;
+    // Value loss: 0.5 · max((v - R)², (v_old + clip(v - v_old, ±ε) - R)²).
+    let v_unclipped = (b.values - b.returns)?.sqr()?;
+    let v_clipped =
+        ((b.old_values + (b.values - b.old_values)?.clamp(-eps, eps)?)? - b.returns)?.sqr()?;
+    let value = (v_unclipped.maximum(&v_clipped)?.mean_all()? * 0.5)?;
+    // Entropy of the new policy: -Σ p log p.
+    let p = logp_all.exp()?;
+    let entropy = (&p * &logp_all)?.sum(1)?.neg()?.mean_all()?;
+    // Diagnostics without gradients.
+    let lr: Vec<f32> = log_ratio.detach().to_vec1()?;
+    let n = lr.len().max(1) as f32;
+    let approx_kl = lr.iter().map(|&l| l.exp() - 1.0 - l).sum::<f32>() / n;
+    let clip_fraction = lr.iter().filter(|&&l| (l.exp() - 1.0).abs() > clip).count() as f32 / n;
+    Ok(PpoLoss {
+        policy,
+        value,
+        entropy,
+        approx_kl,
+        clip_fraction,
+    })
+}
+
+/// Advantages scaled to zero mean and unit variance (within the minibatch).
+pub fn normalize(adv: &[f32]) -> Vec<f32> {
+    let n = adv.len().max(1) as f32;
+    let mean = adv.iter().sum::<f32>() / n;
+    // PyTorch's `std()` is the unbiased estimate; CleanRL adds 1e-8.
+    let var = adv.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1.0).max(1.0);
+    adv.iter()
+        .map(|a| (a - mean) / (var.sqrt() + 1e-8))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn t(v: &[f32]) -> Tensor {
+        Tensor::from_slice(v, v.len(), &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn clipped_loss_equals_hand_computed_values() {
+        // Two samples, two actions. New logits [0, ln 3] → p = (1/4, 3/4);
+        // logits [0, 0] → p = (1/2, 1/2).
+        let logits =
+            Tensor::from_slice(&[0.0f32, 3f32.ln(), 0.0, 0.0], (2, 2), &Device::Cpu).unwrap();
+        let actions = Tensor::from_slice(&[1u32, 0], 2, &Device::Cpu).unwrap();
+        // Old probabilities of the taken actions: 1/2 and 1/2.
+        // Ratios: (3/4)/(1/2) = 1.5 and (1/2)/(1/2) = 1.
+        let old_logp = t(&[0.5f32.ln(), 0.5f32.ln()]);
+        let adv = t(&[2.0, -1.0]);
+        let values = t(&[1.0, 0.0]);
+        let old_values = t(&[0.5, 0.0]);
+        let returns = t(&[2.0, 1.0]);
+        let l = ppo_loss(
+            &PpoBatch {
+                logits: &logits,
+                values: &values,
+                actions: &actions,
+                old_logp: &old_logp,
+                old_values: &old_values,
+                advantages: &adv,
+                returns: &returns,
+            },
+            0.2,
+        )
+        .unwrap();
+        // Sample 0: max(-2·1.5, -2·1.2) = -2.4; sample 1: max(1, 1) = 1 → mean -0.7.
+        let pl = l.policy.to_scalar::<f32>().unwrap();
+        assert!((pl + 0.7).abs() < 1e-5, "policy {pl}");
+        // Value: sample 0 unclipped (1-2)² = 1, clipped (0.5+0.2-2)² = 1.69 → 1.69;
+        // sample 1: (0-1)² both → 1. 0.5 · mean(1.69, 1) = 0.6725.
+        let vl = l.value.to_scalar::<f32>().unwrap();
+        assert!((vl - 0.6725).abs() < 1e-5, "value {vl}");
+        // Entropy: H(1/4, 3/4) and ln 2.
+        let h0 = -(0.25f32 * 0.25f32.ln() + 0.75 * 0.75f32.ln());
+        let el = l.entropy.to_scalar::<f32>().unwrap();
+        assert!((el - (h0 + 2f32.ln()) / 2.0).abs() < 1e-5, "entropy {el}");
+        // KL estimate: ((1.5 - 1) - ln 1.5 + 0) / 2; one of two ratios clipped.
+        assert!((l.approx_kl - (0.5 - 1.5f32.ln()) / 2.0).abs() < 1e-5);
+        assert_eq!(l.clip_fraction, 0.5);
+    }
+
+    #[test]
+    fn normalised_advantages_have_zero_mean_unit_std() {
+        let a = normalize(&[1.0, 2.0, 3.0, 6.0]);
+        let m: f32 = a.iter().sum::<f32>() / 4.0;
+        let v: f32 = a.iter().map(|x| (x - m).powi(2)).sum::<f32>() / 3.0;
+        assert!(m.abs() < 1e-6 && (v - 1.0).abs() < 1e-5);
+    }
+}

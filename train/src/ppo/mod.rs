@@ -1,0 +1,14 @@
+//! On-policy PPO fine-tuning with the forward loss (`L = L_PPO + α L_forward`)
+//! over vectorised environments, for any model behind the `Policy` trait.
+
+pub mod config;
+pub mod envs;
+pub mod gae;
+pub mod loss;
+pub mod rollout;
+
+pub use config::{EnvSection, PpoConfig, TrainConfig};
+pub mod state;
+pub mod trainer;
+
+pub use trainer::{train, TrainOptions, TrainSummary, UpdateLog};

@@ -1,0 +1,112 @@
+//! A training run's checkpoint: weights and model description, Adam's
+//! moments, the RNG position, the envs' snapshot and the recurrent state,
+//! written into a fresh folder that replaces the previous one by rename —
+//! so a killed run always leaves one whole checkpoint.
+
+use super::envs::EnvSnapshot;
+use crate::checkpoint::{self, CheckpointMeta};
+use crate::optim::Adam;
+use crate::policy::RecState;
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+const STATE: &str = "train_state.json";
+const OPTIMIZER: &str = "optimizer.safetensors";
+const RECURRENT: &str = "recurrent.safetensors";
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Updates done.
+    pub update: u64,
+    pub env_steps: u64,
+    /// The action-sampling RNG's position (ChaCha word position).
+    pub rng_word_pos: u128,
+    pub envs: EnvSnapshot,
+    /// Where the next step starts episodes (`[N]`).
+    pub next_start: Vec<f32>,
+    /// The config the run was started with (a resume must match it).
+    pub config: super::TrainConfig,
+}
+
+pub fn checkpoint_dir(run: &Path) -> PathBuf {
+    run.join("checkpoint")
+}
+
+/// Writes everything into `run/checkpoint.tmp`, then swaps it in.
+pub fn save(
+    run: &Path,
+    varmap: &VarMap,
+    meta: &CheckpointMeta,
+    env: &crate::envcfg::EnvConfig,
+    opt: &Adam,
+    rec: &RecState,
+    state: &TrainState,
+) -> Result<()> {
+    let tmp = run.join("checkpoint.tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    checkpoint::save(&tmp, varmap, meta)?;
+    env.save(&tmp)?;
+    opt.save(&tmp.join(OPTIMIZER))?;
+    let tensors: std::collections::HashMap<String, candle_core::Tensor> = rec
+        .tensors()
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+    candle_core::safetensors::save(&tensors, tmp.join(RECURRENT))?;
+    dataset::manifest::write_json_atomic(&tmp.join(STATE), state)?;
+    let dir = checkpoint_dir(run);
+    let old = run.join("checkpoint.old");
+    if dir.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old)?;
+        }
+        std::fs::rename(&dir, &old)?;
+    }
+    std::fs::rename(&tmp, &dir)?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old)?;
+    }
+    Ok(())
+}
+
+/// The whole checkpoint of `run`, if it has one (a swap cut short by a
+/// kill leaves `checkpoint.old`, which is then used).
+pub fn find(run: &Path) -> Option<PathBuf> {
+    [checkpoint_dir(run), run.join("checkpoint.old")]
+        .into_iter()
+        .find(|d| d.join(STATE).exists())
+}
+
+pub struct Restored {
+    pub state: TrainState,
+    pub rec: RecState,
+}
+
+/// Loads weights into `varmap`, Adam's state into `opt`, and returns the rest.
+pub fn load(
+    dir: &Path,
+    model: &str,
+    varmap: &mut VarMap,
+    opt: &mut Adam,
+    dev: &Device,
+) -> Result<Restored> {
+    checkpoint::read_meta(dir, model)?;
+    checkpoint::load_weights(dir, varmap)?;
+    opt.load(&dir.join(OPTIMIZER))?;
+    let p = dir.join(STATE);
+    let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+    let state: TrainState =
+        serde_json::from_slice(&bytes).with_context(|| format!("{}", p.display()))?;
+    let rp = dir.join(RECURRENT);
+    let map = candle_core::safetensors::load(&rp, dev)
+        .with_context(|| format!("loading {}", rp.display()))?;
+    let Some(rec) = RecState::from_tensors(&map) else {
+        bail!("{}: a recurrent-state tensor is missing", rp.display());
+    };
+    Ok(Restored { state, rec })
+}

@@ -1,0 +1,529 @@
+//! The PPO loop, top to bottom like CleanRL's `ppo.py`: collect a rollout,
+//! compute GAE, then several epochs of minibatch updates over whole env
+//! sequences (BPTT) with `L = L_clip + c_v L_value - c_e H + α L_forward`.
+
+use super::envs::{make_envs, EpisodeStats};
+use super::gae::gae;
+use super::loss::{normalize, ppo_loss, PpoBatch};
+use super::rollout::{collect, obs_of};
+use super::state::{self, TrainState};
+use super::TrainConfig;
+use crate::checkpoint::{CheckpointMeta, FORMAT_VERSION};
+use crate::models::heads::forward_loss;
+use crate::policy::Sequence;
+use crate::{models, nn, optim::Adam};
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+pub struct TrainOptions {
+    pub out: PathBuf,
+    /// Start from these weights (e.g. a pretraining run's checkpoint):
+    /// every parameter with the same name and shape is loaded.
+    pub init: Option<PathBuf>,
+    /// Continue `out`'s checkpoint.
+    pub resume: bool,
+    pub progress: bool,
+}
+
+/// One line of `metrics.jsonl` (and a row of `metrics.csv`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct UpdateLog {
+    pub update: u64,
+    pub env_steps: u64,
+    pub steps_per_second: f64,
+    /// Wall time of this update's rollout and of its learning epochs.
+    pub rollout_seconds: f64,
+    pub learn_seconds: f64,
+    /// Over the last 100 finished episodes (NaN-free: null before any).
+    pub success_rate: Option<f32>,
+    pub spl: Option<f32>,
+    pub episode_reward: Option<f32>,
+    pub episode_length: Option<f32>,
+    pub episodes: u64,
+    pub policy_loss: f32,
+    pub value_loss: f32,
+    pub entropy: f32,
+    pub forward_loss: Option<f32>,
+    pub approx_kl: f32,
+    pub clip_fraction: f32,
+    pub grad_norm: f32,
+    pub lr: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainSummary {
+    pub model: String,
+    pub updates: u64,
+    pub env_steps: u64,
+    pub wall_seconds: f64,
+    pub final_log: Option<UpdateLog>,
+    pub checkpoint: PathBuf,
+}
+
+const WINDOW: usize = 100;
+
+pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
+    cfg.validate()?;
+    let dev = Device::Cpu;
+    let p = &cfg.ppo;
+    let model_cfg = cfg.model_config()?;
+    let per_update = (p.num_envs * p.rollout) as u64;
+    let num_updates = cfg.total_steps.div_ceil(per_update);
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("creating {}", opts.out.display()))?;
+
+    // Model, optimiser, and where the run starts.
+    let (mut varmap, vb) = nn::seeded_var_builder(cfg.seed, &dev);
+    let policy = models::build(&cfg.model, vb, &model_cfg)?;
+    let mut opt = Adam::new(&varmap, p.lr)?;
+    let vars = opt.vars();
+    let existing = state::find(&opts.out);
+    let (restored, first_update) = match (existing, opts.resume) {
+        (Some(dir), true) => {
+            let r = state::load(&dir, &cfg.model, &mut varmap, &mut opt, &dev)?;
+            if r.state.config != *cfg {
+                bail!(
+                    "{}: the run was started with another config; resume with the same one or use a new --out",
+                    dir.display()
+                );
+            }
+            let u = r.state.update;
+            (Some(r), u)
+        }
+        (Some(dir), false) => bail!(
+            "{} already holds a run; pass --resume to continue it or choose a new --out",
+            dir.display()
+        ),
+        (None, _) => {
+            if let Some(init) = &opts.init {
+                let n = load_matching(init, &varmap, &dev)?;
+                log::info!("initialised {n} parameters from {}", init.display());
+            }
+            (None, 0)
+        }
+    };
+    let mut envs = make_envs(
+        &cfg.env,
+        p.num_envs,
+        cfg.seed,
+        restored.as_ref().map(|r| r.state.envs.clone()),
+    )?;
+    let n = envs.num_envs();
+    if envs.num_actions() != model_cfg.num_actions {
+        bail!(
+            "model_config.num_actions is {} but the environment has {} actions",
+            model_cfg.num_actions,
+            envs.num_actions()
+        );
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xA11C_E5ED);
+    let (mut rec, mut next_start, mut env_steps) = match restored {
+        Some(r) => {
+            rng.set_word_pos(r.state.rng_word_pos);
+            (r.rec, r.state.next_start, r.state.env_steps)
+        }
+        None => (policy.initial_state(n)?, vec![1.0; n], 0),
+    };
+    let logs = MetricsFiles::open(&opts.out, first_update)?;
+    let mut recent: VecDeque<EpisodeStats> = logs.recent_episodes.clone();
+    let mut episodes = logs.episodes;
+    let mut logs = logs;
+
+    let bar = progress_bar(opts.progress, num_updates * per_update, env_steps);
+    let started = std::time::Instant::now();
+    let meta = CheckpointMeta {
+        format_version: FORMAT_VERSION,
+        model: cfg.model.clone(),
+        config: model_cfg.clone(),
+        step: first_update,
+    };
+    let mut last = None;
+    for update in first_update..num_updates {
+        let t0 = std::time::Instant::now();
+        // Linear learning-rate decay to 0.
+        if p.anneal_lr {
+            opt.lr = p.lr * (1.0 - update as f64 / num_updates as f64);
+        }
+
+        // 1. Rollout.
+        let ro = collect(
+            policy.as_ref(),
+            envs.as_mut(),
+            &model_cfg,
+            p.rollout,
+            &mut rec,
+            &mut next_start,
+            &mut rng,
+            &dev,
+        )?;
+        env_steps += per_update;
+        let rollout_seconds = t0.elapsed().as_secs_f64();
+        for ep in &ro.finished {
+            recent.push_back(*ep);
+            if recent.len() > WINDOW {
+                recent.pop_front();
+            }
+        }
+        episodes += ro.finished.len() as u64;
+
+        // 2. Advantages.
+        let (adv, returns) = gae(
+            &ro.rewards,
+            &ro.values,
+            &ro.dones,
+            &ro.last_values,
+            n,
+            p.gamma,
+            p.gae_lambda,
+        );
+
+        // 3. Epochs of minibatches, each a set of whole env sequences.
+        let mb_envs = n / p.minibatches;
+        let k = envs.target_dim();
+        let mut acc = Accum::default();
+        for _epoch in 0..p.epochs {
+            let mut order: Vec<usize> = (0..n).collect();
+            order.shuffle(&mut rng);
+            for chunk in order.chunks(mb_envs) {
+                let rows = ro.rows(chunk);
+                let pick = |v: &[f32]| rows.iter().map(|&r| v[r as usize]).collect::<Vec<f32>>();
+                let rows_t = Tensor::from_slice(&rows, rows.len(), &dev)?;
+                let envs_t = Tensor::from_vec(
+                    chunk.iter().map(|&e| e as u32).collect::<Vec<_>>(),
+                    chunk.len(),
+                    &dev,
+                )?;
+                let (input, goal) = ro.obs_rows(&rows_t)?;
+                let m = rows.len();
+                let actions: Vec<u32> = rows.iter().map(|&r| ro.actions[r as usize]).collect();
+                let actions_t = Tensor::from_vec(actions, (p.rollout, chunk.len()), &dev)?;
+                let starts_t = Tensor::from_vec(pick(&ro.starts), (p.rollout, chunk.len()), &dev)?;
+                let seq = Sequence {
+                    obs: obs_of(&input, &goal),
+                    actions: &actions_t,
+                    starts: &starts_t,
+                    t: p.rollout,
+                    b: chunk.len(),
+                };
+                let out = policy.evaluate_sequence(&seq, &ro.init_for(&envs_t)?)?;
+                let mb_adv = if p.normalize_advantages {
+                    normalize(&pick(&adv))
+                } else {
+                    pick(&adv)
+                };
+                let flat_actions = actions_t.flatten_all()?;
+                let l = ppo_loss(
+                    &PpoBatch {
+                        logits: &out.logits,
+                        values: &out.value,
+                        actions: &flat_actions,
+                        old_logp: &Tensor::from_vec(pick(&ro.logp), m, &dev)?,
+                        old_values: &Tensor::from_vec(pick(&ro.values), m, &dev)?,
+                        advantages: &Tensor::from_vec(mb_adv, m, &dev)?,
+                        returns: &Tensor::from_vec(pick(&returns), m, &dev)?,
+                    },
+                    p.clip,
+                )?;
+                let mut total = ((&l.policy + (&l.value * p.value_coef as f64)?)?
+                    - (&l.entropy * p.entropy_coef as f64)?)?;
+                let mut fwd = None;
+                if let (Some(pred), true) = (&out.forward, p.forward_coef > 0.0) {
+                    let target: Vec<f32> = rows
+                        .iter()
+                        .flat_map(|&r| ro.targets[r as usize * k..(r as usize + 1) * k].to_vec())
+                        .collect();
+                    let f = forward_loss(
+                        pred,
+                        &flat_actions,
+                        &Tensor::from_vec(target, (m, k), &dev)?,
+                        &Tensor::from_vec(pick(&ro.target_mask), m, &dev)?,
+                    )?;
+                    total = (total + (&f * p.forward_coef as f64)?)?;
+                    fwd = Some(f);
+                }
+                let scalars = [
+                    ("policy", l.policy.to_scalar::<f32>()?),
+                    ("value", l.value.to_scalar::<f32>()?),
+                    ("entropy", l.entropy.to_scalar::<f32>()?),
+                    (
+                        "forward",
+                        fwd.as_ref().map_or(Ok(0.0), |f| f.to_scalar::<f32>())?,
+                    ),
+                ];
+                for (name, v) in scalars {
+                    if !v.is_finite() {
+                        bail!(
+                            "the {name} loss is {v} at update {}; stopping. The last good checkpoint is {}",
+                            update + 1,
+                            state::checkpoint_dir(&opts.out).display()
+                        );
+                    }
+                }
+                let mut grads = total.backward()?;
+                let norm = nn::clip_grad_norm(&mut grads, &vars, p.max_grad_norm)?;
+                opt.step(&grads)?;
+                acc.add(&scalars, fwd.is_some(), l.approx_kl, l.clip_fraction, norm);
+            }
+        }
+
+        // 4. Log, checkpoint.
+        let done = update + 1;
+        let mut log = acc.log(
+            done,
+            env_steps,
+            per_update as f64 / t0.elapsed().as_secs_f64(),
+            &recent,
+            episodes,
+            opt.lr,
+        );
+        log.rollout_seconds = rollout_seconds;
+        log.learn_seconds = t0.elapsed().as_secs_f64() - rollout_seconds;
+        logs.append(&log, &recent, episodes)?;
+        bar.set_position(env_steps);
+        bar.set_message(format!(
+            "SR {} · ent {:.2}",
+            log.success_rate
+                .map_or("-".into(), |s| format!("{:.0}%", 100.0 * s)),
+            log.entropy
+        ));
+        if done % cfg.checkpoint_every == 0 || done == num_updates {
+            let st = TrainState {
+                update: done,
+                env_steps,
+                rng_word_pos: rng.get_word_pos(),
+                envs: envs.snapshot(),
+                next_start: next_start.clone(),
+                config: cfg.clone(),
+            };
+            let meta = CheckpointMeta {
+                step: done,
+                ..meta.clone()
+            };
+            state::save(
+                &opts.out,
+                &varmap,
+                &meta,
+                &cfg.env_config(),
+                &opt,
+                &rec,
+                &st,
+            )?;
+        }
+        last = Some(log);
+    }
+    bar.finish();
+    let summary = TrainSummary {
+        model: cfg.model.clone(),
+        updates: num_updates,
+        env_steps,
+        wall_seconds: started.elapsed().as_secs_f64(),
+        final_log: last,
+        checkpoint: state::checkpoint_dir(&opts.out),
+    };
+    dataset::manifest::write_json_atomic(&opts.out.join("train.json"), &summary)?;
+    Ok(summary)
+}
+
+/// Loads every parameter of `dir`'s weights whose name and shape match a
+/// variable of `varmap`; fails if none does.
+fn load_matching(dir: &Path, varmap: &candle_nn::VarMap, dev: &Device) -> Result<usize> {
+    let (weights, _) = crate::checkpoint::paths(dir);
+    let saved = candle_core::safetensors::load(&weights, dev)
+        .with_context(|| format!("--init: loading {}", weights.display()))?;
+    let data = varmap.data().lock().unwrap();
+    let mut n = 0;
+    for (name, var) in data.iter() {
+        if let Some(t) = saved.get(name) {
+            if t.dims() == var.dims() {
+                var.set(t)?;
+                n += 1;
+            }
+        }
+    }
+    if n == 0 {
+        bail!(
+            "--init {}: no parameter matches this model by name and shape",
+            weights.display()
+        );
+    }
+    Ok(n)
+}
+
+fn progress_bar(show: bool, total: u64, pos: u64) -> indicatif::ProgressBar {
+    let bar = if show {
+        indicatif::ProgressBar::new(total)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "train {bar:30} {human_pos}/{human_len} steps {per_sec} {msg} eta {eta}",
+        )
+        .unwrap(),
+    );
+    bar.set_position(pos);
+    bar
+}
+
+/// Means of the minibatch losses of one update.
+#[derive(Default)]
+struct Accum {
+    n: f32,
+    sums: [f32; 4],
+    fwd: bool,
+    kl: f32,
+    clip: f32,
+    norm: f32,
+}
+
+impl Accum {
+    fn add(&mut self, s: &[(&str, f32); 4], fwd: bool, kl: f32, clip: f32, norm: f64) {
+        self.n += 1.0;
+        for (i, (_, v)) in s.iter().enumerate() {
+            self.sums[i] += v;
+        }
+        self.fwd |= fwd;
+        self.kl += kl;
+        self.clip += clip;
+        self.norm += norm as f32;
+    }
+
+    fn log(
+        &self,
+        update: u64,
+        env_steps: u64,
+        sps: f64,
+        recent: &VecDeque<EpisodeStats>,
+        episodes: u64,
+        lr: f64,
+    ) -> UpdateLog {
+        let n = self.n.max(1.0);
+        let mean = |f: &dyn Fn(&EpisodeStats) -> Option<f32>| -> Option<f32> {
+            let v: Vec<f32> = recent.iter().filter_map(f).collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f32>() / v.len() as f32)
+        };
+        UpdateLog {
+            update,
+            env_steps,
+            steps_per_second: sps,
+            rollout_seconds: 0.0,
+            learn_seconds: 0.0,
+            success_rate: mean(&|e| Some(e.success as u8 as f32)),
+            spl: mean(&|e| e.spl),
+            episode_reward: mean(&|e| Some(e.reward)),
+            episode_length: mean(&|e| Some(e.length as f32)),
+            episodes,
+            policy_loss: self.sums[0] / n,
+            value_loss: self.sums[1] / n,
+            entropy: self.sums[2] / n,
+            forward_loss: self.fwd.then(|| self.sums[3] / n),
+            approx_kl: self.kl / n,
+            clip_fraction: self.clip / n,
+            grad_norm: self.norm / n,
+            lr,
+        }
+    }
+}
+
+/// `metrics.jsonl` (the record) and `metrics.csv`. On resume both are cut
+/// back to the checkpoint's update, so a resumed run's files equal an
+/// uninterrupted run's (timings aside); the recent-episode window is kept
+/// in `episodes.jsonl` for the same reason.
+struct MetricsFiles {
+    jsonl: std::fs::File,
+    csv: csv::Writer<std::fs::File>,
+    window: std::fs::File,
+    recent_episodes: VecDeque<EpisodeStats>,
+    episodes: u64,
+}
+
+#[derive(Serialize, Deserialize)]
+struct WindowLine {
+    update: u64,
+    episodes: u64,
+    recent: Vec<EpisodeStats>,
+}
+
+impl MetricsFiles {
+    fn open(out: &Path, keep_until: u64) -> Result<MetricsFiles> {
+        let jp = out.join("metrics.jsonl");
+        let wp = out.join("window.jsonl");
+        let read = |p: &Path| -> Result<Vec<String>> {
+            Ok(match std::fs::read_to_string(p) {
+                Ok(s) => s.lines().map(str::to_string).collect(),
+                Err(_) => Vec::new(),
+            })
+        };
+        let mut kept: Vec<UpdateLog> = Vec::new();
+        for (i, line) in read(&jp)?.iter().enumerate() {
+            let l: UpdateLog = serde_json::from_str(line)
+                .with_context(|| format!("{} line {}", jp.display(), i + 1))?;
+            if l.update <= keep_until {
+                kept.push(l);
+            }
+        }
+        let mut window = None;
+        let mut kept_w = Vec::new();
+        for (i, line) in read(&wp)?.iter().enumerate() {
+            let w: WindowLine = serde_json::from_str(line)
+                .with_context(|| format!("{} line {}", wp.display(), i + 1))?;
+            if w.update <= keep_until {
+                kept_w.push(line.clone());
+                window = Some(w);
+            }
+        }
+        if keep_until > 0 && window.as_ref().map(|w| w.update) != Some(keep_until) {
+            bail!(
+                "{}: no record of update {keep_until}; the run's files do not match its checkpoint",
+                wp.display()
+            );
+        }
+        let mut jsonl = std::fs::File::create(&jp)?;
+        for l in &kept {
+            writeln!(jsonl, "{}", serde_json::to_string(l)?)?;
+        }
+        let mut csv = csv::Writer::from_path(out.join("metrics.csv"))?;
+        for l in &kept {
+            csv.serialize(l)?;
+        }
+        csv.flush()?;
+        let mut wf = std::fs::File::create(&wp)?;
+        for l in &kept_w {
+            writeln!(wf, "{l}")?;
+        }
+        let (recent, episodes) =
+            window.map_or((VecDeque::new(), 0), |w| (w.recent.into(), w.episodes));
+        Ok(MetricsFiles {
+            jsonl,
+            csv,
+            window: wf,
+            recent_episodes: recent,
+            episodes,
+        })
+    }
+
+    fn append(
+        &mut self,
+        l: &UpdateLog,
+        recent: &VecDeque<EpisodeStats>,
+        episodes: u64,
+    ) -> Result<()> {
+        writeln!(self.jsonl, "{}", serde_json::to_string(l)?)?;
+        self.csv.serialize(l)?;
+        self.csv.flush()?;
+        let w = WindowLine {
+            update: l.update,
+            episodes,
+            recent: recent.iter().copied().collect(),
+        };
+        writeln!(self.window, "{}", serde_json::to_string(&w)?)?;
+        Ok(())
+    }
+}
