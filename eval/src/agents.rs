@@ -1,0 +1,290 @@
+//! Who acts in an evaluation: a trained policy (any model, through the
+//! `Policy` trait), the drift-aware scripted oracle, or a uniform-random
+//! agent. All run through the same evaluator, so the oracle and random rows
+//! check the evaluator itself and serve as reference rows.
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use render::envs::nav::NavObs;
+use render::envs::particle::{scripted, ParticleConfig, ParticleTask};
+use render::tasks::NavSim;
+use train::models::ModelConfig;
+use train::policy::{Policy, RecState};
+
+/// What the agents see of the running environments this step; one entry
+/// per environment slot, `None`/inactive where no episode runs.
+pub enum View<'a> {
+    Nav {
+        obs: &'a [Option<NavObs>],
+        sims: &'a [Option<&'a NavSim>],
+    },
+    Particle {
+        /// `slots × dim` row-major (rows of inactive slots are ignored).
+        states: &'a [f32],
+        dim: usize,
+        /// Each slot's rotation drift, degrees (what the oracle knows).
+        drifts: &'a [f32],
+        config: &'a ParticleConfig,
+        task: ParticleTask,
+    },
+}
+
+impl View<'_> {
+    pub fn slots(&self) -> usize {
+        match self {
+            View::Nav { obs, .. } => obs.len(),
+            View::Particle { drifts, .. } => drifts.len(),
+        }
+    }
+}
+
+/// The action embeddings of a step, `[slots, actions, dim]` row-major.
+#[derive(Clone, Debug)]
+pub struct Embeddings {
+    pub data: Vec<f32>,
+    pub actions: usize,
+    pub dim: usize,
+}
+
+impl Embeddings {
+    /// Slot `i`'s `actions × dim` block.
+    pub fn slot(&self, i: usize) -> &[f32] {
+        let n = self.actions * self.dim;
+        &self.data[i * n..(i + 1) * n]
+    }
+}
+
+/// One step's choices: an action per slot (0 for inactive slots, which
+/// the environment ignores) and, for models that have them, the action
+/// embeddings the choice was made from.
+pub struct Decision {
+    pub actions: Vec<usize>,
+    pub embeddings: Option<Embeddings>,
+}
+
+pub trait Agent {
+    /// Model name of a policy ("aap", ...) or "oracle" / "random".
+    fn name(&self) -> &str;
+    /// Environment `env` starts a new episode.
+    fn begin_episode(&mut self, env: usize) -> Result<()>;
+    /// Chooses the actions of the active slots. `rngs[i]` is the
+    /// per-episode generator of slot `i` (None where inactive): drawing only
+    /// from it keeps results independent of batching.
+    fn act(&mut self, view: &View, rngs: &mut [Option<ChaCha8Rng>]) -> Result<Decision>;
+}
+
+/// Samples an index from `softmax(logits)` with one uniform draw.
+pub fn sample_softmax(logits: &[f32], rng: &mut ChaCha8Rng) -> Result<usize> {
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    if !max.is_finite() || logits.iter().any(|l| l.is_nan()) {
+        bail!("policy logits are not finite: {logits:?}");
+    }
+    let w: Vec<f64> = logits.iter().map(|&l| ((l - max) as f64).exp()).collect();
+    let total: f64 = w.iter().sum();
+    let mut u = rng.random::<f64>() * total;
+    for (i, &x) in w.iter().enumerate() {
+        if u < x {
+            return Ok(i);
+        }
+        u -= x;
+    }
+    Ok(w.len() - 1)
+}
+
+/// A trained (or untrained) model acting by sampling from its logits.
+pub struct PolicyAgent {
+    name: String,
+    policy: Box<dyn Policy>,
+    config: ModelConfig,
+    state: RecState,
+    device: Device,
+}
+
+impl PolicyAgent {
+    /// A policy over `slots` environments, recurrent state zeroed.
+    pub fn new(
+        name: &str,
+        policy: Box<dyn Policy>,
+        config: ModelConfig,
+        slots: usize,
+    ) -> Result<PolicyAgent> {
+        let state = policy.initial_state(slots)?;
+        Ok(PolicyAgent {
+            name: name.to_string(),
+            policy,
+            config,
+            state,
+            device: Device::Cpu,
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+}
+
+impl Agent for PolicyAgent {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn begin_episode(&mut self, env: usize) -> Result<()> {
+        Ok(self.state.reset_env(env)?)
+    }
+
+    fn act(&mut self, view: &View, rngs: &mut [Option<ChaCha8Rng>]) -> Result<Decision> {
+        let tensors = match view {
+            View::Nav { obs, .. } => {
+                let blank = NavObs {
+                    rgb: Vec::new(),
+                    depth: None,
+                    gps_compass: [0.0; 2],
+                    target: None,
+                };
+                let refs: Vec<&NavObs> = obs.iter().map(|o| o.as_ref().unwrap_or(&blank)).collect();
+                train::obs::nav_obs_tensors(&refs, &self.config, &self.device)?
+            }
+            View::Particle { states, .. } => {
+                train::obs::state_obs_tensors(states, &self.config, &self.device)?
+            }
+        };
+        let (out, next) = self.policy.step(&tensors.as_obs(), &self.state)?;
+        self.state = next;
+        let logits = out.logits.to_vec2::<f32>()?;
+        let mut actions = vec![0usize; logits.len()];
+        for (i, rng) in rngs.iter_mut().enumerate() {
+            if let Some(rng) = rng {
+                actions[i] = sample_softmax(&logits[i], rng)
+                    .with_context(|| format!("{} in environment slot {i}", self.name))?;
+            }
+        }
+        let a: Vec<u32> = actions.iter().map(|&a| a as u32).collect();
+        let a = Tensor::from_vec(a, actions.len(), &self.device)?;
+        self.policy.record_actions(&mut self.state, &a)?;
+        let embeddings = match out.embeddings {
+            Some(e) => {
+                let (_, n, d) = e.dims3()?;
+                Some(Embeddings {
+                    data: e.flatten_all()?.to_vec1::<f32>()?,
+                    actions: n,
+                    dim: d,
+                })
+            }
+            None => None,
+        };
+        Ok(Decision {
+            actions,
+            embeddings,
+        })
+    }
+}
+
+/// The drift-aware scripted oracle (navigation: `oracle_action`; particle:
+/// the scripted PointNav / ObjectPush controllers).
+#[derive(Default)]
+pub struct OracleAgent {
+    pushers: Vec<scripted::ScriptedPusher>,
+}
+
+impl Agent for OracleAgent {
+    fn name(&self) -> &str {
+        "oracle"
+    }
+
+    fn begin_episode(&mut self, env: usize) -> Result<()> {
+        if self.pushers.len() <= env {
+            self.pushers.resize_with(env + 1, Default::default);
+        }
+        self.pushers[env].reset();
+        Ok(())
+    }
+
+    fn act(&mut self, view: &View, rngs: &mut [Option<ChaCha8Rng>]) -> Result<Decision> {
+        let mut actions = vec![0; view.slots()];
+        for (i, a) in actions.iter_mut().enumerate() {
+            if rngs[i].is_none() {
+                continue;
+            }
+            *a = match view {
+                View::Nav { sims, .. } => match sims[i] {
+                    Some(sim) => render::tasks::oracle::oracle_action(sim),
+                    None => 0,
+                },
+                View::Particle {
+                    states,
+                    dim,
+                    drifts,
+                    config,
+                    task,
+                } => {
+                    let obs = &states[i * dim..(i + 1) * dim];
+                    match task {
+                        ParticleTask::PointNav => {
+                            scripted::pointnav_action(obs, drifts[i], config)
+                        }
+                        ParticleTask::ObjectPush => {
+                            if self.pushers.len() <= i {
+                                self.pushers.resize_with(i + 1, Default::default);
+                            }
+                            self.pushers[i].act(obs, drifts[i], config)
+                        }
+                    }
+                }
+            };
+        }
+        Ok(Decision {
+            actions,
+            embeddings: None,
+        })
+    }
+}
+
+/// Uniformly random actions (`End` included in navigation).
+pub struct RandomAgent {
+    pub num_actions: usize,
+}
+
+impl Agent for RandomAgent {
+    fn name(&self) -> &str {
+        "random"
+    }
+
+    fn begin_episode(&mut self, _env: usize) -> Result<()> {
+        Ok(())
+    }
+
+    fn act(&mut self, view: &View, rngs: &mut [Option<ChaCha8Rng>]) -> Result<Decision> {
+        let mut actions = vec![0; view.slots()];
+        for (a, rng) in actions.iter_mut().zip(rngs.iter_mut()) {
+            if let Some(rng) = rng {
+                *a = rng.random_range(0..self.num_actions);
+            }
+        }
+        Ok(Decision {
+            actions,
+            embeddings: None,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn softmax_sampling_follows_the_probabilities() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let logits = [0.0f32, (3.0f32).ln(), f32::NEG_INFINITY];
+        let mut counts = [0usize; 3];
+        for _ in 0..4000 {
+            counts[sample_softmax(&logits, &mut rng).unwrap()] += 1;
+        }
+        assert_eq!(counts[2], 0);
+        let p1 = counts[1] as f64 / 4000.0;
+        assert!((p1 - 0.75).abs() < 0.03, "{counts:?}");
+        assert!(sample_softmax(&[f32::NAN, 0.0], &mut rng).is_err());
+    }
+}

@@ -1,0 +1,441 @@
+//! `aap eval`: which agents, which splits, replay them all, aggregate and
+//! write the result files.
+
+use crate::agents::{Agent, OracleAgent, PolicyAgent, RandomAgent};
+use crate::metrics::{AggregateMetrics, SplitMetrics};
+use crate::probe::{self, ProbeSample};
+use crate::replay::{self, NavContext, ReplayOptions, SplitRun};
+use crate::results::{EnvKind, EvalResults, SplitResult, FORMAT_VERSION, SOFT_SPL_NOTE};
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use render::camera::Camera;
+use render::envs::particle::{ParticleConfig, ParticleSpec, ParticleTask};
+use render::sim::{read_specs, EpisodeSpec};
+use render::tasks::TaskConfig;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use train::envcfg::EnvConfig;
+use train::models::{InputKind, ModelConfig};
+
+/// Who is evaluated.
+#[derive(Clone, Debug)]
+pub enum AgentSpec {
+    /// One or more checkpoint folders of the same model (e.g. 3 seeds).
+    Checkpoints(Vec<PathBuf>),
+    /// The drift-aware scripted oracle.
+    Oracle,
+    /// Uniformly random actions.
+    Random,
+}
+
+/// Which episodes.
+#[derive(Clone, Debug)]
+pub enum SplitSource {
+    /// Spec files `DIR/NAME.jsonl`; no names: every `test_*` split in DIR.
+    Nav { dir: PathBuf, names: Vec<String> },
+    /// Particle splits at these rotation drifts (degrees).
+    Particle { drifts: Vec<f32> },
+}
+
+#[derive(Clone, Debug)]
+pub struct EvalConfig {
+    pub agent: AgentSpec,
+    pub splits: SplitSource,
+    /// First N episodes of each split (navigation default: all; particle: 100).
+    pub episodes: Option<usize>,
+    pub replay: ReplayOptions,
+    /// Scripted agents in navigation: the camera size (they do not look).
+    pub scripted_camera: Camera,
+    /// Scripted agents in the particle env: the task.
+    pub scripted_particle_task: ParticleTask,
+    pub progress: bool,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            agent: AgentSpec::Oracle,
+            splits: SplitSource::Particle { drifts: Vec::new() },
+            episodes: None,
+            replay: ReplayOptions::default(),
+            scripted_camera: Camera::with_size(64, 64),
+            scripted_particle_task: ParticleTask::PointNav,
+            progress: false,
+        }
+    }
+}
+
+/// A loaded checkpoint with the environment it asks for.
+struct Loaded {
+    dir: PathBuf,
+    model: String,
+    config: ModelConfig,
+    policy: Box<dyn train::policy::Policy>,
+    env: EnvConfig,
+}
+
+/// The environment a checkpoint evaluates in: its `env.json`, else the
+/// defaults for its input (a camera of the model's size, hfov 79; or the
+/// particle task its state width implies).
+fn env_of(dir: &Path, cfg: &ModelConfig) -> Result<EnvConfig> {
+    if let Some(e) = EnvConfig::load(dir)? {
+        return Ok(e);
+    }
+    Ok(match cfg.input {
+        InputKind::Visual { width, height } => EnvConfig::Nav {
+            task: TaskConfig::default(),
+            camera: Camera::with_size(width as u32, height as u32),
+        },
+        InputKind::State { dim } => {
+            let task = [ParticleTask::PointNav, ParticleTask::ObjectPush]
+                .into_iter()
+                .find(|t| t.obs_dim() == dim)
+                .with_context(|| {
+                    format!(
+                        "{}: a state model of width {dim} and no env.json: which particle task?",
+                        dir.display()
+                    )
+                })?;
+            EnvConfig::Particle {
+                task,
+                config: ParticleConfig::default(),
+            }
+        }
+    })
+}
+
+fn load(dir: &Path) -> Result<Loaded> {
+    let l = train::checkpoint::load_policy(dir, &Device::Cpu)?;
+    let env = env_of(dir, &l.meta.config)?;
+    Ok(Loaded {
+        dir: dir.to_path_buf(),
+        model: l.meta.model,
+        config: l.meta.config,
+        policy: l.policy,
+        env,
+    })
+}
+
+/// The spec files of the requested splits, each capped at `episodes`.
+pub fn nav_splits(
+    dir: &Path,
+    names: &[String],
+    episodes: Option<usize>,
+) -> Result<Vec<(String, PathBuf, Vec<EpisodeSpec>)>> {
+    let available = || -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir)
+            .into_iter()
+            .flatten()
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "jsonl"))
+            .filter_map(|p| p.file_stem().map(|s| s.to_string_lossy().into_owned()))
+            .collect();
+        v.sort();
+        v
+    };
+    if !dir.is_dir() {
+        bail!("splits folder {} does not exist", dir.display());
+    }
+    let names: Vec<String> = if names.is_empty() {
+        let v: Vec<String> = available()
+            .into_iter()
+            .filter(|n| n.starts_with("test_"))
+            .collect();
+        if v.is_empty() {
+            bail!(
+                "{}: no test_*.jsonl split files (write them with `aap dataset splits`)",
+                dir.display()
+            );
+        }
+        v
+    } else {
+        names.to_vec()
+    };
+    names
+        .into_iter()
+        .map(|name| {
+            let file = dir.join(format!("{name}.jsonl"));
+            if !file.is_file() {
+                bail!(
+                    "split {name:?}: {} does not exist (available: {})",
+                    file.display(),
+                    available().join(", ")
+                );
+            }
+            let mut specs = read_specs(&file)?;
+            if let Some(n) = episodes {
+                specs.truncate(n);
+            }
+            if specs.is_empty() {
+                bail!("split {name:?}: {} holds no episodes", file.display());
+            }
+            Ok((name, file, specs))
+        })
+        .collect()
+}
+
+/// One shared value, if all agree.
+fn common(v: impl Iterator<Item = f32>) -> Option<f32> {
+    let mut it = v.peekable();
+    let first = *it.peek()?;
+    it.all(|x| x == first).then_some(first)
+}
+
+enum Splits {
+    Nav {
+        ctx: NavContext,
+        splits: Vec<(String, PathBuf, Vec<EpisodeSpec>)>,
+    },
+    Particle {
+        config: ParticleConfig,
+        splits: Vec<(String, Vec<ParticleSpec>)>,
+    },
+}
+
+impl Splits {
+    fn episodes(&self) -> usize {
+        match self {
+            Splits::Nav { splits, .. } => splits.iter().map(|s| s.2.len()).sum(),
+            Splits::Particle { splits, .. } => splits.iter().map(|s| s.1.len()).sum(),
+        }
+    }
+}
+
+/// Runs the evaluation; `out` receives the result files.
+pub fn evaluate(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
+    let t0 = Instant::now();
+    let loaded: Vec<Loaded> = match &cfg.agent {
+        AgentSpec::Checkpoints(dirs) => {
+            if dirs.is_empty() {
+                bail!("no checkpoint given");
+            }
+            dirs.iter().map(|d| load(d)).collect::<Result<_>>()?
+        }
+        _ => Vec::new(),
+    };
+    if let Some(first) = loaded.first() {
+        for l in &loaded[1..] {
+            if l.model != first.model || l.env != first.env || l.config.input != first.config.input
+            {
+                bail!(
+                    "{}: model {:?} with env {:?} differs from {} ({:?}, {:?}); \
+                     checkpoints evaluated together must share model and environment",
+                    l.dir.display(),
+                    l.model,
+                    l.env,
+                    first.dir.display(),
+                    first.model,
+                    first.env
+                );
+            }
+        }
+    }
+    let model = match (&cfg.agent, loaded.first()) {
+        (AgentSpec::Oracle, _) => "oracle".to_string(),
+        (AgentSpec::Random, _) => "random".to_string(),
+        (_, Some(l)) => l.model.clone(),
+        (_, None) => unreachable!("checked above"),
+    };
+    let env = loaded.first().map(|l| l.env.clone());
+    let splits = match (&cfg.splits, &env) {
+        (SplitSource::Nav { .. }, Some(EnvConfig::Particle { .. })) => bail!(
+            "{}: a particle checkpoint; evaluate it with --particle-drifts",
+            loaded[0].dir.display()
+        ),
+        (SplitSource::Particle { .. }, Some(EnvConfig::Nav { .. })) => bail!(
+            "{}: a navigation checkpoint; evaluate it with --splits",
+            loaded[0].dir.display()
+        ),
+        (SplitSource::Nav { dir, names }, env) => {
+            let (task, camera) = match env {
+                Some(EnvConfig::Nav { task, camera }) => (task.clone(), *camera),
+                _ => (TaskConfig::default(), cfg.scripted_camera),
+            };
+            Splits::Nav {
+                splits: nav_splits(dir, names, cfg.episodes)?,
+                ctx: NavContext::new(task, camera)?,
+            }
+        }
+        (SplitSource::Particle { drifts }, env) => {
+            if drifts.is_empty() {
+                bail!("no particle drifts given");
+            }
+            let (task, config) = match env {
+                Some(EnvConfig::Particle { task, config }) => (*task, config.clone()),
+                _ => (cfg.scripted_particle_task, ParticleConfig::default()),
+            };
+            let n = cfg.episodes.unwrap_or(100);
+            let splits = drifts
+                .iter()
+                .map(|&d| {
+                    let name = replay::particle_split_name(d);
+                    let specs = replay::particle_specs(task, d, n, cfg.replay.seed, &name);
+                    (name, specs)
+                })
+                .collect();
+            Splits::Particle { config, splits }
+        }
+    };
+    let runs_per_agent = loaded.len().max(1);
+    let bar = if cfg.progress {
+        ProgressBar::new((splits.episodes() * runs_per_agent) as u64).with_style(
+            ProgressStyle::with_template(
+                "{msg:24} [{bar:32}] {pos}/{len} episodes {per_sec} eta {eta}",
+            )
+            .expect("template")
+            .progress_chars("=> "),
+        )
+    } else {
+        ProgressBar::hidden()
+    };
+    // runs[agent][split]
+    let mut runs: Vec<Vec<SplitRun>> = Vec::new();
+    let mut agents: Vec<Box<dyn Agent>> = Vec::new();
+    for l in loaded {
+        agents.push(Box::new(PolicyAgent::new(
+            &l.model,
+            l.policy,
+            l.config,
+            cfg.replay.envs.max(1),
+        )?));
+    }
+    match &cfg.agent {
+        AgentSpec::Oracle => agents.push(Box::new(OracleAgent::default())),
+        AgentSpec::Random => agents.push(Box::new(RandomAgent {
+            num_actions: match &splits {
+                Splits::Nav { .. } => render::sim::NUM_ACTIONS,
+                Splits::Particle { .. } => render::envs::particle::NUM_ACTIONS,
+            },
+        })),
+        AgentSpec::Checkpoints(_) => {}
+    }
+    for (k, agent) in agents.iter_mut().enumerate() {
+        let mut per_split = Vec::new();
+        // Probe only the first checkpoint: one embedding space per report panel.
+        let mut opts = cfg.replay.clone();
+        if k > 0 {
+            opts.probe_episodes = 0;
+        }
+        match &splits {
+            Splits::Nav { ctx, splits } => {
+                for (name, _, specs) in splits {
+                    bar.set_message(name.clone());
+                    per_split.push(replay::replay_nav(
+                        ctx,
+                        agent.as_mut(),
+                        name,
+                        specs,
+                        &opts,
+                        &bar,
+                    )?);
+                }
+            }
+            Splits::Particle { config, splits } => {
+                for (name, specs) in splits {
+                    bar.set_message(name.clone());
+                    per_split.push(replay::replay_particle(
+                        config,
+                        agent.as_mut(),
+                        name,
+                        specs,
+                        &opts,
+                        &bar,
+                    )?);
+                }
+            }
+        }
+        runs.push(per_split);
+    }
+    bar.finish_and_clear();
+    let checkpoints: Vec<String> = match &cfg.agent {
+        AgentSpec::Checkpoints(d) => d.iter().map(|p| p.display().to_string()).collect(),
+        _ => Vec::new(),
+    };
+    let steps = runs.iter().flatten().map(|r| r.steps).sum();
+    let samples: Vec<ProbeSample> = runs[0].iter().flat_map(|r| r.probe.clone()).collect();
+    let particle = matches!(splits, Splits::Particle { .. });
+    let probe = (!samples.is_empty()).then(|| {
+        probe::build(
+            &samples,
+            cfg.replay.probe_step,
+            checkpoints.first().map_or("", String::as_str),
+            particle,
+        )
+    });
+    let meta: Vec<(String, String, Option<f32>, Option<f32>, u16)> = match &splits {
+        Splits::Nav { splits, .. } => splits
+            .iter()
+            .map(|(name, file, specs)| {
+                (
+                    name.clone(),
+                    file.display().to_string(),
+                    common(specs.iter().map(|s| s.drift_m)),
+                    common(specs.iter().map(|s| s.drift_r)),
+                    specs.iter().fold(0u16, |a, s| a | s.disabled),
+                )
+            })
+            .collect(),
+        Splits::Particle { splits, .. } => splits
+            .iter()
+            .map(|(name, specs)| {
+                (
+                    name.clone(),
+                    format!("{:?} at fixed drift, seed {}", specs[0].task, cfg.replay.seed),
+                    None,
+                    common(specs.iter().map(|s| s.drift_deg)),
+                    0,
+                )
+            })
+            .collect(),
+    };
+    let split_results = meta
+        .into_iter()
+        .enumerate()
+        .map(|(j, (name, source, drift_m, drift_r, disabled))| {
+            let per_checkpoint: Vec<SplitMetrics> = runs
+                .iter()
+                .map(|r| SplitMetrics::from_records(&r[j].records))
+                .collect();
+            SplitResult {
+                name,
+                source,
+                drift_m,
+                drift_r,
+                disabled,
+                aggregate: AggregateMetrics::across(&per_checkpoint),
+                per_checkpoint,
+                episodes: runs.iter().map(|r| r[j].records.clone()).collect(),
+                trajectories: runs[0][j].trajectories.clone(),
+            }
+        })
+        .collect();
+    let (camera, task) = match &splits {
+        Splits::Nav { ctx, .. } => (Some(ctx.camera), Some(ctx.task.clone())),
+        Splits::Particle { .. } => (None, None),
+    };
+    let results = EvalResults {
+        format_version: FORMAT_VERSION,
+        model,
+        env: if particle {
+            EnvKind::Particle
+        } else {
+            EnvKind::Nav
+        },
+        checkpoints,
+        seed: cfg.replay.seed,
+        camera,
+        task,
+        soft_spl_note: SOFT_SPL_NOTE.into(),
+        std_note: format!(
+            "Mean ± sample std (n - 1) over {} checkpoint(s); actions sampled from softmax(logits)",
+            runs_per_agent
+        ),
+        splits: split_results,
+        probe,
+        steps,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    results.write(out)?;
+    Ok(results)
+}

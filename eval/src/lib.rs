@@ -1,0 +1,28 @@
+//! Evaluation: replay the held-out drift splits with any trained model (or
+//! the scripted oracle / a random agent), aggregate the paper's metrics
+//! (SR, SPL, clamped soft-SPL, episode length, reward, final distance; ADR
+//! and DAU on disabled-action splits) per split and as mean ± std across
+//! checkpoints, write them as JSON / CSV / markdown, and turn one result
+//! folder per model into a self-contained HTML report with plots, top-down
+//! trajectory maps, frame strips and the action-embedding probe.
+//!
+//! Depends on `train` (models, checkpoints, observation tensors), `dataset`
+//! (atomic writes) and `render` (environments, oracle, renderer). Only the
+//! `aap` CLI depends on it.
+//!
+//! - [`agents`]: who acts (policy through the `Policy` trait, oracle, random).
+//! - [`replay`]: one split replayed exactly, per-episode RNG.
+//! - [`metrics`]: episode records → split metrics → mean ± std.
+//! - [`results`]: the result files.
+//! - [`evaluate`]: `aap eval` end to end.
+//! - [`probe`]: PCA of action embeddings labelled by true effect.
+
+pub mod agents;
+pub mod evaluate;
+pub mod metrics;
+pub mod probe;
+pub mod replay;
+pub mod results;
+
+pub use evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
+pub use results::EvalResults;

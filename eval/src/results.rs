@@ -1,0 +1,253 @@
+//! What an evaluation writes: `results.json` (everything: per split, per
+//! checkpoint, aggregate, per-episode records, example trajectories, the
+//! embedding probe), `results.csv` and `results.md`. Files are written
+//! atomically (temporary name, fsync, rename).
+
+use crate::metrics::{is_percent, AggregateMetrics, EpisodeRecord, SplitMetrics, METRICS};
+use crate::probe::Probe;
+use anyhow::{bail, Context, Result};
+use render::camera::{Camera, Pose};
+use render::sim::EpisodeSpec;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::Path;
+
+pub const FORMAT_VERSION: u32 = 1;
+pub const RESULTS_JSON: &str = "results.json";
+pub const RESULTS_CSV: &str = "results.csv";
+pub const RESULTS_MD: &str = "results.md";
+
+/// How soft-SPL is computed, stated in every result file.
+pub const SOFT_SPL_NOTE: &str =
+    "soft-SPL clamps its progress term at 0 (Habitat's definition; the reference code does not)";
+
+/// One navigation episode's path, kept for the report's maps and frames.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Trajectory {
+    pub spec: EpisodeSpec,
+    /// The start pose, then the pose after every step.
+    pub poses: Vec<Pose>,
+    pub actions: Vec<u8>,
+    pub success: bool,
+}
+
+/// Which environment a result comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EnvKind {
+    Nav,
+    Particle,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SplitResult {
+    /// The split's name (its spec file's stem, or `particle_dr_+120`).
+    pub name: String,
+    /// Where its specs came from (navigation: the spec file).
+    pub source: String,
+    /// The movement drift shared by all its episodes, if they share one.
+    pub drift_m: Option<f32>,
+    /// The rotation drift shared by all its episodes, if they share one.
+    pub drift_r: Option<f32>,
+    /// Union of the disabled-action bitmasks of its episodes.
+    pub disabled: u16,
+    pub per_checkpoint: Vec<SplitMetrics>,
+    pub aggregate: AggregateMetrics,
+    /// `[checkpoint][episode]`, in spec order.
+    pub episodes: Vec<Vec<EpisodeRecord>>,
+    /// The first checkpoint's first few episodes.
+    pub trajectories: Vec<Trajectory>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalResults {
+    pub format_version: u32,
+    /// The model name from the checkpoints ("aap", ...) or "oracle"/"random".
+    pub model: String,
+    pub env: EnvKind,
+    /// Checkpoint folders (empty for scripted agents).
+    pub checkpoints: Vec<String>,
+    pub seed: u64,
+    /// Navigation only: the camera the agent saw through.
+    pub camera: Option<Camera>,
+    /// Navigation only: the task rules.
+    pub task: Option<render::tasks::TaskConfig>,
+    pub soft_spl_note: String,
+    pub std_note: String,
+    pub splits: Vec<SplitResult>,
+    pub probe: Option<Probe>,
+    /// Environment steps taken (all checkpoints).
+    pub steps: u64,
+    /// Wall-clock seconds of the run; not written (results files are
+    /// identical across reruns).
+    #[serde(skip)]
+    pub seconds: f64,
+}
+
+impl EvalResults {
+    pub fn split(&self, name: &str) -> Option<&SplitResult> {
+        self.splits.iter().find(|s| s.name == name)
+    }
+
+    /// Reads `dir/results.json` (or the file itself), refusing other versions.
+    pub fn load(path: &Path) -> Result<EvalResults> {
+        let file = if path.is_dir() {
+            path.join(RESULTS_JSON)
+        } else {
+            path.to_path_buf()
+        };
+        let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+        let v: serde_json::Value = serde_json::from_slice(&bytes)
+            .with_context(|| format!("{}: not JSON", file.display()))?;
+        match v.get("format_version").and_then(|v| v.as_u64()) {
+            Some(v) if v == FORMAT_VERSION as u64 => {}
+            Some(v) => bail!(
+                "{}: format_version {v} but this build reads {FORMAT_VERSION}",
+                file.display()
+            ),
+            None => bail!("{}: field `format_version` is missing", file.display()),
+        }
+        serde_json::from_value(v)
+            .with_context(|| format!("{}: not an evaluation result", file.display()))
+    }
+
+    /// Writes the three result files into `dir`.
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        dataset::manifest::write_json_atomic(&dir.join(RESULTS_JSON), self)?;
+        write_atomic(&dir.join(RESULTS_CSV), self.csv().as_bytes())?;
+        write_atomic(&dir.join(RESULTS_MD), self.markdown().as_bytes())
+    }
+
+    /// One row per split and checkpoint, then `mean` and `std` rows per split.
+    pub fn csv(&self) -> String {
+        let mut s = String::from("model,split,checkpoint,episodes");
+        for (m, _) in METRICS {
+            s.push(',');
+            s.push_str(m);
+        }
+        s.push('\n');
+        let cell = |v: Option<f64>| v.map(|v| format!("{v:.6}")).unwrap_or_default();
+        for split in &self.splits {
+            for (k, m) in split.per_checkpoint.iter().enumerate() {
+                let ck = self
+                    .checkpoints
+                    .get(k)
+                    .cloned()
+                    .unwrap_or_else(|| self.model.clone());
+                s.push_str(&format!(
+                    "{},{},{},{}",
+                    self.model,
+                    split.name,
+                    csv_field(&ck),
+                    m.episodes
+                ));
+                for (name, _) in METRICS {
+                    s.push(',');
+                    s.push_str(&cell(m.get(name)));
+                }
+                s.push('\n');
+            }
+            let episodes = split.per_checkpoint[0].episodes;
+            for (row, pick) in [("mean", 0), ("std", 1)] {
+                s.push_str(&format!("{},{},{row},{episodes}", self.model, split.name));
+                for (name, _) in METRICS {
+                    s.push(',');
+                    let v = split
+                        .aggregate
+                        .get(name)
+                        .map(|a| if pick == 0 { a.mean } else { a.std });
+                    s.push_str(&cell(v));
+                }
+                s.push('\n');
+            }
+        }
+        s
+    }
+
+    /// A markdown table of mean ± std per split.
+    pub fn markdown(&self) -> String {
+        let n = self.checkpoints.len().max(1);
+        let mut s = format!(
+            "# Evaluation: {}\n\n{} checkpoint(s), seed {}. {}. {}.\n\n| split | episodes |",
+            self.model, n, self.seed, self.std_note, self.soft_spl_note
+        );
+        for (_, title) in METRICS {
+            s.push_str(&format!(" {title} |"));
+        }
+        s.push_str("\n|---|---|");
+        for _ in METRICS {
+            s.push_str("---|");
+        }
+        s.push('\n');
+        for split in &self.splits {
+            s.push_str(&format!(
+                "| {} | {} |",
+                split.name, split.per_checkpoint[0].episodes
+            ));
+            for (name, _) in METRICS {
+                let v = split
+                    .aggregate
+                    .get(name)
+                    .map(|a| a.show(is_percent(name)))
+                    .unwrap_or_else(|| "–".into());
+                s.push_str(&format!(" {v} |"));
+            }
+            s.push('\n');
+        }
+        s
+    }
+
+    /// A short machine-readable summary (what `aap eval` prints).
+    pub fn summary(&self, out: &Path) -> serde_json::Value {
+        let splits: serde_json::Map<String, serde_json::Value> = self
+            .splits
+            .iter()
+            .map(|s| {
+                let mut m = serde_json::Map::new();
+                m.insert("episodes".into(), s.per_checkpoint[0].episodes.into());
+                for (name, _) in METRICS {
+                    if let Some(a) = s.aggregate.get(name) {
+                        m.insert(name.into(), serde_json::json!({"mean": a.mean, "std": a.std}));
+                    }
+                }
+                (s.name.clone(), serde_json::Value::Object(m))
+            })
+            .collect();
+        let files: Vec<String> = [RESULTS_JSON, RESULTS_CSV, RESULTS_MD]
+            .iter()
+            .map(|f| out.join(f).display().to_string())
+            .collect();
+        serde_json::json!({
+            "model": self.model,
+            "checkpoints": self.checkpoints,
+            "steps": self.steps,
+            "seconds": self.seconds,
+            "steps_per_second": self.steps as f64 / self.seconds.max(1e-9),
+            "files": files,
+            "splits": splits,
+        })
+    }
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+/// Writes `bytes` under a temporary name, fsyncs, then renames.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(".tmp");
+    let tmp = path.with_file_name(name);
+    {
+        let mut f =
+            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))
+}
