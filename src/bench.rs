@@ -27,6 +27,23 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Evaluation env steps/s: an untrained model (default ModelConfig)
+    /// against the oracle, same episodes.
+    Eval {
+        /// Default: the first shipped training scene.
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        #[arg(long, default_value = "aap")]
+        model: String,
+        #[arg(long, default_value_t = 8)]
+        envs: usize,
+        #[arg(long, default_value_t = 32)]
+        episodes: usize,
+        #[arg(long, default_value_t = 64)]
+        resolution: u32,
+        #[arg(long)]
+        json: bool,
+    },
     /// Simulator steps/s: navigation without and with rendering, particle env.
     Sim {
         /// Default: the first shipped training scene.
@@ -92,6 +109,32 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
                     println!(
                         "  {0}x{0} {1:>4} episodes {2:>6} frames  {3:>7.0} frames/s  render-only {4:>6.0}/s  ratio {5:.2}  peak RSS {6:.0} MB  {7:.0} B/frame",
                         r.resolution, r.episodes, r.frames, r.frames_per_second, r.render_only_views_per_second, r.ratio_to_rendering, r.peak_rss_mb, r.bytes_per_frame
+                    );
+                }
+            }
+            Ok(())
+        }
+        BenchCmd::Eval {
+            scene,
+            model,
+            envs,
+            episodes,
+            resolution,
+            json,
+        } => {
+            let path = crate::scene_or_default(scene)?;
+            let r = eval::bench::bench_eval(&path, &model, envs, episodes, resolution, resolution)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{} — {}, {} at {}, {} envs, {} threads",
+                    r.adapter, r.scene, r.model, r.resolution, r.envs, r.threads
+                );
+                for row in &r.rows {
+                    println!(
+                        "  {:<8} {:>4} episodes {:>6} steps {:>7.2} s {:>8.1} steps/s",
+                        row.agent, row.episodes, row.steps, row.seconds, row.steps_per_second
                     );
                 }
             }

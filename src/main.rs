@@ -4,6 +4,7 @@
 mod bench;
 mod dataset_cmd;
 mod episodes;
+mod eval_cmd;
 mod pretrain_cmd;
 mod render_cmd;
 mod scenes;
@@ -42,6 +43,8 @@ enum Command {
     Play(episodes::PlayArgs),
     /// Pretrain the action-impact encoder on the forward loss from shards.
     Pretrain(pretrain_cmd::PretrainArgs),
+    /// Replay held-out drift splits with checkpoints; metrics per split.
+    Eval(eval_cmd::EvalArgs),
     /// Benchmarks (numbers are measured in the run that prints them).
     #[command(subcommand)]
     Bench(bench::BenchCmd),
@@ -97,6 +100,7 @@ fn main() -> Result<()> {
         Some(Command::Episodes(cmd)) => episodes::run(cmd),
         Some(Command::Play(args)) => episodes::play(args),
         Some(Command::Pretrain(args)) => pretrain_cmd::run(args),
+        Some(Command::Eval(args)) => eval_cmd::run(args),
         Some(Command::Bench(cmd)) => bench::run(cmd),
     }
 }

@@ -221,9 +221,7 @@ impl Agent for OracleAgent {
                 } => {
                     let obs = &states[i * dim..(i + 1) * dim];
                     match task {
-                        ParticleTask::PointNav => {
-                            scripted::pointnav_action(obs, drifts[i], config)
-                        }
+                        ParticleTask::PointNav => scripted::pointnav_action(obs, drifts[i], config),
                         ParticleTask::ObjectPush => {
                             if self.pushers.len() <= i {
                                 self.pushers.resize_with(i + 1, Default::default);

@@ -36,6 +36,9 @@ pub enum SplitSource {
     Nav { dir: PathBuf, names: Vec<String> },
     /// Particle splits at these rotation drifts (degrees).
     Particle { drifts: Vec<f32> },
+    /// Particle checkpoints: the paper's unseen drifts; otherwise an error
+    /// asking for a splits folder.
+    Default,
 }
 
 #[derive(Clone, Debug)]
@@ -238,7 +241,17 @@ pub fn evaluate(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
         (_, None) => unreachable!("checked above"),
     };
     let env = loaded.first().map(|l| l.env.clone());
-    let splits = match (&cfg.splits, &env) {
+    let source = match (&cfg.splits, &env) {
+        (SplitSource::Default, Some(EnvConfig::Particle { .. })) => SplitSource::Particle {
+            drifts: render::envs::particle::EVAL_DRIFTS_DEG.to_vec(),
+        },
+        (SplitSource::Default, _) => {
+            bail!("which episodes? give --splits DIR (navigation) or --particle-drifts")
+        }
+        (s, _) => s.clone(),
+    };
+    let splits = match (&source, &env) {
+        (SplitSource::Default, _) => unreachable!("resolved above"),
         (SplitSource::Nav { .. }, Some(EnvConfig::Particle { .. })) => bail!(
             "{}: a particle checkpoint; evaluate it with --particle-drifts",
             loaded[0].dir.display()
@@ -381,7 +394,10 @@ pub fn evaluate(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
             .map(|(name, specs)| {
                 (
                     name.clone(),
-                    format!("{:?} at fixed drift, seed {}", specs[0].task, cfg.replay.seed),
+                    format!(
+                        "{:?} at fixed drift, seed {}",
+                        specs[0].task, cfg.replay.seed
+                    ),
                     None,
                     common(specs.iter().map(|s| s.drift_deg)),
                     0,

@@ -16,8 +16,10 @@
 //! - [`results`]: the result files.
 //! - [`evaluate`]: `aap eval` end to end.
 //! - [`probe`]: PCA of action embeddings labelled by true effect.
+//! - [`bench`]: evaluation speed; untrained checkpoints for tests.
 
 pub mod agents;
+pub mod bench;
 pub mod evaluate;
 pub mod metrics;
 pub mod probe;

@@ -258,8 +258,8 @@ mod tests {
     fn split_metrics_match_hand_computed_values() {
         // Four episodes of a disabled-action split.
         let r = vec![
-            nav(0, true, 0.8, 40, 0, 0),  // no disabled use: counts for ADR
-            nav(1, true, 0.6, 60, 1, 1),  // one use: still counts
+            nav(0, true, 0.8, 40, 0, 0),   // no disabled use: counts for ADR
+            nav(1, true, 0.6, 60, 1, 1),   // one use: still counts
             nav(2, false, 0.0, 500, 7, 4), // 4 uses of one action: does not
             nav(3, false, 0.0, 100, 2, 1), // two actions once each: counts
         ];

@@ -124,9 +124,9 @@ pub fn build(samples: &[ProbeSample], step: u32, checkpoint: &str, particle: boo
                 p.y = c[1];
             }
             let quantity = match name.as_str() {
-                "move" => format!(
-                    "effective movement d + d_m (m; nominal d in {MOVE_DISTANCES:?})"
-                ),
+                "move" => {
+                    format!("effective movement d + d_m (m; nominal d in {MOVE_DISTANCES:?})")
+                }
                 "rotate" => "effective rotation θ + d_r (degrees, clockwise)".into(),
                 _ => "direction of the drifted acceleration (degrees)".into(),
             };
@@ -179,7 +179,9 @@ pub fn pca2(rows: &[Vec<f32>]) -> (Vec<[f32; 2]>, [f64; 2]) {
     let mut explained = [0.0; 2];
     for (k, e) in explained.iter_mut().enumerate() {
         // A fixed, non-symmetric start so no component is orthogonal to it by accident.
-        let mut v: Vec<f64> = (0..d).map(|i| 1.0 + ((i * 7 + k * 3) % 11) as f64 * 0.1).collect();
+        let mut v: Vec<f64> = (0..d)
+            .map(|i| 1.0 + ((i * 7 + k * 3) % 11) as f64 * 0.1)
+            .collect();
         let mut lambda = 0.0;
         for _ in 0..500 {
             let mut w = vec![0f64; d];
@@ -241,11 +243,17 @@ mod tests {
             rows.push(vec![3.0 * a + 1.0, 0.0, b, 2.0]);
         }
         let (coords, explained) = pca2(&rows);
-        assert!((explained[0] + explained[1] - 1.0).abs() < 1e-6, "{explained:?}");
+        assert!(
+            (explained[0] + explained[1] - 1.0).abs() < 1e-6,
+            "{explained:?}"
+        );
         assert!(explained[0] > explained[1]);
         // The first coordinate is the centred e0 coordinate.
         for (r, c) in rows.iter().zip(&coords) {
-            assert!(((r[0] - 1.0) - c[0]).abs() < 1e-3 && (r[2].abs() - c[1].abs()).abs() < 1e-3, "{r:?} {c:?}");
+            assert!(
+                ((r[0] - 1.0) - c[0]).abs() < 1e-3 && (r[2].abs() - c[1].abs()).abs() < 1e-3,
+                "{r:?} {c:?}"
+            );
         }
     }
 

@@ -205,9 +205,7 @@ pub fn replay_nav(
                 obs[i] = None;
                 continue;
             };
-            let r = running[i]
-                .as_mut()
-                .expect("a stepped slot runs an episode");
+            let r = running[i].as_mut().expect("a stepped slot runs an episode");
             r.steps += 1;
             r.poses.push(step.info.pose);
             r.actions.push(decision.actions[i] as u8);
@@ -312,7 +310,10 @@ pub fn replay_particle(
         }
         let spec = &specs[next];
         if spec.task != task {
-            bail!("split {split}: episode {next} is {:?}, not {task:?}", spec.task);
+            bail!(
+                "split {split}: episode {next} is {:?}, not {task:?}",
+                spec.task
+            );
         }
         envs[i]
             .try_reset(spec)

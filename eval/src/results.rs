@@ -208,7 +208,10 @@ impl EvalResults {
                 m.insert("episodes".into(), s.per_checkpoint[0].episodes.into());
                 for (name, _) in METRICS {
                     if let Some(a) = s.aggregate.get(name) {
-                        m.insert(name.into(), serde_json::json!({"mean": a.mean, "std": a.std}));
+                        m.insert(
+                            name.into(),
+                            serde_json::json!({"mean": a.mean, "std": a.std}),
+                        );
                     }
                 }
                 (s.name.clone(), serde_json::Value::Object(m))
