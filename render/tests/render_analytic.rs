@@ -236,6 +236,35 @@ fn batches_equal_single_views_and_reruns_are_byte_identical() {
 }
 
 #[test]
+fn square_batches_of_six_views_are_not_black() {
+    // wgpu's GL backend treats square textures with 6k layers as cube maps.
+    let dir = tempfile::tempdir().unwrap();
+    let scene = load_scene(&room(dir.path())).unwrap();
+    let cam = Camera::with_size(32, 32);
+    let poses: Vec<Pose> = (0..12)
+        .map(|i| Pose::new(-2.0 + 0.25 * i as f32, 1.0, 23.0 * i as f32))
+        .collect();
+    for n in [6, 12] {
+        let mut r = Renderer::new(gpu());
+        let s = r.upload(&scene);
+        let views: Vec<View> = poses[..n]
+            .iter()
+            .map(|&pose| View { scene: &s, pose })
+            .collect();
+        let batch = r.render(&cam, &views, Outputs::RGB).unwrap();
+        let single = r.render(&cam, &views[..1], Outputs::RGB).unwrap().remove(0);
+        assert!(
+            single == batch[0],
+            "a batch of {n} differs from a single view"
+        );
+        assert!(
+            batch[0].rgb.as_ref().unwrap().iter().any(|&c| c > 40),
+            "a batch of {n} is black"
+        );
+    }
+}
+
+#[test]
 fn outputs_select_what_is_read_back() {
     let dir = tempfile::tempdir().unwrap();
     let path = room(dir.path());

@@ -55,6 +55,15 @@ struct Layers {
 
 impl Layers {
     fn new(device: &wgpu::Device, tile: (u32, u32), count: u32) -> Layers {
+        // wgpu's GL backend turns square 2-D textures whose layer count is a
+        // multiple of 6 into cube maps (a heuristic in wgpu-hal), and
+        // rendering into their layers then yields black frames: allocate
+        // one spare layer instead.
+        let count = if tile.0 == tile.1 && count % 6 == 0 {
+            count + 1
+        } else {
+            count
+        };
         let target = |label, format, extra: wgpu::TextureUsages, layers| {
             device.create_texture(&wgpu::TextureDescriptor {
                 label: Some(label),
