@@ -7,6 +7,7 @@ mod episodes;
 mod eval_cmd;
 mod pretrain_cmd;
 mod render_cmd;
+mod report_cmd;
 mod scenes;
 
 use anyhow::Result;
@@ -45,6 +46,8 @@ enum Command {
     Pretrain(pretrain_cmd::PretrainArgs),
     /// Replay held-out drift splits with checkpoints; metrics per split.
     Eval(eval_cmd::EvalArgs),
+    /// One self-contained HTML report comparing evaluation folders.
+    Report(report_cmd::ReportArgs),
     /// Benchmarks (numbers are measured in the run that prints them).
     #[command(subcommand)]
     Bench(bench::BenchCmd),
@@ -101,6 +104,7 @@ fn main() -> Result<()> {
         Some(Command::Play(args)) => episodes::play(args),
         Some(Command::Pretrain(args)) => pretrain_cmd::run(args),
         Some(Command::Eval(args)) => eval_cmd::run(args),
+        Some(Command::Report(args)) => report_cmd::run(args),
         Some(Command::Bench(cmd)) => bench::run(cmd),
     }
 }

@@ -67,6 +67,10 @@ pub struct Decision {
 pub trait Agent {
     /// Model name of a policy ("aap", ...) or "oracle" / "random".
     fn name(&self) -> &str;
+    /// A replay over `slots` environments starts (recurrent state is sized here).
+    fn begin_split(&mut self, _slots: usize) -> Result<()> {
+        Ok(())
+    }
     /// Environment `env` starts a new episode.
     fn begin_episode(&mut self, env: usize) -> Result<()>;
     /// Chooses the actions of the active slots. `rngs[i]` is the
@@ -128,6 +132,11 @@ impl PolicyAgent {
 impl Agent for PolicyAgent {
     fn name(&self) -> &str {
         &self.name
+    }
+
+    fn begin_split(&mut self, slots: usize) -> Result<()> {
+        self.state = self.policy.initial_state(slots)?;
+        Ok(())
     }
 
     fn begin_episode(&mut self, env: usize) -> Result<()> {

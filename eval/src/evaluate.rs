@@ -376,7 +376,9 @@ pub fn evaluate(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
             particle,
         )
     });
-    let meta: Vec<(String, String, Option<f32>, Option<f32>, u16)> = match &splits {
+    // (name, source, shared d_m, shared d_r, union of disabled masks) per split.
+    type Meta = (String, String, Option<f32>, Option<f32>, u16);
+    let meta: Vec<Meta> = match &splits {
         Splits::Nav { splits, .. } => splits
             .iter()
             .map(|(name, file, specs)| {
@@ -443,10 +445,14 @@ pub fn evaluate(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
         camera,
         task,
         soft_spl_note: SOFT_SPL_NOTE.into(),
-        std_note: format!(
-            "Mean ± sample std (n - 1) over {} checkpoint(s); actions sampled from softmax(logits)",
-            runs_per_agent
-        ),
+        std_note: match &cfg.agent {
+            AgentSpec::Checkpoints(_) => format!(
+                "Mean ± sample std (n - 1) over {runs_per_agent} checkpoint(s); actions sampled \
+                 from softmax(logits) with a generator per (seed, split, episode)"
+            ),
+            _ => "A scripted agent (one run; random draws seeded per (seed, split, episode))"
+                .to_string(),
+        },
         splits: split_results,
         probe,
         steps,

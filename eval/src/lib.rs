@@ -14,16 +14,21 @@
 //! - [`replay`]: one split replayed exactly, per-episode RNG.
 //! - [`metrics`]: episode records → split metrics → mean ± std.
 //! - [`results`]: the result files.
+//! - [`plots`]: SVG + PNG line charts and scatters (plotters, shipped font).
 //! - [`evaluate`]: `aap eval` end to end.
+//! - [`report`]: the HTML report; [`examples`]: its maps and frame strips.
 //! - [`probe`]: PCA of action embeddings labelled by true effect.
 //! - [`bench`]: evaluation speed; untrained checkpoints for tests.
 
 pub mod agents;
 pub mod bench;
 pub mod evaluate;
+pub mod examples;
 pub mod metrics;
+pub mod plots;
 pub mod probe;
 pub mod replay;
+pub mod report;
 pub mod results;
 
 pub use evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};

@@ -169,12 +169,23 @@ impl MeanStd {
 
     /// "96.0 ± 1.1" (percent metrics scaled by 100).
     pub fn show(&self, percent: bool) -> String {
+        self.show_with(percent, 1)
+    }
+
+    /// As `show` with `decimals` digits.
+    pub fn show_with(&self, percent: bool, decimals: usize) -> String {
         let k = if percent { 100.0 } else { 1.0 };
         if self.n > 1 {
-            format!("{:.1} ± {:.1}", self.mean * k, self.std * k)
+            format!("{:.d$} ± {:.d$}", self.mean * k, self.std * k, d = decimals)
         } else {
-            format!("{:.1}", self.mean * k)
+            format!("{:.d$}", self.mean * k, d = decimals)
         }
+    }
+
+    /// How `metric` is shown in tables: percent for rates, metres to 2 decimals.
+    pub fn show_metric(&self, metric: &str) -> String {
+        let decimals = if metric == "final_distance" { 2 } else { 1 };
+        self.show_with(is_percent(metric), decimals)
     }
 }
 

@@ -126,6 +126,7 @@ pub fn replay_nav(
         ctx.scenes.clone(),
     )
     .with_context(|| format!("split {split}"))?;
+    agent.begin_split(n)?;
     let mut obs: Vec<Option<NavObs>> = env.reset().with_context(|| format!("split {split}"))?;
     let mut running: Vec<Option<Running>> = (0..n).map(|_| None).collect();
     let mut rngs: Vec<Option<ChaCha8Rng>> = vec![None; n];
@@ -287,6 +288,7 @@ pub fn replay_particle(
         .map(|_| ParticleEnv::new(cfg.clone()))
         .collect::<std::result::Result<_, _>>()
         .with_context(|| format!("split {split}"))?;
+    agent.begin_split(n)?;
     let mut states = vec![0f32; n * dim];
     let mut drifts = vec![0f32; n];
     let mut running: Vec<Option<usize>> = vec![None; n];

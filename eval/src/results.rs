@@ -3,7 +3,7 @@
 //! embedding probe), `results.csv` and `results.md`. Files are written
 //! atomically (temporary name, fsync, rename).
 
-use crate::metrics::{is_percent, AggregateMetrics, EpisodeRecord, SplitMetrics, METRICS};
+use crate::metrics::{AggregateMetrics, EpisodeRecord, SplitMetrics, METRICS};
 use crate::probe::Probe;
 use anyhow::{bail, Context, Result};
 use render::camera::{Camera, Pose};
@@ -91,10 +91,10 @@ impl EvalResults {
 
     /// Reads `dir/results.json` (or the file itself), refusing other versions.
     pub fn load(path: &Path) -> Result<EvalResults> {
-        let file = if path.is_dir() {
-            path.join(RESULTS_JSON)
-        } else {
+        let file = if path.extension().is_some_and(|e| e == "json") {
             path.to_path_buf()
+        } else {
+            path.join(RESULTS_JSON)
         };
         let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
         let v: serde_json::Value = serde_json::from_slice(&bytes)
@@ -189,7 +189,7 @@ impl EvalResults {
                 let v = split
                     .aggregate
                     .get(name)
-                    .map(|a| a.show(is_percent(name)))
+                    .map(|a| a.show_metric(name))
                     .unwrap_or_else(|| "–".into());
                 s.push_str(&format!(" {v} |"));
             }

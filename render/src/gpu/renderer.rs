@@ -59,7 +59,7 @@ impl Layers {
         // multiple of 6 into cube maps (a heuristic in wgpu-hal), and
         // rendering into their layers then yields black frames: allocate
         // one spare layer instead.
-        let count = if tile.0 == tile.1 && count % 6 == 0 {
+        let count = if tile.0 == tile.1 && count.is_multiple_of(6) {
             count + 1
         } else {
             count

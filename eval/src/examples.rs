@@ -1,0 +1,179 @@
+//! Qualitative examples for the report: each model's path on the same
+//! episode drawn on the scene's top-down navigation grid (the map `aap
+//! play` draws) and a strip of frames rendered along the path.
+
+use crate::results::Trajectory;
+use anyhow::{Context, Result};
+use render::camera::Camera;
+use render::gpu::{Gpu, Outputs, Renderer, View};
+use render::tasks::{SceneCache, TaskConfig};
+use std::path::Path;
+use std::sync::Arc;
+
+/// Draws the trajectory's map into `path` (PNG) and returns its bytes.
+pub fn map_png(
+    scenes: &SceneCache,
+    task: &TaskConfig,
+    t: &Trajectory,
+    path: &Path,
+) -> Result<Vec<u8>> {
+    let assets = scenes
+        .get(&t.spec.scene, task)
+        .with_context(|| format!("episode {}: loading its scene", t.spec.id))?;
+    render::play::draw_map(&assets.grid, &t.poses, &t.spec, path)?;
+    std::fs::read(path).with_context(|| format!("reading {}", path.display()))
+}
+
+/// Renders `count` frames evenly spaced along the path (first and last
+/// included) and lays them out side by side.
+pub struct FrameStrips {
+    renderer: Renderer,
+    uploads: std::collections::HashMap<String, render::gpu::GpuScene>,
+}
+
+impl FrameStrips {
+    pub fn new() -> Result<FrameStrips> {
+        Ok(FrameStrips {
+            renderer: Renderer::new(Arc::new(Gpu::new()?)),
+            uploads: Default::default(),
+        })
+    }
+
+    pub fn strip(
+        &mut self,
+        scenes: &SceneCache,
+        task: &TaskConfig,
+        camera: &Camera,
+        t: &Trajectory,
+        count: usize,
+    ) -> Result<image::RgbImage> {
+        let assets = scenes.get(&t.spec.scene, task)?;
+        if !self.uploads.contains_key(&t.spec.scene) {
+            let g = self.renderer.upload(&assets.scene);
+            self.uploads.insert(t.spec.scene.clone(), g);
+        }
+        let scene = &self.uploads[&t.spec.scene];
+        let n = t.poses.len();
+        let count = count.clamp(1, n.max(1));
+        let picks: Vec<usize> = (0..count)
+            .map(|k| {
+                if count == 1 {
+                    0
+                } else {
+                    k * (n - 1) / (count - 1)
+                }
+            })
+            .collect();
+        let views: Vec<View> = picks
+            .iter()
+            .map(|&i| View {
+                scene,
+                pose: t.poses[i],
+            })
+            .collect();
+        let frames = self.renderer.render(camera, &views, Outputs::RGB)?;
+        let (w, h) = (camera.width, camera.height);
+        let gap = 2;
+        let mut strip = image::RgbImage::from_pixel(
+            count as u32 * (w + gap) - gap,
+            h,
+            image::Rgb([255, 255, 255]),
+        );
+        for (k, f) in frames.into_iter().enumerate() {
+            let rgb = f.rgb.context("the renderer returned no RGB")?;
+            let img = image::RgbImage::from_raw(w, h, rgb).context("frame size")?;
+            image::imageops::replace(&mut strip, &img, (k as u32 * (w + gap)) as i64, 0);
+        }
+        Ok(strip)
+    }
+}
+
+/// Standard base64 (RFC 4648, with padding) for `data:` URIs.
+pub fn base64(bytes: &[u8]) -> String {
+    const A: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut s = String::with_capacity(bytes.len().div_ceil(3) * 4);
+    for c in bytes.chunks(3) {
+        let n = (c[0] as u32) << 16
+            | (*c.get(1).unwrap_or(&0) as u32) << 8
+            | *c.get(2).unwrap_or(&0) as u32;
+        for k in 0..4 {
+            if k <= c.len() {
+                s.push(A[(n >> (18 - 6 * k) & 63) as usize] as char);
+            } else {
+                s.push('=');
+            }
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use render::tasks::sampler::{sample_pointnav, DriftDist};
+
+    #[test]
+    fn maps_and_frame_strips_show_the_scene() {
+        let scene = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../assets/scenes/test/house_3_000.glb"
+        );
+        let task = TaskConfig::default();
+        let scenes = SceneCache::default();
+        let assets = scenes.get(scene, &task).unwrap();
+        let spec = sample_pointnav(
+            &assets,
+            scene,
+            1,
+            0,
+            &Default::default(),
+            &DriftDist::NONE,
+            0,
+        )
+        .unwrap()
+        .remove(0);
+        let mut p = spec.start;
+        let mut poses = vec![p];
+        for _ in 0..4 {
+            p.yaw += 90.0;
+            poses.push(p);
+        }
+        let t = Trajectory {
+            spec,
+            poses,
+            actions: vec![6; 4],
+            success: false,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let png = map_png(&scenes, &task, &t, &dir.path().join("m.png")).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        let camera = Camera::with_size(64, 64);
+        let strip = FrameStrips::new()
+            .unwrap()
+            .strip(&scenes, &task, &camera, &t, 6)
+            .unwrap();
+        assert_eq!(strip.dimensions(), (5 * 64 + 4 * 2, 64));
+        let lit = strip
+            .pixels()
+            .filter(|px| px.0.iter().any(|&c| c > 40))
+            .count();
+        assert!(
+            lit > strip.len() / 3 / 4,
+            "frames look black: {lit} lit pixels"
+        );
+    }
+    #[test]
+    fn base64_matches_rfc_4648_vectors() {
+        for (i, o) in [
+            ("", ""),
+            ("f", "Zg=="),
+            ("fo", "Zm8="),
+            ("foo", "Zm9v"),
+            ("foob", "Zm9vYg=="),
+            ("fooba", "Zm9vYmE="),
+            ("foobar", "Zm9vYmFy"),
+        ] {
+            assert_eq!(super::base64(i.as_bytes()), o);
+        }
+    }
+}

@@ -1,0 +1,308 @@
+//! Plots as SVG text and PNG bytes: metric-vs-drift lines with error bars
+//! (one line per model, like the paper's figures) and the probe's scatter.
+//! plotters draws with the shipped DejaVu Sans (ab_glyph, no system fonts);
+//! PNGs are rendered into an RGB buffer and encoded with `image`.
+
+use anyhow::{anyhow, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::sync::Once;
+
+static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+static REGISTER: Once = Once::new();
+
+fn register_font() {
+    REGISTER.call_once(|| {
+        if plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).is_err() {
+            log::warn!("the shipped DejaVu Sans did not load: plot text will be missing");
+        }
+    });
+}
+
+/// One figure in both formats.
+pub struct Plot {
+    pub svg: String,
+    pub png: Vec<u8>,
+}
+
+/// One model's line: `(x, mean, std)` points.
+#[derive(Clone, Debug)]
+pub struct Series {
+    pub label: String,
+    pub points: Vec<(f64, f64, f64)>,
+}
+
+/// One group of scatter points sharing a colour and legend entry.
+#[derive(Clone, Debug)]
+pub struct ScatterGroup {
+    pub label: String,
+    pub colour: (u8, u8, u8),
+    pub points: Vec<(f64, f64)>,
+}
+
+const SIZE: (u32, u32) = (640, 420);
+
+fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow!("plotting: {e:?}")
+}
+
+/// Something drawable on any backend.
+trait Figure {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<()>;
+}
+
+/// Renders `fig` into an SVG string and a PNG.
+fn both(fig: &impl Figure) -> Result<Plot> {
+    register_font();
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, SIZE).into_drawing_area();
+        fig.draw(root)?;
+    }
+    let mut buf = vec![0u8; (SIZE.0 * SIZE.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, SIZE).into_drawing_area();
+        fig.draw(root)?;
+    }
+    let img = image::RgbImage::from_raw(SIZE.0, SIZE.1, buf).ok_or_else(|| anyhow!("buffer"))?;
+    Ok(Plot {
+        svg,
+        png: encode_png(&img)?,
+    })
+}
+
+/// PNG bytes of an RGB image.
+pub fn encode_png(img: &image::RgbImage) -> Result<Vec<u8>> {
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    Ok(png)
+}
+
+fn colour(i: usize) -> RGBColor {
+    const C: [(u8, u8, u8); 8] = [
+        (31, 119, 180),
+        (214, 39, 40),
+        (44, 160, 44),
+        (255, 127, 14),
+        (148, 103, 189),
+        (140, 86, 75),
+        (227, 119, 194),
+        (127, 127, 127),
+    ];
+    let (r, g, b) = C[i % C.len()];
+    RGBColor(r, g, b)
+}
+
+fn range(values: impl Iterator<Item = f64>, pad: f64) -> (f64, f64) {
+    let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+        (a.min(v), b.max(v))
+    });
+    if !lo.is_finite() {
+        return (0.0, 1.0);
+    }
+    if hi - lo < 1e-9 {
+        // One value: centre it in a window of ±10% (at least ±1e-3 wide).
+        let half = (lo.abs() * 0.1).max(1e-3);
+        return (lo - half, hi + half);
+    }
+    let span = hi - lo;
+    (lo - span * pad, hi + span * pad)
+}
+
+fn draw_lines<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[Series],
+    y_range: Option<(f64, f64)>,
+) -> Result<()> {
+    root.fill(&WHITE).map_err(err)?;
+    let xs = range(
+        series.iter().flat_map(|s| s.points.iter().map(|p| p.0)),
+        0.05,
+    );
+    let ys = y_range.unwrap_or_else(|| {
+        range(
+            series
+                .iter()
+                .flat_map(|s| s.points.iter().flat_map(|p| [p.1 - p.2, p.1 + p.2])),
+            0.1,
+        )
+    });
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(52)
+        .build_cartesian_2d(xs.0..xs.1, ys.0..ys.1)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .light_line_style(RGBColor(238, 238, 238))
+        .label_style(("sans-serif", 13))
+        .draw()
+        .map_err(err)?;
+    for (i, s) in series.iter().enumerate() {
+        let c = colour(i);
+        let mut pts = s.points.clone();
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        chart
+            .draw_series(LineSeries::new(
+                pts.iter().map(|p| (p.0, p.1)),
+                c.stroke_width(2),
+            ))
+            .map_err(err)?
+            .label(s.label.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+        chart
+            .draw_series(pts.iter().map(|p| Circle::new((p.0, p.1), 3, c.filled())))
+            .map_err(err)?;
+        chart
+            .draw_series(pts.iter().filter(|p| p.2 > 0.0).map(|p| {
+                ErrorBar::new_vertical(p.0, p.1 - p.2, p.1, p.1 + p.2, c.stroke_width(1), 8)
+            }))
+            .map_err(err)?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// Lines of `series` (mean with ± std bars) against x.
+pub fn line_chart(
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[Series],
+    y_range: Option<(f64, f64)>,
+) -> Result<Plot> {
+    struct Lines<'a>(&'a str, &'a str, &'a str, &'a [Series], Option<(f64, f64)>);
+    impl Figure for Lines<'_> {
+        fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<()> {
+            draw_lines(root, self.0, self.1, self.2, self.3, self.4)
+        }
+    }
+    both(&Lines(title, x_label, y_label, series, y_range))
+}
+
+fn draw_scatter<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    groups: &[ScatterGroup],
+) -> Result<()> {
+    root.fill(&WHITE).map_err(err)?;
+    let xs = range(
+        groups.iter().flat_map(|g| g.points.iter().map(|p| p.0)),
+        0.08,
+    );
+    let ys = range(
+        groups.iter().flat_map(|g| g.points.iter().map(|p| p.1)),
+        0.08,
+    );
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(52)
+        .right_y_label_area_size(0)
+        .build_cartesian_2d(xs.0..xs.1, ys.0..ys.1)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("PC 1")
+        .y_desc("PC 2")
+        .light_line_style(RGBColor(238, 238, 238))
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(err)?;
+    for g in groups {
+        let c = RGBColor(g.colour.0, g.colour.1, g.colour.2);
+        chart
+            .draw_series(
+                g.points
+                    .iter()
+                    .map(|&p| Circle::new(p, 3, c.mix(0.8).filled())),
+            )
+            .map_err(err)?
+            .label(g.label.clone())
+            .legend(move |(x, y)| Circle::new((x + 8, y), 4, c.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 11))
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// A scatter of coloured groups (PCA coordinates).
+pub fn scatter(title: &str, groups: &[ScatterGroup]) -> Result<Plot> {
+    struct Points<'a>(&'a str, &'a [ScatterGroup]);
+    impl Figure for Points<'_> {
+        fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<()> {
+            draw_scatter(root, self.0, self.1)
+        }
+    }
+    both(&Points(title, groups))
+}
+
+/// A colour for `t` in [0, 1]: cyclic hue wheel or blue → red.
+pub fn ramp(t: f64, cyclic: bool) -> (u8, u8, u8) {
+    let h = if cyclic {
+        t.rem_euclid(1.0)
+    } else {
+        0.66 * (1.0 - t.clamp(0.0, 1.0))
+    };
+    let c = HSLColor(h, 0.75, 0.45).to_rgba();
+    (c.0, c.1, c.2)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn charts_come_out_as_svg_and_png() {
+        let s = vec![
+            Series {
+                label: "aap".into(),
+                points: vec![(-0.1, 0.9, 0.05), (0.1, 0.8, 0.1), (0.4, 0.5, 0.0)],
+            },
+            Series {
+                label: "embclip".into(),
+                points: vec![(-0.1, 0.5, 0.0), (0.4, 0.1, 0.02)],
+            },
+        ];
+        let p = line_chart("SR vs d_m", "d_m (m)", "SR", &s, Some((0.0, 1.0))).unwrap();
+        assert!(
+            p.svg.starts_with("<svg") && p.svg.contains("embclip"),
+            "{}",
+            &p.svg[..80]
+        );
+        assert_eq!(&p.png[1..4], b"PNG");
+        let img = image::load_from_memory(&p.png).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), SIZE);
+        // Not blank: the lines and text put non-white pixels down.
+        assert!(img.pixels().filter(|px| px.0 != [255, 255, 255]).count() > 2000);
+        let g = vec![ScatterGroup {
+            label: "30°".into(),
+            colour: ramp(0.1, true),
+            points: vec![(0.0, 1.0), (1.0, 0.5)],
+        }];
+        let p = scatter("probe", &g).unwrap();
+        assert!(p.svg.contains("<circle"));
+    }
+}

@@ -1,0 +1,339 @@
+//! End-to-end: `aap eval` and `aap report` as a user runs them, on small
+//! splits, 64×64 frames and untrained checkpoints (the evaluator must not
+//! care whether weights are trained).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use train::envcfg::EnvConfig;
+use train::models::ModelConfig;
+
+fn aap(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_aap"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .expect("running aap")
+}
+
+fn ok(args: &[&str]) -> serde_json::Value {
+    let out = aap(args);
+    assert!(
+        out.status.success(),
+        "aap {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("a JSON summary on stdout")
+}
+
+fn fails(args: &[&str]) -> String {
+    let out = aap(args);
+    assert!(!out.status.success(), "aap {args:?} should fail");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn s(p: &Path) -> String {
+    p.to_string_lossy().into_owned()
+}
+
+/// Split files with 12 episodes per test split.
+fn splits(dir: &Path) -> PathBuf {
+    let out = dir.join("splits");
+    let o = aap(&[
+        "dataset",
+        "splits",
+        "--out",
+        &s(&out),
+        "--train-episodes",
+        "1",
+        "--val-episodes",
+        "1",
+        "--test-episodes",
+        "12",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    out
+}
+
+fn checkpoint(dir: &Path, model: &str, cfg: &ModelConfig, seed: u64) -> String {
+    eval::bench::write_untrained(dir, model, cfg, seed).unwrap();
+    s(dir)
+}
+
+fn sr(summary: &serde_json::Value, split: &str) -> f64 {
+    summary["splits"][split]["sr"]["mean"].as_f64().unwrap()
+}
+
+#[test]
+fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_section() {
+    let dir = tempfile::tempdir().unwrap();
+    let sp = s(&splits(dir.path()));
+    let tiny = ModelConfig::tiny(64, 64);
+    let aap1 = checkpoint(&dir.path().join("aap_s1"), "aap", &tiny, 1);
+    let aap2 = checkpoint(&dir.path().join("aap_s2"), "aap", &tiny, 2);
+    let emb = checkpoint(&dir.path().join("embclip"), "embclip", &tiny, 1);
+    let split_args = [
+        "--split",
+        "test_dm_+0.1",
+        "--split",
+        "test_dr_+90",
+        "--split",
+        "test_disabled_right",
+    ];
+    let run = |out: &str, ckpts: &[&str], envs: &str| -> serde_json::Value {
+        let mut a = vec!["eval"];
+        for c in ckpts {
+            a.extend(["--checkpoint", c]);
+        }
+        a.extend(["--splits", &sp, "--episodes", "4", "--envs", envs]);
+        a.extend(split_args);
+        a.extend(["--probe-step", "3", "--out", out]);
+        ok(&a)
+    };
+    let d = |p: &str| s(&dir.path().join(p));
+    // Two seeds of one model: mean ± std across them.
+    let first = run(&d("eval_aap"), &[&aap1, &aap2], "3");
+    run(&d("eval_aap_again"), &[&aap1, &aap2], "3");
+    let a = std::fs::read(dir.path().join("eval_aap/results.json")).unwrap();
+    let b = std::fs::read(dir.path().join("eval_aap_again/results.json")).unwrap();
+    assert!(a == b, "two evaluations of the same checkpoints differ");
+    // Batching does not change the result either (per-episode RNG).
+    run(&d("eval_aap_envs1"), &[&aap1, &aap2], "1");
+    let c: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.path().join("eval_aap_envs1/results.json")).unwrap(),
+    )
+    .unwrap();
+    let a: serde_json::Value = serde_json::from_slice(&a).unwrap();
+    assert_eq!(a["splits"], c["splits"], "results depend on --envs");
+    let results = &a;
+    assert_eq!(results["model"], "aap");
+    assert_eq!(
+        results["splits"][0]["per_checkpoint"]
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+    assert_eq!(results["splits"][0]["aggregate"]["sr"]["n"], 2);
+    assert!(
+        results["probe"]["groups"].as_array().unwrap().len() == 2,
+        "AAP has a probe"
+    );
+    assert!(first["splits"]["test_disabled_right"]["adr"].is_object());
+    assert!(first["splits"]["test_dm_+0.1"].get("adr").is_none());
+    for f in ["results.json", "results.csv", "results.md"] {
+        assert!(dir.path().join("eval_aap").join(f).is_file(), "{f}");
+    }
+    let md = std::fs::read_to_string(dir.path().join("eval_aap/results.md")).unwrap();
+    assert!(
+        md.contains("| test_disabled_right | 4 |") && md.contains("clamp"),
+        "{md}"
+    );
+
+    ok(&[
+        "eval",
+        "--checkpoint",
+        &emb,
+        "--splits",
+        &sp,
+        "--episodes",
+        "4",
+        "--envs",
+        "4",
+        split_args[0],
+        split_args[1],
+        split_args[2],
+        split_args[3],
+        split_args[4],
+        split_args[5],
+        "--out",
+        &d("eval_embclip"),
+    ]);
+    // The oracle solves the split; a random agent does not.
+    let oracle = ok(&[
+        "eval",
+        "--agent",
+        "oracle",
+        "--splits",
+        &sp,
+        "--split",
+        "test_dm_+0.1",
+        "--split",
+        "test_disabled_right",
+        "--out",
+        &d("eval_oracle"),
+    ]);
+    assert!(sr(&oracle, "test_dm_+0.1") >= 11.0 / 12.0, "{oracle}");
+    assert!(
+        sr(&oracle, "test_disabled_right") >= 11.0 / 12.0,
+        "{oracle}"
+    );
+    let random = ok(&[
+        "eval",
+        "--agent",
+        "random",
+        "--splits",
+        &sp,
+        "--split",
+        "test_dm_+0.1",
+        "--out",
+        &d("eval_random"),
+    ]);
+    assert!(sr(&random, "test_dm_+0.1") <= 1.0 / 12.0, "{random}");
+
+    let rep = ok(&[
+        "report",
+        &d("eval_aap"),
+        &d("eval_embclip"),
+        &d("eval_oracle"),
+        "--out",
+        &d("report"),
+    ]);
+    let html = std::fs::read_to_string(dir.path().join("report/report.html")).unwrap();
+    for id in ["dm", "dr", "disabled", "splits", "examples", "probe"] {
+        assert!(
+            html.contains(&format!("<section id=\"{id}\">")),
+            "no section {id}"
+        );
+    }
+    assert!(html.contains("<svg"), "no inline SVG plot");
+    let images = html.matches("src=\"data:image/png;base64,").count();
+    // A map and a frame strip per model, for two example episodes.
+    assert!(images >= 6, "{images} inline PNGs");
+    for link in ["src=\"http", "href=\"http", "url(http", "@import"] {
+        assert!(
+            !html.contains(link),
+            "the page must not need the network: {link}"
+        );
+    }
+    assert!(html.contains("embclip") && html.contains("oracle"));
+    assert!(rep["frames_note"].is_null(), "{rep}");
+    for p in [
+        "sr_vs_dm.png",
+        "sr_vs_dm.svg",
+        "soft_spl_vs_dr.png",
+        "probe_aap_rotate.svg",
+    ] {
+        assert!(dir.path().join("report/plots").join(p).is_file(), "{p}");
+    }
+}
+
+#[test]
+fn particle_eval_uses_fixed_specs_per_drift() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("particle");
+    checkpoint(&ck, "aap", &ModelConfig::particle(6), 3);
+    EnvConfig::Particle {
+        task: render::envs::particle::ParticleTask::PointNav,
+        config: Default::default(),
+    }
+    .save(&ck)
+    .unwrap();
+    let out = s(&dir.path().join("eval"));
+    let summary = ok(&[
+        "eval",
+        "--checkpoint",
+        &s(&ck),
+        "--particle-drifts",
+        "120,-135,180",
+        "--episodes",
+        "6",
+        "--envs",
+        "4",
+        "--probe-step",
+        "2",
+        "--out",
+        &out,
+    ]);
+    for name in ["particle_dr_+120", "particle_dr_-135", "particle_dr_+180"] {
+        assert_eq!(summary["splits"][name]["episodes"], 6, "{summary}");
+        assert!(summary["splits"][name].get("spl").is_none());
+    }
+    let oracle = ok(&[
+        "eval",
+        "--agent",
+        "oracle",
+        "--particle-drifts",
+        "180",
+        "--episodes",
+        "8",
+        "--out",
+        &s(&dir.path().join("oracle")),
+    ]);
+    assert!(sr(&oracle, "particle_dr_+180") >= 7.0 / 8.0, "{oracle}");
+    // Without --particle-drifts a particle checkpoint gets the paper's drifts.
+    let all = ok(&[
+        "eval",
+        "--checkpoint",
+        &s(&ck),
+        "--episodes",
+        "2",
+        "--out",
+        &s(&dir.path().join("all")),
+    ]);
+    assert_eq!(all["splits"].as_object().unwrap().len(), 7);
+    let html_dir = dir.path().join("report");
+    ok(&["report", &out, "--out", &s(&html_dir)]);
+    let html = std::fs::read_to_string(html_dir.join("report.html")).unwrap();
+    assert!(html.contains("<section id=\"particle\">") && html.contains("<section id=\"probe\">"));
+}
+
+#[test]
+fn eval_errors_name_the_file_or_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let sp = splits(dir.path());
+    let out = s(&dir.path().join("out"));
+    let e = fails(&[
+        "eval",
+        "--agent",
+        "oracle",
+        "--splits",
+        &s(&sp),
+        "--split",
+        "test_dm_+7",
+        "--out",
+        &out,
+    ]);
+    assert!(
+        e.contains("test_dm_+7.jsonl") && e.contains("test_dm_+0.1"),
+        "{e}"
+    );
+    let empty = dir.path().join("not_a_checkpoint");
+    std::fs::create_dir_all(&empty).unwrap();
+    let e = fails(&[
+        "eval",
+        "--checkpoint",
+        &s(&empty),
+        "--splits",
+        &s(&sp),
+        "--out",
+        &out,
+    ]);
+    assert!(e.contains("model.json"), "{e}");
+    let e = fails(&[
+        "eval",
+        "--agent",
+        "oracle",
+        "--splits",
+        &s(&dir.path().join("nope")),
+        "--out",
+        &out,
+    ]);
+    assert!(e.contains("nope"), "{e}");
+    let bad = dir.path().join("bad.jsonl");
+    std::fs::write(&bad, "{\"id\": 1}\n").unwrap();
+    let e = fails(&[
+        "eval",
+        "--agent",
+        "oracle",
+        "--splits",
+        &s(dir.path()),
+        "--split",
+        "bad",
+        "--out",
+        &out,
+    ]);
+    assert!(e.contains("bad.jsonl") && e.contains("line 1"), "{e}");
+    let e = fails(&["report", &s(&dir.path().join("missing")), "--out", &out]);
+    assert!(e.contains("results.json"), "{e}");
+}
