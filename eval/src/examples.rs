@@ -134,14 +134,15 @@ mod tests {
         .remove(0);
         let mut p = spec.start;
         let mut poses = vec![p];
-        for _ in 0..4 {
-            p.yaw += 90.0;
+        // Six frames: square batches of 6 once rendered black on GL.
+        for _ in 0..5 {
+            p.yaw += 60.0;
             poses.push(p);
         }
         let t = Trajectory {
             spec,
             poses,
-            actions: vec![6; 4],
+            actions: vec![5; 5],
             success: false,
         };
         let dir = tempfile::tempdir().unwrap();
@@ -152,7 +153,7 @@ mod tests {
             .unwrap()
             .strip(&scenes, &task, &camera, &t, 6)
             .unwrap();
-        assert_eq!(strip.dimensions(), (5 * 64 + 4 * 2, 64));
+        assert_eq!(strip.dimensions(), (6 * 64 + 5 * 2, 64));
         let lit = strip
             .pixels()
             .filter(|px| px.0.iter().any(|&c| c > 40))
