@@ -4,8 +4,10 @@
 mod bench;
 mod dataset_cmd;
 mod episodes;
+mod eval_cmd;
 mod pretrain_cmd;
 mod render_cmd;
+mod report_cmd;
 mod scenes;
 mod train_cmd;
 
@@ -45,6 +47,10 @@ enum Command {
     Pretrain(pretrain_cmd::PretrainArgs),
     /// Fine-tune with PPO + the forward loss in vectorised environments.
     Train(train_cmd::TrainArgs),
+    /// Replay held-out drift splits with checkpoints; metrics per split.
+    Eval(eval_cmd::EvalArgs),
+    /// One self-contained HTML report comparing evaluation folders.
+    Report(report_cmd::ReportArgs),
     /// Benchmarks (numbers are measured in the run that prints them).
     #[command(subcommand)]
     Bench(bench::BenchCmd),
@@ -101,6 +107,8 @@ fn main() -> Result<()> {
         Some(Command::Play(args)) => episodes::play(args),
         Some(Command::Pretrain(args)) => pretrain_cmd::run(args),
         Some(Command::Train(args)) => train_cmd::run(args),
+        Some(Command::Eval(args)) => eval_cmd::run(args),
+        Some(Command::Report(args)) => report_cmd::run(args),
         Some(Command::Bench(cmd)) => bench::run(cmd),
     }
 }
