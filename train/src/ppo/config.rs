@@ -259,16 +259,17 @@ impl TrainConfig {
         let Some(over) = &self.model_config else {
             return Ok(base);
         };
-        let mut table = toml::Table::try_from(&base).context("model_config")?;
+        // Through JSON, which keeps `null` (TOML drops `None` fields).
+        let mut table = serde_json::to_value(&base)?;
+        let fields = table.as_object_mut().expect("a struct");
         for (k, v) in over {
-            if !table.contains_key(k) {
+            if !fields.contains_key(k) {
                 bail!("model_config.{k} is not a model field");
             }
-            table.insert(k.clone(), v.clone());
+            fields.insert(k.clone(), serde_json::to_value(v)?);
         }
-        let cfg: ModelConfig = table
-            .try_into()
-            .context("model_config: a field has the wrong type")?;
+        let cfg: ModelConfig =
+            serde_json::from_value(table).context("model_config: a field has the wrong type")?;
         cfg.validate().map_err(|e| anyhow::anyhow!(e))?;
         match (&self.env, cfg.input) {
             (EnvSection::Nav { camera, .. }, InputKind::Visual { width, height })

@@ -1,0 +1,159 @@
+//! PPO as a user runs it: a training run killed mid-way and resumed with
+//! `--resume` ends with exactly the weights and metrics of an uninterrupted
+//! run (particle and visual envs); bad configs are refused by field.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn aap() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_aap"));
+    c.env("RUST_LOG", "warn").env_remove("RUST_BACKTRACE");
+    c
+}
+
+fn train(cfg: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    aap()
+        .args([
+            "train",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn ok(o: std::process::Output) {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// metrics.jsonl without the wall-clock fields.
+fn metrics(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            for k in ["steps_per_second", "rollout_seconds", "learn_seconds"] {
+                v.as_object_mut().unwrap().remove(k);
+            }
+            v
+        })
+        .collect()
+}
+
+fn kill_and_resume_matches(cfg_text: &str, updates: usize) {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(&cfg, cfg_text).unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    ok(train(&cfg, &a, &[]));
+    assert_eq!(metrics(&a).len(), updates);
+
+    // Kill a second run once it has written its first checkpoint.
+    let mut child = aap()
+        .args([
+            "train",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            b.to_str().unwrap(),
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while !b.join("checkpoint/train_state.json").exists() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "no checkpoint written"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(!b.join("train.json").exists(), "killed before the end");
+    let state: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(b.join("checkpoint/train_state.json"))
+            .or_else(|_| std::fs::read(b.join("checkpoint.old/train_state.json")))
+            .unwrap(),
+    )
+    .unwrap();
+    let at = state["update"].as_u64().unwrap() as usize;
+    assert!(at < updates, "killed after the last update ({at})");
+    // Without --resume an existing run is refused, not overwritten.
+    let refused = train(&cfg, &b, &[]);
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("--resume"));
+    ok(train(&cfg, &b, &["--resume"]));
+
+    assert_eq!(metrics(&a), metrics(&b), "metrics differ after resume");
+    for f in [
+        "model.safetensors",
+        "optimizer.safetensors",
+        "recurrent.safetensors",
+    ] {
+        let (x, y) = (
+            std::fs::read(a.join("checkpoint").join(f)).unwrap(),
+            std::fs::read(b.join("checkpoint").join(f)).unwrap(),
+        );
+        assert!(x == y, "{f} differs after resume");
+    }
+    // The checkpoint carries what evaluation needs.
+    assert!(a.join("checkpoint/env.json").exists());
+    assert!(a.join("metrics.csv").exists());
+}
+
+#[test]
+fn killed_particle_run_resumes_to_identical_weights_and_metrics() {
+    kill_and_resume_matches(
+        "model = \"aap\"\nseed = 3\ntotal_steps = 768\ncheckpoint_every = 1\n\
+         [env]\nfamily = \"particle\"\ntask = \"object_push\"\n\
+         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 2\nminibatches = 2\nlr = 1e-3\n\
+         [model_config]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\n",
+        12,
+    );
+}
+
+#[test]
+fn killed_visual_run_resumes_to_identical_weights_and_metrics() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    kill_and_resume_matches(
+        &format!(
+            "model = \"aap\"\nseed = 1\ntotal_steps = 192\ncheckpoint_every = 1\n\
+             [env]\nfamily = \"nav\"\nscenes = \"{root}/assets/scenes/val\"\ntask = \"pointnav\"\n\
+             [env.rules]\nmax_steps = 20\n\
+             [env.camera]\nwidth = 40\nheight = 40\n\
+             [ppo]\nnum_envs = 3\nrollout = 8\nepochs = 1\n\
+             [model_config]\nconv_channels = [4, 4, 4]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\nforward_hidden = 8\n"
+        ),
+        8,
+    );
+}
+
+#[test]
+fn bad_training_configs_are_refused_by_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases = [
+        ("model = \"nope\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n", "model \"nope\""),
+        ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nnum_envs = 6\nminibatches = 4\n", "ppo.minibatches"),
+        ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nlr = -1.0\n", "ppo.lr"),
+        ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[model_config]\nbeleif = 3\n", "model_config.beleif"),
+        ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nnum_env = 3\n", "num_env"),
+    ];
+    for (i, (text, field)) in cases.iter().enumerate() {
+        let cfg = dir.path().join(format!("c{i}.toml"));
+        std::fs::write(&cfg, text).unwrap();
+        let o = train(&cfg, &dir.path().join(format!("r{i}")), &[]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "case {i} accepted");
+        assert!(
+            err.contains(field) && err.contains(&format!("c{i}.toml")),
+            "case {i}: {err}"
+        );
+    }
+}
