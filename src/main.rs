@@ -5,6 +5,7 @@ mod bench;
 mod dataset_cmd;
 mod episodes;
 mod eval_cmd;
+mod plot_cmd;
 mod pretrain_cmd;
 mod render_cmd;
 mod report_cmd;
@@ -51,6 +52,8 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// One self-contained HTML report comparing evaluation folders.
     Report(report_cmd::ReportArgs),
+    /// Training curves of one or more runs as PNG and SVG.
+    Plot(plot_cmd::PlotArgs),
     /// Benchmarks (numbers are measured in the run that prints them).
     #[command(subcommand)]
     Bench(bench::BenchCmd),
@@ -109,6 +112,7 @@ fn main() -> Result<()> {
         Some(Command::Train(args)) => train_cmd::run(args),
         Some(Command::Eval(args)) => eval_cmd::run(args),
         Some(Command::Report(args)) => report_cmd::run(args),
+        Some(Command::Plot(args)) => plot_cmd::run(args),
         Some(Command::Bench(cmd)) => bench::run(cmd),
     }
 }

@@ -22,6 +22,7 @@
 
 pub mod agents;
 pub mod bench;
+pub mod curves;
 pub mod evaluate;
 pub mod examples;
 pub mod metrics;
