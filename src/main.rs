@@ -7,6 +7,7 @@ mod episodes;
 mod eval_cmd;
 mod plot_cmd;
 mod pretrain_cmd;
+mod quickstart_cmd;
 mod render_cmd;
 mod report_cmd;
 mod scenes;
@@ -34,7 +35,10 @@ enum Command {
     Scenes(scenes::ScenesCmd),
     /// Render one view of a scene to PNG files.
     Render(render_cmd::RenderArgs),
-    /// Look around every room of a scene (the default job for now).
+    /// The whole loop: dataset, pretraining, PPO, evaluation, HTML report
+    /// (what `aap` with no arguments runs).
+    Quickstart(quickstart_cmd::QuickstartArgs),
+    /// Look around every room of a scene.
     Tour(render_cmd::TourArgs),
     /// Offline datasets: generate, merge, splits, inspect, validate.
     #[command(subcommand)]
@@ -101,7 +105,8 @@ fn main() -> Result<()> {
     .init();
     let cli = Cli::parse();
     match cli.command {
-        None => render_cmd::tour(render_cmd::TourArgs::default()),
+        None => quickstart_cmd::run(quickstart_cmd::QuickstartArgs::default()),
+        Some(Command::Quickstart(args)) => quickstart_cmd::run(args),
         Some(Command::Scenes(cmd)) => scenes::run(cmd),
         Some(Command::Render(args)) => render_cmd::render(args),
         Some(Command::Tour(args)) => render_cmd::tour(args),

@@ -28,6 +28,7 @@ pub mod examples;
 pub mod metrics;
 pub mod plots;
 pub mod probe;
+pub mod quickstart;
 pub mod replay;
 pub mod report;
 pub mod results;

@@ -1,0 +1,275 @@
+//! The whole loop in one command (`cargo run --release`): generate drifted
+//! trajectories, pretrain the action-impact encoder on them, fine-tune with
+//! PPO + the forward loss, evaluate on unseen-drift splits next to the
+//! scripted oracle, and write the HTML report. Each stage records that it
+//! finished in `quickstart.json`; a rerun skips finished stages and resumes
+//! an interrupted one, and `--from STAGE` redoes a stage and those after it.
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+pub const STAGES: [&str; 5] = ["dataset", "pretrain", "train", "eval", "report"];
+
+/// Sizes of each stage. `default()` fits ~10 minutes on 2 CPU cores; `tiny()` is the
+/// end-to-end test's.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct QuickstartConfig {
+    pub train_episodes: usize,
+    pub val_episodes: usize,
+    pub pretrain_steps: usize,
+    pub pretrain_window: usize,
+    pub ppo_steps: u64,
+    pub ppo_envs: usize,
+    pub ppo_rollout: usize,
+    pub eval_splits: Vec<String>,
+    pub eval_episodes: usize,
+    /// Episode step limit in training and evaluation (the paper's 500 is
+    /// far beyond what an agent trained for minutes needs to show).
+    pub max_steps: u32,
+    pub seed: u64,
+}
+
+impl Default for QuickstartConfig {
+    fn default() -> Self {
+        QuickstartConfig {
+            train_episodes: 64,
+            val_episodes: 32,
+            pretrain_steps: 60,
+            pretrain_window: 16,
+            ppo_steps: 8192,
+            ppo_envs: 16,
+            ppo_rollout: 128,
+            eval_splits: ["test_dm_+0.2", "test_dr_+90", "test_disabled_right"]
+                .map(String::from)
+                .to_vec(),
+            eval_episodes: 8,
+            max_steps: 200,
+            seed: 0,
+        }
+    }
+}
+
+impl QuickstartConfig {
+    pub fn tiny() -> Self {
+        QuickstartConfig {
+            train_episodes: 8,
+            val_episodes: 4,
+            pretrain_steps: 2,
+            pretrain_window: 4,
+            ppo_steps: 64,
+            ppo_envs: 2,
+            ppo_rollout: 16,
+            eval_splits: vec!["test_dr_+90".into(), "test_disabled_right".into()],
+            eval_episodes: 2,
+            max_steps: 24,
+            seed: 0,
+        }
+    }
+}
+
+pub struct QuickstartOptions {
+    /// The shipped `assets/` folder (scenes and configs).
+    pub assets: PathBuf,
+    pub out: PathBuf,
+    /// Redo this stage and the ones after it.
+    pub from: Option<String>,
+    pub progress: bool,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct QuickstartSummary {
+    pub config: Option<QuickstartConfig>,
+    /// (stage, wall seconds) of the finished stages, in order.
+    pub done: Vec<(String, f64)>,
+    pub report: Option<PathBuf>,
+}
+
+fn summary_path(out: &Path) -> PathBuf {
+    out.join("quickstart.json")
+}
+
+/// Folders each stage writes (removed when the stage is redone).
+fn outputs(stage: &str, out: &Path) -> Vec<PathBuf> {
+    match stage {
+        "dataset" => vec![out.join("data")],
+        "pretrain" => vec![out.join("pretrain")],
+        "train" => vec![out.join("train")],
+        "eval" => vec![out.join("splits"), out.join("eval")],
+        _ => vec![out.join("report")],
+    }
+}
+
+pub fn quickstart(cfg: &QuickstartConfig, opts: &QuickstartOptions) -> Result<QuickstartSummary> {
+    let out = &opts.out;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut summary: QuickstartSummary = match std::fs::read(summary_path(out)) {
+        Ok(b) => serde_json::from_slice(&b)
+            .with_context(|| format!("{}", summary_path(out).display()))?,
+        Err(_) => QuickstartSummary::default(),
+    };
+    if let Some(from) = &opts.from {
+        let Some(k) = STAGES.iter().position(|s| s == from) else {
+            bail!("--from {from:?}: the stages are {}", STAGES.join(", "));
+        };
+        for stage in &STAGES[k..] {
+            for p in outputs(stage, out) {
+                if p.exists() {
+                    std::fs::remove_dir_all(&p)
+                        .with_context(|| format!("removing {}", p.display()))?;
+                }
+            }
+        }
+        summary
+            .done
+            .retain(|(s, _)| !STAGES[k..].contains(&s.as_str()));
+    }
+    summary.config = Some(cfg.clone());
+    for stage in STAGES {
+        if summary.done.iter().any(|(s, _)| s == stage) {
+            eprintln!("quickstart: {stage} already done (redo with --from {stage})");
+            continue;
+        }
+        eprintln!("quickstart: {stage}");
+        let t0 = Instant::now();
+        match stage {
+            "dataset" => dataset_stage(cfg, opts)?,
+            "pretrain" => pretrain_stage(cfg, opts)?,
+            "train" => train_stage(cfg, opts)?,
+            "eval" => eval_stage(cfg, opts)?,
+            _ => summary.report = Some(report_stage(opts)?),
+        }
+        summary
+            .done
+            .push((stage.to_string(), t0.elapsed().as_secs_f64()));
+        dataset::manifest::write_json_atomic(&summary_path(out), &summary)?;
+    }
+    if summary.report.is_none() {
+        summary.report = Some(out.join("report/report.html"));
+    }
+    Ok(summary)
+}
+
+fn dataset_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
+    for (file, sub, episodes) in [
+        ("dataset.toml", "train", cfg.train_episodes),
+        ("dataset_val.toml", "val", cfg.val_episodes),
+    ] {
+        let mut d = dataset::config::DatasetConfig::load(&o.assets.join("configs").join(file))?;
+        d.scenes = vec![o.assets.join("scenes").join(sub)];
+        d.episodes = episodes;
+        d.episodes_per_shard = d.episodes_per_shard.min(episodes);
+        d.seed ^= cfg.seed;
+        dataset::generate::generate(
+            &d,
+            &o.out.join("data").join(sub),
+            &dataset::generate::GenerateOptions {
+                progress: o.progress,
+                ..Default::default()
+            },
+        )?;
+    }
+    Ok(())
+}
+
+fn pretrain_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
+    let data = o.out.join("data/train");
+    let frames = dataset::reader::DatasetReader::open(&data)?.frames();
+    let model = train::models::ModelConfig {
+        input: train::models::InputKind::Visual {
+            width: frames.width as usize,
+            height: frames.height as usize,
+        },
+        ..train::models::ModelConfig::default()
+    };
+    train::pretrain::pretrain(
+        &train::pretrain::PretrainConfig {
+            data,
+            val: o.out.join("data/val"),
+            out: o.out.join("pretrain"),
+            steps: cfg.pretrain_steps,
+            batch: 8,
+            window: cfg.pretrain_window,
+            lr: 3e-4,
+            grad_clip: 1.0,
+            seed: cfg.seed,
+            eval_every: cfg.pretrain_steps.max(1),
+            val_batches: 2,
+            model,
+        },
+        o.progress,
+    )?;
+    Ok(())
+}
+
+fn train_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
+    let path = o.assets.join("configs/train_pointnav.toml");
+    let mut t = train::ppo::TrainConfig::load(&path)?;
+    if let train::ppo::EnvSection::Nav { scenes, rules, .. } = &mut t.env {
+        *scenes = o.assets.join("scenes/train");
+        rules.max_steps = cfg.max_steps;
+    }
+    t.total_steps = cfg.ppo_steps;
+    t.seed = cfg.seed;
+    t.ppo.num_envs = cfg.ppo_envs;
+    t.ppo.rollout = cfg.ppo_rollout;
+    t.checkpoint_every = 1;
+    let run = o.out.join("train");
+    let resume = train::ppo::state::find(&run).is_some();
+    train::ppo::train(
+        &t,
+        &train::ppo::TrainOptions {
+            out: run,
+            init: (!resume).then(|| o.out.join("pretrain/checkpoint")),
+            resume,
+            progress: o.progress,
+        },
+    )?;
+    Ok(())
+}
+
+fn eval_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
+    use crate::evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
+    let splits = o.out.join("splits");
+    dataset::splits::write_splits(
+        &o.assets.join("scenes"),
+        &splits,
+        &dataset::splits::SplitsConfig {
+            seed: cfg.seed,
+            train_episodes: 1,
+            val_episodes: 1,
+            test_episodes: cfg.eval_episodes,
+            ..Default::default()
+        },
+    )?;
+    let source = SplitSource::Nav {
+        dir: splits,
+        names: cfg.eval_splits.clone(),
+    };
+    for (name, agent) in [
+        (
+            "aap",
+            AgentSpec::Checkpoints(vec![o.out.join("train/checkpoint")]),
+        ),
+        ("oracle", AgentSpec::Oracle),
+    ] {
+        evaluate(
+            &EvalConfig {
+                agent,
+                splits: source.clone(),
+                episodes: Some(cfg.eval_episodes),
+                progress: o.progress,
+                ..EvalConfig::default()
+            },
+            &o.out.join("eval").join(name),
+        )?;
+    }
+    Ok(())
+}
+
+fn report_stage(o: &QuickstartOptions) -> Result<PathBuf> {
+    let e = o.out.join("eval");
+    let s = crate::report::report(&[e.join("aap"), e.join("oracle")], &o.out.join("report"))?;
+    Ok(s.html)
+}

@@ -1,0 +1,101 @@
+//! The quickstart pipeline end to end at a tiny size: dataset → pretrain →
+//! PPO → eval → report; a rerun skips finished stages; `--from` redoes a
+//! stage and the ones after it.
+
+use std::process::Command;
+
+fn aap(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_aap"))
+        .env("RUST_LOG", "warn")
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn stages(dir: &std::path::Path) -> Vec<String> {
+    let s: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("quickstart.json")).unwrap()).unwrap();
+    s["done"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d[0].as_str().unwrap().to_string())
+        .collect()
+}
+
+#[test]
+fn tiny_quickstart_runs_every_stage_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("qs");
+    let o = out.to_str().unwrap();
+    let first = aap(&["quickstart", "--budget", "tiny", "--out", o]);
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&first.stdout);
+    let last = stdout.lines().last().unwrap();
+    assert!(
+        last.starts_with("report: "),
+        "the report path comes last: {stdout}"
+    );
+    let html = std::fs::read_to_string(last.trim_start_matches("report: ")).unwrap();
+    assert!(html.contains("<html") && html.contains("aap") && html.contains("oracle"));
+    assert_eq!(
+        stages(&out),
+        ["dataset", "pretrain", "train", "eval", "report"]
+    );
+    for f in [
+        "data/train/manifest.json",
+        "pretrain/checkpoint/model.safetensors",
+        "train/checkpoint/env.json",
+        "train/metrics.jsonl",
+        "eval/aap/results.json",
+        "eval/oracle/results.json",
+    ] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    let results = std::fs::read(out.join("eval/aap/results.json")).unwrap();
+
+    // Everything done: a rerun only reports.
+    let again = aap(&["quickstart", "--budget", "tiny", "--out", o]);
+    assert!(again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("already done"));
+
+    // Redo evaluation: same checkpoint and splits, same results.
+    let redo = aap(&[
+        "quickstart",
+        "--budget",
+        "tiny",
+        "--out",
+        o,
+        "--from",
+        "eval",
+    ]);
+    assert!(
+        redo.status.success(),
+        "{}",
+        String::from_utf8_lossy(&redo.stderr)
+    );
+    assert_eq!(
+        std::fs::read(out.join("eval/aap/results.json")).unwrap(),
+        results
+    );
+    assert_eq!(
+        stages(&out),
+        ["dataset", "pretrain", "train", "eval", "report"]
+    );
+
+    let bad = aap(&[
+        "quickstart",
+        "--budget",
+        "tiny",
+        "--out",
+        o,
+        "--from",
+        "nope",
+    ]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("the stages are"));
+}
