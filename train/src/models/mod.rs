@@ -9,15 +9,15 @@ pub mod heads;
 pub mod impact;
 
 pub use aap::{Aap, ActorCriticHead};
-pub use baselines::{ActionSemantics, EmbClip};
+pub use baselines::{ActionSemantics, EmbClip, ModelBased};
 pub use config::{GoalKind, InputKind, ModelConfig};
 
 use crate::policy::Policy;
 use candle_nn::VarBuilder;
 
-/// Model names as the CLI and checkpoints spell them. Model-Based, Meta-RL
-/// and RMA are not built yet.
-pub const MODEL_NAMES: [&str; 4] = ["aap", "lac", "action-semantics", "embclip"];
+/// Model names as the CLI and checkpoints spell them. Meta-RL and RMA are
+/// not built yet.
+pub const MODEL_NAMES: [&str; 5] = ["aap", "lac", "action-semantics", "embclip", "model-based"];
 
 /// Builds the model called `name` behind the shared policy interface.
 pub fn build(
@@ -30,6 +30,7 @@ pub fn build(
         "lac" => Box::new(Aap::lac(vb, cfg)?),
         "action-semantics" => Box::new(ActionSemantics::new(vb, cfg)?),
         "embclip" => Box::new(EmbClip::new(vb, cfg)?),
+        "model-based" => Box::new(ModelBased::new(vb, cfg)?),
         other => candle_core::bail!("unknown model {other:?}; known: {}", MODEL_NAMES.join(", ")),
     })
 }
