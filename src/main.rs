@@ -5,6 +5,7 @@ mod bench;
 mod dataset_cmd;
 mod episodes;
 mod eval_cmd;
+mod experiment_cmd;
 mod plot_cmd;
 mod pretrain_cmd;
 mod quickstart_cmd;
@@ -56,6 +57,9 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// One self-contained HTML report comparing evaluation folders.
     Report(report_cmd::ReportArgs),
+    /// Experiments: the paper's comparison over models and seeds (resumable).
+    #[command(subcommand)]
+    Experiment(experiment_cmd::ExperimentCmd),
     /// Training curves of one or more runs as PNG and SVG.
     Plot(plot_cmd::PlotArgs),
     /// Benchmarks (numbers are measured in the run that prints them).
@@ -118,6 +122,7 @@ fn main() -> Result<()> {
         Some(Command::Eval(args)) => eval_cmd::run(args),
         Some(Command::Report(args)) => report_cmd::run(args),
         Some(Command::Plot(args)) => plot_cmd::run(args),
+        Some(Command::Experiment(cmd)) => experiment_cmd::run_cmd(cmd),
         Some(Command::Bench(cmd)) => bench::run(cmd),
     }
 }

@@ -25,6 +25,7 @@ pub mod bench;
 pub mod curves;
 pub mod evaluate;
 pub mod examples;
+pub mod experiment;
 pub mod metrics;
 pub mod plots;
 pub mod probe;

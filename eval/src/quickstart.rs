@@ -173,6 +173,24 @@ fn dataset_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
     Ok(())
 }
 
+/// The dataset and pretraining stages into `out` (the experiment's
+/// visual AAP starts from them).
+pub fn pretrain_for_experiment(
+    cfg: &QuickstartConfig,
+    assets: &Path,
+    out: &Path,
+    progress: bool,
+) -> Result<()> {
+    let o = QuickstartOptions {
+        assets: assets.to_path_buf(),
+        out: out.to_path_buf(),
+        from: None,
+        progress,
+    };
+    dataset_stage(cfg, &o)?;
+    pretrain_stage(cfg, &o)
+}
+
 fn pretrain_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
     let data = o.out.join("data/train");
     let frames = dataset::reader::DatasetReader::open(&data)?.frames();

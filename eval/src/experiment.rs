@@ -1,0 +1,286 @@
+//! `aap experiment paper`: the reproduction. Trains every model with
+//! several seeds, evaluates each model on every unseen drift (all seeds
+//! together: mean ± std), and writes one report per environment family.
+//! Every job records its command-equivalent, steps and wall time in
+//! `experiment.json` as it finishes; a rerun skips finished jobs and
+//! resumes an interrupted training run from its checkpoint, so the
+//! experiment spans as many sessions as its budget needs.
+
+use crate::evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The models of the paper's comparison that this build has.
+pub const PAPER_MODELS: [&str; 5] = ["aap", "embclip", "model-based", "lac", "action-semantics"];
+
+/// The particle evaluation drifts: two seen (0, ±45, ±90 lie in training's
+/// U(-90, 90)) and the paper's unseen ones.
+pub const PARTICLE_DRIFTS: [f32; 11] = [
+    0.0, 45.0, -45.0, 90.0, -90.0, 120.0, -120.0, 135.0, -135.0, 150.0, 180.0,
+];
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Budget {
+    /// Hours on a 2-core CPU.
+    Small,
+    /// The prototype's budget (2M particle steps): a day or more on 2 cores.
+    Full,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ExperimentConfig {
+    pub budget: Budget,
+    pub families: Vec<String>,
+    pub models: Vec<String>,
+    pub seeds: Vec<u64>,
+    pub particle_steps: u64,
+    pub visual_steps: u64,
+    pub particle_episodes: usize,
+    pub visual_episodes: usize,
+}
+
+impl ExperimentConfig {
+    pub fn paper(budget: Budget) -> Self {
+        let (particle_steps, visual_steps, pe, ve) = match budget {
+            Budget::Small => (300_000, 50_000, 100, 20),
+            Budget::Full => (2_000_000, 1_000_000, 200, 100),
+        };
+        ExperimentConfig {
+            budget,
+            families: vec!["particle".into(), "visual".into()],
+            models: PAPER_MODELS.map(String::from).to_vec(),
+            seeds: vec![0, 1, 2],
+            particle_steps,
+            visual_steps,
+            particle_episodes: pe,
+            visual_episodes: ve,
+        }
+    }
+}
+
+/// One finished job.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct JobRecord {
+    pub job: String,
+    /// The equivalent command line.
+    pub command: String,
+    pub env_steps: Option<u64>,
+    pub wall_seconds: f64,
+    pub finished_at_unix: u64,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct ExperimentLog {
+    pub jobs: Vec<JobRecord>,
+    pub reports: Vec<PathBuf>,
+}
+
+pub struct ExperimentOptions {
+    pub assets: PathBuf,
+    pub out: PathBuf,
+    pub progress: bool,
+}
+
+fn log_path(out: &Path) -> PathBuf {
+    out.join("experiment.json")
+}
+
+fn now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs())
+}
+
+pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLog> {
+    for m in &cfg.models {
+        if !train::models::MODEL_NAMES.contains(&m.as_str()) {
+            bail!(
+                "--models: {m:?} is not one of {}",
+                train::models::MODEL_NAMES.join(", ")
+            );
+        }
+    }
+    for f in &cfg.families {
+        if f != "particle" && f != "visual" {
+            bail!("--families: {f:?} is neither particle nor visual");
+        }
+    }
+    std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
+    dataset::manifest::write_json_atomic(&o.out.join("config.json"), cfg)?;
+    let mut log: ExperimentLog = match std::fs::read(log_path(&o.out)) {
+        Ok(b) => {
+            serde_json::from_slice(&b).with_context(|| format!("{}", log_path(&o.out).display()))?
+        }
+        Err(_) => ExperimentLog::default(),
+    };
+    let record = |log: &mut ExperimentLog, r: JobRecord| -> Result<()> {
+        eprintln!("experiment: {} done in {:.0} s", r.job, r.wall_seconds);
+        log.jobs.push(r);
+        dataset::manifest::write_json_atomic(&log_path(&o.out), log)
+    };
+    let done = |log: &ExperimentLog, job: &str| log.jobs.iter().any(|j| j.job == job);
+    let cfgs = o.assets.join("configs");
+
+    for family in &cfg.families {
+        let fam = o.out.join(family);
+        let (config_file, steps) = match family.as_str() {
+            "particle" => (
+                cfgs.join("train_particle_pointnav.toml"),
+                cfg.particle_steps,
+            ),
+            _ => (cfgs.join("train_pointnav.toml"), cfg.visual_steps),
+        };
+        // Visual AAP-family models start from the pretrained action-impact encoder.
+        let pretrained = if family == "visual" {
+            let job = "visual/pretrain".to_string();
+            let dir = fam.join("pretrain");
+            if !done(&log, &job) {
+                let t0 = Instant::now();
+                let qs = crate::quickstart::QuickstartConfig {
+                    train_episodes: 128,
+                    val_episodes: 32,
+                    pretrain_steps: 300,
+                    ..Default::default()
+                };
+                crate::quickstart::pretrain_for_experiment(&qs, &o.assets, &fam, o.progress)?;
+                record(&mut log, JobRecord {
+                    job,
+                    command: format!(
+                        "aap dataset generate --out {0}/data/train --episodes 128 && aap dataset generate --config assets/configs/dataset_val.toml --out {0}/data/val --episodes 32 && aap pretrain --data {0}/data/train --val {0}/data/val --out {0}/pretrain --steps 300",
+                        fam.display()
+                    ),
+                    env_steps: None,
+                    wall_seconds: t0.elapsed().as_secs_f64(),
+                    finished_at_unix: now(),
+                })?;
+            }
+            Some(dir.join("checkpoint"))
+        } else {
+            None
+        };
+        for model in &cfg.models {
+            for &seed in &cfg.seeds {
+                let job = format!("{family}/train/{model}/s{seed}");
+                if done(&log, &job) {
+                    continue;
+                }
+                let run_dir = fam.join("runs").join(format!("{model}_s{seed}"));
+                let mut t = train::ppo::TrainConfig::load(&config_file)?;
+                t.model = model.clone();
+                t.seed = seed;
+                t.total_steps = steps;
+                if let train::ppo::EnvSection::Nav { scenes, .. } = &mut t.env {
+                    *scenes = o.assets.join("scenes/train");
+                }
+                let init = pretrained
+                    .as_ref()
+                    .filter(|_| model == "aap" || model == "lac")
+                    .cloned();
+                let resume = train::ppo::state::find(&run_dir).is_some();
+                let t0 = Instant::now();
+                let s = train::ppo::train(
+                    &t,
+                    &train::ppo::TrainOptions {
+                        out: run_dir.clone(),
+                        init: init.clone().filter(|_| !resume),
+                        resume,
+                        progress: o.progress,
+                    },
+                )?;
+                record(&mut log, JobRecord {
+                    job,
+                    command: format!(
+                        "aap train --config {} --model {model} --seed {seed} --steps {steps} --out {}{}",
+                        config_file.display(),
+                        run_dir.display(),
+                        init.map_or(String::new(), |i| format!(" --init {}", i.display()))
+                    ),
+                    env_steps: Some(s.env_steps),
+                    wall_seconds: t0.elapsed().as_secs_f64(),
+                    finished_at_unix: now(),
+                })?;
+            }
+        }
+        // Evaluation: all seeds of a model together.
+        let splits_dir = fam.join("splits");
+        if family == "visual" && !splits_dir.join("splits.json").exists() {
+            dataset::splits::write_splits(
+                &o.assets.join("scenes"),
+                &splits_dir,
+                &dataset::splits::SplitsConfig {
+                    test_episodes: cfg.visual_episodes,
+                    ..Default::default()
+                },
+            )?;
+        }
+        let mut eval_dirs = Vec::new();
+        let agents: Vec<(String, AgentSpec)> = cfg
+            .models
+            .iter()
+            .map(|m| {
+                let ckpts = cfg
+                    .seeds
+                    .iter()
+                    .map(|s| {
+                        fam.join("runs")
+                            .join(format!("{m}_s{s}"))
+                            .join("checkpoint")
+                    })
+                    .collect();
+                (m.clone(), AgentSpec::Checkpoints(ckpts))
+            })
+            .chain([("oracle".to_string(), AgentSpec::Oracle)])
+            .collect();
+        for (name, agent) in agents {
+            let job = format!("{family}/eval/{name}");
+            let dir = fam.join("eval").join(&name);
+            eval_dirs.push(dir.clone());
+            if done(&log, &job) {
+                continue;
+            }
+            let (splits, episodes) = match family.as_str() {
+                "particle" => (
+                    SplitSource::Particle {
+                        drifts: PARTICLE_DRIFTS.to_vec(),
+                    },
+                    cfg.particle_episodes,
+                ),
+                _ => (
+                    SplitSource::Nav {
+                        dir: splits_dir.clone(),
+                        names: Vec::new(),
+                    },
+                    cfg.visual_episodes,
+                ),
+            };
+            let t0 = Instant::now();
+            evaluate(
+                &EvalConfig {
+                    agent,
+                    splits,
+                    episodes: Some(episodes),
+                    progress: o.progress,
+                    ..EvalConfig::default()
+                },
+                &dir,
+            )?;
+            record(
+                &mut log,
+                JobRecord {
+                    job,
+                    command: format!("aap eval ... --episodes {episodes} --out {}", dir.display()),
+                    env_steps: None,
+                    wall_seconds: t0.elapsed().as_secs_f64(),
+                    finished_at_unix: now(),
+                },
+            )?;
+        }
+        let report = crate::report::report(&eval_dirs, &fam.join("report"))?;
+        log.reports.push(report.html);
+        dataset::manifest::write_json_atomic(&log_path(&o.out), &log)?;
+    }
+    Ok(log)
+}

@@ -1,0 +1,73 @@
+//! `aap experiment paper` at a tiny size: every job is recorded with its
+//! command, steps and wall time; a rerun skips finished jobs; the report
+//! compares the models.
+
+use std::process::Command;
+
+#[test]
+fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("exp");
+    let args = [
+        "experiment",
+        "paper",
+        "--families",
+        "particle",
+        "--models",
+        "embclip,model-based",
+        "--seeds",
+        "0,1",
+        "--particle-steps",
+        "1000",
+        "--episodes",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let run = || {
+        Command::new(env!("CARGO_BIN_EXE_aap"))
+            .env("RUST_LOG", "warn")
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let o = run();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let log: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("experiment.json")).unwrap()).unwrap();
+    let jobs: Vec<&str> = log["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| j["job"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        jobs,
+        [
+            "particle/train/embclip/s0",
+            "particle/train/embclip/s1",
+            "particle/train/model-based/s0",
+            "particle/train/model-based/s1",
+            "particle/eval/embclip",
+            "particle/eval/model-based",
+            "particle/eval/oracle",
+        ]
+    );
+    let first = &log["jobs"][0];
+    assert!(first["command"].as_str().unwrap().contains("--seed 0"));
+    assert!(first["env_steps"].as_u64().unwrap() >= 1000);
+    // Two seeds evaluated together.
+    let res: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(out.join("particle/eval/embclip/results.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(res["checkpoints"].as_array().unwrap().len(), 2);
+    let html = std::fs::read_to_string(out.join("particle/report/report.html")).unwrap();
+    assert!(html.contains("model-based") && html.contains("oracle"));
+    // Everything is done: a rerun adds no job.
+    let again = run();
+    assert!(again.status.success());
+    let log2: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("experiment.json")).unwrap()).unwrap();
+    assert_eq!(log2["jobs"].as_array().unwrap().len(), jobs.len());
+}
