@@ -191,7 +191,7 @@ impl TrainConfig {
                 bail!("{name} must be finite and >= 0, got {v}");
             }
         }
-        if !(p.max_grad_norm > 0.0) {
+        if p.max_grad_norm.is_nan() || p.max_grad_norm <= 0.0 {
             bail!("ppo.max_grad_norm must be > 0");
         }
         if self.total_steps == 0 {

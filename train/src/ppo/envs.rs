@@ -408,8 +408,8 @@ impl TrainEnvs for NavEnvs {
             let s = s.context("the training episode stream ran dry")?;
             out.rewards[i] = s.reward;
             let scale = crate::pretrain::TARGET_SCALE;
-            for j in 0..3 {
-                out.targets[i * 3 + j] = s.info.motion.delta[j] * scale[j];
+            for (j, (d, k)) in s.info.motion.delta.iter().zip(scale).enumerate() {
+                out.targets[i * 3 + j] = d * k;
             }
             if actions[i] == END {
                 out.target_mask[i] = 0.0;

@@ -17,7 +17,7 @@ pub fn gae(
 ) -> (Vec<f32>, Vec<f32>) {
     let n = rewards.len();
     assert!(
-        b > 0 && n % b == 0,
+        b > 0 && n.is_multiple_of(b),
         "rollout of {n} entries is not [T][{b}]"
     );
     assert_eq!(values.len(), n);
@@ -25,16 +25,12 @@ pub fn gae(
     assert_eq!(last_values.len(), b);
     let t_len = n / b;
     let mut adv = vec![0f32; n];
-    for e in 0..b {
+    for (e, &last) in last_values.iter().enumerate() {
         let mut running = 0f32;
         for t in (0..t_len).rev() {
             let i = t * b + e;
             let not_done = 1.0 - dones[i];
-            let next_value = if t + 1 == t_len {
-                last_values[e]
-            } else {
-                values[i + b]
-            };
+            let next_value = if t + 1 == t_len { last } else { values[i + b] };
             let delta = rewards[i] + gamma * next_value * not_done - values[i];
             running = delta + gamma * lambda * not_done * running;
             adv[i] = running;

@@ -58,6 +58,7 @@ pub fn sample_actions(logits: &Tensor, rng: &mut impl Rng) -> Result<(Vec<u32>, 
 
 /// Steps `envs` T times with `policy`. `state` and `next_start` carry over
 /// from one rollout to the next.
+#[allow(clippy::too_many_arguments)] // each is one piece of the loop's state
 pub fn collect(
     policy: &dyn Policy,
     envs: &mut dyn TrainEnvs,
