@@ -295,3 +295,43 @@ impl TrainConfig {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_shipped_training_config_is_valid() {
+        let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/configs"));
+        let mut n = 0;
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            if name.starts_with("train_") && name.ends_with(".toml") {
+                let cfg = TrainConfig::load(&p).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+                let m = cfg.model_config().unwrap();
+                if let EnvSection::Nav { task, camera, .. } = &cfg.env {
+                    if *task == TaskKind::ObjectNav {
+                        assert!(camera.pitch > 0.0, "{name}: ObjectNav needs a camera looking down");
+                        assert!(matches!(m.goal, GoalKind::ObjectNav { categories: 12 }));
+                    }
+                }
+                n += 1;
+            }
+        }
+        assert!(n >= 5, "only {n} training configs found");
+    }
+
+    #[test]
+    fn model_config_overrides_keep_the_environments_defaults() {
+        let cfg: TrainConfig = toml::from_str(
+            "model = \"aap\"\ntotal_steps = 1\n[env]\nfamily = \"particle\"\ntask = \"object_push\"\n[model_config]\nbelief = 32\n",
+        )
+        .unwrap();
+        let m = cfg.model_config().unwrap();
+        assert_eq!(m.belief, 32);
+        assert_eq!(m.input, InputKind::State { dim: 10 });
+        assert_eq!(m.end_action, None, "particles have no End action");
+        assert_eq!(m.num_actions, 12);
+    }
+}
