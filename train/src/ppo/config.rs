@@ -312,7 +312,10 @@ mod tests {
                 let m = cfg.model_config().unwrap();
                 if let EnvSection::Nav { task, camera, .. } = &cfg.env {
                     if *task == TaskKind::ObjectNav {
-                        assert!(camera.pitch > 0.0, "{name}: ObjectNav needs a camera looking down");
+                        assert!(
+                            camera.pitch > 0.0,
+                            "{name}: ObjectNav needs a camera looking down"
+                        );
                         assert!(matches!(m.goal, GoalKind::ObjectNav { categories: 12 }));
                     }
                 }

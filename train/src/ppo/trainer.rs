@@ -192,71 +192,8 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             let mut order: Vec<usize> = (0..n).collect();
             order.shuffle(&mut rng);
             for chunk in order.chunks(mb_envs) {
-                let rows = ro.rows(chunk);
-                let pick = |v: &[f32]| rows.iter().map(|&r| v[r as usize]).collect::<Vec<f32>>();
-                let rows_t = Tensor::from_slice(&rows, rows.len(), &dev)?;
-                let envs_t = Tensor::from_vec(
-                    chunk.iter().map(|&e| e as u32).collect::<Vec<_>>(),
-                    chunk.len(),
-                    &dev,
-                )?;
-                let (input, goal) = ro.obs_rows(&rows_t)?;
-                let m = rows.len();
-                let actions: Vec<u32> = rows.iter().map(|&r| ro.actions[r as usize]).collect();
-                let actions_t = Tensor::from_vec(actions, (p.rollout, chunk.len()), &dev)?;
-                let starts_t = Tensor::from_vec(pick(&ro.starts), (p.rollout, chunk.len()), &dev)?;
-                let seq = Sequence {
-                    obs: obs_of(&input, &goal),
-                    actions: &actions_t,
-                    starts: &starts_t,
-                    t: p.rollout,
-                    b: chunk.len(),
-                };
-                let out = policy.evaluate_sequence(&seq, &ro.init_for(&envs_t)?)?;
-                let mb_adv = if p.normalize_advantages {
-                    normalize(&pick(&adv))
-                } else {
-                    pick(&adv)
-                };
-                let flat_actions = actions_t.flatten_all()?;
-                let l = ppo_loss(
-                    &PpoBatch {
-                        logits: &out.logits,
-                        values: &out.value,
-                        actions: &flat_actions,
-                        old_logp: &Tensor::from_vec(pick(&ro.logp), m, &dev)?,
-                        old_values: &Tensor::from_vec(pick(&ro.values), m, &dev)?,
-                        advantages: &Tensor::from_vec(mb_adv, m, &dev)?,
-                        returns: &Tensor::from_vec(pick(&returns), m, &dev)?,
-                    },
-                    p.clip,
-                )?;
-                let mut total = ((&l.policy + (&l.value * p.value_coef as f64)?)?
-                    - (&l.entropy * p.entropy_coef as f64)?)?;
-                let mut fwd = None;
-                if let (Some(pred), true) = (&out.forward, p.forward_coef > 0.0) {
-                    let target: Vec<f32> = rows
-                        .iter()
-                        .flat_map(|&r| ro.targets[r as usize * k..(r as usize + 1) * k].to_vec())
-                        .collect();
-                    let f = forward_loss(
-                        pred,
-                        &flat_actions,
-                        &Tensor::from_vec(target, (m, k), &dev)?,
-                        &Tensor::from_vec(pick(&ro.target_mask), m, &dev)?,
-                    )?;
-                    total = (total + (&f * p.forward_coef as f64)?)?;
-                    fwd = Some(f);
-                }
-                let scalars = [
-                    ("policy", l.policy.to_scalar::<f32>()?),
-                    ("value", l.value.to_scalar::<f32>()?),
-                    ("entropy", l.entropy.to_scalar::<f32>()?),
-                    (
-                        "forward",
-                        fwd.as_ref().map_or(Ok(0.0), |f| f.to_scalar::<f32>())?,
-                    ),
-                ];
+                let mb = minibatch_loss(policy.as_ref(), &ro, &adv, &returns, chunk, p, k, &dev)?;
+                let scalars = mb.scalars;
                 for (name, v) in scalars {
                     if !v.is_finite() {
                         bail!(
@@ -266,10 +203,11 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                         );
                     }
                 }
+                let (total, fwd, l) = (mb.total, mb.forward, mb.ppo);
                 let mut grads = total.backward()?;
                 let norm = nn::clip_grad_norm(&mut grads, &vars, p.max_grad_norm)?;
                 opt.step(&grads)?;
-                acc.add(&scalars, fwd.is_some(), l.approx_kl, l.clip_fraction, norm);
+                acc.add(&scalars, fwd, l.approx_kl, l.clip_fraction, norm);
             }
         }
 
@@ -329,6 +267,101 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     };
     dataset::manifest::write_json_atomic(&opts.out.join("train.json"), &summary)?;
     Ok(summary)
+}
+
+/// One minibatch's loss: `L_clip + c_v L_value - c_e H + α L_forward`
+/// over the whole sequences of the envs `chunk`.
+pub struct MinibatchLoss {
+    pub total: Tensor,
+    pub ppo: super::loss::PpoLoss,
+    /// Whether a forward loss was part of `total`.
+    pub forward: bool,
+    /// (name, value) of the policy, value, entropy and forward losses.
+    pub scalars: [(&'static str, f32); 4],
+}
+
+#[allow(clippy::too_many_arguments)] // the update's inputs, each used once
+pub fn minibatch_loss(
+    policy: &dyn crate::policy::Policy,
+    ro: &super::rollout::Rollout,
+    adv: &[f32],
+    returns: &[f32],
+    chunk: &[usize],
+    p: &super::PpoConfig,
+    k: usize,
+    dev: &Device,
+) -> Result<MinibatchLoss> {
+    let rows = ro.rows(chunk);
+    let pick = |v: &[f32]| rows.iter().map(|&r| v[r as usize]).collect::<Vec<f32>>();
+    let rows_t = Tensor::from_slice(&rows, rows.len(), dev)?;
+    let envs_t = Tensor::from_vec(
+        chunk.iter().map(|&e| e as u32).collect::<Vec<_>>(),
+        chunk.len(),
+        dev,
+    )?;
+    let (input, goal) = ro.obs_rows(&rows_t)?;
+    let m = rows.len();
+    let actions: Vec<u32> = rows.iter().map(|&r| ro.actions[r as usize]).collect();
+    let actions_t = Tensor::from_vec(actions, (ro.t, chunk.len()), dev)?;
+    let starts_t = Tensor::from_vec(pick(&ro.starts), (ro.t, chunk.len()), dev)?;
+    let seq = Sequence {
+        obs: obs_of(&input, &goal),
+        actions: &actions_t,
+        starts: &starts_t,
+        t: ro.t,
+        b: chunk.len(),
+    };
+    let out = policy.evaluate_sequence(&seq, &ro.init_for(&envs_t)?)?;
+    let mb_adv = if p.normalize_advantages {
+        normalize(&pick(adv))
+    } else {
+        pick(adv)
+    };
+    let flat_actions = actions_t.flatten_all()?;
+    let l = ppo_loss(
+        &PpoBatch {
+            logits: &out.logits,
+            values: &out.value,
+            actions: &flat_actions,
+            old_logp: &Tensor::from_vec(pick(&ro.logp), m, dev)?,
+            old_values: &Tensor::from_vec(pick(&ro.values), m, dev)?,
+            advantages: &Tensor::from_vec(mb_adv, m, dev)?,
+            returns: &Tensor::from_vec(pick(returns), m, dev)?,
+        },
+        p.clip,
+    )?;
+    let mut total =
+        ((&l.policy + (&l.value * p.value_coef as f64)?)? - (&l.entropy * p.entropy_coef as f64)?)?;
+    let mut fwd = None;
+    if let (Some(pred), true) = (&out.forward, p.forward_coef > 0.0) {
+        let target: Vec<f32> = rows
+            .iter()
+            .flat_map(|&r| ro.targets[r as usize * k..(r as usize + 1) * k].to_vec())
+            .collect();
+        let f = forward_loss(
+            pred,
+            &flat_actions,
+            &Tensor::from_vec(target, (m, k), dev)?,
+            &Tensor::from_vec(pick(&ro.target_mask), m, dev)?,
+        )?;
+        total = (total + (&f * p.forward_coef as f64)?)?;
+        fwd = Some(f);
+    }
+    let scalars = [
+        ("policy", l.policy.to_scalar::<f32>()?),
+        ("value", l.value.to_scalar::<f32>()?),
+        ("entropy", l.entropy.to_scalar::<f32>()?),
+        (
+            "forward",
+            fwd.as_ref().map_or(Ok(0.0), |f| f.to_scalar::<f32>())?,
+        ),
+    ];
+    Ok(MinibatchLoss {
+        total,
+        ppo: l,
+        forward: fwd.is_some(),
+        scalars,
+    })
 }
 
 /// Loads every parameter of `dir`'s weights whose name and shape match a
@@ -525,5 +558,85 @@ impl MetricsFiles {
         };
         writeln!(self.window, "{}", serde_json::to_string(&w)?)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ppo::envs::make_envs;
+    use crate::ppo::rollout::collect;
+    use crate::ppo::EnvSection;
+
+    /// The whole PPO + forward loss of a real particle rollout reaches every
+    /// parameter of every model (candle drops gradients silently otherwise).
+    #[test]
+    fn every_parameter_of_every_model_gets_a_ppo_gradient() {
+        let dev = Device::Cpu;
+        let env = EnvSection::Particle {
+            task: render::envs::particle::ParticleTask::ObjectPush,
+            config: Default::default(),
+            drift_deg: (-90.0, 90.0),
+        };
+        let p = crate::ppo::PpoConfig {
+            num_envs: 3,
+            rollout: 6,
+            ..Default::default()
+        };
+        let cfg = crate::models::ModelConfig {
+            belief: 16,
+            impact: 16,
+            state_change: 16,
+            visual_features: 16,
+            oi_heads: 2,
+            oi_ff: 16,
+            oi_layers: 1,
+            ..crate::models::ModelConfig::particle(10)
+        };
+        for name in crate::models::MODEL_NAMES {
+            let (varmap, vb) = nn::seeded_var_builder(1, &dev);
+            let policy = models::build(name, vb, &cfg).unwrap();
+            let mut envs = make_envs(&env, p.num_envs, 0, None).unwrap();
+            let mut rec = policy.initial_state(3).unwrap();
+            let mut starts = vec![1.0; 3];
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            // Two rollouts, so the second starts mid-episode.
+            let mut ro = None;
+            for _ in 0..2 {
+                ro = Some(
+                    collect(
+                        policy.as_ref(),
+                        envs.as_mut(),
+                        &cfg,
+                        p.rollout,
+                        &mut rec,
+                        &mut starts,
+                        &mut rng,
+                        &dev,
+                    )
+                    .unwrap(),
+                );
+            }
+            let ro = ro.unwrap();
+            let (adv, ret) = gae(
+                &ro.rewards,
+                &ro.values,
+                &ro.dones,
+                &ro.last_values,
+                3,
+                0.99,
+                0.95,
+            );
+            let mb =
+                minibatch_loss(policy.as_ref(), &ro, &adv, &ret, &[2, 0], &p, 4, &dev).unwrap();
+            assert_eq!(
+                mb.forward,
+                name != "embclip" && name != "action-semantics",
+                "{name}"
+            );
+            let grads = mb.total.backward().unwrap();
+            let missing = nn::grads_all_nonzero(&grads, &varmap);
+            assert!(missing.is_empty(), "{name}: no gradient for {missing:?}");
+        }
     }
 }
