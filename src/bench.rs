@@ -44,6 +44,21 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Training-update samples/s (evaluate_sequence + PPO loss + backward +
+    /// Adam): visual AAP at 64², T=32, B=16 and particle AAP, T=128, B=16,
+    /// against a baseline model measured in the same run.
+    Train {
+        /// Models to measure besides the baseline.
+        #[arg(long, value_delimiter = ',', default_value = "aap")]
+        models: Vec<String>,
+        #[arg(long, default_value = "embclip")]
+        baseline: String,
+        /// Seconds measured per row (after one warm-up update).
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Simulator steps/s: navigation without and with rendering, particle env.
     Sim {
         /// Default: the first shipped training scene.
@@ -135,6 +150,40 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
                     println!(
                         "  {:<8} {:>4} episodes {:>6} steps {:>7.2} s {:>8.1} steps/s",
                         row.agent, row.episodes, row.steps, row.seconds, row.steps_per_second
+                    );
+                }
+            }
+            Ok(())
+        }
+        BenchCmd::Train {
+            models,
+            baseline,
+            seconds,
+            json,
+        } => {
+            let r = train::bench::bench_train(&models, &baseline, seconds)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "training update, {} threads, baseline {}",
+                    r.threads, r.baseline
+                );
+                println!(
+                    "  {:<13} {:<17} {:>4} {:>3} {:>7} {:>8} {:>10} {:>8}",
+                    "case", "model", "T", "B", "updates", "s/update", "samples/s", "vs base"
+                );
+                for row in &r.rows {
+                    println!(
+                        "  {:<13} {:<17} {:>4} {:>3} {:>7} {:>8.3} {:>10.0} {:>7.2}x",
+                        row.case,
+                        row.model,
+                        row.t,
+                        row.b,
+                        row.updates,
+                        row.seconds_per_update,
+                        row.samples_per_second,
+                        row.vs_baseline
                     );
                 }
             }

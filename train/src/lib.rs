@@ -2,6 +2,7 @@
 //! checkpoints, and (with later issues) forward-loss pretraining and PPO.
 //! Depends on `dataset` and `render`; nothing depends on it but `eval`.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod envcfg;
 pub mod models;

@@ -1,0 +1,207 @@
+//! `aap bench train`: samples per second of one training update — what the
+//! PPO trainer does per minibatch: `Policy::evaluate_sequence` over a
+//! `[T, B]` rollout, the PPO loss (+ the forward loss for models with a
+//! forward head), backward, gradient clipping and `optim::Adam::step`.
+//!
+//! Inputs are random (the cost does not depend on the values); the weights
+//! change every update like in training. Every case is measured after one
+//! warm-up update, and a baseline model (`embclip`) is measured in the same
+//! run on the same inputs so that results read as ratios.
+
+use crate::models::{self, ModelConfig};
+use crate::nn::{clip_grad_norm, seeded_var_builder};
+use crate::optim::Adam;
+use crate::policy::{Obs, Sequence};
+use crate::ppo::loss::{ppo_loss, PpoBatch};
+use anyhow::Result;
+use candle_core::{DType, Device, Tensor};
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+use std::time::Instant;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainBenchRow {
+    /// `visual-64x64` or `particle`.
+    pub case: String,
+    pub model: String,
+    pub t: usize,
+    pub b: usize,
+    pub updates: usize,
+    pub seconds_per_update: f64,
+    /// T·B samples per update / seconds per update.
+    pub samples_per_second: f64,
+    /// samples/s against the baseline model of the same case, same run.
+    pub vs_baseline: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainBenchReport {
+    pub threads: usize,
+    pub baseline: String,
+    pub rows: Vec<TrainBenchRow>,
+}
+
+/// The cases the benchmark runs: name, config, T, B.
+pub fn cases() -> Vec<(&'static str, ModelConfig, usize, usize)> {
+    vec![
+        ("visual-64x64", ModelConfig::default(), 32, 16),
+        ("particle", ModelConfig::particle(6), 128, 16),
+    ]
+}
+
+/// Random rollout data of one case (fixed seed).
+struct Data {
+    input: Tensor,
+    goal: Option<Tensor>,
+    actions: Tensor,
+    starts: Tensor,
+    old_logp: Tensor,
+    old_values: Tensor,
+    advantages: Tensor,
+    returns: Tensor,
+    targets: Tensor,
+    target_mask: Tensor,
+}
+
+fn data(cfg: &ModelConfig, t: usize, b: usize) -> Result<Data> {
+    let dev = Device::Cpu;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let n = t * b;
+    let mut uniform = |len: usize, lo: f32, hi: f32| -> Vec<f32> {
+        (0..len).map(|_| rng.random_range(lo..hi)).collect()
+    };
+    let input = match cfg.input {
+        models::InputKind::Visual { width, height } => Tensor::from_vec(
+            uniform(n * 3 * width * height, 0.0, 1.0),
+            (n, 3, height, width),
+            &dev,
+        )?,
+        models::InputKind::State { dim } => {
+            Tensor::from_vec(uniform(n * dim, -1.0, 1.0), (n, dim), &dev)?
+        }
+    };
+    let goal = match cfg.goal {
+        models::GoalKind::PointNav => {
+            Some(Tensor::from_vec(uniform(n * 2, 0.0, 3.0), (n, 2), &dev)?)
+        }
+        models::GoalKind::ObjectNav { .. } => Some(Tensor::zeros(n, DType::U32, &dev)?),
+        models::GoalKind::None => None,
+    };
+    let k = cfg.forward_out;
+    let (old_logp, old_values, advantages, returns, targets) = (
+        uniform(n, -3.0, -2.0),
+        uniform(n, -1.0, 1.0),
+        uniform(n, -1.0, 1.0),
+        uniform(n, -1.0, 1.0),
+        uniform(n * k, -1.0, 1.0),
+    );
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let a = cfg.num_actions as u32;
+    let actions: Vec<u32> = (0..n).map(|_| rng.random_range(0..a)).collect();
+    // Episodes of about 50 steps: a reset now and then.
+    let starts: Vec<f32> = (0..n)
+        .map(|_| f32::from(rng.random_range(0..50) == 0))
+        .collect();
+    Ok(Data {
+        input,
+        goal,
+        actions: Tensor::from_vec(actions, (t, b), &dev)?,
+        starts: Tensor::from_vec(starts, (t, b), &dev)?,
+        old_logp: Tensor::from_vec(old_logp, n, &dev)?,
+        old_values: Tensor::from_vec(old_values, n, &dev)?,
+        advantages: Tensor::from_vec(advantages, n, &dev)?,
+        returns: Tensor::from_vec(returns, n, &dev)?,
+        targets: Tensor::from_vec(targets, (n, k), &dev)?,
+        target_mask: Tensor::ones(n, DType::F32, &dev)?,
+    })
+}
+
+/// Runs updates of `model` for about `seconds` after one warm-up update;
+/// returns (updates, seconds per update).
+pub fn time_updates(
+    model: &str,
+    cfg: &ModelConfig,
+    t: usize,
+    b: usize,
+    seconds: f64,
+) -> Result<(usize, f64)> {
+    let d = data(cfg, t, b)?;
+    let (varmap, vb) = seeded_var_builder(0, &Device::Cpu);
+    let policy = models::build(model, vb, cfg)?;
+    let mut opt = Adam::new(&varmap, 2.5e-4)?;
+    let vars = opt.vars();
+    let flat_actions = d.actions.flatten_all()?;
+    let init = policy.initial_state(b)?;
+    let mut update = || -> Result<()> {
+        let seq = Sequence {
+            obs: Obs {
+                input: &d.input,
+                goal: d.goal.as_ref(),
+            },
+            actions: &d.actions,
+            starts: &d.starts,
+            t,
+            b,
+        };
+        let out = policy.evaluate_sequence(&seq, &init)?;
+        let l = ppo_loss(
+            &PpoBatch {
+                logits: &out.logits,
+                values: &out.value,
+                actions: &flat_actions,
+                old_logp: &d.old_logp,
+                old_values: &d.old_values,
+                advantages: &d.advantages,
+                returns: &d.returns,
+            },
+            0.2,
+        )?;
+        let mut total = ((&l.policy + (&l.value * 0.5)?)? - (&l.entropy * 0.01)?)?;
+        if let Some(pred) = &out.forward {
+            let f = models::heads::forward_loss(pred, &flat_actions, &d.targets, &d.target_mask)?;
+            total = (total + f)?;
+        }
+        let mut grads = total.backward()?;
+        clip_grad_norm(&mut grads, &vars, 0.5)?;
+        opt.step(&grads)?;
+        Ok(())
+    };
+    update()?; // warm-up: first-touch allocations
+    let t0 = Instant::now();
+    let mut n = 0;
+    while n < 2 || t0.elapsed().as_secs_f64() < seconds {
+        update()?;
+        n += 1;
+    }
+    Ok((n, t0.elapsed().as_secs_f64() / n as f64))
+}
+
+/// Every case for each of `models` plus `baseline` (measured first).
+pub fn bench_train(models_: &[String], baseline: &str, seconds: f64) -> Result<TrainBenchReport> {
+    let mut rows = Vec::new();
+    for (case, cfg, t, b) in cases() {
+        let mut names = vec![baseline.to_string()];
+        names.extend(models_.iter().filter(|m| *m != baseline).cloned());
+        let mut base = None;
+        for m in names {
+            let (updates, spu) = time_updates(&m, &cfg, t, b, seconds)?;
+            let sps = (t * b) as f64 / spu;
+            let base_sps = *base.get_or_insert(sps);
+            rows.push(TrainBenchRow {
+                case: case.to_string(),
+                model: m,
+                t,
+                b,
+                updates,
+                seconds_per_update: spu,
+                samples_per_second: sps,
+                vs_baseline: sps / base_sps,
+            });
+        }
+    }
+    Ok(TrainBenchReport {
+        threads: candle_core::utils::get_num_threads(),
+        baseline: baseline.to_string(),
+        rows,
+    })
+}
