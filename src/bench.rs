@@ -53,6 +53,9 @@ pub enum BenchCmd {
         models: Vec<String>,
         #[arg(long, default_value = "embclip")]
         baseline: String,
+        /// Only the cases whose name contains this (`visual`, `particle`).
+        #[arg(long)]
+        case: Option<String>,
         /// Seconds measured per row (after one warm-up update).
         #[arg(long, default_value_t = 3.0)]
         seconds: f64,
@@ -158,10 +161,11 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
         BenchCmd::Train {
             models,
             baseline,
+            case,
             seconds,
             json,
         } => {
-            let r = train::bench::bench_train(&models, &baseline, seconds)?;
+            let r = train::bench::bench_train(&models, &baseline, seconds, case.as_deref())?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {

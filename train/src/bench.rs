@@ -176,10 +176,19 @@ pub fn time_updates(
     Ok((n, t0.elapsed().as_secs_f64() / n as f64))
 }
 
-/// Every case for each of `models` plus `baseline` (measured first).
-pub fn bench_train(models_: &[String], baseline: &str, seconds: f64) -> Result<TrainBenchReport> {
+/// Every case (whose name contains `only`, when given) for each of
+/// `models` plus `baseline` (measured first).
+pub fn bench_train(
+    models_: &[String],
+    baseline: &str,
+    seconds: f64,
+    only: Option<&str>,
+) -> Result<TrainBenchReport> {
     let mut rows = Vec::new();
     for (case, cfg, t, b) in cases() {
+        if only.is_some_and(|o| !case.contains(o)) {
+            continue;
+        }
         let mut names = vec![baseline.to_string()];
         names.extend(models_.iter().filter(|m| *m != baseline).cloned());
         let mut base = None;

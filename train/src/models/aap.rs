@@ -188,9 +188,10 @@ impl Policy for Aap {
                 &prev_actions.get(t)?,
                 &valid.get(t)?,
             )?;
-            embs.push(self.impact.embeddings(&memory)?);
+            embs.push(memory.clone());
         }
-        let emb = Tensor::cat(&embs, 0)?;
+        // `End`'s row replaced once for all T·B rows, not once per step.
+        let emb = self.impact.embeddings(&Tensor::cat(&embs, 0)?)?;
         let belief = self
             .state
             .belief_sequence(&r, g.as_ref(), &init.belief, &keep)?;

@@ -2,13 +2,15 @@
 //! on a state vector) and `GoalEmbedder`, concatenated into h_t.
 
 use super::config::{GoalKind, InputKind, ModelConfig};
+use crate::nn::{linear, Linear};
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{conv2d, embedding, linear, Conv2d, Conv2dConfig, Embedding, Linear, VarBuilder};
+use candle_nn::{conv2d, embedding, Conv2d, Conv2dConfig, Embedding, VarBuilder};
 
 /// r_t: a CNN for frames (Nature-DQN-like, sized for 64×64 on a CPU; the
 /// paper uses frozen CLIP), or a 3-layer MLP for state vectors.
 pub struct VisualEncoder {
     convs: Vec<Conv2d>,
+    strides: Vec<usize>,
     mlp: Vec<Linear>,
     out: Linear,
 }
@@ -37,6 +39,7 @@ impl VisualEncoder {
                 let out = linear(c2 * w * h, cfg.visual_features, vb.pp("fc"))?;
                 Ok(VisualEncoder {
                     convs,
+                    strides: spec.iter().map(|s| s.3).collect(),
                     mlp: vec![],
                     out,
                 })
@@ -50,6 +53,7 @@ impl VisualEncoder {
                 let out = linear(hdim, cfg.visual_features, vb.pp("fc"))?;
                 Ok(VisualEncoder {
                     convs: vec![],
+                    strides: vec![],
                     mlp,
                     out,
                 })
@@ -60,8 +64,12 @@ impl VisualEncoder {
     /// `[N, 3, H, W]` frames in [0, 1] (or `[N, dim]` states) → `[N, features]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut x = x.clone();
-        for c in &self.convs {
-            x = c.forward(&x)?.relu()?;
+        for (i, (c, &stride)) in self.convs.iter().zip(&self.strides).enumerate() {
+            // im2col + matmul with a hand-written backward and no image gradient
+            // (nn::fused::conv2d_relu): candle's conv backward was the measured
+            // bottleneck of the visual update.
+            let bias = c.bias().expect("conv layers have a bias");
+            x = crate::nn::fused::conv2d_relu(&x, c.weight(), bias, stride, i > 0)?;
         }
         if !self.convs.is_empty() {
             x = x.flatten_from(1)?;

@@ -2,8 +2,9 @@
 
 use super::config::ModelConfig;
 use crate::nn::TransformerEncoder;
+use crate::nn::{linear, linear_no_bias, Linear};
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
 /// A transformer encoder with no positional encoding and no mask over the
 /// action embeddings plus one belief token; one shared linear maps every

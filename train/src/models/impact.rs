@@ -9,8 +9,9 @@
 use super::config::{GoalKind, ModelConfig};
 use super::encoders::GoalEmbedder;
 use crate::nn::GruCell;
+use crate::nn::{linear, Linear};
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
 pub struct ActionImpactEncoder {
     /// f_t's first part: Linear([r_t, r_{t-1}]) → l.

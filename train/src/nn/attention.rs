@@ -4,14 +4,15 @@
 //! No mask and no positional encoding, by design: the head must be permutation
 //! equivariant over its action tokens (permuting the actions permutes the logits).
 //! candle has no attention with backward (`ops::sdpa` and `softmax_last_dim` drop the
-//! gradient), so this is `matmul` + `ops::softmax` with explicit `.contiguous()` calls
-//! where batched matmuls need them.
+//! gradient), so the core `softmax(q kᵀ/√dh) v` is our fused op with a hand-written
+//! backward (`nn::fused::self_attention`, checked against the composed matmul +
+//! softmax version and finite differences).
 //!
 //! Parameter names follow `torch.nn.TransformerEncoder`: `layers.{i}.self_attn.
 //! {in_proj_weight,in_proj_bias,out_proj.weight,out_proj.bias}`, `layers.{i}.linear1`,
 //! `linear2`, `norm1`, `norm2`, so PyTorch state dicts map one-to-one.
 
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use super::init::{xavier_uniform, Linear};
@@ -66,30 +67,13 @@ impl MultiHeadSelfAttention {
 
 impl Module for MultiHeadSelfAttention {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, n, d) = x.dims3()?;
+        let (_, _, d) = x.dims3()?;
         if d != self.d_model {
             candle_core::bail!("attention expects last dim {}, got {d}", self.d_model);
         }
-        let (h, dh) = (self.heads, d / self.heads);
-        // One projection for q, k, v: [b, n, 3d] -> [3, b, h, n, dh], one copy.
-        let qkv = self
-            .in_proj
-            .forward(x)?
-            .reshape((b, n, 3, h, dh))?
-            .permute((2, 0, 3, 1, 4))?
-            .contiguous()?;
-        // Scale q (as PyTorch does) rather than the n×n scores: fewer elements.
-        let q = qkv.get(0)?.affine(1.0 / (dh as f64).sqrt(), 0.0)?;
-        let k_t = qkv.get(1)?.t()?.contiguous()?; // [b, h, dh, n]
-        let v = qkv.get(2)?; // [b, h, n, dh], contiguous (leading-dim slice)
-        let scores = q.matmul(&k_t)?; // [b, h, n, n]
-                                      // NOT softmax_last_dim: it has no backward.
-        let attn = candle_nn::ops::softmax(&scores, D::Minus1)?;
-        let ctx = attn
-            .matmul(&v)? // [b, h, n, dh]
-            .transpose(1, 2)?
-            .contiguous()?
-            .reshape((b, n, d))?;
+        // One fused op from the in-projection to the context (nn::fused: the
+        // composed version was ~10 big ops and a measured hot spot).
+        let ctx = super::fused::self_attention(&self.in_proj.forward(x)?, self.heads)?;
         self.out_proj.forward(&ctx)
     }
 }

@@ -60,10 +60,8 @@ impl GruCell {
             candle_core::bail!("GRU expects input size {}, got {in_dim}", self.input_size);
         }
         let lead: usize = dims[..dims.len() - 1].iter().product();
-        let y = x
-            .reshape((lead, in_dim))?
-            .matmul(&self.weight_ih.t()?)?
-            .broadcast_add(&self.bias_ih)?;
+        let y = x.reshape((lead, in_dim))?.matmul(&self.weight_ih.t()?)?;
+        let y = super::fused::add_bias(&y, &self.bias_ih)?;
         let mut out = dims;
         *out.last_mut().unwrap() = 3 * self.hidden_size;
         y.reshape(out)
@@ -73,9 +71,7 @@ impl GruCell {
     /// returns the new hidden state `[B, h]`.
     pub fn step(&self, x_proj: &Tensor, h: &Tensor) -> Result<Tensor> {
         let hs = self.hidden_size;
-        let gh = h
-            .matmul(&self.weight_hh.t()?)?
-            .broadcast_add(&self.bias_hh)?;
+        let gh = super::fused::add_bias(&h.matmul(&self.weight_hh.t()?)?, &self.bias_hh)?;
         // r and z share one add + sigmoid over the first 2h columns.
         let rz = candle_nn::ops::sigmoid(
             &(x_proj.narrow(D::Minus1, 0, 2 * hs)? + gh.narrow(D::Minus1, 0, 2 * hs)?)?,

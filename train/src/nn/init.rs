@@ -182,6 +182,18 @@ pub fn xavier_uniform(fan_in: usize, fan_out: usize) -> Init {
     Init::Uniform { lo: -b, up: b }
 }
 
+/// `candle_nn::linear`'s parameters (names, init) in this crate's faster [`Linear`].
+pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    let l = candle_nn::linear(in_dim, out_dim, vb)?;
+    Ok(Linear::from_tensors(l.weight().clone(), l.bias().cloned()))
+}
+
+/// `candle_nn::linear_no_bias`'s parameter in this crate's [`Linear`].
+pub fn linear_no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    let l = candle_nn::linear_no_bias(in_dim, out_dim, vb)?;
+    Ok(Linear::from_tensors(l.weight().clone(), None))
+}
+
 /// Affine layer `y = x Wᵀ + b`, weight `[out, in]` named `weight`, bias `bias`
 /// (PyTorch names and init). Input `[..., in]` of any rank ≥ 1; the leading dims are
 /// flattened into one 2-D matmul (cheaper forward and backward than candle_nn::Linear's
@@ -231,7 +243,8 @@ impl Module for Linear {
         let x2 = x.reshape((lead, in_dim))?;
         let mut y = x2.matmul(&self.weight.t()?)?;
         if let Some(b) = &self.bias {
-            y = y.broadcast_add(b)?;
+            // Fused: broadcast_add's backward was a measured hot spot (nn::fused).
+            y = super::fused::add_bias(&y, b)?;
         }
         let mut out_dims = dims;
         *out_dims.last_mut().unwrap() = out_dim;

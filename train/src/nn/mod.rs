@@ -5,6 +5,8 @@
 //! - [`MultiHeadSelfAttention`], [`TransformerEncoderLayer`], [`TransformerEncoder`]:
 //!   PyTorch layout and names, post-norm, no mask, no positional encoding.
 //! - [`GruCell`]: PyTorch `GRUCell` layout, with the input projection split out.
+//! - [`fused`]: layer norm, softmax and bias add as single ops with hand-written
+//!   backward passes (the transformer head's per-op overhead, measured).
 //! - [`Linear`]: PyTorch default init, rank-N input via one 2-D matmul.
 //! - [`seeded_var_builder`] / [`seed_varmap`]: reproducible initial weights from our own
 //!   ChaCha RNG (candle's init uses its own, unseedable one).
@@ -14,6 +16,7 @@
 //! is used; all shapes are batch-first.
 
 pub mod attention;
+pub mod fused;
 pub mod grad;
 pub mod gru;
 pub mod init;
@@ -24,8 +27,8 @@ pub use attention::{MultiHeadSelfAttention, TransformerEncoder, TransformerEncod
 pub use grad::{clip_grad_norm, grads_all_nonzero};
 pub use gru::GruCell;
 pub use init::{
-    pytorch_linear_init, seeded_var_builder, seeded_var_builder_with_dtype, sorted_vars,
-    var_values, xavier_uniform, Linear,
+    linear, linear_no_bias, pytorch_linear_init, seeded_var_builder, seeded_var_builder_with_dtype,
+    sorted_vars, var_values, xavier_uniform, Linear,
 };
 pub use norm::{LayerNorm, LAYER_NORM_EPS};
 pub use reseed::seed_varmap;

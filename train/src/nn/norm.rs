@@ -1,4 +1,5 @@
-//! Layer normalisation over the last dimension, built only from ops with a backward.
+//! Layer normalisation over the last dimension, with a backward (a fused op,
+//! `nn::fused::layer_norm`; `forward_composed` is the same from candle ops).
 //!
 //! candle_nn::LayerNorm::forward (contiguous input with bias) and ops::layer_norm use a
 //! fused kernel without backward: the gradient silently vanishes. This version composes
@@ -34,6 +35,16 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // One fused op with a hand-written backward: the composed version below was
+        // ~30 ops per call forward + backward and a measured hot spot of the
+        // transformer head (nn::fused). `forward_composed` stays as the reference.
+        super::fused::layer_norm(x, &self.weight, &self.bias, self.eps)
+    }
+}
+
+impl LayerNorm {
+    /// The same function composed from candle ops (the reference for tests).
+    pub fn forward_composed(&self, x: &Tensor) -> Result<Tensor> {
         let mean = x.mean_keepdim(D::Minus1)?;
         let xc = x.broadcast_sub(&mean)?;
         // Biased variance (divide by d), as PyTorch does.
