@@ -11,6 +11,13 @@ mod report_cmd;
 mod scenes;
 mod train_cmd;
 
+/// mimalloc instead of glibc malloc: training allocates and frees one large
+/// buffer per tensor op; with glibc each big free unmapped pages (page faults,
+/// TLB-shootdown IPIs across threads in the profile). Measured in
+/// docs/BENCHMARKS.md ("Training update").
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
