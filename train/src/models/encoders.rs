@@ -75,9 +75,9 @@ impl VisualEncoder {
             x = x.flatten_from(1)?;
         }
         for l in &self.mlp {
-            x = l.forward(&x)?.relu()?;
+            x = l.forward_relu(&x)?;
         }
-        self.out.forward(&x)?.relu()
+        self.out.forward_relu(&x)
     }
 }
 
@@ -115,7 +115,7 @@ impl GoalEmbedder {
                 let rho = g.narrow(D::Minus1, 0, 1)?;
                 let phi = g.narrow(D::Minus1, 1, 1)?;
                 let feat = Tensor::cat(&[rho, phi.cos()?, phi.sin()?], D::Minus1)?;
-                Ok(Some(l.forward(&feat)?.relu()?))
+                Ok(Some(l.forward_relu(&feat)?))
             }
             (GoalEmbedder::Object(e), Some(g)) => Ok(Some(e.forward(g)?)),
             (_, None) => candle_core::bail!("this model needs a goal input"),

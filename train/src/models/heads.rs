@@ -86,7 +86,7 @@ impl ForwardHead {
 
     /// `[B, A, d]` → predicted state change per action `[B, A, k]`.
     pub fn forward(&self, emb: &Tensor) -> Result<Tensor> {
-        self.out.forward(&self.hidden.forward(emb)?.relu()?)
+        self.out.forward(&self.hidden.forward_relu(emb)?)
     }
 
     /// Mean squared error of the taken action's prediction against `target`

@@ -10,7 +10,7 @@ use super::config::{GoalKind, ModelConfig};
 use super::encoders::GoalEmbedder;
 use crate::nn::GruCell;
 use crate::nn::{linear, Linear};
-use candle_core::{DType, Module, Result, Tensor, D};
+use candle_core::{DType, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 pub struct ActionImpactEncoder {
@@ -73,14 +73,13 @@ impl ActionImpactEncoder {
     ) -> Result<Tensor> {
         let mut parts = vec![self
             .state_change
-            .forward(&Tensor::cat(&[r_t, r_prev], D::Minus1)?)?
-            .relu()?];
+            .forward_relu(&Tensor::cat(&[r_t, r_prev], D::Minus1)?)?];
         if let Some(g) = goal {
             parts.push(g.clone());
         }
         if let (Some((l0, l1)), Some((now, before))) = (&self.agent_state, gps) {
             let x = Tensor::cat(&[readings(now)?, readings(before)?], D::Minus1)?;
-            parts.push(l1.forward(&l0.forward(&x)?.relu()?)?.relu()?);
+            parts.push(l1.forward_relu(&l0.forward_relu(&x)?)?);
         }
         Tensor::cat(&parts, D::Minus1)
     }

@@ -105,7 +105,7 @@ impl TransformerEncoderLayer {
 impl Module for TransformerEncoderLayer {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = self.norm1.forward(&(x + self.self_attn.forward(x)?)?)?;
-        let ff = self.linear2.forward(&self.linear1.forward(&x)?.relu()?)?;
+        let ff = self.linear2.forward(&self.linear1.forward_relu(&x)?)?;
         self.norm2.forward(&(x + ff)?)
     }
 }

@@ -379,6 +379,113 @@ pub fn add_bias(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op2(&bias.contiguous()?, AddBiasOp)
 }
 
+// ---- bias add + relu -------------------------------------------------------
+
+/// `relu(x + b)`: candle's relu backward is four full-size ops (zeros, compare,
+/// cast, multiply) plus the broadcast-bias reduction; here it is one masked pass
+/// (`ReluBwd`, from the output) and one column sum.
+struct AddBiasReluOp;
+
+fn add_bias_relu_fwd<T: WithDType + Float>(
+    x: &CpuStorage,
+    lx: &Layout,
+    b: &CpuStorage,
+    lb: &Layout,
+) -> Result<(CpuStorage, Shape)> {
+    let (mut out, shape) = add_bias_fwd::<T>(x, lx, b, lb)?;
+    if let Ok(v) = out_slice_mut::<T>(&mut out) {
+        for e in v.iter_mut() {
+            *e = Float::max(*e, T::zero());
+        }
+    }
+    Ok((out, shape))
+}
+
+fn out_slice_mut<T: WithDType>(s: &mut CpuStorage) -> Result<&mut [T]> {
+    // Only used on storages this module just built from a Vec<T>.
+    match s {
+        CpuStorage::F32(v) if T::DTYPE == candle_core::DType::F32 => {
+            // SAFETY: T is f32 here (checked through DTYPE).
+            Ok(unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr() as *mut T, v.len()) })
+        }
+        CpuStorage::F64(v) if T::DTYPE == candle_core::DType::F64 => {
+            // SAFETY: T is f64 here (checked through DTYPE).
+            Ok(unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr() as *mut T, v.len()) })
+        }
+        _ => candle_core::bail!("fused op: storage dtype mismatch"),
+    }
+}
+
+impl CustomOp2 for AddBiasReluOp {
+    fn name(&self) -> &'static str {
+        "fused-add-bias-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        lx: &Layout,
+        b: &CpuStorage,
+        lb: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        by_dtype!(x, add_bias_relu_fwd(x, lx, b, lb))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dx = res.apply_op2_no_bwd(&grad.contiguous()?, &ReluBwd)?;
+        let db = dx.apply_op1_no_bwd(&ColumnSum)?.reshape(b.shape())?;
+        Ok((Some(dx), Some(db)))
+    }
+}
+
+/// (y = relu output, dy) → dy where y > 0, else 0.
+struct ReluBwd;
+
+fn relu_bwd<T: WithDType + Float>(
+    y: &CpuStorage,
+    ly: &Layout,
+    g: &CpuStorage,
+    lg: &Layout,
+) -> Result<(CpuStorage, Shape)> {
+    let (y, g) = (contiguous::<T>(y, ly)?, contiguous::<T>(g, lg)?);
+    let out: Vec<T> = y
+        .iter()
+        .zip(g)
+        .map(|(&y, &g)| if y > T::zero() { g } else { T::zero() })
+        .collect();
+    Ok((T::to_cpu_storage_owned(out), ly.shape().clone()))
+}
+
+impl CustomOp2 for ReluBwd {
+    fn name(&self) -> &'static str {
+        "fused-relu-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        y: &CpuStorage,
+        ly: &Layout,
+        g: &CpuStorage,
+        lg: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        by_dtype!(y, relu_bwd(y, ly, g, lg))
+    }
+}
+
+/// `relu(x + bias)` over the last dim; differentiable in both. The gradient at
+/// exactly 0 is 0 (PyTorch's choice; candle's relu passes it), a measure-zero
+/// difference.
+pub fn add_bias_relu(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op2(&bias.contiguous()?, AddBiasReluOp)
+}
+
 // ---- multi-head self-attention core ---------------------------------------
 
 /// `softmax(q kᵀ / √dh) v` per head from the in-projection's output `qkv`
@@ -804,8 +911,7 @@ pub fn conv2d_relu(
             stride,
         },
     )?;
-    add_bias(&y, b)?
-        .relu()?
+    add_bias_relu(&y, b)?
         .reshape((n, oh, ow, o))?
         .permute((0, 3, 1, 2))
 }
@@ -996,6 +1102,27 @@ mod tests {
         let g = (conv2d_relu(&x, &w, &b, 2, false)?.sum_all()?).backward()?;
         assert!(g.get(&x).is_none());
         assert!(g.get(&w).is_some());
+        Ok(())
+    }
+
+    #[test]
+    fn add_bias_relu_equals_composed_and_gradients_match() -> Result<()> {
+        let x = Var::from_tensor(&rand(27, &[3, 4, 6], DType::F64)?)?;
+        let b = Var::from_tensor(&rand(28, &[6], DType::F64)?)?;
+        let c = rand(29, &[3, 4, 6], DType::F64)?;
+        let fused = add_bias_relu(&x, &b)?;
+        let composed = x.broadcast_add(&b)?.relu()?;
+        assert_eq!(max_diff(&fused, &composed)?, 0.0);
+        let gf = (&fused * &c)?.sum_all()?.backward()?;
+        let gc = (&composed * &c)?.sum_all()?.backward()?;
+        for v in [&x, &b] {
+            assert!(max_diff(gf.get(v).unwrap(), gc.get(v).unwrap())? < 1e-12);
+        }
+        let loss = || (add_bias_relu(&x, &b)? * &c)?.sum_all();
+        for (name, v) in [("x", &x), ("b", &b)] {
+            let e = max_fd_error(v, &loss, 1e-6)?;
+            assert!(e < 1e-6, "{name}: {e}");
+        }
         Ok(())
     }
 

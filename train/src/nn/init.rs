@@ -234,6 +234,25 @@ impl Linear {
     }
 }
 
+impl Linear {
+    /// `relu(self.forward(x))` with the bias add and relu fused
+    /// (`nn::fused::add_bias_relu`: candle's relu backward is 4 full-size ops).
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        let Some(b) = &self.bias else {
+            return self.forward(x)?.relu();
+        };
+        let dims = x.dims().to_vec();
+        let in_dim = *dims.last().expect("Linear input must have rank >= 1");
+        let (out_dim, _) = self.weight.dims2()?;
+        let lead: usize = dims[..dims.len() - 1].iter().product();
+        let y = x.reshape((lead, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = super::fused::add_bias_relu(&y, b)?;
+        let mut out_dims = dims;
+        *out_dims.last_mut().unwrap() = out_dim;
+        y.reshape(out_dims)
+    }
+}
+
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
