@@ -165,10 +165,10 @@ fn ln_bwd<T: WithDType + Float>(
         for i in 0..d {
             xhat[i] = (xr[i] - mean) * rstd;
             let gy = gr[i] * w[i];
-            s1 = s1 + gy;
-            s2 = s2 + gy * xhat[i];
-            dw[i] = dw[i] + gr[i] * xhat[i];
-            db[i] = db[i] + gr[i];
+            s1 += gy;
+            s2 += gy * xhat[i];
+            dw[i] += gr[i] * xhat[i];
+            db[i] += gr[i];
         }
         let (m1, m2) = (s1 * inv_d, s2 * inv_d);
         for i in 0..d {
@@ -221,11 +221,11 @@ fn softmax_fwd<T: WithDType + Float>(x: &CpuStorage, lx: &Layout) -> Result<(Cpu
         let mut z = T::zero();
         for i in 0..d {
             yr[i] = (xr[i] - mx).exp();
-            z = z + yr[i];
+            z += yr[i];
         }
         let inv = T::one() / z;
         for v in yr.iter_mut() {
-            *v = *v * inv;
+            *v *= inv;
         }
     }
     Ok((T::to_cpu_storage_owned(out), lx.shape().clone()))
@@ -313,7 +313,7 @@ fn add_bias_fwd<T: WithDType + Float>(
     let mut out = x.to_vec();
     for r in out.chunks_exact_mut(d) {
         for (v, &bi) in r.iter_mut().zip(b) {
-            *v = *v + bi;
+            *v += bi;
         }
     }
     Ok((T::to_cpu_storage_owned(out), lx.shape().clone()))
@@ -358,7 +358,7 @@ fn column_sum<T: WithDType + Float>(x: &CpuStorage, lx: &Layout) -> Result<(CpuS
     let mut out = vec![T::zero(); d];
     for r in x.chunks_exact(d) {
         for (o, &v) in out.iter_mut().zip(r) {
-            *o = *o + v;
+            *o += v;
         }
     }
     Ok((T::to_cpu_storage_owned(out), Shape::from(d)))
@@ -509,7 +509,7 @@ struct AttnDims {
 
 fn attn_dims(l: &Layout, heads: usize) -> Result<AttnDims> {
     let (b, n, d3) = l.shape().dims3()?;
-    if heads == 0 || d3 % (3 * heads) != 0 {
+    if heads == 0 || !d3.is_multiple_of(3 * heads) {
         candle_core::bail!("attention: last dim {d3} is not 3 · heads({heads}) · dh");
     }
     let d = d3 / 3;
@@ -540,11 +540,11 @@ fn attn_probs<T: WithDType + Float>(x: &[T], a: &AttnDims, head: usize, scale: T
         let mut z = T::zero();
         for r in row.iter_mut() {
             *r = (*r - mx).exp();
-            z = z + *r;
+            z += *r;
         }
         let inv = T::one() / z;
         for r in row.iter_mut() {
-            *r = *r * inv;
+            *r *= inv;
         }
     }
 }
@@ -570,7 +570,7 @@ fn attn_fwd<T: WithDType + Float>(
                     let w = p[t * n + u];
                     let v = &xs[u * 3 * d + v0..u * 3 * d + v0 + dh];
                     for (oc, &vc) in o.iter_mut().zip(v) {
-                        *oc = *oc + w * vc;
+                        *oc += w * vc;
                     }
                 }
             }
@@ -634,10 +634,10 @@ fn attn_bwd<T: WithDType + Float>(
                     let dp = gt.iter().zip(v).fold(T::zero(), |s, (&a, &b)| s + a * b);
                     let w = p[t * n + u];
                     ds[t * n + u] = dp;
-                    dot = dot + w * dp;
+                    dot += w * dp;
                     let dv = &mut dxs[u * 3 * d + v0..u * 3 * d + v0 + dh];
                     for (o, &gc) in dv.iter_mut().zip(gt) {
-                        *o = *o + w * gc;
+                        *o += w * gc;
                     }
                 }
                 for u in 0..n {
@@ -651,8 +651,8 @@ fn attn_bwd<T: WithDType + Float>(
                     for c in 0..dh {
                         let kc = xs[u * 3 * d + k0 + c];
                         let qc = xs[t * 3 * d + q0 + c];
-                        dxs[t * 3 * d + q0 + c] = dxs[t * 3 * d + q0 + c] + w * kc;
-                        dxs[u * 3 * d + k0 + c] = dxs[u * 3 * d + k0 + c] + w * qc;
+                        dxs[t * 3 * d + q0 + c] += w * kc;
+                        dxs[u * 3 * d + k0 + c] += w * qc;
                     }
                 }
             }
@@ -788,7 +788,7 @@ fn col2im<T: WithDType + Float>(
                     for kh in 0..k {
                         let b = base + (y * s + kh) * w + xo * s;
                         for kw in 0..k {
-                            out[b + kw] = out[b + kw] + row[j];
+                            out[b + kw] += row[j];
                             j += 1;
                         }
                     }
