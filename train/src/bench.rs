@@ -214,3 +214,20 @@ pub fn bench_train(
         rows,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_model_runs_a_timed_update() -> Result<()> {
+        for m in models::MODEL_NAMES {
+            let (n, spu) = time_updates(m, &ModelConfig::tiny(36, 36), 3, 2, 0.0)?;
+            assert_eq!(n, 2);
+            assert!(spu > 0.0 && spu.is_finite());
+            let (n, _) = time_updates(m, &ModelConfig::particle(6), 3, 2, 0.0)?;
+            assert_eq!(n, 2);
+        }
+        Ok(())
+    }
+}
