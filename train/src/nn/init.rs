@@ -182,6 +182,18 @@ pub fn xavier_uniform(fan_in: usize, fan_out: usize) -> Init {
     Init::Uniform { lo: -b, up: b }
 }
 
+/// `candle_nn::linear`'s parameters (names, init) in this crate's faster [`Linear`].
+pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    let l = candle_nn::linear(in_dim, out_dim, vb)?;
+    Ok(Linear::from_tensors(l.weight().clone(), l.bias().cloned()))
+}
+
+/// `candle_nn::linear_no_bias`'s parameter in this crate's [`Linear`].
+pub fn linear_no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    let l = candle_nn::linear_no_bias(in_dim, out_dim, vb)?;
+    Ok(Linear::from_tensors(l.weight().clone(), None))
+}
+
 /// Affine layer `y = x Wᵀ + b`, weight `[out, in]` named `weight`, bias `bias`
 /// (PyTorch names and init). Input `[..., in]` of any rank ≥ 1; the leading dims are
 /// flattened into one 2-D matmul (cheaper forward and backward than candle_nn::Linear's
@@ -222,6 +234,25 @@ impl Linear {
     }
 }
 
+impl Linear {
+    /// `relu(self.forward(x))` with the bias add and relu fused
+    /// (`nn::fused::add_bias_relu`: candle's relu backward is 4 full-size ops).
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        let Some(b) = &self.bias else {
+            return self.forward(x)?.relu();
+        };
+        let dims = x.dims().to_vec();
+        let in_dim = *dims.last().expect("Linear input must have rank >= 1");
+        let (out_dim, _) = self.weight.dims2()?;
+        let lead: usize = dims[..dims.len() - 1].iter().product();
+        let y = x.reshape((lead, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = super::fused::add_bias_relu(&y, b)?;
+        let mut out_dims = dims;
+        *out_dims.last_mut().unwrap() = out_dim;
+        y.reshape(out_dims)
+    }
+}
+
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
@@ -231,7 +262,8 @@ impl Module for Linear {
         let x2 = x.reshape((lead, in_dim))?;
         let mut y = x2.matmul(&self.weight.t()?)?;
         if let Some(b) = &self.bias {
-            y = y.broadcast_add(b)?;
+            // Fused: broadcast_add's backward was a measured hot spot (nn::fused).
+            y = super::fused::add_bias(&y, b)?;
         }
         let mut out_dims = dims;
         *out_dims.last_mut().unwrap() = out_dim;
