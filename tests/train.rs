@@ -157,3 +157,31 @@ fn bad_training_configs_are_refused_by_field() {
         );
     }
 }
+
+#[test]
+fn a_nan_loss_stops_the_run_naming_the_loss_and_keeps_the_last_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("nan.toml");
+    // One Adam step per update at lr 1e30: update 1 is computed with sane
+    // weights (and checkpointed), update 2 with exploded ones.
+    std::fs::write(
+        &cfg,
+        "model = \"embclip\"\ntotal_steps = 640\ncheckpoint_every = 1\n\
+         [env]\nfamily = \"particle\"\ntask = \"point_nav\"\n\
+         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 1\nlr = 1e30\nanneal_lr = false\nmax_grad_norm = 1e30\n",
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    let o = train(&cfg, &run, &[]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("loss is") && err.contains("at update 2"),
+        "{err}"
+    );
+    assert!(err.contains("last good checkpoint"), "{err}");
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("checkpoint/train_state.json")).unwrap())
+            .unwrap();
+    assert_eq!(state["update"], 1, "the checkpoint of update 1 is kept");
+}

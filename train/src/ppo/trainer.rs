@@ -196,10 +196,13 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 let scalars = mb.scalars;
                 for (name, v) in scalars {
                     if !v.is_finite() {
+                        let kept = match state::find(&opts.out) {
+                            Some(d) => format!("the last good checkpoint is {}", d.display()),
+                            None => "no checkpoint had been written yet".to_string(),
+                        };
                         bail!(
-                            "the {name} loss is {v} at update {}; stopping. The last good checkpoint is {}",
-                            update + 1,
-                            state::checkpoint_dir(&opts.out).display()
+                            "the {name} loss is {v} at update {}; stopping ({kept})",
+                            update + 1
                         );
                     }
                 }
