@@ -1,4 +1,4 @@
-//! `aap experiment paper` at a tiny size: every job is recorded with its
+//! `aap experiment paper` at a tiny size (RMA's two stages included): every job is recorded with its
 //! command, steps and wall time; a rerun skips finished jobs; the report
 //! compares the models.
 
@@ -14,7 +14,7 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
         "--families",
         "particle",
         "--models",
-        "embclip,model-based",
+        "embclip,rma",
         "--seeds",
         "0,1",
         "--particle-steps",
@@ -46,10 +46,12 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
         [
             "particle/train/embclip/s0",
             "particle/train/embclip/s1",
-            "particle/train/model-based/s0",
-            "particle/train/model-based/s1",
+            "particle/train/rma/s0",
+            "particle/train/rma-stage2/s0",
+            "particle/train/rma/s1",
+            "particle/train/rma-stage2/s1",
             "particle/eval/embclip",
-            "particle/eval/model-based",
+            "particle/eval/rma",
             "particle/eval/oracle",
         ]
     );
@@ -63,7 +65,19 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
     .unwrap();
     assert_eq!(res["checkpoints"].as_array().unwrap().len(), 2);
     let html = std::fs::read_to_string(out.join("particle/report/report.html")).unwrap();
-    assert!(html.contains("model-based") && html.contains("oracle"));
+    assert!(html.contains("rma") && html.contains("oracle"));
+    // RMA's second stage started from the first and trained only its adapter.
+    let stage2: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(out.join("particle/runs/rma_s0/checkpoint/model.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(stage2["config"]["rma_stage"], 2);
+    let line = std::fs::read_to_string(out.join("particle/runs/rma_s0/metrics.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(line.lines().next().unwrap()).unwrap();
+    assert!(
+        first["model_loss"].as_f64().unwrap() >= 0.0,
+        "stage 2 logs its latent loss"
+    );
     // Everything is done: a rerun adds no job.
     let again = run();
     assert!(again.status.success());

@@ -14,7 +14,7 @@ type Curve = (
     fn(&UpdateLog) -> Option<f32>,
 );
 
-const CURVES: [Curve; 9] = [
+const CURVES: [Curve; 10] = [
     (
         "success_rate",
         "Success rate (last 100 episodes)",
@@ -37,6 +37,12 @@ const CURVES: [Curve; 9] = [
         l.forward_loss
     }),
     ("approx_kl", "Approximate KL", "KL", |l| Some(l.approx_kl)),
+    (
+        "model_loss",
+        "Model-specific loss (RMA stage 2: latent MSE)",
+        "loss",
+        |l| l.model_loss,
+    ),
 ];
 
 pub fn read_log(run: &Path) -> Result<Vec<UpdateLog>> {
@@ -119,6 +125,7 @@ mod tests {
             value_loss: 0.2,
             entropy: 1.0,
             forward_loss: None,
+            model_loss: None,
             approx_kl: 0.01,
             clip_fraction: 0.1,
             grad_norm: 0.5,

@@ -13,7 +13,14 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// The models of the paper's comparison that this build has.
-pub const PAPER_MODELS: [&str; 5] = ["aap", "embclip", "model-based", "lac", "action-semantics"];
+pub const PAPER_MODELS: [&str; 6] = [
+    "aap",
+    "embclip",
+    "rma",
+    "model-based",
+    "lac",
+    "action-semantics",
+];
 
 /// The particle evaluation drifts: two seen (0, ±45, ±90 lie in training's
 /// U(-90, 90)) and the paper's unseen ones.
@@ -163,45 +170,81 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
         };
         for model in &cfg.models {
             for &seed in &cfg.seeds {
-                let job = format!("{family}/train/{model}/s{seed}");
-                if done(&log, &job) {
-                    continue;
+                // RMA trains in two stages: the policy on the latent of the true
+                // drift, then (from those weights) only the adapter, for half the steps.
+                let stages: Vec<(String, String, u64, Option<PathBuf>, u8)> = if model == "rma" {
+                    let s1 = fam.join("runs").join(format!("rma_stage1_s{seed}"));
+                    vec![
+                        (
+                            format!("{family}/train/rma/s{seed}"),
+                            format!("rma_stage1_s{seed}"),
+                            steps,
+                            None,
+                            1,
+                        ),
+                        (
+                            format!("{family}/train/rma-stage2/s{seed}"),
+                            format!("rma_s{seed}"),
+                            steps.div_ceil(2),
+                            Some(s1.join("checkpoint")),
+                            2,
+                        ),
+                    ]
+                } else {
+                    let init = pretrained
+                        .as_ref()
+                        .filter(|_| model == "aap" || model == "lac")
+                        .cloned();
+                    vec![(
+                        format!("{family}/train/{model}/s{seed}"),
+                        format!("{model}_s{seed}"),
+                        steps,
+                        init,
+                        1,
+                    )]
+                };
+                for (job, dir_name, steps, init, stage) in stages {
+                    if done(&log, &job) {
+                        continue;
+                    }
+                    let run_dir = fam.join("runs").join(&dir_name);
+                    let mut t = train::ppo::TrainConfig::load(&config_file)?;
+                    t.model = model.clone();
+                    t.seed = seed;
+                    t.total_steps = steps;
+                    if stage == 2 {
+                        let mut over = toml::Table::new();
+                        over.insert("rma_stage".into(), toml::Value::Integer(2));
+                        t.model_config = Some(over);
+                    }
+                    if let train::ppo::EnvSection::Nav { scenes, .. } = &mut t.env {
+                        *scenes = o.assets.join("scenes/train");
+                    }
+                    let resume = train::ppo::state::find(&run_dir).is_some();
+                    let t0 = Instant::now();
+                    let s = train::ppo::train(
+                        &t,
+                        &train::ppo::TrainOptions {
+                            out: run_dir.clone(),
+                            init: init.clone().filter(|_| !resume),
+                            resume,
+                            progress: o.progress,
+                        },
+                    )?;
+                    record(&mut log, JobRecord {
+                        job,
+                        command: format!(
+                            "aap train --config {} --model {model} --seed {seed} --steps {steps} --out {}{}{}",
+                            config_file.display(),
+                            run_dir.display(),
+                            init.map_or(String::new(), |i| format!(" --init {}", i.display())),
+                            if stage == 2 { " (with [model_config] rma_stage = 2)" } else { "" }
+                        ),
+                        env_steps: Some(s.env_steps),
+                        wall_seconds: t0.elapsed().as_secs_f64(),
+                        finished_at_unix: now(),
+                    })?;
                 }
-                let run_dir = fam.join("runs").join(format!("{model}_s{seed}"));
-                let mut t = train::ppo::TrainConfig::load(&config_file)?;
-                t.model = model.clone();
-                t.seed = seed;
-                t.total_steps = steps;
-                if let train::ppo::EnvSection::Nav { scenes, .. } = &mut t.env {
-                    *scenes = o.assets.join("scenes/train");
-                }
-                let init = pretrained
-                    .as_ref()
-                    .filter(|_| model == "aap" || model == "lac")
-                    .cloned();
-                let resume = train::ppo::state::find(&run_dir).is_some();
-                let t0 = Instant::now();
-                let s = train::ppo::train(
-                    &t,
-                    &train::ppo::TrainOptions {
-                        out: run_dir.clone(),
-                        init: init.clone().filter(|_| !resume),
-                        resume,
-                        progress: o.progress,
-                    },
-                )?;
-                record(&mut log, JobRecord {
-                    job,
-                    command: format!(
-                        "aap train --config {} --model {model} --seed {seed} --steps {steps} --out {}{}",
-                        config_file.display(),
-                        run_dir.display(),
-                        init.map_or(String::new(), |i| format!(" --init {}", i.display()))
-                    ),
-                    env_steps: Some(s.env_steps),
-                    wall_seconds: t0.elapsed().as_secs_f64(),
-                    finished_at_unix: now(),
-                })?;
             }
         }
         // Evaluation: all seeds of a model together.

@@ -53,6 +53,7 @@ pub fn cases() -> Vec<(&'static str, ModelConfig, usize, usize)> {
 struct Data {
     input: Tensor,
     goal: Option<Tensor>,
+    drift: Tensor,
     actions: Tensor,
     starts: Tensor,
     old_logp: Tensor,
@@ -102,9 +103,11 @@ fn data(cfg: &ModelConfig, t: usize, b: usize) -> Result<Data> {
     let starts: Vec<f32> = (0..n)
         .map(|_| f32::from(rng.random_range(0..50) == 0))
         .collect();
+    let drift = Tensor::from_vec(uniform(n * 2, -1.0, 1.0), (n, 2), &dev)?;
     Ok(Data {
         input,
         goal,
+        drift,
         actions: Tensor::from_vec(actions, (t, b), &dev)?,
         starts: Tensor::from_vec(starts, (t, b), &dev)?,
         old_logp: Tensor::from_vec(old_logp, n, &dev)?,
@@ -137,6 +140,7 @@ pub fn time_updates(
             obs: Obs {
                 input: &d.input,
                 goal: d.goal.as_ref(),
+                drift: Some(&d.drift),
             },
             actions: &d.actions,
             starts: &d.starts,

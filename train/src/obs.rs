@@ -11,6 +11,8 @@ use render::envs::nav::NavObs;
 pub struct ObsTensors {
     pub input: Tensor,
     pub goal: Option<Tensor>,
+    /// The true drift (training only; see `Obs::drift`).
+    pub drift: Option<Tensor>,
 }
 
 impl ObsTensors {
@@ -18,6 +20,7 @@ impl ObsTensors {
         crate::policy::Obs {
             input: &self.input,
             goal: self.goal.as_ref(),
+            drift: self.drift.as_ref(),
         }
     }
 }
@@ -68,7 +71,11 @@ pub fn nav_obs_tensors(obs: &[&NavObs], cfg: &ModelConfig, dev: &Device) -> Resu
         }
         GoalKind::None => None,
     };
-    Ok(ObsTensors { input, goal })
+    Ok(ObsTensors {
+        input,
+        goal,
+        drift: None,
+    })
 }
 
 /// State-vector observations `[B·dim]` row-major.
@@ -85,5 +92,15 @@ pub fn state_obs_tensors(states: &[f32], cfg: &ModelConfig, dev: &Device) -> Res
     Ok(ObsTensors {
         input: Tensor::from_slice(states, (states.len() / dim, dim), dev)?,
         goal: None,
+        drift: None,
     })
+}
+
+/// `Obs::drift` for a batch: (d_m in decimetres, d_r / 180°) per env.
+pub fn drift_tensor(drifts: &[(f32, f32)], dev: &Device) -> Result<Tensor> {
+    let v: Vec<f32> = drifts
+        .iter()
+        .flat_map(|&(m, r)| [m * 10.0, r / 180.0])
+        .collect();
+    Ok(Tensor::from_vec(v, (drifts.len(), 2), dev)?)
 }

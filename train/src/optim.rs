@@ -24,11 +24,17 @@ pub struct Adam {
 
 impl Adam {
     pub fn new(varmap: &VarMap, lr: f64) -> Result<Adam> {
+        Self::new_filtered(varmap, lr, |_| true)
+    }
+
+    /// Adam over the parameters whose name passes `train` (the others stay frozen).
+    pub fn new_filtered(varmap: &VarMap, lr: f64, train: impl Fn(&str) -> bool) -> Result<Adam> {
         let mut vars: Vec<(String, Var)> = varmap
             .data()
             .lock()
             .unwrap()
             .iter()
+            .filter(|(k, _)| train(k))
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));

@@ -10,6 +10,10 @@ pub struct Obs<'a> {
     pub input: &'a Tensor,
     /// PointNav `[B, 2]` (ρ, φ) f32; ObjectNav `[B]` u32; None if the goal is in `input`.
     pub goal: Option<&'a Tensor>,
+    /// Privileged information, training only: the episode's true drift
+    /// `[B, 2]` (d_m in decimetres, d_r in units of 180°). Only RMA's first
+    /// stage reads it; evaluation never provides it.
+    pub drift: Option<&'a Tensor>,
 }
 
 /// Recurrent state shared in shape by all models (unused parts are empty).
@@ -17,7 +21,8 @@ pub struct Obs<'a> {
 pub struct RecState {
     /// Policy GRU hidden state b_{t-1}, `[B, belief]`.
     pub belief: Tensor,
-    /// Per-action memory of the action-impact encoder, `[B, A, H]`.
+    /// Model-specific memory per env: the action-impact encoder's row per
+    /// action `[B, A, H]`; RMA's window of recent agent states `[B, 16, h]`.
     pub memory: Tensor,
     /// The previous visual feature r_{t-1}, `[B, F]`.
     pub prev_feature: Tensor,
@@ -110,6 +115,8 @@ pub struct SequenceOutput {
     pub value: Tensor,
     /// `[T·B, A, k]` for models with a forward head.
     pub forward: Option<Tensor>,
+    /// A model-specific loss the trainer adds (RMA stage 2's latent regression).
+    pub extra_loss: Option<Tensor>,
 }
 
 pub struct PolicyOutput {
@@ -142,6 +149,18 @@ pub trait Policy {
     fn evaluate_sequence(&self, seq: &Sequence, init: &RecState) -> Result<SequenceOutput> {
         step_by_step(self, seq, init)
     }
+
+    /// Whether the trainer optimises the PPO objective (false: only the
+    /// model's `extra_loss`, e.g. RMA's second stage).
+    fn trains_rl(&self) -> bool {
+        true
+    }
+
+    /// Whether the parameter `name` is trained (RMA's second stage freezes
+    /// everything but its adapter).
+    fn trainable(&self, _name: &str) -> bool {
+        true
+    }
 }
 
 /// `Policy::evaluate_sequence`'s definition: `step` T times (overrides are
@@ -159,9 +178,11 @@ pub fn step_by_step<P: Policy + ?Sized>(
         state.mask(&keep)?;
         let input = seq.obs.input.narrow(0, t * b, b)?;
         let goal = seq.obs.goal.map(|g| g.narrow(0, t * b, b)).transpose()?;
+        let drift = seq.obs.drift.map(|g| g.narrow(0, t * b, b)).transpose()?;
         let obs = Obs {
             input: &input,
             goal: goal.as_ref(),
+            drift: drift.as_ref(),
         };
         let (out, next) = p.step(&obs, &state)?;
         state = next;
@@ -180,5 +201,6 @@ pub fn step_by_step<P: Policy + ?Sized>(
         } else {
             Some(Tensor::cat(&forward, 0)?)
         },
+        extra_loss: None,
     })
 }

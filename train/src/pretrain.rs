@@ -125,6 +125,7 @@ fn forward_pass(model: &Aap, batch: &Batch, dev: &Device) -> Result<(Tensor, Vec
     let obs = Obs {
         input: &batch.frames,
         goal: Some(&batch.gps),
+        drift: None,
     };
     let (r_all, g_all) = model.encode(&obs)?;
     let k = r_all.dim(1)?;

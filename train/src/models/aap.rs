@@ -205,6 +205,7 @@ impl Policy for Aap {
             logits,
             value,
             forward: Some(self.forward_head.forward(&emb)?),
+            extra_loss: None,
         })
     }
 }

@@ -67,6 +67,7 @@ impl Policy for EmbClip {
             logits,
             value,
             forward: None,
+            extra_loss: None,
         })
     }
 }
@@ -135,6 +136,7 @@ impl Policy for ActionSemantics {
             logits,
             value,
             forward: None,
+            extra_loss: None,
         })
     }
 }
@@ -237,6 +239,7 @@ impl Policy for ModelBased {
             logits,
             value,
             forward: Some(delta),
+            extra_loss: None,
         })
     }
 }

@@ -55,6 +55,9 @@ pub struct ModelConfig {
     /// Size of the state change the forward head predicts (Δs: 3 for navigation, 4 for particles).
     pub forward_out: usize,
     pub forward_hidden: usize,
+    /// RMA only: 1 trains the policy on the latent of the true drift, 2
+    /// trains the adapter to predict that latent from recent states.
+    pub rma_stage: u8,
 }
 
 impl Default for ModelConfig {
@@ -79,6 +82,7 @@ impl Default for ModelConfig {
             oi_ff: 256,
             forward_out: 3,
             forward_hidden: 128,
+            rma_stage: 1,
         }
     }
 }
@@ -123,6 +127,12 @@ impl ModelConfig {
     }
 
     pub fn validate(&self) -> Result<(), String> {
+        if !(1..=2).contains(&self.rma_stage) {
+            return Err(format!(
+                "model.rma_stage must be 1 or 2, got {}",
+                self.rma_stage
+            ));
+        }
         if self.num_actions == 0 {
             return Err("model.num_actions must be at least 1".into());
         }

@@ -7,6 +7,7 @@ pub mod config;
 pub mod encoders;
 pub mod heads;
 pub mod impact;
+pub mod rma;
 
 pub use aap::{Aap, ActorCriticHead};
 pub use baselines::{ActionSemantics, EmbClip, ModelBased};
@@ -15,9 +16,16 @@ pub use config::{GoalKind, InputKind, ModelConfig};
 use crate::policy::Policy;
 use candle_nn::VarBuilder;
 
-/// Model names as the CLI and checkpoints spell them. Meta-RL and RMA are
-/// not built yet.
-pub const MODEL_NAMES: [&str; 5] = ["aap", "lac", "action-semantics", "embclip", "model-based"];
+/// Model names as the CLI and checkpoints spell them. Meta-RL is not built
+/// yet.
+pub const MODEL_NAMES: [&str; 6] = [
+    "aap",
+    "lac",
+    "action-semantics",
+    "embclip",
+    "model-based",
+    "rma",
+];
 
 /// Builds the model called `name` behind the shared policy interface.
 pub fn build(
@@ -31,6 +39,7 @@ pub fn build(
         "action-semantics" => Box::new(ActionSemantics::new(vb, cfg)?),
         "embclip" => Box::new(EmbClip::new(vb, cfg)?),
         "model-based" => Box::new(ModelBased::new(vb, cfg)?),
+        "rma" => Box::new(rma::Rma::new(vb, cfg)?),
         other => candle_core::bail!("unknown model {other:?}; known: {}", MODEL_NAMES.join(", ")),
     })
 }

@@ -36,6 +36,18 @@ fn goal(b: usize) -> Tensor {
     .unwrap()
 }
 
+/// A true drift per row, as training feeds RMA's first stage.
+fn drift(b: usize) -> Tensor {
+    Tensor::from_vec(
+        (0..2 * b)
+            .map(|i| (i as f32 * 0.37).sin())
+            .collect::<Vec<_>>(),
+        (b, 2),
+        &Device::Cpu,
+    )
+    .unwrap()
+}
+
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
     (a - b)
         .unwrap()
@@ -89,6 +101,7 @@ fn only_the_taken_actions_embedding_changes_and_all_start_equal() {
             &Obs {
                 input: &frames(b, &cfg, 0),
                 goal: Some(&g),
+                drift: None,
             },
             &s0,
         )
@@ -109,6 +122,7 @@ fn only_the_taken_actions_embedding_changes_and_all_start_equal() {
             &Obs {
                 input: &frames(b, &cfg, 1),
                 goal: Some(&g),
+                drift: None,
             },
             &s1,
         )
@@ -149,6 +163,7 @@ fn every_parameter_receives_a_gradient() {
                 &Obs {
                     input: &frames(b, &cfg, t),
                     goal: Some(&g),
+                    drift: None,
                 },
                 &s,
             )
@@ -203,6 +218,7 @@ fn save_load_gives_identical_outputs_and_refuses_another_model() {
             &Obs {
                 input: &x,
                 goal: Some(&g),
+                drift: None,
             },
             &model.initial_state(2).unwrap(),
         )
@@ -212,6 +228,7 @@ fn save_load_gives_identical_outputs_and_refuses_another_model() {
             &Obs {
                 input: &x,
                 goal: Some(&g),
+                drift: None,
             },
             &model2.initial_state(2).unwrap(),
         )
@@ -238,6 +255,7 @@ fn particle_sizes_run_on_state_vectors() {
             &Obs {
                 input: &x,
                 goal: None,
+                drift: None,
             },
             &model.initial_state(4).unwrap(),
         )
@@ -262,6 +280,7 @@ fn every_named_model_runs_and_every_parameter_learns() {
                     &Obs {
                         input: &frames(b, &cfg, t as u64),
                         goal: Some(&g),
+                        drift: Some(&drift(b)),
                     },
                     &s,
                 )
@@ -290,13 +309,15 @@ fn every_named_model_runs_and_every_parameter_learns() {
             model.record_actions(&mut s, &actions).unwrap();
         }
         let grads = loss.backward().unwrap();
-        let missing = nn::grads_all_nonzero(&grads, &varmap);
+        let mut missing = nn::grads_all_nonzero(&grads, &varmap);
+        // Parameters of a later stage (RMA's adapter) learn from that stage's loss.
+        missing.retain(|n| model.trainable(n));
         assert!(
             missing.is_empty(),
             "{name}: parameters without gradient: {missing:?}"
         );
     }
-    assert!(super::build("rma", nn::seeded_var_builder(0, &Device::Cpu).1, &cfg).is_err());
+    assert!(super::build("meta-rl", nn::seeded_var_builder(0, &Device::Cpu).1, &cfg).is_err());
 }
 
 #[test]
@@ -320,6 +341,7 @@ fn sequence_evaluation_equals_stepping_for_every_model() {
             };
             let g = goal(t * b);
             let goal_in = (cfg.goal == GoalKind::PointNav).then_some(&g);
+            let dr = drift(t * b);
             let actions: Vec<u32> = (0..t * b)
                 .map(|i| (i * 5 % cfg.num_actions) as u32)
                 .collect();
@@ -334,9 +356,11 @@ fn sequence_evaluation_equals_stepping_for_every_model() {
             let mut init = model.initial_state(b).unwrap();
             for k in 0..2 {
                 let gk = goal_in.map(|g| g.narrow(0, k * b, b).unwrap());
+                let dk = dr.narrow(0, k * b, b).unwrap();
                 let o = Obs {
                     input: &input.narrow(0, k * b, b).unwrap(),
                     goal: gk.as_ref(),
+                    drift: Some(&dk),
                 };
                 init = model.step(&o, &init).unwrap().1;
                 model
@@ -347,6 +371,7 @@ fn sequence_evaluation_equals_stepping_for_every_model() {
                 obs: Obs {
                     input: &input,
                     goal: goal_in,
+                    drift: Some(&dr),
                 },
                 actions: &actions,
                 starts: &starts,
@@ -365,4 +390,75 @@ fn sequence_evaluation_equals_stepping_for_every_model() {
             }
         }
     }
+}
+
+#[test]
+fn rma_stage_two_trains_only_its_adapter_and_needs_no_true_drift() {
+    use crate::policy::Sequence;
+    let cfg = ModelConfig {
+        rma_stage: 2,
+        ..ModelConfig::particle(6)
+    };
+    let (varmap, vb) = nn::seeded_var_builder(3, &Device::Cpu);
+    let model = super::build("rma", vb, &cfg).unwrap();
+    let (t, b) = (20, 2);
+    let input = Tensor::from_vec(
+        (0..t * b * 6)
+            .map(|i| ((i * 13 % 29) as f32) / 29.0)
+            .collect::<Vec<_>>(),
+        (t * b, 6),
+        &Device::Cpu,
+    )
+    .unwrap();
+    // Evaluation gives no drift: stage 2 acts from its history alone.
+    let s = model.initial_state(b).unwrap();
+    let obs = Obs {
+        input: &input.narrow(0, 0, b).unwrap(),
+        goal: None,
+        drift: None,
+    };
+    assert!(model.step(&obs, &s).is_ok());
+    let actions = Tensor::from_vec(
+        (0..t * b).map(|i| (i % 12) as u32).collect::<Vec<_>>(),
+        (t, b),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let starts = Tensor::zeros((t, b), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let dr = drift(t * b);
+    let out = model
+        .evaluate_sequence(
+            &Sequence {
+                obs: Obs {
+                    input: &input,
+                    goal: None,
+                    drift: Some(&dr),
+                },
+                actions: &actions,
+                starts: &starts,
+                t,
+                b,
+            },
+            &s,
+        )
+        .unwrap();
+    assert!(!model.trains_rl());
+    let loss = out.extra_loss.expect("stage 2 regresses the latent");
+    let grads = loss.backward().unwrap();
+    let missing = nn::grads_all_nonzero(&grads, &varmap);
+    let trained: Vec<_> = nn::sorted_vars(&varmap)
+        .into_iter()
+        .map(|(n, _)| n)
+        .filter(|n| model.trainable(n))
+        .collect();
+    assert!(!trained.is_empty() && trained.iter().all(|n| n.starts_with("rma.adapter")));
+    assert!(
+        trained.iter().all(|n| !missing.contains(n)),
+        "adapter without gradient: {missing:?}"
+    );
+    // Stage 1 without the true drift is refused with a reason.
+    let (_v1, vb1) = nn::seeded_var_builder(3, &Device::Cpu);
+    let s1 = super::build("rma", vb1, &ModelConfig::particle(6)).unwrap();
+    let err = s1.step(&obs, &s1.initial_state(b).unwrap()).err().unwrap();
+    assert!(err.to_string().contains("true drift"), "{err}");
 }

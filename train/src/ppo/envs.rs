@@ -192,7 +192,14 @@ impl TrainEnvs for ParticleEnvs {
         render::envs::particle::DELTA_DIM
     }
     fn observe(&self, cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors> {
-        state_obs_tensors(&self.obs, cfg, dev)
+        let mut o = state_obs_tensors(&self.obs, cfg, dev)?;
+        let d: Vec<(f32, f32)> = self
+            .envs
+            .iter()
+            .map(|e| (0.0, e.spec().drift_deg))
+            .collect();
+        o.drift = Some(crate::obs::drift_tensor(&d, dev)?);
+        Ok(o)
     }
     fn step(&mut self, actions: &[usize]) -> Result<EnvStep> {
         let n = self.envs.len();
@@ -392,7 +399,14 @@ impl TrainEnvs for NavEnvs {
     }
     fn observe(&self, cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors> {
         let refs: Vec<&NavObs> = self.obs.iter().collect();
-        nav_obs_tensors(&refs, cfg, dev)
+        let mut o = nav_obs_tensors(&refs, cfg, dev)?;
+        let d: Vec<(f32, f32)> = self
+            .env
+            .sims()
+            .map(|s| s.map_or((0.0, 0.0), |s| (s.spec.drift_m, s.spec.drift_r)))
+            .collect();
+        o.drift = Some(crate::obs::drift_tensor(&d, dev)?);
+        Ok(o)
     }
     fn step(&mut self, actions: &[usize]) -> Result<EnvStep> {
         let n = self.obs.len();

@@ -15,6 +15,8 @@ pub struct Rollout {
     /// Observations `[T·N, ...]` and goals.
     pub input: Tensor,
     pub goal: Option<Tensor>,
+    /// The true drift per row (privileged; see `Obs::drift`).
+    pub drift: Option<Tensor>,
     pub actions: Vec<u32>,
     /// 1 where an episode starts at step t.
     pub starts: Vec<f32>,
@@ -72,11 +74,13 @@ pub fn collect(
     let n = envs.num_envs();
     let init = state.detach();
     let (mut inputs, mut goals) = (Vec::with_capacity(t_len), Vec::with_capacity(t_len));
+    let mut drifts = Vec::with_capacity(t_len);
     let mut r = Rollout {
         t: t_len,
         n,
         input: Tensor::zeros(1, candle_core::DType::F32, dev)?,
         goal: None,
+        drift: None,
         actions: Vec::with_capacity(t_len * n),
         starts: Vec::with_capacity(t_len * n),
         logp: Vec::with_capacity(t_len * n),
@@ -110,6 +114,7 @@ pub fn collect(
         next_start.clone_from(&step.dones);
         inputs.push(obs.input);
         goals.extend(obs.goal);
+        drifts.extend(obs.drift);
     }
     // Bootstrap value of the observation the next rollout starts from.
     let obs = envs.observe(cfg, dev)?;
@@ -120,6 +125,9 @@ pub fn collect(
     r.input = Tensor::cat(&inputs, 0)?;
     if !goals.is_empty() {
         r.goal = Some(Tensor::cat(&goals, 0)?);
+    }
+    if !drifts.is_empty() {
+        r.drift = Some(Tensor::cat(&drifts, 0)?);
     }
     Ok(r)
 }
@@ -132,13 +140,13 @@ impl Rollout {
             .collect()
     }
 
-    pub fn obs_rows(&self, rows: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
+    /// Input, goal and drift of `rows`.
+    pub fn obs_rows(&self, rows: &Tensor) -> Result<(Tensor, Option<Tensor>, Option<Tensor>)> {
+        let pick = |t: &Option<Tensor>| t.as_ref().map(|g| g.index_select(rows, 0)).transpose();
         Ok((
             self.input.index_select(rows, 0)?,
-            self.goal
-                .as_ref()
-                .map(|g| g.index_select(rows, 0))
-                .transpose()?,
+            pick(&self.goal)?,
+            pick(&self.drift)?,
         ))
     }
 
@@ -157,9 +165,14 @@ impl Rollout {
 }
 
 /// `Obs` over a minibatch's rows.
-pub fn obs_of<'a>(input: &'a Tensor, goal: &'a Option<Tensor>) -> Obs<'a> {
+pub fn obs_of<'a>(
+    input: &'a Tensor,
+    goal: &'a Option<Tensor>,
+    drift: &'a Option<Tensor>,
+) -> Obs<'a> {
     Obs {
         input,
         goal: goal.as_ref(),
+        drift: drift.as_ref(),
     }
 }

@@ -51,6 +51,9 @@ pub struct UpdateLog {
     pub value_loss: f32,
     pub entropy: f32,
     pub forward_loss: Option<f32>,
+    /// A model's own loss (RMA stage 2's latent regression).
+    #[serde(default)]
+    pub model_loss: Option<f32>,
     pub approx_kl: f32,
     pub clip_fraction: f32,
     pub grad_norm: f32,
@@ -82,7 +85,14 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     // Model, optimiser, and where the run starts.
     let (mut varmap, vb) = nn::seeded_var_builder(cfg.seed, &dev);
     let policy = models::build(&cfg.model, vb, &model_cfg)?;
-    let mut opt = Adam::new(&varmap, p.lr)?;
+    // Models with frozen stages (RMA's second) name what they train.
+    let mut opt = Adam::new_filtered(&varmap, p.lr, |n| policy.trainable(n))?;
+    if opt.vars().is_empty() {
+        bail!(
+            "model {:?} trains no parameter in this configuration",
+            cfg.model
+        );
+    }
     let vars = opt.vars();
     let existing = state::find(&opts.out);
     let (restored, first_update) = match (existing, opts.resume) {
@@ -206,11 +216,11 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                         );
                     }
                 }
-                let (total, fwd, l) = (mb.total, mb.forward, mb.ppo);
+                let (total, fwd, l) = (mb.total.clone(), mb.forward, &mb.ppo);
                 let mut grads = total.backward()?;
                 let norm = nn::clip_grad_norm(&mut grads, &vars, p.max_grad_norm)?;
                 opt.step(&grads)?;
-                acc.add(&scalars, fwd, l.approx_kl, l.clip_fraction, norm);
+                acc.add(&scalars, fwd, mb.extra, l.approx_kl, l.clip_fraction, norm);
             }
         }
 
@@ -280,7 +290,9 @@ pub struct MinibatchLoss {
     /// Whether a forward loss was part of `total`.
     pub forward: bool,
     /// (name, value) of the policy, value, entropy and forward losses.
-    pub scalars: [(&'static str, f32); 4],
+    pub scalars: [(&'static str, f32); 5],
+    /// Whether a model-specific loss was part of `total`.
+    pub extra: bool,
 }
 
 #[allow(clippy::too_many_arguments)] // the update's inputs, each used once
@@ -302,13 +314,13 @@ pub fn minibatch_loss(
         chunk.len(),
         dev,
     )?;
-    let (input, goal) = ro.obs_rows(&rows_t)?;
+    let (input, goal, drift) = ro.obs_rows(&rows_t)?;
     let m = rows.len();
     let actions: Vec<u32> = rows.iter().map(|&r| ro.actions[r as usize]).collect();
     let actions_t = Tensor::from_vec(actions, (ro.t, chunk.len()), dev)?;
     let starts_t = Tensor::from_vec(pick(&ro.starts), (ro.t, chunk.len()), dev)?;
     let seq = Sequence {
-        obs: obs_of(&input, &goal),
+        obs: obs_of(&input, &goal, &drift),
         actions: &actions_t,
         starts: &starts_t,
         t: ro.t,
@@ -350,6 +362,15 @@ pub fn minibatch_loss(
         total = (total + (&f * p.forward_coef as f64)?)?;
         fwd = Some(f);
     }
+    // A model-specific term; a model that does not train on PPO (RMA's
+    // second stage) optimises it alone.
+    let extra = out.extra_loss.clone();
+    match (&extra, policy.trains_rl()) {
+        (Some(e), true) => total = (total + e)?,
+        (Some(e), false) => total = e.clone(),
+        (None, false) => bail!("the model trains no RL loss and gives no loss of its own"),
+        (None, true) => {}
+    }
     let scalars = [
         ("policy", l.policy.to_scalar::<f32>()?),
         ("value", l.value.to_scalar::<f32>()?),
@@ -358,11 +379,16 @@ pub fn minibatch_loss(
             "forward",
             fwd.as_ref().map_or(Ok(0.0), |f| f.to_scalar::<f32>())?,
         ),
+        (
+            "model-specific",
+            extra.as_ref().map_or(Ok(0.0), |f| f.to_scalar::<f32>())?,
+        ),
     ];
     Ok(MinibatchLoss {
         total,
         ppo: l,
         forward: fwd.is_some(),
+        extra: extra.is_some(),
         scalars,
     })
 }
@@ -412,15 +438,17 @@ fn progress_bar(show: bool, total: u64, pos: u64) -> indicatif::ProgressBar {
 #[derive(Default)]
 struct Accum {
     n: f32,
-    sums: [f32; 4],
+    sums: [f32; 5],
     fwd: bool,
+    extra: bool,
     kl: f32,
     clip: f32,
     norm: f32,
 }
 
 impl Accum {
-    fn add(&mut self, s: &[(&str, f32); 4], fwd: bool, kl: f32, clip: f32, norm: f64) {
+    fn add(&mut self, s: &[(&str, f32); 5], fwd: bool, extra: bool, kl: f32, clip: f32, norm: f64) {
+        self.extra |= extra;
         self.n += 1.0;
         for (i, (_, v)) in s.iter().enumerate() {
             self.sums[i] += v;
@@ -460,6 +488,7 @@ impl Accum {
             value_loss: self.sums[1] / n,
             entropy: self.sums[2] / n,
             forward_loss: self.fwd.then(|| self.sums[3] / n),
+            model_loss: self.extra.then(|| self.sums[4] / n),
             approx_kl: self.kl / n,
             clip_fraction: self.clip / n,
             grad_norm: self.norm / n,
@@ -632,13 +661,11 @@ mod tests {
             );
             let mb =
                 minibatch_loss(policy.as_ref(), &ro, &adv, &ret, &[2, 0], &p, 4, &dev).unwrap();
-            assert_eq!(
-                mb.forward,
-                name != "embclip" && name != "action-semantics",
-                "{name}"
-            );
+            let has_forward = !["embclip", "action-semantics", "rma"].contains(&name);
+            assert_eq!(mb.forward, has_forward, "{name}");
             let grads = mb.total.backward().unwrap();
-            let missing = nn::grads_all_nonzero(&grads, &varmap);
+            let mut missing = nn::grads_all_nonzero(&grads, &varmap);
+            missing.retain(|n| policy.trainable(n));
             assert!(missing.is_empty(), "{name}: no gradient for {missing:?}");
         }
     }
