@@ -4,6 +4,7 @@
 pub mod config;
 pub mod envs;
 pub mod gae;
+pub mod log;
 pub mod loss;
 pub mod rollout;
 

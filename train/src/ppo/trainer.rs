@@ -4,6 +4,8 @@
 
 use super::envs::{make_envs, EpisodeStats};
 use super::gae::gae;
+pub use super::log::UpdateLog;
+use super::log::{Accum, MetricsFiles, WINDOW};
 use super::loss::{normalize, ppo_loss, PpoBatch};
 use super::rollout::{collect, obs_of};
 use super::state::{self, TrainState};
@@ -19,7 +21,6 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 pub struct TrainOptions {
@@ -32,34 +33,6 @@ pub struct TrainOptions {
     pub progress: bool,
 }
 
-/// One line of `metrics.jsonl` (and a row of `metrics.csv`).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct UpdateLog {
-    pub update: u64,
-    pub env_steps: u64,
-    pub steps_per_second: f64,
-    /// Wall time of this update's rollout and of its learning epochs.
-    pub rollout_seconds: f64,
-    pub learn_seconds: f64,
-    /// Over the last 100 finished episodes (NaN-free: null before any).
-    pub success_rate: Option<f32>,
-    pub spl: Option<f32>,
-    pub episode_reward: Option<f32>,
-    pub episode_length: Option<f32>,
-    pub episodes: u64,
-    pub policy_loss: f32,
-    pub value_loss: f32,
-    pub entropy: f32,
-    pub forward_loss: Option<f32>,
-    /// A model's own loss (RMA stage 2's latent regression).
-    #[serde(default)]
-    pub model_loss: Option<f32>,
-    pub approx_kl: f32,
-    pub clip_fraction: f32,
-    pub grad_norm: f32,
-    pub lr: f64,
-}
-
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainSummary {
     pub model: String,
@@ -69,8 +42,6 @@ pub struct TrainSummary {
     pub final_log: Option<UpdateLog>,
     pub checkpoint: PathBuf,
 }
-
-const WINDOW: usize = 100;
 
 pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     cfg.validate()?;
@@ -432,165 +403,6 @@ fn progress_bar(show: bool, total: u64, pos: u64) -> indicatif::ProgressBar {
     );
     bar.set_position(pos);
     bar
-}
-
-/// Means of the minibatch losses of one update.
-#[derive(Default)]
-struct Accum {
-    n: f32,
-    sums: [f32; 5],
-    fwd: bool,
-    extra: bool,
-    kl: f32,
-    clip: f32,
-    norm: f32,
-}
-
-impl Accum {
-    fn add(&mut self, s: &[(&str, f32); 5], fwd: bool, extra: bool, kl: f32, clip: f32, norm: f64) {
-        self.extra |= extra;
-        self.n += 1.0;
-        for (i, (_, v)) in s.iter().enumerate() {
-            self.sums[i] += v;
-        }
-        self.fwd |= fwd;
-        self.kl += kl;
-        self.clip += clip;
-        self.norm += norm as f32;
-    }
-
-    fn log(
-        &self,
-        update: u64,
-        env_steps: u64,
-        sps: f64,
-        recent: &VecDeque<EpisodeStats>,
-        episodes: u64,
-        lr: f64,
-    ) -> UpdateLog {
-        let n = self.n.max(1.0);
-        let mean = |f: &dyn Fn(&EpisodeStats) -> Option<f32>| -> Option<f32> {
-            let v: Vec<f32> = recent.iter().filter_map(f).collect();
-            (!v.is_empty()).then(|| v.iter().sum::<f32>() / v.len() as f32)
-        };
-        UpdateLog {
-            update,
-            env_steps,
-            steps_per_second: sps,
-            rollout_seconds: 0.0,
-            learn_seconds: 0.0,
-            success_rate: mean(&|e| Some(e.success as u8 as f32)),
-            spl: mean(&|e| e.spl),
-            episode_reward: mean(&|e| Some(e.reward)),
-            episode_length: mean(&|e| Some(e.length as f32)),
-            episodes,
-            policy_loss: self.sums[0] / n,
-            value_loss: self.sums[1] / n,
-            entropy: self.sums[2] / n,
-            forward_loss: self.fwd.then(|| self.sums[3] / n),
-            model_loss: self.extra.then(|| self.sums[4] / n),
-            approx_kl: self.kl / n,
-            clip_fraction: self.clip / n,
-            grad_norm: self.norm / n,
-            lr,
-        }
-    }
-}
-
-/// `metrics.jsonl` (the record) and `metrics.csv`. On resume both are cut
-/// back to the checkpoint's update, so a resumed run's files equal an
-/// uninterrupted run's (timings aside); the recent-episode window is kept
-/// in `episodes.jsonl` for the same reason.
-struct MetricsFiles {
-    jsonl: std::fs::File,
-    csv: csv::Writer<std::fs::File>,
-    window: std::fs::File,
-    recent_episodes: VecDeque<EpisodeStats>,
-    episodes: u64,
-}
-
-#[derive(Serialize, Deserialize)]
-struct WindowLine {
-    update: u64,
-    episodes: u64,
-    recent: Vec<EpisodeStats>,
-}
-
-impl MetricsFiles {
-    fn open(out: &Path, keep_until: u64) -> Result<MetricsFiles> {
-        let jp = out.join("metrics.jsonl");
-        let wp = out.join("window.jsonl");
-        let read = |p: &Path| -> Result<Vec<String>> {
-            Ok(match std::fs::read_to_string(p) {
-                Ok(s) => s.lines().map(str::to_string).collect(),
-                Err(_) => Vec::new(),
-            })
-        };
-        let mut kept: Vec<UpdateLog> = Vec::new();
-        for (i, line) in read(&jp)?.iter().enumerate() {
-            let l: UpdateLog = serde_json::from_str(line)
-                .with_context(|| format!("{} line {}", jp.display(), i + 1))?;
-            if l.update <= keep_until {
-                kept.push(l);
-            }
-        }
-        let mut window = None;
-        let mut kept_w = Vec::new();
-        for (i, line) in read(&wp)?.iter().enumerate() {
-            let w: WindowLine = serde_json::from_str(line)
-                .with_context(|| format!("{} line {}", wp.display(), i + 1))?;
-            if w.update <= keep_until {
-                kept_w.push(line.clone());
-                window = Some(w);
-            }
-        }
-        if keep_until > 0 && window.as_ref().map(|w| w.update) != Some(keep_until) {
-            bail!(
-                "{}: no record of update {keep_until}; the run's files do not match its checkpoint",
-                wp.display()
-            );
-        }
-        let mut jsonl = std::fs::File::create(&jp)?;
-        for l in &kept {
-            writeln!(jsonl, "{}", serde_json::to_string(l)?)?;
-        }
-        let mut csv = csv::Writer::from_path(out.join("metrics.csv"))?;
-        for l in &kept {
-            csv.serialize(l)?;
-        }
-        csv.flush()?;
-        let mut wf = std::fs::File::create(&wp)?;
-        for l in &kept_w {
-            writeln!(wf, "{l}")?;
-        }
-        let (recent, episodes) =
-            window.map_or((VecDeque::new(), 0), |w| (w.recent.into(), w.episodes));
-        Ok(MetricsFiles {
-            jsonl,
-            csv,
-            window: wf,
-            recent_episodes: recent,
-            episodes,
-        })
-    }
-
-    fn append(
-        &mut self,
-        l: &UpdateLog,
-        recent: &VecDeque<EpisodeStats>,
-        episodes: u64,
-    ) -> Result<()> {
-        writeln!(self.jsonl, "{}", serde_json::to_string(l)?)?;
-        self.csv.serialize(l)?;
-        self.csv.flush()?;
-        let w = WindowLine {
-            update: l.update,
-            episodes,
-            recent: recent.iter().copied().collect(),
-        };
-        writeln!(self.window, "{}", serde_json::to_string(&w)?)?;
-        Ok(())
-    }
 }
 
 #[cfg(test)]
