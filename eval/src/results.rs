@@ -167,10 +167,13 @@ impl EvalResults {
 
     /// A markdown table of mean ± std per split.
     pub fn markdown(&self) -> String {
-        let n = self.checkpoints.len().max(1);
+        let who = match self.checkpoints.len() {
+            0 => format!("Seed {}", self.seed),
+            n => format!("{n} checkpoint(s), seed {}", self.seed),
+        };
         let mut s = format!(
-            "# Evaluation: {}\n\n{} checkpoint(s), seed {}. {}. {}.\n\n| split | episodes |",
-            self.model, n, self.seed, self.std_note, self.soft_spl_note
+            "# Evaluation: {}\n\n{who}. {}. {}.\n\n| split | episodes |",
+            self.model, self.std_note, self.soft_spl_note
         );
         for (_, title) in METRICS {
             s.push_str(&format!(" {title} |"));
