@@ -37,8 +37,7 @@ impl Policy for EmbClip {
     }
 
     fn step(&self, obs: &Obs, s: &RecState) -> Result<(PolicyOutput, RecState)> {
-        let (r, g) = self.state.encode(obs)?;
-        let belief = self.state.belief(&r, g.as_ref(), &s.belief)?;
+        let (r, belief) = self.state.step(obs, s)?;
         let (logits, value) = self.head.forward(&belief)?;
         let state = RecState {
             belief,
@@ -57,11 +56,7 @@ impl Policy for EmbClip {
     }
 
     fn evaluate_sequence(&self, seq: &Sequence, init: &RecState) -> Result<SequenceOutput> {
-        let (r, g) = self.state.encode(&seq.obs)?;
-        let keep = seq.starts.affine(-1.0, 1.0)?;
-        let belief = self
-            .state
-            .belief_sequence(&r, g.as_ref(), &init.belief, &keep)?;
+        let belief = self.state.sequence(seq, init)?;
         let (logits, value) = self.head.forward(&belief)?;
         Ok(SequenceOutput {
             logits,
@@ -104,8 +99,7 @@ impl Policy for ActionSemantics {
     }
 
     fn step(&self, obs: &Obs, s: &RecState) -> Result<(PolicyOutput, RecState)> {
-        let (r, g) = self.state.encode(obs)?;
-        let belief = self.state.belief(&r, g.as_ref(), &s.belief)?;
+        let (r, belief) = self.state.step(obs, s)?;
         let emb = self.table_for(belief.dim(0)?)?;
         let (logits, value) = self.head.forward(&emb, &belief)?;
         let state = RecState {
@@ -125,11 +119,7 @@ impl Policy for ActionSemantics {
     }
 
     fn evaluate_sequence(&self, seq: &Sequence, init: &RecState) -> Result<SequenceOutput> {
-        let (r, g) = self.state.encode(&seq.obs)?;
-        let keep = seq.starts.affine(-1.0, 1.0)?;
-        let belief = self
-            .state
-            .belief_sequence(&r, g.as_ref(), &init.belief, &keep)?;
+        let belief = self.state.sequence(seq, init)?;
         let emb = self.table_for(belief.dim(0)?)?;
         let (logits, value) = self.head.forward(&emb, &belief)?;
         Ok(SequenceOutput {
@@ -209,8 +199,7 @@ impl Policy for ModelBased {
     }
 
     fn step(&self, obs: &Obs, s: &RecState) -> Result<(PolicyOutput, RecState)> {
-        let (r, g) = self.state.encode(obs)?;
-        let belief = self.state.belief(&r, g.as_ref(), &s.belief)?;
+        let (r, belief) = self.state.step(obs, s)?;
         let (delta, logits, value) = self.heads(&belief)?;
         let state = RecState {
             belief,
@@ -229,11 +218,7 @@ impl Policy for ModelBased {
     }
 
     fn evaluate_sequence(&self, seq: &Sequence, init: &RecState) -> Result<SequenceOutput> {
-        let (r, g) = self.state.encode(&seq.obs)?;
-        let keep = seq.starts.affine(-1.0, 1.0)?;
-        let belief = self
-            .state
-            .belief_sequence(&r, g.as_ref(), &init.belief, &keep)?;
+        let belief = self.state.sequence(seq, init)?;
         let (delta, logits, value) = self.heads(&belief)?;
         Ok(SequenceOutput {
             logits,

@@ -149,6 +149,28 @@ impl StateEncoder {
         ))
     }
 
+    /// One step of the part every model shares: (r_t, b_t).
+    pub fn step(
+        &self,
+        obs: &crate::policy::Obs,
+        s: &crate::policy::RecState,
+    ) -> Result<(Tensor, Tensor)> {
+        let (r, g) = self.encode(obs)?;
+        let belief = self.belief(&r, g.as_ref(), &s.belief)?;
+        Ok((r, belief))
+    }
+
+    /// b_t for every step of a sequence, reset where episodes start.
+    pub fn sequence(
+        &self,
+        seq: &crate::policy::Sequence,
+        init: &crate::policy::RecState,
+    ) -> Result<Tensor> {
+        let (r, g) = self.encode(&seq.obs)?;
+        let keep = seq.starts.affine(-1.0, 1.0)?;
+        self.belief_sequence(&r, g.as_ref(), &init.belief, &keep)
+    }
+
     /// b_t for every step of a time-major `[T·B, ...]` sequence: the input
     /// projection runs once over all steps, only the recurrence loops;
     /// `keep` `[T, B]` is 0 where the belief resets before step t.

@@ -154,8 +154,7 @@ impl Policy for Rma {
     }
 
     fn step(&self, obs: &Obs, s: &RecState) -> Result<(PolicyOutput, RecState)> {
-        let (r, g) = self.state.encode(obs)?;
-        let belief = self.state.belief(&r, g.as_ref(), &s.belief)?;
+        let (r, belief) = self.state.step(obs, s)?;
         let history = Self::push(&s.memory, &self.entry(obs, s)?)?;
         let c = self.latent(obs.drift, &history)?;
         let (logits, value) = self.head.forward(&Tensor::cat(&[&belief, &c], 1)?)?;
@@ -178,11 +177,8 @@ impl Policy for Rma {
 
     fn evaluate_sequence(&self, seq: &Sequence, init: &RecState) -> Result<SequenceOutput> {
         let (t_len, b) = (seq.t, seq.b);
-        let (r, g) = self.state.encode(&seq.obs)?;
+        let belief = self.state.sequence(seq, init)?;
         let keep = seq.starts.affine(-1.0, 1.0)?;
-        let belief = self
-            .state
-            .belief_sequence(&r, g.as_ref(), &init.belief, &keep)?;
         // The history window steps through time; the adapter then runs once.
         let mut s = init.clone();
         let mut windows = Vec::with_capacity(t_len);
