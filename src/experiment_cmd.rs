@@ -17,7 +17,7 @@ pub struct PaperArgs {
     pub budget: BudgetArg,
     #[arg(long, default_value = "out/experiment")]
     pub out: PathBuf,
-    /// Environment families (particle, visual).
+    /// Environment families (particle, objectpush, visual).
     #[arg(long, value_delimiter = ',')]
     pub families: Option<Vec<String>>,
     /// Models (default: all the paper's that this build has).

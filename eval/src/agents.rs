@@ -26,6 +26,9 @@ pub enum View<'a> {
         dim: usize,
         /// Each slot's rotation drift, degrees (what the oracle knows).
         drifts: &'a [f32],
+        /// `slots × 4` raw (Δpos, Δvel) of each slot's last action (zeros
+        /// at an episode's start): the odometry Meta-RL adapts from.
+        odometry: &'a [f32],
         config: &'a ParticleConfig,
         task: ParticleTask,
     },
@@ -151,12 +154,20 @@ impl Agent for PolicyAgent {
                     depth: None,
                     gps_compass: [0.0; 2],
                     target: None,
+                    odometry: [0.0; 3],
                 };
                 let refs: Vec<&NavObs> = obs.iter().map(|o| o.as_ref().unwrap_or(&blank)).collect();
                 train::obs::nav_obs_tensors(&refs, &self.config, &self.device)?
             }
-            View::Particle { states, .. } => {
-                train::obs::state_obs_tensors(states, &self.config, &self.device)?
+            View::Particle {
+                states, odometry, ..
+            } => {
+                let mut t = train::obs::state_obs_tensors(states, &self.config, &self.device)?;
+                t.odometry = Some(train::obs::particle_odometry_tensor(
+                    odometry,
+                    &self.device,
+                )?);
+                t
             }
         };
         let (out, next) = self.policy.step(&tensors.as_obs(), &self.state)?;
@@ -227,6 +238,7 @@ impl Agent for OracleAgent {
                     drifts,
                     config,
                     task,
+                    ..
                 } => {
                     let obs = &states[i * dim..(i + 1) * dim];
                     match task {

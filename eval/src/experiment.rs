@@ -13,14 +13,19 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// The models of the paper's comparison that this build has.
-pub const PAPER_MODELS: [&str; 6] = [
+pub const PAPER_MODELS: [&str; 7] = [
     "aap",
     "embclip",
     "rma",
     "model-based",
     "lac",
     "action-semantics",
+    "meta-rl",
 ];
+
+/// The environment families: particle PointNav, particle ObjectPush, and
+/// visual PointNav on the shipped houses.
+pub const FAMILIES: [&str; 3] = ["particle", "objectpush", "visual"];
 
 /// The particle evaluation drifts: two seen (0, ±45, ±90 lie in training's
 /// U(-90, 90)) and the paper's unseen ones.
@@ -57,7 +62,7 @@ impl ExperimentConfig {
         };
         ExperimentConfig {
             budget,
-            families: vec!["particle".into(), "visual".into()],
+            families: FAMILIES.map(String::from).to_vec(),
             models: PAPER_MODELS.map(String::from).to_vec(),
             seeds: vec![0, 1, 2],
             particle_steps,
@@ -111,8 +116,8 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
         }
     }
     for f in &cfg.families {
-        if f != "particle" && f != "visual" {
-            bail!("--families: {f:?} is neither particle nor visual");
+        if !FAMILIES.contains(&f.as_str()) {
+            bail!("--families: {f:?} is not one of {}", FAMILIES.join(", "));
         }
     }
     std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
@@ -136,6 +141,10 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
         let (config_file, steps) = match family.as_str() {
             "particle" => (
                 cfgs.join("train_particle_pointnav.toml"),
+                cfg.particle_steps,
+            ),
+            "objectpush" => (
+                cfgs.join("train_particle_objectpush.toml"),
                 cfg.particle_steps,
             ),
             _ => (cfgs.join("train_pointnav.toml"), cfg.visual_steps),
@@ -285,7 +294,7 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
                 continue;
             }
             let (splits, episodes) = match family.as_str() {
-                "particle" => (
+                "particle" | "objectpush" => (
                     SplitSource::Particle {
                         drifts: PARTICLE_DRIFTS.to_vec(),
                     },
@@ -306,6 +315,12 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
                     splits,
                     episodes: Some(episodes),
                     progress: o.progress,
+                    // What the scripted oracle plays; checkpoints name their own task.
+                    scripted_particle_task: if family == "objectpush" {
+                        render::envs::particle::ParticleTask::ObjectPush
+                    } else {
+                        render::envs::particle::ParticleTask::PointNav
+                    },
                     ..EvalConfig::default()
                 },
                 &dir,

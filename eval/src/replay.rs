@@ -340,11 +340,13 @@ pub fn replay_particle(
         )?;
     }
     while running.iter().any(Option::is_some) {
+        let odometry: Vec<f32> = envs.iter().flat_map(|e| e.odometry()).collect();
         let decision = agent.act(
             &View::Particle {
                 states: &states,
                 dim,
                 drifts: &drifts,
+                odometry: &odometry,
                 config: cfg,
                 task,
             },

@@ -141,6 +141,7 @@ pub fn time_updates(
                 input: &d.input,
                 goal: d.goal.as_ref(),
                 drift: Some(&d.drift),
+                odometry: None,
             },
             actions: &d.actions,
             starts: &d.starts,

@@ -13,6 +13,8 @@ pub struct ObsTensors {
     pub goal: Option<Tensor>,
     /// The true drift (training only; see `Obs::drift`).
     pub drift: Option<Tensor>,
+    /// Scaled Δs of the last action (see `Obs::odometry`).
+    pub odometry: Option<Tensor>,
 }
 
 impl ObsTensors {
@@ -21,6 +23,7 @@ impl ObsTensors {
             input: &self.input,
             goal: self.goal.as_ref(),
             drift: self.drift.as_ref(),
+            odometry: self.odometry.as_ref(),
         }
     }
 }
@@ -71,10 +74,16 @@ pub fn nav_obs_tensors(obs: &[&NavObs], cfg: &ModelConfig, dev: &Device) -> Resu
         }
         GoalKind::None => None,
     };
+    let scale = crate::pretrain::TARGET_SCALE;
+    let odo: Vec<f32> = obs
+        .iter()
+        .flat_map(|o| [0, 1, 2].map(|k| o.odometry[k] * scale[k]))
+        .collect();
     Ok(ObsTensors {
         input,
         goal,
         drift: None,
+        odometry: Some(Tensor::from_vec(odo, (obs.len(), 3), dev)?),
     })
 }
 
@@ -93,7 +102,22 @@ pub fn state_obs_tensors(states: &[f32], cfg: &ModelConfig, dev: &Device) -> Res
         input: Tensor::from_slice(states, (states.len() / dim, dim), dev)?,
         goal: None,
         drift: None,
+        odometry: None,
     })
+}
+
+/// `Obs::odometry` for particles from the raw (Δpos, Δvel) rows `[B·4]`.
+pub fn particle_odometry_tensor(raw: &[f32], dev: &Device) -> Result<Tensor> {
+    use render::envs::particle::DELTA_DIM;
+    let v: Vec<f32> = raw
+        .iter()
+        .map(|d| d * crate::ppo::envs::PARTICLE_TARGET_SCALE)
+        .collect();
+    Ok(Tensor::from_vec(
+        v,
+        (raw.len() / DELTA_DIM, DELTA_DIM),
+        dev,
+    )?)
 }
 
 /// `Obs::drift` for a batch: (d_m in decimetres, d_r / 180°) per env.

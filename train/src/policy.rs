@@ -14,6 +14,10 @@ pub struct Obs<'a> {
     /// `[B, 2]` (d_m in decimetres, d_r in units of 180°). Only RMA's first
     /// stage reads it; evaluation never provides it.
     pub drift: Option<&'a Tensor>,
+    /// The agent-state change Δs that a_{t-1} caused, scaled as the forward
+    /// loss scales it, `[B, k]` (zeros at an episode's start): an odometry
+    /// reading. Only Meta-RL reads it (its test-time forward loss).
+    pub odometry: Option<&'a Tensor>,
 }
 
 /// Recurrent state shared in shape by all models (unused parts are empty).
@@ -179,10 +183,16 @@ pub fn step_by_step<P: Policy + ?Sized>(
         let input = seq.obs.input.narrow(0, t * b, b)?;
         let goal = seq.obs.goal.map(|g| g.narrow(0, t * b, b)).transpose()?;
         let drift = seq.obs.drift.map(|g| g.narrow(0, t * b, b)).transpose()?;
+        let odometry = seq
+            .obs
+            .odometry
+            .map(|g| g.narrow(0, t * b, b))
+            .transpose()?;
         let obs = Obs {
             input: &input,
             goal: goal.as_ref(),
             drift: drift.as_ref(),
+            odometry: odometry.as_ref(),
         };
         let (out, next) = p.step(&obs, &state)?;
         state = next;

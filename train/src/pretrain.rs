@@ -126,6 +126,7 @@ fn forward_pass(model: &Aap, batch: &Batch, dev: &Device) -> Result<(Tensor, Vec
         input: &batch.frames,
         goal: Some(&batch.gps),
         drift: None,
+        odometry: None,
     };
     let (r_all, g_all) = model.encode(&obs)?;
     let k = r_all.dim(1)?;

@@ -22,6 +22,8 @@ pub struct NavObs {
     pub gps_compass: [f32; 2],
     /// ObjectNav target category index.
     pub target: Option<u8>,
+    /// Δs of the last action (`NavSim::odometry`; zeros at an episode's start).
+    pub odometry: [f32; 3],
 }
 
 /// Scene uploads and the renderer, shared by the environments of a run.
@@ -83,6 +85,7 @@ impl Eyes {
                     depth: f.depth,
                     gps_compass: s.gps_compass(),
                     target: s.target(),
+                    odometry: s.odometry(),
                 }
             })
             .collect())
@@ -252,6 +255,7 @@ impl VecNavEnv {
                         depth: None,
                         gps_compass: [0.0; 2],
                         target: None,
+                        odometry: [0.0; 3],
                     },
                     reward,
                     terminated,

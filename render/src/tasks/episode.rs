@@ -44,6 +44,8 @@ pub struct NavSim {
     total_reward: f32,
     disabled_uses: [u32; NUM_ACTIONS],
     collisions: u32,
+    /// Δs of the last action (zeros before the first).
+    odometry: [f32; 3],
     done: bool,
 }
 
@@ -92,6 +94,7 @@ impl NavSim {
             total_reward: 0.0,
             disabled_uses: [0; NUM_ACTIONS],
             collisions: 0,
+            odometry: [0.0; 3],
             done: false,
             spec,
         })
@@ -140,6 +143,12 @@ impl NavSim {
             }
             Goal::Object { .. } => [0.0, 0.0],
         }
+    }
+
+    /// The agent-state change Δs the last action caused, as an odometry
+    /// sensor reads it (zeros at the episode's start).
+    pub fn odometry(&self) -> [f32; 3] {
+        self.odometry
     }
 
     /// Records what the agent sees now (needed for ObjectNav success).
@@ -196,6 +205,7 @@ impl NavSim {
         self.steps += 1;
         self.path_length += motion.travelled;
         self.collisions += motion.collided as u32;
+        self.odometry = motion.delta;
         let previous = self.distance;
         self.distance = self.field.at(self.pose.x, self.pose.z);
         let terminated = action == END;

@@ -58,6 +58,15 @@ pub struct ModelConfig {
     /// RMA only: 1 trains the policy on the latent of the true drift, 2
     /// trains the adapter to predict that latent from recent states.
     pub rma_stage: u8,
+    /// Meta-RL only: the context φ the inner step adapts, its size.
+    pub meta_context: usize,
+    /// Meta-RL only: an inner step every this many steps of an episode, over
+    /// those steps (paper: 20).
+    pub meta_every: usize,
+    /// Meta-RL only: the inner step's learning rate. The paper's 1e-4 is
+    /// SAVN's rate for a step on every weight; a step on a small context
+    /// needs a larger one (CAVIA uses 1 to 10), so 1.0 is the default.
+    pub meta_lr: f64,
 }
 
 impl Default for ModelConfig {
@@ -83,6 +92,9 @@ impl Default for ModelConfig {
             forward_out: 3,
             forward_hidden: 128,
             rma_stage: 1,
+            meta_context: 32,
+            meta_every: 20,
+            meta_lr: 1.0,
         }
     }
 }
@@ -131,6 +143,15 @@ impl ModelConfig {
             return Err(format!(
                 "model.rma_stage must be 1 or 2, got {}",
                 self.rma_stage
+            ));
+        }
+        if self.meta_every == 0 || self.meta_context == 0 {
+            return Err("model.meta_every and model.meta_context must be at least 1".into());
+        }
+        if !self.meta_lr.is_finite() || self.meta_lr < 0.0 {
+            return Err(format!(
+                "model.meta_lr must be a finite number ≥ 0, got {}",
+                self.meta_lr
             ));
         }
         if self.num_actions == 0 {

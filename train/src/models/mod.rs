@@ -7,6 +7,7 @@ pub mod config;
 pub mod encoders;
 pub mod heads;
 pub mod impact;
+pub mod meta_rl;
 pub mod rma;
 
 pub use aap::{Aap, ActorCriticHead};
@@ -16,15 +17,15 @@ pub use config::{GoalKind, InputKind, ModelConfig};
 use crate::policy::Policy;
 use candle_nn::VarBuilder;
 
-/// Model names as the CLI and checkpoints spell them. Meta-RL is not built
-/// yet.
-pub const MODEL_NAMES: [&str; 6] = [
+/// Model names as the CLI and checkpoints spell them.
+pub const MODEL_NAMES: [&str; 7] = [
     "aap",
     "lac",
     "action-semantics",
     "embclip",
     "model-based",
     "rma",
+    "meta-rl",
 ];
 
 /// Builds the model called `name` behind the shared policy interface.
@@ -40,6 +41,7 @@ pub fn build(
         "embclip" => Box::new(EmbClip::new(vb, cfg)?),
         "model-based" => Box::new(ModelBased::new(vb, cfg)?),
         "rma" => Box::new(rma::Rma::new(vb, cfg)?),
+        "meta-rl" => Box::new(meta_rl::MetaRl::new(vb, cfg)?),
         other => candle_core::bail!("unknown model {other:?}; known: {}", MODEL_NAMES.join(", ")),
     })
 }

@@ -190,6 +190,7 @@ impl Policy for Rma {
                 input: &input,
                 goal: goal.as_ref(),
                 drift: None,
+                odometry: None,
             };
             s.memory = Self::push(&s.memory, &self.entry(&obs, &s)?)?;
             windows.push(s.memory.clone());

@@ -7,7 +7,23 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 
 fn small() -> ModelConfig {
-    ModelConfig::tiny(40, 40)
+    ModelConfig {
+        // Meta-RL's inner step fires within a few steps.
+        meta_every: 2,
+        ..ModelConfig::tiny(40, 40)
+    }
+}
+
+/// Odometry readings `[b, k]`, as the envs give them.
+fn odometry(b: usize, k: usize) -> Tensor {
+    Tensor::from_vec(
+        (0..b * k)
+            .map(|i| (i as f32 * 0.61).cos())
+            .collect::<Vec<_>>(),
+        (b, k),
+        &Device::Cpu,
+    )
+    .unwrap()
 }
 
 fn build(cfg: &ModelConfig, seed: u64) -> (VarMap, Aap) {
@@ -102,6 +118,7 @@ fn only_the_taken_actions_embedding_changes_and_all_start_equal() {
                 input: &frames(b, &cfg, 0),
                 goal: Some(&g),
                 drift: None,
+                odometry: None,
             },
             &s0,
         )
@@ -123,6 +140,7 @@ fn only_the_taken_actions_embedding_changes_and_all_start_equal() {
                 input: &frames(b, &cfg, 1),
                 goal: Some(&g),
                 drift: None,
+                odometry: None,
             },
             &s1,
         )
@@ -164,6 +182,7 @@ fn every_parameter_receives_a_gradient() {
                     input: &frames(b, &cfg, t),
                     goal: Some(&g),
                     drift: None,
+                    odometry: None,
                 },
                 &s,
             )
@@ -219,6 +238,7 @@ fn save_load_gives_identical_outputs_and_refuses_another_model() {
                 input: &x,
                 goal: Some(&g),
                 drift: None,
+                odometry: None,
             },
             &model.initial_state(2).unwrap(),
         )
@@ -229,6 +249,7 @@ fn save_load_gives_identical_outputs_and_refuses_another_model() {
                 input: &x,
                 goal: Some(&g),
                 drift: None,
+                odometry: None,
             },
             &model2.initial_state(2).unwrap(),
         )
@@ -256,6 +277,7 @@ fn particle_sizes_run_on_state_vectors() {
                 input: &x,
                 goal: None,
                 drift: None,
+                odometry: None,
             },
             &model.initial_state(4).unwrap(),
         )
@@ -281,6 +303,7 @@ fn every_named_model_runs_and_every_parameter_learns() {
                         input: &frames(b, &cfg, t as u64),
                         goal: Some(&g),
                         drift: Some(&drift(b)),
+                        odometry: Some(&odometry(b, cfg.forward_out)),
                     },
                     &s,
                 )
@@ -317,14 +340,17 @@ fn every_named_model_runs_and_every_parameter_learns() {
             "{name}: parameters without gradient: {missing:?}"
         );
     }
-    assert!(super::build("meta-rl", nn::seeded_var_builder(0, &Device::Cpu).1, &cfg).is_err());
 }
 
 #[test]
 fn sequence_evaluation_equals_stepping_for_every_model() {
     use crate::policy::{step_by_step, Sequence};
     let (t, b) = (5, 3);
-    for (ci, cfg) in [small(), ModelConfig::particle(6)].into_iter().enumerate() {
+    let particle = ModelConfig {
+        meta_every: 2,
+        ..ModelConfig::particle(6)
+    };
+    for (ci, cfg) in [small(), particle].into_iter().enumerate() {
         for (mi, name) in MODEL_NAMES.iter().enumerate() {
             let (_vm, vb) = nn::seeded_var_builder(10 + mi as u64, &Device::Cpu);
             let model = super::build(name, vb, &cfg).unwrap();
@@ -342,6 +368,7 @@ fn sequence_evaluation_equals_stepping_for_every_model() {
             let g = goal(t * b);
             let goal_in = (cfg.goal == GoalKind::PointNav).then_some(&g);
             let dr = drift(t * b);
+            let odo = odometry(t * b, cfg.forward_out);
             let actions: Vec<u32> = (0..t * b)
                 .map(|i| (i * 5 % cfg.num_actions) as u32)
                 .collect();
@@ -361,6 +388,7 @@ fn sequence_evaluation_equals_stepping_for_every_model() {
                     input: &input.narrow(0, k * b, b).unwrap(),
                     goal: gk.as_ref(),
                     drift: Some(&dk),
+                    odometry: Some(&odo.narrow(0, k * b, b).unwrap()),
                 };
                 init = model.step(&o, &init).unwrap().1;
                 model
@@ -372,6 +400,7 @@ fn sequence_evaluation_equals_stepping_for_every_model() {
                     input: &input,
                     goal: goal_in,
                     drift: Some(&dr),
+                    odometry: Some(&odo),
                 },
                 actions: &actions,
                 starts: &starts,
@@ -416,6 +445,7 @@ fn rma_stage_two_trains_only_its_adapter_and_needs_no_true_drift() {
         input: &input.narrow(0, 0, b).unwrap(),
         goal: None,
         drift: None,
+        odometry: None,
     };
     assert!(model.step(&obs, &s).is_ok());
     let actions = Tensor::from_vec(
@@ -433,6 +463,7 @@ fn rma_stage_two_trains_only_its_adapter_and_needs_no_true_drift() {
                     input: &input,
                     goal: None,
                     drift: Some(&dr),
+                    odometry: None,
                 },
                 actions: &actions,
                 starts: &starts,

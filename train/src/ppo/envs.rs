@@ -199,6 +199,8 @@ impl TrainEnvs for ParticleEnvs {
             .map(|e| (0.0, e.spec().drift_deg))
             .collect();
         o.drift = Some(crate::obs::drift_tensor(&d, dev)?);
+        let odo: Vec<f32> = self.envs.iter().flat_map(|e| e.odometry()).collect();
+        o.odometry = Some(crate::obs::particle_odometry_tensor(&odo, dev)?);
         Ok(o)
     }
     fn step(&mut self, actions: &[usize]) -> Result<EnvStep> {

@@ -17,6 +17,8 @@ pub struct Rollout {
     pub goal: Option<Tensor>,
     /// The true drift per row (privileged; see `Obs::drift`).
     pub drift: Option<Tensor>,
+    /// Odometry per row (see `Obs::odometry`).
+    pub odometry: Option<Tensor>,
     pub actions: Vec<u32>,
     /// 1 where an episode starts at step t.
     pub starts: Vec<f32>,
@@ -75,12 +77,14 @@ pub fn collect(
     let init = state.detach();
     let (mut inputs, mut goals) = (Vec::with_capacity(t_len), Vec::with_capacity(t_len));
     let mut drifts = Vec::with_capacity(t_len);
+    let mut odometry = Vec::with_capacity(t_len);
     let mut r = Rollout {
         t: t_len,
         n,
         input: Tensor::zeros(1, candle_core::DType::F32, dev)?,
         goal: None,
         drift: None,
+        odometry: None,
         actions: Vec::with_capacity(t_len * n),
         starts: Vec::with_capacity(t_len * n),
         logp: Vec::with_capacity(t_len * n),
@@ -115,6 +119,7 @@ pub fn collect(
         inputs.push(obs.input);
         goals.extend(obs.goal);
         drifts.extend(obs.drift);
+        odometry.extend(obs.odometry);
     }
     // Bootstrap value of the observation the next rollout starts from.
     let obs = envs.observe(cfg, dev)?;
@@ -129,6 +134,9 @@ pub fn collect(
     if !drifts.is_empty() {
         r.drift = Some(Tensor::cat(&drifts, 0)?);
     }
+    if !odometry.is_empty() {
+        r.odometry = Some(Tensor::cat(&odometry, 0)?);
+    }
     Ok(r)
 }
 
@@ -140,14 +148,15 @@ impl Rollout {
             .collect()
     }
 
-    /// Input, goal and drift of `rows`.
-    pub fn obs_rows(&self, rows: &Tensor) -> Result<(Tensor, Option<Tensor>, Option<Tensor>)> {
+    /// Input, goal, drift and odometry of `rows`.
+    pub fn obs_rows(&self, rows: &Tensor) -> Result<ObsRows> {
         let pick = |t: &Option<Tensor>| t.as_ref().map(|g| g.index_select(rows, 0)).transpose();
-        Ok((
-            self.input.index_select(rows, 0)?,
-            pick(&self.goal)?,
-            pick(&self.drift)?,
-        ))
+        Ok(ObsRows {
+            input: self.input.index_select(rows, 0)?,
+            goal: pick(&self.goal)?,
+            drift: pick(&self.drift)?,
+            odometry: pick(&self.odometry)?,
+        })
     }
 
     /// The initial recurrent state of the envs `envs`.
@@ -164,15 +173,21 @@ impl Rollout {
     }
 }
 
-/// `Obs` over a minibatch's rows.
-pub fn obs_of<'a>(
-    input: &'a Tensor,
-    goal: &'a Option<Tensor>,
-    drift: &'a Option<Tensor>,
-) -> Obs<'a> {
-    Obs {
-        input,
-        goal: goal.as_ref(),
-        drift: drift.as_ref(),
+/// A minibatch's observations (`Rollout::obs_rows`).
+pub struct ObsRows {
+    pub input: Tensor,
+    pub goal: Option<Tensor>,
+    pub drift: Option<Tensor>,
+    pub odometry: Option<Tensor>,
+}
+
+impl ObsRows {
+    pub fn as_obs(&self) -> Obs<'_> {
+        Obs {
+            input: &self.input,
+            goal: self.goal.as_ref(),
+            drift: self.drift.as_ref(),
+            odometry: self.odometry.as_ref(),
+        }
     }
 }

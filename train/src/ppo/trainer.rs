@@ -7,7 +7,7 @@ use super::gae::gae;
 pub use super::log::UpdateLog;
 use super::log::{Accum, MetricsFiles, WINDOW};
 use super::loss::{normalize, ppo_loss, PpoBatch};
-use super::rollout::{collect, obs_of};
+use super::rollout::collect;
 use super::state::{self, TrainState};
 use super::TrainConfig;
 use crate::checkpoint::{CheckpointMeta, FORMAT_VERSION};
@@ -285,13 +285,13 @@ pub fn minibatch_loss(
         chunk.len(),
         dev,
     )?;
-    let (input, goal, drift) = ro.obs_rows(&rows_t)?;
+    let obs = ro.obs_rows(&rows_t)?;
     let m = rows.len();
     let actions: Vec<u32> = rows.iter().map(|&r| ro.actions[r as usize]).collect();
     let actions_t = Tensor::from_vec(actions, (ro.t, chunk.len()), dev)?;
     let starts_t = Tensor::from_vec(pick(&ro.starts), (ro.t, chunk.len()), dev)?;
     let seq = Sequence {
-        obs: obs_of(&input, &goal, &drift),
+        obs: obs.as_obs(),
         actions: &actions_t,
         starts: &starts_t,
         t: ro.t,
@@ -435,6 +435,8 @@ mod tests {
             oi_heads: 2,
             oi_ff: 16,
             oi_layers: 1,
+            // Meta-RL's inner step fires inside the rollouts.
+            meta_every: 3,
             ..crate::models::ModelConfig::particle(10)
         };
         for name in crate::models::MODEL_NAMES {

@@ -5,7 +5,7 @@
 use super::physics::{step_world, Body};
 use super::{
     drift_accel, drift_cos_sin, EpisodeSummary, ParticleConfig, ParticleConfigError, ParticleInfo,
-    ParticleObs, ParticleSpec, ParticleTask, ACTIONS, NUM_ACTIONS, OBS_MAX,
+    ParticleObs, ParticleSpec, ParticleTask, ACTIONS, DELTA_DIM, NUM_ACTIONS, OBS_MAX,
 };
 use crate::envs::{Env, Step};
 
@@ -21,6 +21,8 @@ pub struct ParticleEnv {
     steps: u32,
     total_reward: f32,
     distance: f32,
+    /// Δs of the last action (zeros before the first).
+    odometry: [f32; DELTA_DIM],
     done: bool,
 }
 
@@ -40,6 +42,7 @@ impl ParticleEnv {
             steps: 0,
             total_reward: 0.0,
             distance: 0.0,
+            odometry: [0.0; DELTA_DIM],
             done: false,
         };
         let spec = env.spec;
@@ -65,6 +68,7 @@ impl ParticleEnv {
         self.steps = 0;
         self.total_reward = 0.0;
         self.distance = self.task_distance();
+        self.odometry = [0.0; DELTA_DIM];
         self.done = false;
         Ok(self.observe())
     }
@@ -74,6 +78,11 @@ impl ParticleEnv {
     }
     pub fn spec(&self) -> &ParticleSpec {
         &self.spec
+    }
+    /// The agent's (Δpos, Δvel) from the last action, as an odometry sensor
+    /// reads it (zeros at the episode's start).
+    pub fn odometry(&self) -> [f32; DELTA_DIM] {
+        self.odometry
     }
     pub fn task(&self) -> ParticleTask {
         self.spec.task
@@ -195,6 +204,7 @@ impl ParticleEnv {
             self.agent.vel[0] - before.vel[0],
             self.agent.vel[1] - before.vel[1],
         ];
+        self.odometry = delta;
         let episode = self.done.then_some(EpisodeSummary {
             success,
             steps: self.steps,
