@@ -306,4 +306,55 @@ mod tests {
         assert!((p1 - 0.75).abs() < 0.03, "{counts:?}");
         assert!(sample_softmax(&[f32::NAN, 0.0], &mut rng).is_err());
     }
+
+    /// The evaluator feeds Meta-RL the odometry its test-time inner step
+    /// needs: after `meta_every` steps of an episode its context has moved.
+    #[test]
+    fn meta_rl_adapts_at_evaluation_from_the_views_odometry() {
+        let cfg = ModelConfig {
+            meta_every: 4,
+            ..ModelConfig::particle(6)
+        };
+        let (_vm, vb) = train::nn::seeded_var_builder(0, &Device::Cpu);
+        let policy = train::models::build("meta-rl", vb, &cfg).unwrap();
+        let mut agent = PolicyAgent::new("meta-rl", policy, cfg.clone(), 1).unwrap();
+        agent.begin_split(1).unwrap();
+        agent.begin_episode(0).unwrap();
+        let pc = ParticleConfig::default();
+        let mut rngs = vec![Some(ChaCha8Rng::seed_from_u64(3))];
+        let context = |a: &PolicyAgent| -> Vec<f32> {
+            let row: Vec<f32> = a
+                .state
+                .memory
+                .get(0)
+                .unwrap()
+                .get(0)
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            row[..cfg.meta_context].to_vec()
+        };
+        for step in 0..=cfg.meta_every {
+            assert!(
+                context(&agent).iter().all(|&v| v == 0.0),
+                "moved before step {step}"
+            );
+            let states: Vec<f32> = (0..6).map(|i| (i + step) as f32 * 0.1).collect();
+            let odometry = [0.02, -0.01, 0.2, -0.1];
+            agent
+                .act(
+                    &View::Particle {
+                        states: &states,
+                        dim: 6,
+                        drifts: &[90.0],
+                        odometry: &odometry,
+                        config: &pc,
+                        task: ParticleTask::PointNav,
+                    },
+                    &mut rngs,
+                )
+                .unwrap();
+        }
+        assert!(context(&agent).iter().any(|&v| v != 0.0));
+    }
 }

@@ -115,6 +115,11 @@ impl ParticleEnv {
         drift_accel(ACTIONS[action], self.cos_d, self.sin_d)
     }
 
+    fn agent_to_ball(&self) -> f32 {
+        let (a, b) = (self.agent.pos, self.ball.pos);
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+    }
+
     fn task_distance(&self) -> f32 {
         let p = match self.spec.task {
             ParticleTask::PointNav => self.agent.pos,
@@ -179,6 +184,7 @@ impl ParticleEnv {
             "stepping a finished particle episode; reset it first"
         );
         let before = self.agent;
+        let reach_before = self.agent_to_ball();
         let accel = self.drifted_accel(action);
         let ball = match self.spec.task {
             ParticleTask::PointNav => None,
@@ -190,6 +196,9 @@ impl ParticleEnv {
         let d = self.task_distance();
         let success = d <= self.cfg.success_radius;
         let mut reward = self.distance - d;
+        if self.spec.task == ParticleTask::ObjectPush {
+            reward += self.cfg.approach_reward * (reach_before - self.agent_to_ball());
+        }
         if success {
             reward += self.cfg.success_bonus;
         }
@@ -329,6 +338,34 @@ mod tests {
         assert_eq!(s.info.delta[1], 0.0);
         assert!((s.obs.data[4] - 0.48).abs() < 1e-6);
         assert!(!s.done() && s.info.episode.is_none() && s.info.steps == 1);
+    }
+
+    #[test]
+    fn odometry_reads_the_last_delta_and_approach_shaping_pays_for_closing_in() {
+        let start = ParticleStart {
+            agent: [-0.5, 0.0],
+            target: [0.5, 0.5],
+            ball: Some([0.0, 0.0]),
+        };
+        let spec = ParticleSpec::with_start(ParticleTask::ObjectPush, 0.0, start);
+        let mut rewards = Vec::new();
+        for shaping in [0.0, 2.0] {
+            let mut e = ParticleEnv::new(ParticleConfig {
+                approach_reward: shaping,
+                ..ParticleConfig::default()
+            })
+            .unwrap();
+            e.reset(&spec).unwrap();
+            assert_eq!(e.odometry(), [0.0; DELTA_DIM]);
+            let s = e.step(4).unwrap(); // (+0.8, 0): 0.02 towards the ball
+            assert_eq!(e.odometry(), s.info.delta);
+            rewards.push(s.reward);
+            e.reset(&spec).unwrap();
+            assert_eq!(e.odometry(), [0.0; DELTA_DIM]);
+        }
+        // No contact yet: the plain reward is 0, the shaped one 2 × 0.02.
+        assert!(rewards[0].abs() < 1e-6, "{rewards:?}");
+        assert!((rewards[1] - 0.04).abs() < 1e-5, "{rewards:?}");
     }
 
     #[test]

@@ -149,6 +149,11 @@ pub struct ParticleConfig {
     /// Ball starts are drawn in `[-ball_extent, ball_extent]²`.
     pub ball_extent: f32,
     pub min_start_separation: f32,
+    /// ObjectPush only: reward per metre the agent closes on the ball, a
+    /// potential-based shaping term (Ng et al. 1999: it leaves the optimal
+    /// policy unchanged) for a reward that is otherwise zero until the
+    /// first contact. 0 is the plain task reward.
+    pub approach_reward: f32,
 }
 
 impl Default for ParticleConfig {
@@ -170,6 +175,7 @@ impl Default for ParticleConfig {
             start_extent: 0.9,
             ball_extent: 0.6,
             min_start_separation: 0.2,
+            approach_reward: 0.0,
         }
     }
 }
@@ -224,6 +230,12 @@ impl ParticleConfig {
         pos("contact_margin", self.contact_margin)?;
         if !self.success_bonus.is_finite() {
             return Err(bad("success_bonus", "must be finite"));
+        }
+        if !(self.approach_reward.is_finite() && self.approach_reward >= 0.0) {
+            return Err(bad(
+                "approach_reward",
+                format!("must be finite and >= 0, got {}", self.approach_reward),
+            ));
         }
         pos("start_extent", self.start_extent)?;
         if self.start_extent > self.arena_half - self.agent_size {
