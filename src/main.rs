@@ -21,6 +21,24 @@ mod train_cmd;
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+// mimalloc's own option setter (linked in by libmimalloc-sys; the Rust crate
+// does not name the purge options, "for stability").
+extern "C" {
+    fn mi_option_set(option: std::ffi::c_int, value: std::ffi::c_long);
+}
+/// `mi_option_purge_delay` in the mimalloc v3 that libmimalloc-sys 0.1.49 builds.
+const MI_OPTION_PURGE_DELAY: std::ffi::c_int = 15;
+
+/// Keeps freed memory mapped: by default mimalloc hands it back to the OS
+/// after a delay and every update faults it in again, the kernel zeroing
+/// each page (a quarter of a particle AAP update in the profile; 52k page
+/// faults in 6 s, 0.8k without purging; docs/BENCHMARKS.md). Peak memory
+/// is unchanged: only memory that was already in use is kept.
+fn keep_freed_memory() {
+    // SAFETY: called first thing in `main`, before any other thread exists.
+    unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
+}
+
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -109,6 +127,7 @@ pub fn default_scene() -> Result<PathBuf> {
 }
 
 fn main() -> Result<()> {
+    keep_freed_memory();
     env_logger::Builder::from_env(
         env_logger::Env::default().default_filter_or("info,wgpu_core=warn,wgpu_hal=warn,naga=warn"),
     )
