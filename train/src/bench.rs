@@ -54,6 +54,7 @@ struct Data {
     input: Tensor,
     goal: Option<Tensor>,
     drift: Tensor,
+    odometry: Tensor,
     actions: Tensor,
     starts: Tensor,
     old_logp: Tensor,
@@ -104,10 +105,12 @@ fn data(cfg: &ModelConfig, t: usize, b: usize) -> Result<Data> {
         .map(|_| f32::from(rng.random_range(0..50) == 0))
         .collect();
     let drift = Tensor::from_vec(uniform(n * 2, -1.0, 1.0), (n, 2), &dev)?;
+    let odometry = Tensor::from_vec(uniform(n * k, -1.0, 1.0), (n, k), &dev)?;
     Ok(Data {
         input,
         goal,
         drift,
+        odometry,
         actions: Tensor::from_vec(actions, (t, b), &dev)?,
         starts: Tensor::from_vec(starts, (t, b), &dev)?,
         old_logp: Tensor::from_vec(old_logp, n, &dev)?,
@@ -141,7 +144,7 @@ pub fn time_updates(
                 input: &d.input,
                 goal: d.goal.as_ref(),
                 drift: Some(&d.drift),
-                odometry: None,
+                odometry: Some(&d.odometry),
             },
             actions: &d.actions,
             starts: &d.starts,

@@ -67,6 +67,10 @@ impl Adam {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
+            // A gradient can still reference the forward graph (candle does not
+            // detach the leaves' gradients); the moments must not, or every
+            // update's graph stays alive through them.
+            let g = &g.detach();
             let m = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?;
             let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let denom = ((&v / c2)?.sqrt()? + self.eps)?;
@@ -146,6 +150,28 @@ mod tests {
             .unwrap()
             .mean_all()
             .unwrap()
+    }
+
+    /// A leaf's gradient can reference the forward graph (here: d(w·w)/dw =
+    /// 2w through the tracked `w`); the moments kept across updates must
+    /// not, or each update's graph would stay alive (a leak of ~130 MB per
+    /// Meta-RL update before this).
+    #[test]
+    fn moments_hold_no_graph() {
+        let (vm, _) = problem(0);
+        let mut opt = Adam::new(&vm, 0.05).unwrap();
+        let w = vm.all_vars().pop().unwrap();
+        let grads = w
+            .as_tensor()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(grads.get(w.as_tensor()).unwrap().track_op(), "the premise");
+        opt.step(&grads).unwrap();
+        assert!(!opt.m[0].track_op() && !opt.v[0].track_op());
     }
 
     #[test]
