@@ -62,9 +62,12 @@ pub struct EvalArgs {
     pub out: PathBuf,
 }
 
+/// Spelled as in the configs (`point_nav`), or kebab-case.
 #[derive(Clone, Copy, ValueEnum)]
 pub enum ParticleTaskArg {
+    #[value(alias = "point_nav")]
     PointNav,
+    #[value(alias = "object_push")]
     ObjectPush,
 }
 
