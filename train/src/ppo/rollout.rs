@@ -4,7 +4,8 @@
 
 use super::envs::{EpisodeStats, TrainEnvs};
 use crate::models::ModelConfig;
-use crate::policy::{Obs, Policy, RecState};
+use crate::obs::ObsTensors;
+use crate::policy::{Policy, RecState};
 use anyhow::Result;
 use candle_core::{Device, Tensor, D};
 use rand::Rng;
@@ -149,9 +150,9 @@ impl Rollout {
     }
 
     /// Input, goal, drift and odometry of `rows`.
-    pub fn obs_rows(&self, rows: &Tensor) -> Result<ObsRows> {
+    pub fn obs_rows(&self, rows: &Tensor) -> Result<ObsTensors> {
         let pick = |t: &Option<Tensor>| t.as_ref().map(|g| g.index_select(rows, 0)).transpose();
-        Ok(ObsRows {
+        Ok(ObsTensors {
             input: self.input.index_select(rows, 0)?,
             goal: pick(&self.goal)?,
             drift: pick(&self.drift)?,
@@ -170,24 +171,5 @@ impl Rollout {
             prev_action: s.prev_action.index_select(envs, 0)?,
             valid: s.valid.index_select(envs, 0)?,
         })
-    }
-}
-
-/// A minibatch's observations (`Rollout::obs_rows`).
-pub struct ObsRows {
-    pub input: Tensor,
-    pub goal: Option<Tensor>,
-    pub drift: Option<Tensor>,
-    pub odometry: Option<Tensor>,
-}
-
-impl ObsRows {
-    pub fn as_obs(&self) -> Obs<'_> {
-        Obs {
-            input: &self.input,
-            goal: self.goal.as_ref(),
-            drift: self.drift.as_ref(),
-            odometry: self.odometry.as_ref(),
-        }
     }
 }
