@@ -57,7 +57,9 @@ pub struct ExperimentConfig {
 impl ExperimentConfig {
     pub fn paper(budget: Budget) -> Self {
         let (particle_steps, visual_steps, pe, ve) = match budget {
-            Budget::Small => (300_000, 50_000, 100, 20),
+            // 600k: where every AAP seed reaches 100% on the particle drifts
+            // (docs/RESULTS.md; at 300k one seed was still learning).
+            Budget::Small => (600_000, 50_000, 100, 20),
             Budget::Full => (2_000_000, 1_000_000, 200, 100),
         };
         ExperimentConfig {
