@@ -158,6 +158,35 @@ fn bad_training_configs_are_refused_by_field() {
     }
 }
 
+/// Scenes that cannot give the sampler's episodes stop the run with the
+/// sampler's reason and the scene, not only "the stream ran dry".
+#[test]
+fn an_impossible_episode_sampler_is_reported_with_its_reason() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("c.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "model = \"embclip\"\ntotal_steps = 24\n\
+             [env]\nfamily = \"nav\"\nscenes = \"{root}/assets/scenes/val\"\ntask = \"pointnav\"\n\
+             [env.sampler]\nmin_geodesic = 200.0\nmax_geodesic = 300.0\nmax_tries = 2\n\
+             [env.camera]\nwidth = 40\nheight = 40\n\
+             [ppo]\nnum_envs = 3\nrollout = 8\nepochs = 1\n"
+        ),
+    )
+    .unwrap();
+    let o = train(&cfg, &dir.path().join("r"), &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("ran dry: sampling training episodes")
+            && err.contains("found only 0 of")
+            && err.contains(".glb"),
+        "{err}"
+    );
+}
+
 #[test]
 fn a_nan_loss_stops_the_run_naming_the_loss_and_keeps_the_last_checkpoint() {
     let dir = tempfile::tempdir().unwrap();

@@ -135,7 +135,9 @@ pub fn sample_pointnav(
             z: goal.1,
         })?;
         let mut found = 0;
-        for _ in 0..cfg.max_tries / 10 {
+        // At least one start per goal: with max_tries < 10 this loop once
+        // never ran, `tries` never grew and sampling never gave up.
+        for _ in 0..(cfg.max_tries / 10).max(1) {
             if found == cfg.episodes_per_goal || out.len() == count {
                 break;
             }

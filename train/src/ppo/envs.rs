@@ -268,6 +268,9 @@ pub struct NavSpecStream {
     seed: u64,
     next: u64,
     chunk: Vec<EpisodeSpec>,
+    /// Why sampling stopped, for the error the envs then raise (the
+    /// iterator itself can only end).
+    failure: Arc<std::sync::Mutex<Option<String>>>,
 }
 
 const CHUNK: u64 = 64;
@@ -303,7 +306,13 @@ impl NavSpecStream {
             seed,
             next: 0,
             chunk: Vec::new(),
+            failure: Arc::default(),
         })
+    }
+
+    /// Where the stream records why it ran dry (shared by its clones).
+    fn failure(&self) -> Arc<std::sync::Mutex<Option<String>>> {
+        self.failure.clone()
     }
 
     /// Positions the stream so the next spec has id `pos`.
@@ -341,7 +350,8 @@ impl Iterator for NavSpecStream {
     fn next(&mut self) -> Option<EpisodeSpec> {
         if self.chunk.is_empty() {
             if let Err(e) = self.fill() {
-                log::error!("sampling training episodes: {e:#}");
+                let why = format!("sampling training episodes: {e:#}");
+                *self.failure.lock().unwrap_or_else(|p| p.into_inner()) = Some(why);
                 return None;
             }
         }
@@ -355,6 +365,15 @@ pub struct NavEnvs {
     env: VecNavEnv,
     obs: Vec<NavObs>,
     logs: Vec<Vec<usize>>,
+    failure: Arc<std::sync::Mutex<Option<String>>>,
+}
+
+/// The error of a training stream that ended: its sampling failure if any.
+fn ran_dry(failure: &std::sync::Mutex<Option<String>>) -> anyhow::Error {
+    match failure.lock().unwrap_or_else(|p| p.into_inner()).as_deref() {
+        Some(why) => anyhow::anyhow!("the training episode stream ran dry: {why}"),
+        None => anyhow::anyhow!("the training episode stream ran dry"),
+    }
 }
 
 impl NavEnvs {
@@ -367,6 +386,7 @@ impl NavEnvs {
     ) -> Result<Self> {
         let gpu = Arc::new(render::gpu::Gpu::new()?);
         let cache = stream.cache.clone();
+        let failure = stream.failure();
         let (restore, logs) = match snapshot {
             None => (None, vec![Vec::new(); n]),
             Some(EnvSnapshot::Nav { next_spec, slots }) => {
@@ -383,9 +403,14 @@ impl NavEnvs {
         };
         let obs = obs
             .into_iter()
-            .map(|o| o.context("the training episode stream ran dry"))
+            .map(|o| o.ok_or_else(|| ran_dry(&failure)))
             .collect::<Result<_>>()?;
-        Ok(NavEnvs { env, obs, logs })
+        Ok(NavEnvs {
+            env,
+            obs,
+            logs,
+            failure,
+        })
     }
 }
 
@@ -421,7 +446,7 @@ impl TrainEnvs for NavEnvs {
             finished: Vec::new(),
         };
         for (i, s) in steps.into_iter().enumerate() {
-            let s = s.context("the training episode stream ran dry")?;
+            let s = s.ok_or_else(|| ran_dry(&self.failure))?;
             out.rewards[i] = s.reward;
             let scale = crate::pretrain::TARGET_SCALE;
             for (j, (d, k)) in s.info.motion.delta.iter().zip(scale).enumerate() {
