@@ -1,0 +1,107 @@
+//! Fused CPU ops with hand-written backward passes, for the training hot path.
+//!
+//! Why (measured, `aap bench train`, docs/BENCHMARKS.md): the order-invariant
+//! transformer head over `[T·B, A+1, d]` tokens dominated a particle AAP update
+//! (1.9 s of which embclip, without the head, needs 0.23 s), and the time was per-op
+//! overhead, not arithmetic: candle's broadcast binary ops (`binary_map_vec_par`),
+//! one fresh buffer per op (memset, page faults) and the thread pool's spinning
+//! barrier once per op. A composed layer norm is 9 ops forward and ~20 backward, a
+//! composed softmax 5 + ~10, a broadcast bias add's backward a slow strided
+//! reduction. Each op here is one pass over its input forward and one backward.
+//!
+//! Every op is checked against the composed candle version (values) and against
+//! finite differences (gradients) in the tests next to it. Inputs are made contiguous
+//! first (a no-op when they already are); f32 and f64 are supported.
+
+use candle_core::{CpuStorage, Layout, Result, WithDType};
+
+fn contiguous<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
+        None => candle_core::bail!("fused op: input is not contiguous"),
+    }
+}
+
+/// Calls `$f::<f32>` or `$f::<f64>` by the storage's dtype.
+macro_rules! by_dtype {
+    ($s:expr, $f:ident ( $($arg:expr),* )) => {
+        match $s {
+            CpuStorage::F32(_) => $f::<f32>($($arg),*),
+            CpuStorage::F64(_) => $f::<f64>($($arg),*),
+            _ => candle_core::bail!("fused op: only f32 and f64 are supported"),
+        }
+    };
+}
+
+fn last_dim(l: &Layout) -> Result<usize> {
+    match l.dims().last() {
+        Some(&d) if d > 0 => Ok(d),
+        _ => candle_core::bail!("fused op: needs a non-empty last dimension"),
+    }
+}
+
+mod attention;
+mod bias;
+mod conv;
+mod norm;
+
+pub use attention::self_attention;
+pub use bias::{add_bias, add_bias_relu};
+pub use conv::conv2d_relu;
+pub use norm::{layer_norm, softmax_last_dim};
+
+#[cfg(test)]
+mod test_util {
+    use candle_core::{DType, Device, Result, Tensor, D};
+
+    pub(super) fn rand(seed: u64, shape: &[usize], dtype: DType) -> Result<Tensor> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f64> = (0..n).map(|_| rng.random::<f64>() * 4.0 - 2.0).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu)?.to_dtype(dtype)
+    }
+
+    pub(super) fn max_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
+        (a - b)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_dtype(DType::F64)?
+            .to_scalar::<f64>()
+    }
+
+    pub(super) fn composed_layer_norm(
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        eps: f64,
+    ) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let xc = x.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        xc.broadcast_div(&var.affine(1.0, eps)?.sqrt()?)?
+            .broadcast_mul(w)?
+            .broadcast_add(b)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_util::{composed_layer_norm, max_diff, rand};
+    use super::*;
+    use candle_core::{DType, D};
+
+    #[test]
+    fn non_contiguous_inputs_are_accepted() -> Result<()> {
+        let x = rand(14, &[4, 6], DType::F32)?.t()?; // [6, 4], strided
+        let w = rand(15, &[4], DType::F32)?;
+        let b = rand(16, &[4], DType::F32)?;
+        let want = composed_layer_norm(&x, &w, &b, 1e-5)?;
+        assert!(max_diff(&layer_norm(&x, &w, &b, 1e-5)?, &want)? < 1e-5);
+        let sm = candle_nn::ops::softmax(&x, D::Minus1)?;
+        assert!(max_diff(&softmax_last_dim(&x)?, &sm)? < 1e-6);
+        assert_eq!(max_diff(&add_bias(&x, &b)?, &x.broadcast_add(&b)?)?, 0.0);
+        Ok(())
+    }
+}
