@@ -1,6 +1,6 @@
 //! `aap experiment paper` at a tiny size (RMA's two stages included): every job is recorded with its
 //! command, steps and wall time; a rerun skips finished jobs; the report
-//! compares the models.
+//! compares every model evaluated in the folder.
 
 use std::process::Command;
 
@@ -65,7 +65,7 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
     .unwrap();
     assert_eq!(res["checkpoints"].as_array().unwrap().len(), 2);
     let html = std::fs::read_to_string(out.join("particle/report/report.html")).unwrap();
-    assert!(html.contains("rma") && html.contains("oracle"));
+    assert!(html.contains("<td>rma</td>") && html.contains("<td>oracle</td>"));
     // RMA's second stage started from the first and trained only its adapter.
     let stage2: serde_json::Value = serde_json::from_slice(
         &std::fs::read(out.join("particle/runs/rma_s0/checkpoint/model.json")).unwrap(),
@@ -84,4 +84,21 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
     let log2: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("experiment.json")).unwrap()).unwrap();
     assert_eq!(log2["jobs"].as_array().unwrap().len(), jobs.len());
+    assert_eq!(log2["reports"].as_array().unwrap().len(), 1);
+    // A later invocation naming fewer models still reports every model evaluated here.
+    let mut fewer = args;
+    fewer[5] = "embclip";
+    let o = Command::new(env!("CARGO_BIN_EXE_aap"))
+        .env("RUST_LOG", "warn")
+        .args(fewer)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let html = std::fs::read_to_string(out.join("particle/report/report.html")).unwrap();
+    for model in ["embclip", "rma", "oracle"] {
+        assert!(
+            html.contains(&format!("<td>{model}</td>")),
+            "{model} missing"
+        );
+    }
 }

@@ -338,8 +338,18 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
                 },
             )?;
         }
-        let report = crate::report::report(&eval_dirs, &fam.join("report"))?;
-        log.reports.push(report.html);
+        // The report covers every model evaluated in this folder, also by
+        // earlier invocations: experiments are often run a few models at a time.
+        let report_dirs: Vec<PathBuf> = train::models::MODEL_NAMES
+            .iter()
+            .chain(&["oracle"])
+            .map(|m| fam.join("eval").join(m))
+            .filter(|d| eval_dirs.contains(d) || d.join("results.json").exists())
+            .collect();
+        let report = crate::report::report(&report_dirs, &fam.join("report"))?;
+        if !log.reports.contains(&report.html) {
+            log.reports.push(report.html);
+        }
         dataset::manifest::write_json_atomic(&log_path(&o.out), &log)?;
     }
     Ok(log)

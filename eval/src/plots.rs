@@ -168,6 +168,7 @@ fn draw_lines<DB: DrawingBackend>(
     }
     chart
         .configure_series_labels()
+        .position(emptiest_ninth(series, xs, ys))
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
         .label_font(("sans-serif", 13))
@@ -175,6 +176,46 @@ fn draw_lines<DB: DrawingBackend>(
         .map_err(err)?;
     root.present().map_err(err)?;
     Ok(())
+}
+
+/// The ninth of the plot that the lines cross least, for the legend, so that
+/// it does not hide the drop of an SR-vs-drift curve or the rise of a
+/// training curve. Each segment is sampled at 16 points.
+fn emptiest_ninth(series: &[Series], xs: (f64, f64), ys: (f64, f64)) -> SeriesLabelPosition {
+    use SeriesLabelPosition::*;
+    let mut count = [[0usize; 3]; 3]; // [row from the top][column]
+    let cell = |v: f64, (lo, hi): (f64, f64)| {
+        (((v - lo) / (hi - lo) * 3.0).floor() as i64).clamp(0, 2) as usize
+    };
+    for s in series {
+        let mut pts = s.points.clone();
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let segments: Vec<_> = match pts.len() {
+            1 => vec![(pts[0], pts[0])],
+            _ => pts.windows(2).map(|w| (w[0], w[1])).collect(),
+        };
+        for (a, b) in segments {
+            for k in 0..16 {
+                let t = k as f64 / 15.0;
+                let (x, y) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
+                count[2 - cell(y, ys)][cell(x, xs)] += 1;
+            }
+        }
+    }
+    // Ties go to the first: the usual corners before the middles.
+    let order = [
+        (UpperRight, 0, 2),
+        (LowerRight, 2, 2),
+        (UpperLeft, 0, 0),
+        (LowerLeft, 2, 0),
+        (LowerMiddle, 2, 1),
+        (UpperMiddle, 0, 1),
+        (MiddleRight, 1, 2),
+        (MiddleLeft, 1, 0),
+        (MiddleMiddle, 1, 1),
+    ];
+    let best = order.iter().min_by_key(|(_, r, c)| count[*r][*c]).unwrap();
+    best.0.clone()
 }
 
 /// Lines of `series` (mean with ± std bars) against x.
@@ -272,6 +313,29 @@ pub fn ramp(t: f64, cyclic: bool) -> (u8, u8, u8) {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn legend_goes_where_no_line_is() {
+        use super::{emptiest_ninth, Series, SeriesLabelPosition as P};
+        let line = |points: &[(f64, f64)]| Series {
+            label: "m".into(),
+            points: points.iter().map(|&(x, y)| (x, y, 0.0)).collect(),
+        };
+        // SR against drift: high in the middle, falling at both sides.
+        let sr = line(&[
+            (-180.0, 0.0),
+            (-90.0, 0.9),
+            (0.0, 1.0),
+            (90.0, 0.9),
+            (180.0, 0.0),
+        ]);
+        let pos = emptiest_ninth(&[sr], (-180.0, 180.0), (0.0, 1.0));
+        assert!(matches!(pos, P::LowerMiddle), "{pos:?}");
+        // A training curve rising from the lower left.
+        let curve = line(&[(0.0, 0.0), (0.5, 0.8), (1.0, 1.0)]);
+        let pos = emptiest_ninth(&[curve], (0.0, 1.0), (0.0, 1.0));
+        assert!(matches!(pos, P::LowerRight), "{pos:?}");
+    }
+
     use super::*;
 
     #[test]
