@@ -141,6 +141,7 @@ fn draw_lines<DB: DrawingBackend>(
         .configure_mesh()
         .x_desc(x_label)
         .y_desc(y_label)
+        .x_label_formatter(&|v| short_number(*v))
         .light_line_style(RGBColor(238, 238, 238))
         .label_style(("sans-serif", 13))
         .draw()
@@ -176,6 +177,19 @@ fn draw_lines<DB: DrawingBackend>(
         .map_err(err)?;
     root.present().map_err(err)?;
     Ok(())
+}
+
+/// Tick labels that fit side by side: 200k, 1.5M, 0.25, -90.
+fn short_number(v: f64) -> String {
+    let a = v.abs();
+    let trim = |s: String| s.trim_end_matches('0').trim_end_matches('.').to_string();
+    if a >= 1e6 {
+        format!("{}M", trim(format!("{:.2}", v / 1e6)))
+    } else if a >= 1e4 {
+        format!("{}k", trim(format!("{:.1}", v / 1e3)))
+    } else {
+        trim(format!("{v:.2}"))
+    }
 }
 
 /// The ninth of the plot that the lines cross least, for the legend, so that
@@ -313,6 +327,23 @@ pub fn ramp(t: f64, cyclic: bool) -> (u8, u8, u8) {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn tick_labels_are_short() {
+        let l: Vec<String> = [
+            0.0,
+            0.05,
+            -90.0,
+            150.0,
+            2048.0,
+            200_000.0,
+            1_000_000.0,
+            1_500_000.0,
+        ]
+        .map(super::short_number)
+        .to_vec();
+        assert_eq!(l, ["0", "0.05", "-90", "150", "2048", "200k", "1M", "1.5M"]);
+    }
+
     #[test]
     fn legend_goes_where_no_line_is() {
         use super::{emptiest_ninth, Series, SeriesLabelPosition as P};
