@@ -26,6 +26,20 @@ pub enum GoalKind {
     None,
 }
 
+/// The action-impact encoder's memory rows at an episode's start (AAP, LAC).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InitialEmbeddings {
+    /// The paper's: every row the same (zero) until its action is taken, so
+    /// the order-invariant head cannot tell the actions apart at t = 0.
+    #[default]
+    Equal,
+    /// One learned starting row per action, which the GRU then updates from
+    /// the action's observed impact. Not in the paper: a way out of the early
+    /// `End` collapse at small visual budgets (docs/RESULTS.md).
+    Learned,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
@@ -48,6 +62,8 @@ pub struct ModelConfig {
     pub state_change: usize,
     /// Action-impact GRU hidden size = action embedding size (paper: 128).
     pub impact: usize,
+    /// The action-impact memory at an episode's start (paper: equal).
+    pub initial_embeddings: InitialEmbeddings,
     /// Order-invariant head: layers, heads, feed-forward width (paper: 6, 16, 512; d = impact).
     pub oi_layers: usize,
     pub oi_heads: usize,
@@ -86,6 +102,7 @@ impl Default for ModelConfig {
             belief: 256,
             state_change: 256,
             impact: 128,
+            initial_embeddings: InitialEmbeddings::Equal,
             oi_layers: 2,
             oi_heads: 8,
             oi_ff: 256,

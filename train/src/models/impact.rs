@@ -4,9 +4,12 @@
 //! a_{t-1} = a^i only row i is updated — so an action's embedding describes
 //! what that action did, not which action it is. At t = 0 every row is the
 //! same (zero); `End` gets a learned constant instead (the action-order
-//! encoder's embedding).
+//! encoder's embedding). With `InitialEmbeddings::Learned` (not the paper's)
+//! each row starts from a learned vector h0_i instead; the recurrent state
+//! then holds `row - h0` so that a reset (zeroing) still means "start".
 
-use super::config::{GoalKind, ModelConfig};
+use super::config::{GoalKind, InitialEmbeddings, ModelConfig};
+
 use super::encoders::GoalEmbedder;
 use crate::nn::GruCell;
 use crate::nn::{linear, Linear};
@@ -22,6 +25,8 @@ pub struct ActionImpactEncoder {
     agent_state: Option<(Linear, Linear)>,
     gru: GruCell,
     end_embedding: Option<Tensor>,
+    /// h0 `[1, A, H]` (`InitialEmbeddings::Learned`).
+    initial: Option<Tensor>,
     end_action: Option<usize>,
     num_actions: usize,
 }
@@ -57,9 +62,25 @@ impl ActionImpactEncoder {
                 Some(_) => Some(vb.get_with_hints(cfg.impact, "end_embedding", end_init)?),
                 None => None,
             },
+            initial: match cfg.initial_embeddings {
+                InitialEmbeddings::Equal => None,
+                InitialEmbeddings::Learned => Some(vb.get_with_hints(
+                    (1, cfg.num_actions, cfg.impact),
+                    "initial_embeddings",
+                    end_init,
+                )?),
+            },
             end_action: cfg.end_action,
             num_actions: cfg.num_actions,
         })
+    }
+
+    /// The memory rows themselves: the state plus h0 where rows start learned.
+    fn rows(&self, mem: &Tensor) -> Result<Tensor> {
+        match &self.initial {
+            Some(h0) => mem.broadcast_add(h0),
+            None => Ok(mem.clone()),
+        }
     }
 
     /// f_t = [Linear([r_t, r_{t-1}]), g_t, MLP(readings_t, readings_{t-1})],
@@ -114,16 +135,22 @@ impl ActionImpactEncoder {
     ) -> Result<Tensor> {
         let onehot = one_hot(prev_action, self.num_actions, mem.dtype())?; // [B, A]
         let pick = onehot.unsqueeze(2)?; // [B, A, 1]
-        let row = mem.broadcast_mul(&pick)?.sum(1)?; // [B, H]
+        let rows = self.rows(mem)?;
+        let row = rows.broadcast_mul(&pick)?.sum(1)?; // [B, H]
         let new_row = self.gru.step(f_proj, &row)?;
         let write = pick.broadcast_mul(&valid.unsqueeze(1)?.unsqueeze(2)?)?; // [B, A, 1]
         let keep = write.affine(-1.0, 1.0)?;
-        mem.broadcast_mul(&keep)? + new_row.unsqueeze(1)?.broadcast_mul(&write)?
+        let rows = (rows.broadcast_mul(&keep)? + new_row.unsqueeze(1)?.broadcast_mul(&write)?)?;
+        match &self.initial {
+            Some(h0) => rows.broadcast_sub(h0),
+            None => Ok(rows),
+        }
     }
 
     /// The action embeddings the head sees: the memory, with `End`'s row
     /// replaced by its learned constant.
     pub fn embeddings(&self, mem: &Tensor) -> Result<Tensor> {
+        let mem = &self.rows(mem)?;
         let (Some(end), Some(e)) = (&self.end_embedding, self.end_action) else {
             return Ok(mem.clone());
         };

@@ -12,7 +12,7 @@ pub mod rma;
 
 pub use aap::{Aap, ActorCriticHead};
 pub use baselines::{ActionSemantics, EmbClip, ModelBased};
-pub use config::{GoalKind, InputKind, ModelConfig};
+pub use config::{GoalKind, InitialEmbeddings, InputKind, ModelConfig};
 
 use crate::policy::Policy;
 use candle_nn::VarBuilder;

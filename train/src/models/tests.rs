@@ -2,7 +2,7 @@
 
 use super::*;
 use crate::nn;
-use crate::policy::{Obs, Policy};
+use crate::policy::{Obs, Policy, RecState};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 
@@ -168,8 +168,63 @@ fn only_the_taken_actions_embedding_changes_and_all_start_equal() {
 }
 
 #[test]
+fn learned_initial_embeddings_differ_at_the_start_and_only_the_taken_one_changes() {
+    let cfg = ModelConfig {
+        initial_embeddings: InitialEmbeddings::Learned,
+        ..small()
+    };
+    let (_vm, model) = build(&cfg, 2);
+    let b = 2;
+    let g = goal(b);
+    let obs = |t| frames(b, &cfg, t);
+    let step = |input: &Tensor, s: &RecState| {
+        model
+            .step(
+                &Obs {
+                    input,
+                    goal: Some(&g),
+                    drift: None,
+                    odometry: None,
+                },
+                s,
+            )
+            .unwrap()
+    };
+    let (out0, mut s1) = step(&obs(0), &model.initial_state(b).unwrap());
+    let emb0 = out0.embeddings.unwrap();
+    let row = |e: &Tensor, env: usize, i: usize| e.get(env).unwrap().get(i).unwrap();
+    assert!(max_diff(&row(&emb0, 0, 1), &row(&emb0, 0, 2)) > 1e-3);
+    let logits: Vec<f32> = out0.logits.get(0).unwrap().to_vec1().unwrap();
+    assert!((logits[1] - logits[2]).abs() > 1e-6, "{logits:?}");
+    model
+        .record_actions(&mut s1, &Tensor::new(&[4u32, 9], &Device::Cpu).unwrap())
+        .unwrap();
+    let (out1, mut s2) = step(&obs(1), &s1);
+    let emb1 = out1.embeddings.unwrap();
+    for (env, took) in [(0, 4), (1, 9)] {
+        for i in 0..cfg.num_actions {
+            let d = max_diff(&row(&emb0, env, i), &row(&emb1, env, i));
+            assert_eq!(d > 1e-4, i == took, "env {env} action {i}: changed by {d}");
+        }
+    }
+    // A reset brings back the learned start, not zeros.
+    s2.reset_env(0).unwrap();
+    let (out2, _) = step(&obs(2), &s2);
+    let emb2 = out2.embeddings.unwrap();
+    assert!(max_diff(&row(&emb2, 0, 4), &row(&emb0, 0, 4)) < 1e-6);
+}
+
+#[test]
 fn every_parameter_receives_a_gradient() {
-    let cfg = small();
+    for initial_embeddings in [InitialEmbeddings::Equal, InitialEmbeddings::Learned] {
+        every_parameter_receives_a_gradient_with(ModelConfig {
+            initial_embeddings,
+            ..small()
+        });
+    }
+}
+
+fn every_parameter_receives_a_gradient_with(cfg: ModelConfig) {
     let (varmap, model) = build(&cfg, 3);
     let b = 2;
     let g = goal(b);
@@ -350,7 +405,11 @@ fn sequence_evaluation_equals_stepping_for_every_model() {
         meta_every: 2,
         ..ModelConfig::particle(6)
     };
-    for (ci, cfg) in [small(), particle].into_iter().enumerate() {
+    let learned = ModelConfig {
+        initial_embeddings: InitialEmbeddings::Learned,
+        ..small()
+    };
+    for (ci, cfg) in [small(), particle, learned].into_iter().enumerate() {
         for (mi, name) in MODEL_NAMES.iter().enumerate() {
             let (_vm, vb) = nn::seeded_var_builder(10 + mi as u64, &Device::Cpu);
             let model = super::build(name, vb, &cfg).unwrap();
