@@ -9,7 +9,6 @@
 //! then holds `row - h0` so that a reset (zeroing) still means "start".
 
 use super::config::{GoalKind, InitialEmbeddings, ModelConfig};
-
 use super::encoders::GoalEmbedder;
 use crate::nn::GruCell;
 use crate::nn::{linear, Linear};
@@ -46,7 +45,7 @@ impl ActionImpactEncoder {
             0
         };
         let f_dim = cfg.state_change + GoalEmbedder::dim(cfg) + extra;
-        let end_init = candle_nn::Init::Randn {
+        let small_init = candle_nn::Init::Randn {
             mean: 0.0,
             stdev: 0.1,
         };
@@ -59,7 +58,7 @@ impl ActionImpactEncoder {
             agent_state,
             gru: GruCell::new(vb.pp("gru"), f_dim, cfg.impact)?,
             end_embedding: match cfg.end_action {
-                Some(_) => Some(vb.get_with_hints(cfg.impact, "end_embedding", end_init)?),
+                Some(_) => Some(vb.get_with_hints(cfg.impact, "end_embedding", small_init)?),
                 None => None,
             },
             initial: match cfg.initial_embeddings {
@@ -67,7 +66,7 @@ impl ActionImpactEncoder {
                 InitialEmbeddings::Learned => Some(vb.get_with_hints(
                     (1, cfg.num_actions, cfg.impact),
                     "initial_embeddings",
-                    end_init,
+                    small_init,
                 )?),
             },
             end_action: cfg.end_action,
