@@ -7,6 +7,12 @@
 //! encoder's embedding). With `InitialEmbeddings::Learned` (not the paper's)
 //! each row starts from a learned vector h0_i instead; the recurrent state
 //! then holds `row - h0` so that a reset (zeroing) still means "start".
+//!
+//! Sec. 4.1 is followed where the reference code (KuoHaoZeng/AAP) differs:
+//! there the shared GRU steps every row each step, feeding the untaken
+//! rows a "nothing changed" input ([r_t, r_t]), and resets rows to one
+//! trainable vector shared by all actions. Either way the move rows are
+//! equal at t = 0, which is what `InitialEmbeddings::Learned` changes.
 
 use super::config::{GoalKind, InitialEmbeddings, ModelConfig};
 use super::encoders::GoalEmbedder;
