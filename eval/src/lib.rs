@@ -13,6 +13,7 @@
 //! - [`agents`]: who acts (policy through the `Policy` trait, oracle, random).
 //! - [`replay`]: one split replayed exactly, per-episode RNG.
 //! - [`metrics`]: episode records → split metrics → mean ± std.
+//! - [`pooled`]: splits pooled by drift range (narrower error bars).
 //! - [`results`]: the result files.
 //! - [`plots`]: SVG + PNG line charts and scatters (plotters, shipped font).
 //! - [`evaluate`]: `aap eval` end to end.
@@ -28,6 +29,7 @@ pub mod examples;
 pub mod experiment;
 pub mod metrics;
 pub mod plots;
+pub mod pooled;
 pub mod probe;
 pub mod quickstart;
 pub mod replay;

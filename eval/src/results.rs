@@ -165,7 +165,8 @@ impl EvalResults {
         s
     }
 
-    /// A markdown table of mean ± std per split.
+    /// A markdown table of mean ± std per split, then the splits pooled by
+    /// drift range.
     pub fn markdown(&self) -> String {
         let who = match self.checkpoints.len() {
             0 => format!("Seed {}", self.seed),
@@ -198,6 +199,10 @@ impl EvalResults {
             }
             s.push('\n');
         }
+        s.push('\n');
+        s.push_str(&crate::pooled::pooled_markdown(&crate::pooled::pooled(
+            self,
+        )));
         s
     }
 

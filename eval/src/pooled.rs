@@ -1,0 +1,289 @@
+//! Splits pooled by drift size. With 20 episodes a split, one split's SR
+//! has a binomial standard error near ±10 points, too wide to show a drift
+//! effect; pooling the episodes of every split in one drift range (and of
+//! every checkpoint) narrows it. `results.md` ends with this table.
+
+use crate::results::{EvalResults, SplitResult};
+
+/// A drift range; splits are sorted into the first that fits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum DriftGroup {
+    /// |d_m| ≤ 0.05 m and |d_r| ≤ 15°: the visual training range.
+    Small,
+    MoveMid,
+    MoveLarge,
+    TurnMid,
+    TurnLarge,
+    /// Both a movement and a rotation drift beyond the small range.
+    Both,
+    /// The drift is not one value for the whole split (it changes).
+    Varies,
+    Disabled,
+}
+
+impl DriftGroup {
+    pub fn of(split: &SplitResult) -> DriftGroup {
+        if split.disabled != 0 {
+            return DriftGroup::Disabled;
+        }
+        // The particle env has no movement drift: `None` there means 0.
+        let (m, r) = match (split.drift_m, split.drift_r) {
+            (None, None) => return DriftGroup::Varies,
+            (m, r) => (m.unwrap_or(0.0).abs(), r.unwrap_or(0.0).abs()),
+        };
+        // Split drifts are written as decimals (0.05): compare with slack.
+        let small_m = m <= 0.05 + 1e-4;
+        let small_r = r <= 15.0 + 1e-3;
+        match (small_m, small_r) {
+            (true, true) => DriftGroup::Small,
+            (false, true) if m <= 0.2 + 1e-4 => DriftGroup::MoveMid,
+            (false, true) => DriftGroup::MoveLarge,
+            (true, false) if r <= 45.0 + 1e-3 => DriftGroup::TurnMid,
+            (true, false) => DriftGroup::TurnLarge,
+            (false, false) => DriftGroup::Both,
+        }
+    }
+
+    /// Table labels (no `|`: they go in markdown cells).
+    pub fn label(self) -> &'static str {
+        match self {
+            DriftGroup::Small => "d_m within ±0.05 m, d_r within ±15°",
+            DriftGroup::MoveMid => "d_m ±0.05–0.2 m",
+            DriftGroup::MoveLarge => "d_m beyond ±0.2 m",
+            DriftGroup::TurnMid => "d_r ±15–45°",
+            DriftGroup::TurnLarge => "d_r beyond ±45°",
+            DriftGroup::Both => "movement and rotation drift",
+            DriftGroup::Varies => "drift changes within the episode",
+            DriftGroup::Disabled => "actions disabled",
+        }
+    }
+}
+
+/// One drift range's episodes, all checkpoints together.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PooledGroup {
+    pub group: DriftGroup,
+    pub splits: Vec<String>,
+    pub episodes: usize,
+    pub sr: f64,
+    /// sqrt(p (1 − p) / n) over the pooled episodes: the spread of the
+    /// episodes, not of the seeds.
+    pub sr_se: f64,
+    pub spl: Option<f64>,
+    pub adr: Option<f64>,
+    pub dau: Option<f64>,
+}
+
+/// The splits of `results` pooled by drift range, in `DriftGroup` order.
+pub fn pooled(results: &EvalResults) -> Vec<PooledGroup> {
+    let mut by_group: Vec<(DriftGroup, Vec<&SplitResult>)> = Vec::new();
+    for split in &results.splits {
+        let g = DriftGroup::of(split);
+        match by_group.iter_mut().find(|(k, _)| *k == g) {
+            Some((_, v)) => v.push(split),
+            None => by_group.push((g, vec![split])),
+        }
+    }
+    by_group.sort_by_key(|(g, _)| *g);
+    by_group
+        .into_iter()
+        .map(|(group, splits)| {
+            let episodes: Vec<_> = splits
+                .iter()
+                .flat_map(|s| s.episodes.iter().flatten())
+                .collect();
+            let n = episodes.len().max(1) as f64;
+            let sr = episodes.iter().filter(|e| e.success).count() as f64 / n;
+            let mean =
+                |v: Vec<f64>| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+            let spl = mean(
+                episodes
+                    .iter()
+                    .filter_map(|e| e.spl.map(f64::from))
+                    .collect(),
+            );
+            // ADR as in `metrics`: no disabled action used more than once.
+            let adr = mean(
+                episodes
+                    .iter()
+                    .filter_map(|e| e.max_disabled_uses.map(|u| f64::from(u8::from(u <= 1))))
+                    .collect(),
+            );
+            let dau = mean(
+                episodes
+                    .iter()
+                    .filter_map(|e| e.disabled_uses.map(f64::from))
+                    .collect(),
+            );
+            PooledGroup {
+                group,
+                splits: splits.iter().map(|s| s.name.clone()).collect(),
+                episodes: episodes.len(),
+                sr,
+                sr_se: (sr * (1.0 - sr) / n).sqrt(),
+                spl,
+                adr,
+                dau,
+            }
+        })
+        .collect()
+}
+
+/// The pooled table as markdown.
+pub fn pooled_markdown(groups: &[PooledGroup]) -> String {
+    let mut s = String::from(
+        "## Pooled by drift size\n\nEvery episode of every split in a range and of every \
+         checkpoint; ± is the binomial standard error of those episodes, not a spread across \
+         seeds.\n\n| drift range | splits | episodes | SR % | SPL % | ADR % | DAU |\n\
+         |---|---|---|---|---|---|---|\n",
+    );
+    let pct = |v: Option<f64>| v.map(|v| format!("{:.1}", 100.0 * v)).unwrap_or("–".into());
+    for g in groups {
+        s.push_str(&format!(
+            "| {} | {} | {} | {:.1} ± {:.1} | {} | {} | {} |\n",
+            g.group.label(),
+            g.splits.join(", "),
+            g.episodes,
+            100.0 * g.sr,
+            100.0 * g.sr_se,
+            pct(g.spl),
+            pct(g.adr),
+            g.dau.map(|v| format!("{v:.1}")).unwrap_or("–".into()),
+        ));
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metrics::{AggregateMetrics, EpisodeRecord, SplitMetrics};
+
+    fn episode(success: bool, disabled: Option<(u32, u32)>) -> EpisodeRecord {
+        EpisodeRecord {
+            id: 0,
+            success,
+            spl: Some(if success { 0.5 } else { 0.0 }),
+            soft_spl: None,
+            episode_length: 10,
+            total_reward: 0.0,
+            final_distance: 0.0,
+            path_length: None,
+            collisions: None,
+            disabled_uses: disabled.map(|d| d.0),
+            max_disabled_uses: disabled.map(|d| d.1),
+        }
+    }
+
+    /// A split whose checkpoints succeed in `wins[k]` of `n` episodes.
+    fn split(
+        name: &str,
+        m: Option<f32>,
+        r: Option<f32>,
+        disabled: u16,
+        wins: &[usize],
+    ) -> SplitResult {
+        let n = 4;
+        let episodes: Vec<Vec<EpisodeRecord>> = wins
+            .iter()
+            .map(|&w| {
+                (0..n)
+                    .map(|i| episode(i < w, (disabled != 0).then_some((i as u32, i as u32))))
+                    .collect()
+            })
+            .collect();
+        let per_checkpoint: Vec<SplitMetrics> = episodes
+            .iter()
+            .map(|e| SplitMetrics::from_records(e))
+            .collect();
+        SplitResult {
+            name: name.into(),
+            source: String::new(),
+            drift_m: m,
+            drift_r: r,
+            disabled,
+            aggregate: AggregateMetrics::across(&per_checkpoint),
+            per_checkpoint,
+            episodes,
+            trajectories: vec![],
+        }
+    }
+
+    #[test]
+    fn splits_fall_into_their_drift_range() {
+        let g = |m, r, d| DriftGroup::of(&split("s", m, r, d, &[0]));
+        assert_eq!(g(Some(0.05), Some(0.0), 0), DriftGroup::Small);
+        assert_eq!(g(Some(-0.05), Some(0.0), 0), DriftGroup::Small);
+        assert_eq!(g(Some(0.0), Some(-15.0), 0), DriftGroup::Small);
+        assert_eq!(g(Some(-0.1), Some(0.0), 0), DriftGroup::MoveMid);
+        assert_eq!(g(Some(0.2), Some(0.0), 0), DriftGroup::MoveMid);
+        assert_eq!(g(Some(0.4), Some(0.0), 0), DriftGroup::MoveLarge);
+        assert_eq!(g(Some(0.0), Some(45.0), 0), DriftGroup::TurnMid);
+        assert_eq!(g(Some(0.0), Some(-90.0), 0), DriftGroup::TurnLarge);
+        // Particle splits carry no movement drift.
+        assert_eq!(g(None, Some(180.0), 0), DriftGroup::TurnLarge);
+        assert_eq!(g(None, Some(0.0), 0), DriftGroup::Small);
+        assert_eq!(g(Some(0.1), Some(30.0), 0), DriftGroup::Both);
+        assert_eq!(g(None, None, 0), DriftGroup::Varies);
+        assert_eq!(g(Some(0.2), Some(0.0), 0b110), DriftGroup::Disabled);
+    }
+
+    #[test]
+    fn pooling_counts_every_episode_of_every_split_and_checkpoint() {
+        let results = EvalResults {
+            format_version: crate::results::FORMAT_VERSION,
+            model: "aap".into(),
+            env: crate::results::EnvKind::Nav,
+            checkpoints: vec!["a".into(), "b".into()],
+            seed: 0,
+            camera: None,
+            task: None,
+            soft_spl_note: String::new(),
+            std_note: String::new(),
+            splits: vec![
+                split("test_dr_+90", Some(0.0), Some(90.0), 0, &[1, 2]),
+                split("test_dm_+0.05", Some(0.05), Some(0.0), 0, &[4, 4]),
+                split("test_dr_-135", Some(0.0), Some(-135.0), 0, &[0, 3]),
+                split("test_disabled_left", Some(0.2), Some(0.0), 1, &[2, 2]),
+            ],
+            probe: None,
+            steps: 0,
+            seconds: 0.0,
+        };
+        let groups = pooled(&results);
+        let names: Vec<_> = groups.iter().map(|g| g.group).collect();
+        assert_eq!(
+            names,
+            [
+                DriftGroup::Small,
+                DriftGroup::TurnLarge,
+                DriftGroup::Disabled
+            ]
+        );
+        let large = &groups[1];
+        assert_eq!(large.splits, ["test_dr_+90", "test_dr_-135"]);
+        // 2 splits × 2 checkpoints × 4 episodes, 1 + 2 + 0 + 3 successes.
+        assert_eq!(large.episodes, 16);
+        assert!((large.sr - 6.0 / 16.0).abs() < 1e-12);
+        assert!((large.sr_se - (0.375f64 * 0.625 / 16.0).sqrt()).abs() < 1e-12);
+        assert!((large.spl.unwrap() - 3.0 / 16.0).abs() < 1e-12);
+        assert_eq!((large.adr, large.dau), (None, None));
+        assert_eq!((groups[0].sr, groups[0].sr_se), (1.0, 0.0));
+        // Disabled uses 0, 1, 2, 3 per checkpoint: ADR 2 of 4, DAU 1.5.
+        let dis = &groups[2];
+        assert_eq!((dis.adr, dis.dau), (Some(0.5), Some(1.5)));
+        let md = pooled_markdown(&groups);
+        assert!(
+            md.contains(
+                "| d_r beyond ±45° | test_dr_+90, test_dr_-135 | 16 | 37.5 ± 12.1 | 18.8 | – | – |"
+            ),
+            "{md}"
+        );
+        assert!(
+            md.contains(
+                "| actions disabled | test_disabled_left | 8 | 50.0 ± 17.7 | 25.0 | 50.0 | 1.5 |"
+            ),
+            "{md}"
+        );
+    }
+}
