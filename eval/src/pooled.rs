@@ -3,7 +3,9 @@
 //! effect; pooling the episodes of every split in one drift range (and of
 //! every checkpoint) narrows it. `results.md` ends with this table.
 
+use crate::metrics::{EpisodeRecord, SplitMetrics};
 use crate::results::{EvalResults, SplitResult};
+use std::collections::BTreeMap;
 
 /// A drift range; splits are sorted into the first that fits.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
@@ -64,66 +66,36 @@ impl DriftGroup {
 pub struct PooledGroup {
     pub group: DriftGroup,
     pub splits: Vec<String>,
-    pub episodes: usize,
-    pub sr: f64,
+    /// The split metrics of the pooled episodes.
+    pub metrics: SplitMetrics,
     /// sqrt(p (1 − p) / n) over the pooled episodes: the spread of the
     /// episodes, not of the seeds.
     pub sr_se: f64,
-    pub spl: Option<f64>,
-    pub adr: Option<f64>,
-    pub dau: Option<f64>,
 }
 
 /// The splits of `results` pooled by drift range, in `DriftGroup` order.
 pub fn pooled(results: &EvalResults) -> Vec<PooledGroup> {
-    let mut by_group: Vec<(DriftGroup, Vec<&SplitResult>)> = Vec::new();
+    let mut by_group: BTreeMap<DriftGroup, Vec<&SplitResult>> = BTreeMap::new();
     for split in &results.splits {
-        let g = DriftGroup::of(split);
-        match by_group.iter_mut().find(|(k, _)| *k == g) {
-            Some((_, v)) => v.push(split),
-            None => by_group.push((g, vec![split])),
-        }
+        by_group
+            .entry(DriftGroup::of(split))
+            .or_default()
+            .push(split);
     }
-    by_group.sort_by_key(|(g, _)| *g);
     by_group
         .into_iter()
         .map(|(group, splits)| {
-            let episodes: Vec<_> = splits
+            let records: Vec<EpisodeRecord> = splits
                 .iter()
-                .flat_map(|s| s.episodes.iter().flatten())
+                .flat_map(|s| s.episodes.iter().flatten().cloned())
                 .collect();
-            let n = episodes.len().max(1) as f64;
-            let sr = episodes.iter().filter(|e| e.success).count() as f64 / n;
-            let mean =
-                |v: Vec<f64>| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
-            let spl = mean(
-                episodes
-                    .iter()
-                    .filter_map(|e| e.spl.map(f64::from))
-                    .collect(),
-            );
-            // ADR as in `metrics`: no disabled action used more than once.
-            let adr = mean(
-                episodes
-                    .iter()
-                    .filter_map(|e| e.max_disabled_uses.map(|u| f64::from(u8::from(u <= 1))))
-                    .collect(),
-            );
-            let dau = mean(
-                episodes
-                    .iter()
-                    .filter_map(|e| e.disabled_uses.map(f64::from))
-                    .collect(),
-            );
+            let metrics = SplitMetrics::from_records(&records);
+            let p = metrics.sr;
             PooledGroup {
                 group,
                 splits: splits.iter().map(|s| s.name.clone()).collect(),
-                episodes: episodes.len(),
-                sr,
-                sr_se: (sr * (1.0 - sr) / n).sqrt(),
-                spl,
-                adr,
-                dau,
+                sr_se: (p * (1.0 - p) / records.len().max(1) as f64).sqrt(),
+                metrics,
             }
         })
         .collect()
@@ -139,16 +111,17 @@ pub fn pooled_markdown(groups: &[PooledGroup]) -> String {
     );
     let pct = |v: Option<f64>| v.map(|v| format!("{:.1}", 100.0 * v)).unwrap_or("–".into());
     for g in groups {
+        let m = &g.metrics;
         s.push_str(&format!(
             "| {} | {} | {} | {:.1} ± {:.1} | {} | {} | {} |\n",
             g.group.label(),
             g.splits.join(", "),
-            g.episodes,
-            100.0 * g.sr,
+            m.episodes,
+            100.0 * m.sr,
             100.0 * g.sr_se,
-            pct(g.spl),
-            pct(g.adr),
-            g.dau.map(|v| format!("{v:.1}")).unwrap_or("–".into()),
+            pct(m.spl),
+            pct(m.adr),
+            m.dau.map(|v| format!("{v:.1}")).unwrap_or("–".into()),
         ));
     }
     s
@@ -157,7 +130,7 @@ pub fn pooled_markdown(groups: &[PooledGroup]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::{AggregateMetrics, EpisodeRecord, SplitMetrics};
+    use crate::metrics::AggregateMetrics;
 
     fn episode(success: bool, disabled: Option<(u32, u32)>) -> EpisodeRecord {
         EpisodeRecord {
@@ -263,15 +236,15 @@ mod tests {
         let large = &groups[1];
         assert_eq!(large.splits, ["test_dr_+90", "test_dr_-135"]);
         // 2 splits × 2 checkpoints × 4 episodes, 1 + 2 + 0 + 3 successes.
-        assert_eq!(large.episodes, 16);
-        assert!((large.sr - 6.0 / 16.0).abs() < 1e-12);
+        assert_eq!(large.metrics.episodes, 16);
+        assert!((large.metrics.sr - 6.0 / 16.0).abs() < 1e-12);
         assert!((large.sr_se - (0.375f64 * 0.625 / 16.0).sqrt()).abs() < 1e-12);
-        assert!((large.spl.unwrap() - 3.0 / 16.0).abs() < 1e-12);
-        assert_eq!((large.adr, large.dau), (None, None));
-        assert_eq!((groups[0].sr, groups[0].sr_se), (1.0, 0.0));
+        assert!((large.metrics.spl.unwrap() - 3.0 / 16.0).abs() < 1e-12);
+        assert_eq!((large.metrics.adr, large.metrics.dau), (None, None));
+        assert_eq!((groups[0].metrics.sr, groups[0].sr_se), (1.0, 0.0));
         // Disabled uses 0, 1, 2, 3 per checkpoint: ADR 2 of 4, DAU 1.5.
         let dis = &groups[2];
-        assert_eq!((dis.adr, dis.dau), (Some(0.5), Some(1.5)));
+        assert_eq!((dis.metrics.adr, dis.metrics.dau), (Some(0.5), Some(1.5)));
         let md = pooled_markdown(&groups);
         assert!(
             md.contains(
