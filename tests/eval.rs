@@ -119,6 +119,19 @@ fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_sectio
         results["probe"]["groups"].as_array().unwrap().len() == 2,
         "AAP has a probe"
     );
+    // At step 3 an episode has used at most 3 distinct actions, and some.
+    let mut taken = std::collections::BTreeMap::new();
+    for g in results["probe"]["groups"].as_array().unwrap() {
+        for p in g["points"].as_array().unwrap() {
+            let key = (p["split"].to_string(), p["episode"].as_u64().unwrap());
+            *taken.entry(key).or_insert(0) += p["taken"].as_bool().unwrap() as usize;
+        }
+    }
+    assert!(
+        !taken.is_empty() && taken.values().all(|&n| n <= 3),
+        "{taken:?}"
+    );
+    assert!(taken.values().any(|&n| n > 0), "{taken:?}");
     assert!(first["splits"]["test_disabled_right"]["adr"].is_object());
     assert!(first["splits"]["test_dm_+0.1"].get("adr").is_none());
     for f in ["results.json", "results.csv", "results.md"] {
@@ -126,7 +139,9 @@ fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_sectio
     }
     let md = std::fs::read_to_string(dir.path().join("eval_aap/results.md")).unwrap();
     assert!(
-        md.contains("| test_disabled_right | 4 |") && md.contains("clamp"),
+        md.contains("| test_disabled_right | 4 |")
+            && md.contains("clamp")
+            && md.contains("## Embedding probe (step 3)"),
         "{md}"
     );
 

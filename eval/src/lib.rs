@@ -18,12 +18,14 @@
 //! - [`plots`]: SVG + PNG line charts and scatters (plotters, shipped font).
 //! - [`evaluate`]: `aap eval` end to end.
 //! - [`report`]: the HTML report; [`examples`]: its maps and frame strips.
-//! - [`probe`]: PCA of action embeddings labelled by true effect.
+//! - [`probe`]: PCA of action embeddings labelled by true effect;
+//!   [`decode`]: how well that effect decodes from them (cross-validated ridge).
 //! - [`bench`]: evaluation speed; untrained checkpoints for tests.
 
 pub mod agents;
 pub mod bench;
 pub mod curves;
+pub mod decode;
 pub mod evaluate;
 pub mod examples;
 pub mod experiment;

@@ -3,8 +3,10 @@
 //! labelled with each action's true effect under its episode's drift —
 //! effective rotation `θ + d_r`, effective movement `d + d_m`, or (particle)
 //! the direction of the drifted acceleration. If the AAP embeds action
-//! impact, points of equal effect cluster whatever the nominal action.
+//! impact, points of equal effect cluster whatever the nominal action;
+//! [`crate::decode`] puts a number on it for the actions already taken.
 
+use crate::decode::{self, Decodability, Sample};
 use render::envs::particle::{drift_accel, drift_cos_sin, ACTIONS};
 use render::sim::{Action, END, MOVE_DISTANCES};
 use serde::{Deserialize, Serialize};
@@ -20,6 +22,9 @@ pub struct ProbeSample {
     pub embeddings: Vec<f32>,
     pub actions: usize,
     pub dim: usize,
+    /// Per action: used before the probe step. An untaken action's row is
+    /// still its starting value, so it cannot know the drift.
+    pub taken: Vec<bool>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -31,6 +36,9 @@ pub struct ProbePoint {
     pub effective: f32,
     pub x: f32,
     pub y: f32,
+    /// Used before the probe step (absent in files from before it was kept).
+    #[serde(default)]
+    pub taken: bool,
 }
 
 /// Actions of one kind, projected together.
@@ -43,6 +51,9 @@ pub struct ProbeGroup {
     /// Share of the variance the two components explain.
     pub explained: [f64; 2],
     pub points: Vec<ProbePoint>,
+    /// How well the taken actions' effects decode from their embeddings.
+    #[serde(default)]
+    pub decodability: Option<Decodability>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -51,6 +62,36 @@ pub struct Probe {
     pub step: u32,
     pub checkpoint: String,
     pub groups: Vec<ProbeGroup>,
+}
+
+impl Probe {
+    /// The decodability table of `results.md`.
+    pub fn markdown(&self) -> String {
+        let mut s = format!(
+            "## Embedding probe (step {})\n\nCross-validated R² ({} folds over episodes, ridge λ = {}) of each \
+             taken action's true effect under the episode's drift, from its embedding and from the nominal \
+             action alone. The embedding carries the drift where it beats the action.\n\n\
+             | actions | effect | taken points | episodes | R² from embedding | R² from action |\n\
+             |---|---|---|---|---|---|\n",
+            self.step,
+            decode::FOLDS,
+            decode::LAMBDA
+        );
+        for g in &self.groups {
+            let cells = match &g.decodability {
+                Some(d) => format!(
+                    "{} | {} | {:.2} | {:.2}",
+                    d.points, d.episodes, d.r2_embedding, d.r2_action
+                ),
+                None => {
+                    let n = g.points.iter().filter(|p| p.taken).count();
+                    format!("{n} | – | – | –")
+                }
+            };
+            s.push_str(&format!("| {} | {} | {cells} |\n", g.name, g.quantity));
+        }
+        s
+    }
 }
 
 /// Wraps degrees into (-180, 180].
@@ -109,6 +150,7 @@ pub fn build(samples: &[ProbeSample], step: u32, checkpoint: &str, particle: boo
                 effective,
                 x: 0.0,
                 y: 0.0,
+                taken: s.taken.get(a).copied().unwrap_or(false),
             });
             groups[k]
                 .2
@@ -118,6 +160,7 @@ pub fn build(samples: &[ProbeSample], step: u32, checkpoint: &str, particle: boo
     let groups = groups
         .into_iter()
         .map(|(name, mut points, rows)| {
+            let decodability = decodable(&name, &points, &rows);
             let (coords, explained) = pca2(&rows);
             for (p, c) in points.iter_mut().zip(coords) {
                 p.x = c[0];
@@ -135,6 +178,7 @@ pub fn build(samples: &[ProbeSample], step: u32, checkpoint: &str, particle: boo
                 quantity,
                 explained,
                 points,
+                decodability,
             }
         })
         .collect();
@@ -143,6 +187,39 @@ pub fn build(samples: &[ProbeSample], step: u32, checkpoint: &str, particle: boo
         checkpoint: checkpoint.to_string(),
         groups,
     }
+}
+
+/// Decodability of the taken points' effects: movement in metres, angles as
+/// (cos, sin) so that -180° and 180° are the same target.
+fn decodable(group: &str, points: &[ProbePoint], rows: &[Vec<f32>]) -> Option<Decodability> {
+    let mut episodes: Vec<(&str, u64)> = points
+        .iter()
+        .map(|p| (p.split.as_str(), p.episode))
+        .collect();
+    episodes.sort_unstable();
+    episodes.dedup();
+    let samples: Vec<Sample> = points
+        .iter()
+        .zip(rows)
+        .filter(|(p, _)| p.taken)
+        .map(|(p, r)| {
+            let e = p.effective as f64;
+            Sample {
+                episode: episodes
+                    .binary_search(&(p.split.as_str(), p.episode))
+                    .expect("listed"),
+                action: p.action,
+                features: r,
+                target: if group == "move" {
+                    vec![e]
+                } else {
+                    let t = e.to_radians();
+                    vec![t.cos(), t.sin()]
+                },
+            }
+        })
+        .collect();
+    decode::decodability(&samples)
 }
 
 /// The rows' coordinates on their first two principal components and the
@@ -274,10 +351,53 @@ mod tests {
             embeddings: (0..16 * 3).map(|i| (i % 5) as f32).collect(),
             actions: 16,
             dim: 3,
+            taken: vec![true; 16],
         };
         let p = build(&[s], 10, "ck", false);
         let names: Vec<&str> = p.groups.iter().map(|g| g.name.as_str()).collect();
         assert_eq!(names, ["move", "rotate"]);
         assert_eq!(p.groups[1].points.len(), 12);
+        // One episode is too few to cross-validate.
+        assert!(p.groups[1].decodability.is_none());
+        assert!(p.markdown().contains("| rotate | effective rotation"));
+    }
+
+    #[test]
+    fn decodability_reads_the_drifted_rotation_and_skips_untaken_rows() {
+        // 3 drifts × 5 episodes; a rotation's embedding is its true effect on
+        // the circle, a move's is a constant; only rotations were taken.
+        let mut samples = Vec::new();
+        for (k, drift_r) in [0.0f32, 90.0, 180.0].into_iter().enumerate() {
+            for episode in 0..5 {
+                let mut embeddings = Vec::new();
+                let mut taken = Vec::new();
+                for a in 0..16 {
+                    let (x, y) = match nav_effect(a, 0.0, drift_r) {
+                        Some(("rotate", e)) => (e.to_radians().cos(), e.to_radians().sin()),
+                        _ => (0.5, 0.5),
+                    };
+                    embeddings.extend([x, y, 0.0]);
+                    taken.push(matches!(nav_effect(a, 0.0, drift_r), Some(("rotate", _))));
+                }
+                samples.push(ProbeSample {
+                    split: format!("dr{k}"),
+                    episode,
+                    drift_m: 0.0,
+                    drift_r,
+                    embeddings,
+                    actions: 16,
+                    dim: 3,
+                    taken,
+                });
+            }
+        }
+        let p = build(&samples, 10, "ck", false);
+        let rotate = p.groups.iter().find(|g| g.name == "rotate").unwrap();
+        let d = rotate.decodability.as_ref().unwrap();
+        assert_eq!((d.points, d.episodes), (15 * 12, 15));
+        assert!(d.r2_embedding > 0.95, "{d:?}");
+        assert!(d.r2_action < 0.5, "{d:?}");
+        let moves = p.groups.iter().find(|g| g.name == "move").unwrap();
+        assert!(moves.decodability.is_none() && moves.points.iter().all(|p| !p.taken));
     }
 }

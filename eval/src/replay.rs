@@ -193,6 +193,9 @@ pub fn replay_nav(
                         embeddings: e.slot(i).to_vec(),
                         actions: e.actions,
                         dim: e.dim,
+                        taken: (0..e.actions)
+                            .map(|a| r.actions.contains(&(a as u8)))
+                            .collect(),
                     });
                 }
             }
@@ -293,6 +296,8 @@ pub fn replay_particle(
     let mut drifts = vec![0f32; n];
     let mut running: Vec<Option<usize>> = vec![None; n];
     let mut steps_in: Vec<u32> = vec![0; n];
+    // Actions used so far in each slot's episode, for the probe.
+    let mut taken: Vec<Vec<usize>> = vec![Vec::new(); n];
     let mut rngs: Vec<Option<ChaCha8Rng>> = vec![None; n];
     let mut records: Vec<Option<EpisodeRecord>> = vec![None; specs.len()];
     let mut run = SplitRun::default();
@@ -364,6 +369,7 @@ pub fn replay_particle(
                             embeddings: e.slot(i).to_vec(),
                             actions: e.actions,
                             dim: e.dim,
+                            taken: (0..e.actions).map(|a| taken[i].contains(&a)).collect(),
                         });
                     }
                 }
@@ -374,10 +380,12 @@ pub fn replay_particle(
             let (_, _, _, info) = envs[i].step_info(decision.actions[i]);
             run.steps += 1;
             steps_in[i] += 1;
+            taken[i].push(decision.actions[i]);
             if let Some(summary) = info.episode {
                 records[k] = Some(EpisodeRecord::from_particle(k as u64, &summary));
                 bar.inc(1);
                 steps_in[i] = 0;
+                taken[i].clear();
                 start(
                     i,
                     &mut envs,

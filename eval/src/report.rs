@@ -523,6 +523,15 @@ fn probe_section(
                 .collect();
             page.plot(&format!("probe_{safe}_{}", g.name), &p)?;
             let _ = writeln!(page.html, "<p>Colour: {}.</p>", esc(&g.quantity));
+            if let Some(d) = &g.decodability {
+                let _ = writeln!(
+                    page.html,
+                    "<p>Decodability of the effect over the {} actions already taken ({} episodes, \
+                     cross-validated ridge): R² {:.2} from the embedding, {:.2} from the nominal \
+                     action alone.</p>",
+                    d.points, d.episodes, d.r2_embedding, d.r2_action
+                );
+            }
         }
     }
     page.end();

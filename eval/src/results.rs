@@ -166,7 +166,8 @@ impl EvalResults {
     }
 
     /// A markdown table of mean ± std per split, then the splits pooled by
-    /// drift range.
+    /// drift range, then the embedding probe's decodability (models with
+    /// action embeddings).
     pub fn markdown(&self) -> String {
         let who = match self.checkpoints.len() {
             0 => format!("Seed {}", self.seed),
@@ -203,6 +204,10 @@ impl EvalResults {
         s.push_str(&crate::pooled::pooled_markdown(&crate::pooled::pooled(
             self,
         )));
+        if let Some(p) = &self.probe {
+            s.push('\n');
+            s.push_str(&p.markdown());
+        }
         s
     }
 
