@@ -125,6 +125,8 @@ fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_sectio
         for p in g["points"].as_array().unwrap() {
             let key = (p["split"].to_string(), p["episode"].as_u64().unwrap());
             *taken.entry(key).or_insert(0) += p["taken"].as_bool().unwrap() as usize;
+            // Navigation records what each taken action realized.
+            assert_eq!(p["taken"].as_bool(), Some(!p["realized"].is_null()), "{p}");
         }
     }
     assert!(

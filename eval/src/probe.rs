@@ -25,6 +25,11 @@ pub struct ProbeSample {
     /// Per action: used before the probe step. An untaken action's row is
     /// still its starting value, so it cannot know the drift.
     pub taken: Vec<bool>,
+    /// Per action (navigation): what it did the last time it was used —
+    /// metres forward for a move, degrees clockwise for a rotation — which
+    /// a collision or the noise can make differ from the drift's effect.
+    /// Empty where not recorded (particle).
+    pub realized: Vec<Option<f32>>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -39,6 +44,9 @@ pub struct ProbePoint {
     /// Used before the probe step (absent in files from before it was kept).
     #[serde(default)]
     pub taken: bool,
+    /// See [`ProbeSample::realized`].
+    #[serde(default)]
+    pub realized: Option<f32>,
 }
 
 /// Actions of one kind, projected together.
@@ -54,6 +62,9 @@ pub struct ProbeGroup {
     /// How well the taken actions' effects decode from their embeddings.
     #[serde(default)]
     pub decodability: Option<Decodability>,
+    /// The same for the realized effect of the action's last use.
+    #[serde(default)]
+    pub decodability_realized: Option<Decodability>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -69,26 +80,41 @@ impl Probe {
     pub fn markdown(&self) -> String {
         let mut s = format!(
             "## Embedding probe (step {})\n\nCross-validated R² ({} folds over episodes, ridge λ = {}) of each \
-             taken action's true effect under the episode's drift, from its embedding and from the nominal \
-             action alone. The embedding carries the drift where it beats the action.\n\n\
+             taken action's effect, from its embedding and from the nominal action alone: the effect the \
+             episode's drift gives it, and (navigation) what it realized the last time it was used \
+             (collisions and noise included). The embedding carries the drift where it beats the action.\n\n\
              | actions | effect | taken points | episodes | R² from embedding | R² from action |\n\
              |---|---|---|---|---|---|\n",
             self.step,
             decode::FOLDS,
             decode::LAMBDA
         );
+        let cells = |d: &Option<Decodability>| match d {
+            Some(d) => format!(
+                "{} | {} | {:.2} | {:.2}",
+                d.points, d.episodes, d.r2_embedding, d.r2_action
+            ),
+            None => "– | – | – | –".into(),
+        };
         for g in &self.groups {
-            let cells = match &g.decodability {
-                Some(d) => format!(
-                    "{} | {} | {:.2} | {:.2}",
-                    d.points, d.episodes, d.r2_embedding, d.r2_action
-                ),
-                None => {
-                    let n = g.points.iter().filter(|p| p.taken).count();
-                    format!("{n} | – | – | –")
-                }
-            };
-            s.push_str(&format!("| {} | {} | {cells} |\n", g.name, g.quantity));
+            s.push_str(&format!(
+                "| {} | {} | {} |\n",
+                g.name,
+                g.quantity,
+                cells(&g.decodability)
+            ));
+            if g.points.iter().any(|p| p.realized.is_some()) {
+                let unit = if g.name == "move" {
+                    "metres forward"
+                } else {
+                    "degrees clockwise"
+                };
+                s.push_str(&format!(
+                    "| {} | realized at its last use ({unit}) | {} |\n",
+                    g.name,
+                    cells(&g.decodability_realized)
+                ));
+            }
         }
         s
     }
@@ -151,6 +177,7 @@ pub fn build(samples: &[ProbeSample], step: u32, checkpoint: &str, particle: boo
                 x: 0.0,
                 y: 0.0,
                 taken: s.taken.get(a).copied().unwrap_or(false),
+                realized: s.realized.get(a).copied().flatten(),
             });
             groups[k]
                 .2
@@ -160,7 +187,10 @@ pub fn build(samples: &[ProbeSample], step: u32, checkpoint: &str, particle: boo
     let groups = groups
         .into_iter()
         .map(|(name, mut points, rows)| {
-            let decodability = decodable(&name, &points, &rows);
+            let decodability = decodable(&name, &points, &rows, |p| {
+                p.taken.then_some(p.effective)
+            });
+            let decodability_realized = decodable(&name, &points, &rows, |p| p.realized);
             let (coords, explained) = pca2(&rows);
             for (p, c) in points.iter_mut().zip(coords) {
                 p.x = c[0];
@@ -179,6 +209,7 @@ pub fn build(samples: &[ProbeSample], step: u32, checkpoint: &str, particle: boo
                 explained,
                 points,
                 decodability,
+                decodability_realized,
             }
         })
         .collect();
@@ -189,9 +220,14 @@ pub fn build(samples: &[ProbeSample], step: u32, checkpoint: &str, particle: boo
     }
 }
 
-/// Decodability of the taken points' effects: movement in metres, angles as
-/// (cos, sin) so that -180° and 180° are the same target.
-fn decodable(group: &str, points: &[ProbePoint], rows: &[Vec<f32>]) -> Option<Decodability> {
+/// Decodability of the points' `label`s (None: left out): movement in
+/// metres, angles as (cos, sin) so that -180° and 180° are the same target.
+fn decodable(
+    group: &str,
+    points: &[ProbePoint],
+    rows: &[Vec<f32>],
+    label: impl Fn(&ProbePoint) -> Option<f32>,
+) -> Option<Decodability> {
     let mut episodes: Vec<(&str, u64)> = points
         .iter()
         .map(|p| (p.split.as_str(), p.episode))
@@ -201,9 +237,8 @@ fn decodable(group: &str, points: &[ProbePoint], rows: &[Vec<f32>]) -> Option<De
     let samples: Vec<Sample> = points
         .iter()
         .zip(rows)
-        .filter(|(p, _)| p.taken)
-        .map(|(p, r)| {
-            let e = p.effective as f64;
+        .filter_map(|(p, r)| Some((p, r, label(p)? as f64)))
+        .map(|(p, r, e)| {
             Sample {
                 episode: episodes
                     .binary_search(&(p.split.as_str(), p.episode))
@@ -352,6 +387,7 @@ mod tests {
             actions: 16,
             dim: 3,
             taken: vec![true; 16],
+            realized: Vec::new(),
         };
         let p = build(&[s], 10, "ck", false);
         let names: Vec<&str> = p.groups.iter().map(|g| g.name.as_str()).collect();
@@ -388,6 +424,14 @@ mod tests {
                     actions: 16,
                     dim: 3,
                     taken,
+                    // Realized: what the drift gave, but every other episode
+                    // turned 90° more (a label the embedding does not carry).
+                    realized: (0..16)
+                        .map(|a| match nav_effect(a, 0.0, drift_r) {
+                            Some(("rotate", e)) => Some(e + 90.0 * (episode % 2) as f32),
+                            _ => None,
+                        })
+                        .collect(),
                 });
             }
         }
@@ -397,6 +441,10 @@ mod tests {
         assert_eq!((d.points, d.episodes), (15 * 12, 15));
         assert!(d.r2_embedding > 0.95, "{d:?}");
         assert!(d.r2_action < 0.5, "{d:?}");
+        let r = rotate.decodability_realized.as_ref().unwrap();
+        assert_eq!(r.points, 15 * 12);
+        assert!(r.r2_embedding < 0.8, "{r:?}");
+        assert!(p.markdown().contains("| rotate | realized at its last use (degrees clockwise) |"));
         let moves = p.groups.iter().find(|g| g.name == "move").unwrap();
         assert!(moves.decodability.is_none() && moves.points.iter().all(|p| !p.taken));
     }

@@ -16,7 +16,7 @@ use render::camera::{Camera, Pose};
 use render::envs::nav::{NavObs, VecNavEnv};
 use render::envs::particle::{ParticleConfig, ParticleEnv, ParticleSpec, ParticleTask};
 use render::gpu::Gpu;
-use render::sim::EpisodeSpec;
+use render::sim::{angle_diff, delta_in_frame, Action, EpisodeSpec};
 use render::tasks::{NavSim, SceneCache, TaskConfig};
 use std::sync::Arc;
 
@@ -85,6 +85,18 @@ struct Running {
     steps: u32,
     poses: Vec<Pose>,
     actions: Vec<u8>,
+}
+
+/// What action `a` did the last time the episode used it: metres forward
+/// for a move, degrees clockwise for a rotation (None: unused, or `End`).
+fn realized(r: &Running, a: usize) -> Option<f32> {
+    let j = r.actions.iter().rposition(|&x| x as usize == a)?;
+    let (before, after) = (r.poses.get(j)?, r.poses.get(j + 1)?);
+    match Action::from_index(a)? {
+        Action::Move(_) => Some(delta_in_frame(before, after)[1]),
+        Action::Rotate(_) => Some(angle_diff(before.yaw, after.yaw)),
+        Action::End => None,
+    }
 }
 
 /// The navigation environment shared by the splits of a run.
@@ -196,6 +208,7 @@ pub fn replay_nav(
                         taken: (0..e.actions)
                             .map(|a| r.actions.contains(&(a as u8)))
                             .collect(),
+                        realized: (0..e.actions).map(|a| realized(r, a)).collect(),
                     });
                 }
             }
@@ -370,6 +383,7 @@ pub fn replay_particle(
                             actions: e.actions,
                             dim: e.dim,
                             taken: (0..e.actions).map(|a| taken[i].contains(&a)).collect(),
+                            realized: Vec::new(),
                         });
                     }
                 }
@@ -406,4 +420,35 @@ pub fn replay_particle(
         .map(|(k, r)| r.with_context(|| format!("split {split}: episode {k} never finished")))
         .collect::<Result<_>>()?;
     Ok(run)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn realized_is_what_the_last_use_did() {
+        // Move(0.15) forward, Rotate(30) by 35° (drift), Move(0.15) into a wall.
+        let r = Running {
+            index: 0,
+            steps: 3,
+            poses: vec![
+                Pose::new(0.0, 0.0, 0.0),
+                Pose::new(0.0, -0.15, 0.0),
+                Pose::new(0.0, -0.15, 35.0),
+                Pose::new(0.0, -0.15, 35.0),
+            ],
+            actions: vec![1, 4, 1],
+        };
+        assert_eq!(realized(&r, 1), Some(0.0));
+        assert!((realized(&r, 4).unwrap() - 35.0).abs() < 1e-4);
+        assert_eq!(realized(&r, 0), None);
+        let first = Running {
+            steps: 1,
+            poses: r.poses[..2].to_vec(),
+            actions: vec![1],
+            ..r
+        };
+        assert!((realized(&first, 1).unwrap() - 0.15).abs() < 1e-6);
+    }
 }

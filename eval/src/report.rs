@@ -532,6 +532,14 @@ fn probe_section(
                     d.points, d.episodes, d.r2_embedding, d.r2_action
                 );
             }
+            if let Some(d) = &g.decodability_realized {
+                let _ = writeln!(
+                    page.html,
+                    "<p>Of what each did the last time it was used (collisions and noise \
+                     included): R² {:.2} from the embedding, {:.2} from the action.</p>",
+                    d.r2_embedding, d.r2_action
+                );
+            }
         }
     }
     page.end();
