@@ -20,7 +20,8 @@ pub struct PaperArgs {
     /// Environment families (particle, objectpush, visual).
     #[arg(long, value_delimiter = ',')]
     pub families: Option<Vec<String>>,
-    /// Models (default: all the paper's that this build has).
+    /// Models (default: all the paper's that this build has); also the
+    /// variant `aap-learned` (the AAP with a learned start of its action memory).
     #[arg(long, value_delimiter = ',')]
     pub models: Option<Vec<String>>,
     #[arg(long, value_delimiter = ',')]

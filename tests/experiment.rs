@@ -1,4 +1,5 @@
-//! `aap experiment paper` at a tiny size (RMA's two stages included): every job is recorded with its
+//! `aap experiment paper` at a tiny size (RMA's two stages and the
+//! `aap-learned` variant included): every job is recorded with its
 //! command, steps and wall time; a rerun skips finished jobs; the report
 //! compares every model evaluated in the folder.
 
@@ -14,7 +15,7 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
         "--families",
         "particle",
         "--models",
-        "embclip,rma",
+        "embclip,rma,aap-learned",
         "--seeds",
         "0,1",
         "--particle-steps",
@@ -50,8 +51,11 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
             "particle/train/rma-stage2/s0",
             "particle/train/rma/s1",
             "particle/train/rma-stage2/s1",
+            "particle/train/aap-learned/s0",
+            "particle/train/aap-learned/s1",
             "particle/eval/embclip",
             "particle/eval/rma",
+            "particle/eval/aap-learned",
             "particle/eval/oracle",
         ]
     );
@@ -72,6 +76,17 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
     )
     .unwrap();
     assert_eq!(stage2["config"]["rma_stage"], 2);
+    // The variant trains the AAP with its action memory starting learned.
+    let learned: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(out.join("particle/runs/aap-learned_s0/checkpoint/model.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(learned["model"], "aap");
+    assert_eq!(learned["config"]["initial_embeddings"], "learned");
+    assert!(
+        html.contains("<td>aap</td>"),
+        "the variant is in the report"
+    );
     let line = std::fs::read_to_string(out.join("particle/runs/rma_s0/metrics.jsonl")).unwrap();
     let first: serde_json::Value = serde_json::from_str(line.lines().next().unwrap()).unwrap();
     assert!(

@@ -23,6 +23,24 @@ pub const PAPER_MODELS: [&str; 7] = [
     "meta-rl",
 ];
 
+/// Variants an experiment can add beside the paper's models: (name, the
+/// model it trains, a `[model_config]` key and value). `aap-learned` is the
+/// AAP whose action memory starts from a learned vector per action, which
+/// leaves visual PointNav's early `End` collapse (docs/RESULTS.md).
+pub const VARIANTS: [(&str, &str, &str, &str); 1] =
+    [("aap-learned", "aap", "initial_embeddings", "learned")];
+
+/// The model an experiment model name trains, and its `[model_config]`
+/// override if it is a variant.
+fn resolve(name: &str) -> Option<(&str, Option<(&'static str, &'static str)>)> {
+    if let Some((_, base, k, v)) = VARIANTS.iter().find(|v| v.0 == name) {
+        return Some((base, Some((k, v))));
+    }
+    train::models::MODEL_NAMES
+        .contains(&name)
+        .then_some((name, None))
+}
+
 /// The environment families: particle PointNav, particle ObjectPush, and
 /// visual PointNav on the shipped houses.
 pub const FAMILIES: [&str; 3] = ["particle", "objectpush", "visual"];
@@ -110,11 +128,13 @@ fn now() -> u64 {
 
 pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLog> {
     for m in &cfg.models {
-        if !train::models::MODEL_NAMES.contains(&m.as_str()) {
-            bail!(
-                "--models: {m:?} is not one of {}",
-                train::models::MODEL_NAMES.join(", ")
-            );
+        if resolve(m).is_none() {
+            let all: Vec<&str> = train::models::MODEL_NAMES
+                .iter()
+                .copied()
+                .chain(VARIANTS.iter().map(|v| v.0))
+                .collect();
+            bail!("--models: {m:?} is not one of {}", all.join(", "));
         }
     }
     for f in &cfg.families {
@@ -202,9 +222,10 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
                         ),
                     ]
                 } else {
+                    let base = resolve(model).map_or(model.as_str(), |r| r.0);
                     let init = pretrained
                         .as_ref()
-                        .filter(|_| model == "aap" || model == "lac")
+                        .filter(|_| base == "aap" || base == "lac")
                         .cloned();
                     vec![(
                         format!("{family}/train/{model}/s{seed}"),
@@ -220,13 +241,19 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
                     }
                     let run_dir = fam.join("runs").join(&dir_name);
                     let mut t = train::ppo::TrainConfig::load(&config_file)?;
-                    t.model = model.clone();
+                    let (base, variant) = resolve(model).expect("checked above");
+                    t.model = base.to_string();
+                    if let Some((k, v)) = variant {
+                        t.model_config
+                            .get_or_insert_with(Default::default)
+                            .insert(k.into(), toml::Value::String(v.into()));
+                    }
                     t.seed = seed;
                     t.total_steps = steps;
                     if stage == 2 {
-                        let mut over = toml::Table::new();
-                        over.insert("rma_stage".into(), toml::Value::Integer(2));
-                        t.model_config = Some(over);
+                        t.model_config
+                            .get_or_insert_with(Default::default)
+                            .insert("rma_stage".into(), toml::Value::Integer(2));
                     }
                     if let train::ppo::EnvSection::Nav { scenes, .. } = &mut t.env {
                         *scenes = o.assets.join("scenes/train");
@@ -245,11 +272,12 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
                     record(&mut log, JobRecord {
                         job,
                         command: format!(
-                            "aap train --config {} --model {model} --seed {seed} --steps {steps} --out {}{}{}",
+                            "aap train --config {} --model {base} --seed {seed} --steps {steps} --out {}{}{}{}",
                             config_file.display(),
                             run_dir.display(),
                             init.map_or(String::new(), |i| format!(" --init {}", i.display())),
-                            if stage == 2 { " (with [model_config] rma_stage = 2)" } else { "" }
+                            if stage == 2 { " (with [model_config] rma_stage = 2)" } else { "" },
+                            variant.map_or(String::new(), |(k, v)| format!(" (with [model_config] {k} = \"{v}\")"))
                         ),
                         env_steps: Some(s.env_steps),
                         wall_seconds: t0.elapsed().as_secs_f64(),
@@ -342,6 +370,7 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
         // earlier invocations: experiments are often run a few models at a time.
         let report_dirs: Vec<PathBuf> = train::models::MODEL_NAMES
             .iter()
+            .chain(VARIANTS.iter().map(|v| &v.0))
             .chain(&["oracle"])
             .map(|m| fam.join("eval").join(m))
             .filter(|d| eval_dirs.contains(d) || d.join("results.json").exists())

@@ -187,9 +187,7 @@ pub fn build(samples: &[ProbeSample], step: u32, checkpoint: &str, particle: boo
     let groups = groups
         .into_iter()
         .map(|(name, mut points, rows)| {
-            let decodability = decodable(&name, &points, &rows, |p| {
-                p.taken.then_some(p.effective)
-            });
+            let decodability = decodable(&name, &points, &rows, |p| p.taken.then_some(p.effective));
             let decodability_realized = decodable(&name, &points, &rows, |p| p.realized);
             let (coords, explained) = pca2(&rows);
             for (p, c) in points.iter_mut().zip(coords) {
@@ -238,20 +236,18 @@ fn decodable(
         .iter()
         .zip(rows)
         .filter_map(|(p, r)| Some((p, r, label(p)? as f64)))
-        .map(|(p, r, e)| {
-            Sample {
-                episode: episodes
-                    .binary_search(&(p.split.as_str(), p.episode))
-                    .expect("listed"),
-                action: p.action,
-                features: r,
-                target: if group == "move" {
-                    vec![e]
-                } else {
-                    let t = e.to_radians();
-                    vec![t.cos(), t.sin()]
-                },
-            }
+        .map(|(p, r, e)| Sample {
+            episode: episodes
+                .binary_search(&(p.split.as_str(), p.episode))
+                .expect("listed"),
+            action: p.action,
+            features: r,
+            target: if group == "move" {
+                vec![e]
+            } else {
+                let t = e.to_radians();
+                vec![t.cos(), t.sin()]
+            },
         })
         .collect();
     decode::decodability(&samples)
@@ -444,7 +440,9 @@ mod tests {
         let r = rotate.decodability_realized.as_ref().unwrap();
         assert_eq!(r.points, 15 * 12);
         assert!(r.r2_embedding < 0.8, "{r:?}");
-        assert!(p.markdown().contains("| rotate | realized at its last use (degrees clockwise) |"));
+        assert!(p
+            .markdown()
+            .contains("| rotate | realized at its last use (degrees clockwise) |"));
         let moves = p.groups.iter().find(|g| g.name == "move").unwrap();
         assert!(moves.decodability.is_none() && moves.points.iter().all(|p| !p.taken));
     }
