@@ -71,6 +71,9 @@ pub struct PooledGroup {
     /// sqrt(p (1 − p) / n) over the pooled episodes: the spread of the
     /// episodes, not of the seeds.
     pub sr_se: f64,
+    /// SR of the pooled episodes of each checkpoint (seed): the spread
+    /// across seeds that the paper's mean ± std reports.
+    pub checkpoint_sr: Vec<f64>,
 }
 
 /// The splits of `results` pooled by drift range, in `DriftGroup` order.
@@ -91,11 +94,24 @@ pub fn pooled(results: &EvalResults) -> Vec<PooledGroup> {
                 .collect();
             let metrics = SplitMetrics::from_records(&records);
             let p = metrics.sr;
+            let checkpoints = splits.iter().map(|s| s.episodes.len()).max().unwrap_or(0);
+            let checkpoint_sr = (0..checkpoints)
+                .map(|k| {
+                    let mine: Vec<EpisodeRecord> = splits
+                        .iter()
+                        .filter_map(|s| s.episodes.get(k))
+                        .flatten()
+                        .cloned()
+                        .collect();
+                    SplitMetrics::from_records(&mine).sr
+                })
+                .collect();
             PooledGroup {
                 group,
                 splits: splits.iter().map(|s| s.name.clone()).collect(),
                 sr_se: (p * (1.0 - p) / records.len().max(1) as f64).sqrt(),
                 metrics,
+                checkpoint_sr,
             }
         })
         .collect()
@@ -106,14 +122,16 @@ pub fn pooled_markdown(groups: &[PooledGroup]) -> String {
     let mut s = String::from(
         "## Pooled by drift size\n\nEvery episode of every split in a range and of every \
          checkpoint; ± is the binomial standard error of those episodes, not a spread across \
-         seeds.\n\n| drift range | splits | episodes | SR % | SPL % | ADR % | DAU |\n\
-         |---|---|---|---|---|---|---|\n",
+         seeds. The last column is the SR of each checkpoint's pooled episodes, as mean ± sample \
+         std across checkpoints (seeds).\n\n\
+         | drift range | splits | episodes | SR % | SPL % | ADR % | DAU | SR % across checkpoints |\n\
+         |---|---|---|---|---|---|---|---|\n",
     );
     let pct = |v: Option<f64>| v.map(|v| format!("{:.1}", 100.0 * v)).unwrap_or("–".into());
     for g in groups {
         let m = &g.metrics;
         s.push_str(&format!(
-            "| {} | {} | {} | {:.1} ± {:.1} | {} | {} | {} |\n",
+            "| {} | {} | {} | {:.1} ± {:.1} | {} | {} | {} | {} |\n",
             g.group.label(),
             g.splits.join(", "),
             m.episodes,
@@ -122,9 +140,21 @@ pub fn pooled_markdown(groups: &[PooledGroup]) -> String {
             pct(m.spl),
             pct(m.adr),
             m.dau.map(|v| format!("{v:.1}")).unwrap_or("–".into()),
+            mean_std(&g.checkpoint_sr),
         ));
     }
     s
+}
+
+/// "31.2" for one value, "21.2 ± 7.1" (sample std) for more, in percent.
+fn mean_std(v: &[f64]) -> String {
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n.max(1.0);
+    if v.len() < 2 {
+        return format!("{:.1}", 100.0 * mean);
+    }
+    let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    format!("{:.1} ± {:.1}", 100.0 * mean, 100.0 * var.sqrt())
 }
 
 #[cfg(test)]
@@ -239,6 +269,8 @@ mod tests {
         assert_eq!(large.metrics.episodes, 16);
         assert!((large.metrics.sr - 6.0 / 16.0).abs() < 1e-12);
         assert!((large.sr_se - (0.375f64 * 0.625 / 16.0).sqrt()).abs() < 1e-12);
+        // Per checkpoint: (1 + 0) / 8 and (2 + 3) / 8.
+        assert_eq!(large.checkpoint_sr, [0.125, 0.625]);
         assert!((large.metrics.spl.unwrap() - 3.0 / 16.0).abs() < 1e-12);
         assert_eq!((large.metrics.adr, large.metrics.dau), (None, None));
         assert_eq!((groups[0].metrics.sr, groups[0].sr_se), (1.0, 0.0));
@@ -248,13 +280,13 @@ mod tests {
         let md = pooled_markdown(&groups);
         assert!(
             md.contains(
-                "| d_r beyond ±45° | test_dr_+90, test_dr_-135 | 16 | 37.5 ± 12.1 | 18.8 | – | – |"
+                "| d_r beyond ±45° | test_dr_+90, test_dr_-135 | 16 | 37.5 ± 12.1 | 18.8 | – | – | 37.5 ± 35.4 |"
             ),
             "{md}"
         );
         assert!(
             md.contains(
-                "| actions disabled | test_disabled_left | 8 | 50.0 ± 17.7 | 25.0 | 50.0 | 1.5 |"
+                "| actions disabled | test_disabled_left | 8 | 50.0 ± 17.7 | 25.0 | 50.0 | 1.5 | 50.0 ± 0.0 |"
             ),
             "{md}"
         );
