@@ -3,7 +3,7 @@
 //! effect; pooling the episodes of every split in one drift range (and of
 //! every checkpoint) narrows it. `results.md` ends with this table.
 
-use crate::metrics::{EpisodeRecord, SplitMetrics};
+use crate::metrics::{EpisodeRecord, MeanStd, SplitMetrics};
 use crate::results::{EvalResults, SplitResult};
 use std::collections::BTreeMap;
 
@@ -140,21 +140,10 @@ pub fn pooled_markdown(groups: &[PooledGroup]) -> String {
             pct(m.spl),
             pct(m.adr),
             m.dau.map(|v| format!("{v:.1}")).unwrap_or("–".into()),
-            mean_std(&g.checkpoint_sr),
+            MeanStd::of(&g.checkpoint_sr).map_or("–".into(), |m| m.show(true)),
         ));
     }
     s
-}
-
-/// "31.2" for one value, "21.2 ± 7.1" (sample std) for more, in percent.
-fn mean_std(v: &[f64]) -> String {
-    let n = v.len() as f64;
-    let mean = v.iter().sum::<f64>() / n.max(1.0);
-    if v.len() < 2 {
-        return format!("{:.1}", 100.0 * mean);
-    }
-    let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
-    format!("{:.1} ± {:.1}", 100.0 * mean, 100.0 * var.sqrt())
 }
 
 #[cfg(test)]
