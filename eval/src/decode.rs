@@ -60,20 +60,24 @@ pub fn decodability(samples: &[Sample]) -> Option<Decodability> {
         let train: Vec<&Sample> = samples.iter().filter(|s| fold_of(s) != f).collect();
         let test: Vec<&Sample> = samples.iter().filter(|s| fold_of(s) == f).collect();
         let model = Ridge::fit(&train, d, k);
-        let y_mean = column_mean(train.iter().map(|s| s.target.as_slice()), k);
+        // Each action's mean effect over the training folds, once per fold.
+        let mut actions: Vec<usize> = train.iter().map(|s| s.action).collect();
+        actions.sort_unstable();
+        actions.dedup();
+        let per_action: Vec<(usize, Vec<f64>)> = actions
+            .into_iter()
+            .map(|a| {
+                let rows = train.iter().filter(|t| t.action == a);
+                (a, column_mean(rows.map(|t| t.target.as_slice()), k))
+            })
+            .collect();
         for s in &test {
             sse_emb += sq_dist(&s.target, &model.predict(s.features));
-            let same: Vec<&[f64]> = train
+            let guess = per_action
                 .iter()
-                .filter(|t| t.action == s.action)
-                .map(|t| t.target.as_slice())
-                .collect();
-            let guess = if same.is_empty() {
-                y_mean.clone()
-            } else {
-                column_mean(same.into_iter(), k)
-            };
-            sse_act += sq_dist(&s.target, &guess);
+                .find(|(a, _)| *a == s.action)
+                .map_or(&model.y_mean, |(_, m)| m);
+            sse_act += sq_dist(&s.target, guess);
         }
     }
     Some(Decodability {
