@@ -197,6 +197,25 @@ fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_sectio
         &d("eval_random"),
     ]);
     assert!(sr(&random, "test_dm_+0.1") <= 1.0 / 12.0, "{random}");
+    // The oracle stops where it arrives (OSR = SR); reaching the goal is
+    // never rarer than stopping there. Every navigation record says whether
+    // it reached the goal.
+    let osr = |v: &serde_json::Value, split: &str| v["splits"][split]["osr"]["mean"].as_f64();
+    assert_eq!(
+        osr(&oracle, "test_dm_+0.1"),
+        Some(sr(&oracle, "test_dm_+0.1"))
+    );
+    assert!(osr(&random, "test_dm_+0.1").unwrap() >= sr(&random, "test_dm_+0.1"));
+    for split in results["splits"].as_array().unwrap() {
+        // One list of records per checkpoint.
+        for checkpoint in split["episodes"].as_array().unwrap() {
+            for e in checkpoint.as_array().unwrap() {
+                let reached = e["oracle_success"].as_bool().unwrap();
+                assert!(reached || !e["success"].as_bool().unwrap(), "{e}");
+            }
+        }
+    }
+    assert!(md.contains("| OSR % |"), "{md}");
 
     let rep = ok(&[
         "report",

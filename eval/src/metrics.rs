@@ -1,4 +1,4 @@
-//! Per-episode records and their aggregation: per split (SR, SPL,
+//! Per-episode records and their aggregation: per split (SR, OSR, SPL,
 //! soft-SPL, length, reward, final distance, ADR, DAU) and across
 //! checkpoints (mean ± std, as the paper reports over 3 training seeds).
 
@@ -12,6 +12,11 @@ pub struct EpisodeRecord {
     /// The spec's id (particle: the episode's index in its split).
     pub id: u64,
     pub success: bool,
+    /// Navigation: `End` would have succeeded at some step (None in the
+    /// particle environment, where reaching the target ends the episode;
+    /// absent in results written before it was recorded).
+    #[serde(default)]
+    pub oracle_success: Option<bool>,
     /// None in the particle environment (it has no shortest paths).
     pub spl: Option<f32>,
     /// Clamped at 0 as Habitat does (the reference code does not clamp).
@@ -34,6 +39,7 @@ impl EpisodeRecord {
         EpisodeRecord {
             id: m.id,
             success: m.success,
+            oracle_success: Some(m.oracle_success),
             spl: Some(m.spl),
             soft_spl: Some(m.soft_spl),
             episode_length: m.episode_length,
@@ -50,6 +56,7 @@ impl EpisodeRecord {
         EpisodeRecord {
             id,
             success: s.success,
+            oracle_success: None,
             spl: None,
             soft_spl: None,
             episode_length: s.steps,
@@ -70,6 +77,10 @@ impl EpisodeRecord {
 pub struct SplitMetrics {
     pub episodes: usize,
     pub sr: f64,
+    /// Oracle success rate: the share of episodes that reached the goal at
+    /// some step, stopped there or not (OSR - SR: failures to stop).
+    #[serde(default)]
+    pub osr: Option<f64>,
     pub spl: Option<f64>,
     /// Mean clamped soft-SPL.
     pub soft_spl: Option<f64>,
@@ -83,8 +94,9 @@ pub struct SplitMetrics {
 }
 
 /// Metric names in table order, with a column title.
-pub const METRICS: [(&str, &str); 8] = [
+pub const METRICS: [(&str, &str); 9] = [
     ("sr", "SR %"),
+    ("osr", "OSR %"),
     ("spl", "SPL %"),
     ("soft_spl", "soft-SPL % (clamped)"),
     ("episode_length", "length"),
@@ -96,7 +108,7 @@ pub const METRICS: [(&str, &str); 8] = [
 
 /// Whether a metric is a rate shown in percent.
 pub fn is_percent(metric: &str) -> bool {
-    matches!(metric, "sr" | "spl" | "soft_spl" | "adr")
+    matches!(metric, "sr" | "osr" | "spl" | "soft_spl" | "adr")
 }
 
 fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
@@ -117,6 +129,10 @@ impl SplitMetrics {
         SplitMetrics {
             episodes: r.len(),
             sr: all(|e| e.success as u8 as f64),
+            osr: mean(
+                r.iter()
+                    .filter_map(|e| e.oracle_success.map(|o| o as u8 as f64)),
+            ),
             spl: mean(r.iter().filter_map(|e| e.spl.map(f64::from))),
             soft_spl: mean(r.iter().filter_map(|e| e.soft_spl.map(f64::from))),
             episode_length: all(|e| e.episode_length as f64),
@@ -131,6 +147,7 @@ impl SplitMetrics {
     pub fn get(&self, metric: &str) -> Option<f64> {
         match metric {
             "sr" => Some(self.sr),
+            "osr" => self.osr,
             "spl" => self.spl,
             "soft_spl" => self.soft_spl,
             "episode_length" => Some(self.episode_length),
@@ -194,6 +211,8 @@ impl MeanStd {
 pub struct AggregateMetrics {
     pub checkpoints: usize,
     pub sr: MeanStd,
+    #[serde(default)]
+    pub osr: Option<MeanStd>,
     pub spl: Option<MeanStd>,
     pub soft_spl: Option<MeanStd>,
     pub episode_length: MeanStd,
@@ -216,6 +235,7 @@ impl AggregateMetrics {
         AggregateMetrics {
             checkpoints: runs.len(),
             sr: req("sr"),
+            osr: of("osr"),
             spl: of("spl"),
             soft_spl: of("soft_spl"),
             episode_length: req("episode_length"),
@@ -229,6 +249,7 @@ impl AggregateMetrics {
     pub fn get(&self, metric: &str) -> Option<MeanStd> {
         match metric {
             "sr" => Some(self.sr),
+            "osr" => self.osr,
             "spl" => self.spl,
             "soft_spl" => self.soft_spl,
             "episode_length" => Some(self.episode_length),
@@ -250,6 +271,8 @@ mod tests {
             &EpisodeMetrics {
                 id,
                 success,
+                // Episode 3 reaches the goal but never stops there.
+                oracle_success: success || id == 3,
                 spl,
                 soft_spl: spl / 2.0,
                 path_length: 5.0,
@@ -277,6 +300,7 @@ mod tests {
         let m = SplitMetrics::from_records(&r);
         assert_eq!(m.episodes, 4);
         assert!((m.sr - 0.5).abs() < 1e-12);
+        assert!((m.osr.unwrap() - 0.75).abs() < 1e-12);
         assert!((m.spl.unwrap() - 0.35).abs() < 1e-6);
         assert!((m.soft_spl.unwrap() - 0.175).abs() < 1e-6);
         assert!((m.episode_length - 175.0).abs() < 1e-12);
@@ -303,7 +327,7 @@ mod tests {
             },
         );
         let m = SplitMetrics::from_records(&[p]);
-        assert_eq!((m.spl, m.soft_spl, m.sr), (None, None, 0.0));
+        assert_eq!((m.spl, m.soft_spl, m.osr, m.sr), (None, None, None, 0.0));
         assert_eq!(m.episode_length, 100.0);
     }
 
@@ -314,6 +338,7 @@ mod tests {
             .map(|&sr| SplitMetrics {
                 episodes: 100,
                 sr,
+                osr: None,
                 spl: Some(sr / 2.0),
                 soft_spl: None,
                 episode_length: 50.0,

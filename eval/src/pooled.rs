@@ -123,20 +123,22 @@ pub fn pooled_markdown(groups: &[PooledGroup]) -> String {
         "## Pooled by drift size\n\nEvery episode of every split in a range and of every \
          checkpoint; ± is the binomial standard error of those episodes, not a spread across \
          seeds. The last column is the SR of each checkpoint's pooled episodes, as mean ± sample \
-         std across checkpoints (seeds).\n\n\
-         | drift range | splits | episodes | SR % | SPL % | ADR % | DAU | SR % across checkpoints |\n\
-         |---|---|---|---|---|---|---|---|\n",
+         std across checkpoints (seeds). OSR: episodes that reached the goal at some step, \
+         stopped there or not.\n\n\
+         | drift range | splits | episodes | SR % | OSR % | SPL % | ADR % | DAU | SR % across checkpoints |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
     );
     let pct = |v: Option<f64>| v.map(|v| format!("{:.1}", 100.0 * v)).unwrap_or("–".into());
     for g in groups {
         let m = &g.metrics;
         s.push_str(&format!(
-            "| {} | {} | {} | {:.1} ± {:.1} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {:.1} ± {:.1} | {} | {} | {} | {} | {} |\n",
             g.group.label(),
             g.splits.join(", "),
             m.episodes,
             100.0 * m.sr,
             100.0 * g.sr_se,
+            pct(m.osr),
             pct(m.spl),
             pct(m.adr),
             m.dau.map(|v| format!("{v:.1}")).unwrap_or("–".into()),
@@ -155,6 +157,7 @@ mod tests {
         EpisodeRecord {
             id: 0,
             success,
+            oracle_success: Some(true),
             spl: Some(if success { 0.5 } else { 0.0 }),
             soft_spl: None,
             episode_length: 10,
@@ -269,13 +272,13 @@ mod tests {
         let md = pooled_markdown(&groups);
         assert!(
             md.contains(
-                "| d_r beyond ±45° | test_dr_+90, test_dr_-135 | 16 | 37.5 ± 12.1 | 18.8 | – | – | 37.5 ± 35.4 |"
+                "| d_r beyond ±45° | test_dr_+90, test_dr_-135 | 16 | 37.5 ± 12.1 | 100.0 | 18.8 | – | – | 37.5 ± 35.4 |"
             ),
             "{md}"
         );
         assert!(
             md.contains(
-                "| actions disabled | test_disabled_left | 8 | 50.0 ± 17.7 | 25.0 | 50.0 | 1.5 | 50.0 ± 0.0 |"
+                "| actions disabled | test_disabled_left | 8 | 50.0 ± 17.7 | 100.0 | 25.0 | 50.0 | 1.5 | 50.0 ± 0.0 |"
             ),
             "{md}"
         );

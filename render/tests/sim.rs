@@ -218,6 +218,40 @@ fn oracle_succeeds_under_unseen_drift_and_random_policy_does_not() {
 
 use render::tasks::NavInfo;
 
+/// Oracle success marks episodes that reached the goal, stopped or not.
+#[test]
+fn oracle_success_counts_reaching_the_goal_without_stopping() {
+    let name = "test/house_3_001.glb";
+    let a = assets(name);
+    let cfg = Arc::new(TaskConfig::default());
+    let run = |spec: &EpisodeSpec, policy: &dyn Fn(&NavSim) -> usize| {
+        let mut sim = NavSim::new(a.clone(), spec.clone(), cfg.clone()).unwrap();
+        loop {
+            if let Some(m) = sim.step(policy(&sim)).3.episode {
+                return m;
+            }
+        }
+    };
+    for spec in pointnav(&a, name, 6, 4, DriftDist::fixed(0.4, 0.0)) {
+        let stops = run(&spec, &|s| oracle_action(s));
+        assert!(stops.success && stops.oracle_success, "{}", spec.id);
+        // The same oracle with `End` swapped for `Rotate(0)`: it gets there
+        // and times out.
+        let never_stops = run(&spec, &|s| match oracle_action(s) {
+            END => 3,
+            a => a,
+        });
+        assert!(
+            !never_stops.success && never_stops.oracle_success,
+            "{}: {never_stops:?}",
+            spec.id
+        );
+        // Turning on the spot never comes near a goal at least 1 m away.
+        let spins = run(&spec, &|_| 4);
+        assert!(!spins.success && !spins.oracle_success, "{}", spec.id);
+    }
+}
+
 #[test]
 fn objectnav_success_needs_visibility_and_distance() {
     let name = "train/house_1_001.glb";

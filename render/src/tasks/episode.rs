@@ -44,6 +44,8 @@ pub struct NavSim {
     total_reward: f32,
     disabled_uses: [u32; NUM_ACTIONS],
     collisions: u32,
+    /// Whether `End` would have succeeded at some step so far (OSR).
+    oracle_success: bool,
     /// Δs of the last action (zeros before the first).
     odometry: [f32; 3],
     done: bool,
@@ -94,6 +96,7 @@ impl NavSim {
             total_reward: 0.0,
             disabled_uses: [0; NUM_ACTIONS],
             collisions: 0,
+            oracle_success: false,
             odometry: [0.0; 3],
             done: false,
             spec,
@@ -185,6 +188,9 @@ impl NavSim {
             "episode {} stepped after it ended",
             self.spec.id
         );
+        // Checked on the state the agent chose in, so that `End` there is
+        // exactly what it would have scored (success implies oracle success).
+        self.oracle_success |= self.succeeded_at_end();
         let (drift_m, drift_r) = self.spec.drift_at(self.steps);
         if self.spec.disabled & (1 << action) != 0 {
             self.disabled_uses[action] += 1;
@@ -245,6 +251,7 @@ impl NavSim {
         EpisodeMetrics {
             id: self.spec.id,
             success,
+            oracle_success: self.oracle_success,
             spl: spl(success, shortest, self.path_length),
             soft_spl: soft_spl(
                 self.start_distance,

@@ -7,6 +7,10 @@ use serde::{Deserialize, Serialize};
 pub struct EpisodeMetrics {
     pub id: u64,
     pub success: bool,
+    /// Some state of the episode would have succeeded had the agent called
+    /// `End` there: VLN's oracle success (Anderson et al. 2018). Its rate
+    /// minus SR counts episodes that reached the goal but did not stop.
+    pub oracle_success: bool,
     pub spl: f32,
     /// Clamped at 0 as in Habitat (the reference code does not clamp).
     pub soft_spl: f32,
