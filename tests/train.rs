@@ -135,6 +135,50 @@ fn killed_visual_run_resumes_to_identical_weights_and_metrics() {
     );
 }
 
+/// A finished run resumed with a larger `--steps` goes on from its last
+/// update; a shorter one, or any other change, is refused.
+#[test]
+fn a_finished_run_extends_with_more_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "model = \"embclip\"\nseed = 2\ntotal_steps = 384\ncheckpoint_every = 2\n\
+         [env]\nfamily = \"particle\"\ntask = \"point_nav\"\n\
+         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 1\nlr = 1e-3\n\
+         [model_config]\nbelief = 16\nvisual_features = 16\n",
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    ok(train(&cfg, &run, &[]));
+    let first = metrics(&run);
+    assert_eq!(first.len(), 6);
+    let refused = train(&cfg, &run, &["--resume", "--steps", "192"]);
+    assert!(!refused.status.success());
+    assert!(
+        String::from_utf8_lossy(&refused.stderr).contains("total_steps = 384"),
+        "{}",
+        String::from_utf8_lossy(&refused.stderr)
+    );
+    let refused = train(&cfg, &run, &["--resume", "--steps", "768", "--seed", "3"]);
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("another config"));
+
+    ok(train(&cfg, &run, &["--resume", "--steps", "768"]));
+    let extended = metrics(&run);
+    assert_eq!(extended.len(), 12);
+    assert_eq!(
+        extended[..6],
+        first[..],
+        "the first 6 updates were rewritten"
+    );
+    assert_eq!(extended[11]["env_steps"], 768);
+    // The decay restarts over the new length: update 6 of 12 at half the rate.
+    let lr = extended[6]["lr"].as_f64().unwrap();
+    assert!((lr - 0.5e-3).abs() < 1e-9, "lr {lr}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("train.json")).unwrap()).unwrap();
+    assert_eq!(summary["env_steps"], 768);
+}
 #[test]
 fn bad_training_configs_are_refused_by_field() {
     let dir = tempfile::tempdir().unwrap();

@@ -69,13 +69,34 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let (restored, first_update) = match (existing, opts.resume) {
         (Some(dir), true) => {
             let r = state::load(&dir, &cfg.model, &mut varmap, &mut opt, &dev)?;
-            if r.state.config != *cfg {
+            let started = &r.state.config;
+            // Only the length may differ: a larger `total_steps` extends the run.
+            let length_only = TrainConfig {
+                total_steps: cfg.total_steps,
+                ..started.clone()
+            } == *cfg;
+            if !length_only {
                 bail!(
                     "{}: the run was started with another config; resume with the same one or use a new --out",
                     dir.display()
                 );
             }
+            if cfg.total_steps < started.total_steps {
+                bail!(
+                    "{}: the run was started for total_steps = {}; resume it with at least that many, or use a new --out",
+                    dir.display(),
+                    started.total_steps
+                );
+            }
             let u = r.state.update;
+            if cfg.total_steps > started.total_steps {
+                log::info!(
+                    "extending {} from {} to {} steps: the linear learning-rate decay restarts from update {u} of {num_updates}",
+                    opts.out.display(),
+                    started.total_steps,
+                    cfg.total_steps
+                );
+            }
             (Some(r), u)
         }
         (Some(dir), false) => bail!(
