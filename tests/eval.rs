@@ -211,11 +211,22 @@ fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_sectio
         for checkpoint in split["episodes"].as_array().unwrap() {
             for e in checkpoint.as_array().unwrap() {
                 let reached = e["oracle_success"].as_bool().unwrap();
-                assert!(reached || !e["success"].as_bool().unwrap(), "{e}");
+                let success = e["success"].as_bool().unwrap();
+                assert!(reached || !success, "{e}");
+                // Time at the goal: counted from the first arrival, never
+                // including the final `End`; only steps there can leave it.
+                let first = e["first_reached"].as_u64();
+                assert_eq!(first.is_some(), reached, "{e}");
+                let at_goal = e["steps_at_goal"].as_u64().unwrap();
+                let length = e["episode_length"].as_u64().unwrap();
+                assert!(e["left_goal"].as_u64().unwrap() <= at_goal, "{e}");
+                let after = first.map_or(0, |f| length - f - success as u64);
+                assert!(at_goal <= after, "{e}");
             }
         }
     }
     assert!(md.contains("| OSR % |"), "{md}");
+    assert!(md.contains("| steps at goal | left goal % |"), "{md}");
 
     let rep = ok(&[
         "report",

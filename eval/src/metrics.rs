@@ -17,6 +17,16 @@ pub struct EpisodeRecord {
     /// absent in results written before it was recorded).
     #[serde(default)]
     pub oracle_success: Option<bool>,
+    /// Navigation: steps taken before `End` would first have succeeded
+    /// (None also when it never would have).
+    #[serde(default)]
+    pub first_reached: Option<u32>,
+    /// Navigation: actions other than `End` chosen where `End` would have
+    /// succeeded, and how many of them left the success zone.
+    #[serde(default)]
+    pub steps_at_goal: Option<u32>,
+    #[serde(default)]
+    pub left_goal: Option<u32>,
     /// None in the particle environment (it has no shortest paths).
     pub spl: Option<f32>,
     /// Clamped at 0 as Habitat does (the reference code does not clamp).
@@ -40,6 +50,9 @@ impl EpisodeRecord {
             id: m.id,
             success: m.success,
             oracle_success: Some(m.oracle_success),
+            first_reached: m.first_reached,
+            steps_at_goal: Some(m.steps_at_goal),
+            left_goal: Some(m.left_goal),
             spl: Some(m.spl),
             soft_spl: Some(m.soft_spl),
             episode_length: m.episode_length,
@@ -57,6 +70,9 @@ impl EpisodeRecord {
             id,
             success: s.success,
             oracle_success: None,
+            first_reached: None,
+            steps_at_goal: None,
+            left_goal: None,
             spl: None,
             soft_spl: None,
             episode_length: s.steps,
@@ -81,6 +97,13 @@ pub struct SplitMetrics {
     /// some step, stopped there or not (OSR - SR: failures to stop).
     #[serde(default)]
     pub osr: Option<f64>,
+    /// Actions other than `End` taken at the goal, per episode that reached
+    /// it: how long agents linger before stopping (None: none reached it).
+    #[serde(default)]
+    pub steps_at_goal: Option<f64>,
+    /// Share of those actions that left the success zone (None: none taken).
+    #[serde(default)]
+    pub left_goal: Option<f64>,
     pub spl: Option<f64>,
     /// Mean clamped soft-SPL.
     pub soft_spl: Option<f64>,
@@ -94,9 +117,11 @@ pub struct SplitMetrics {
 }
 
 /// Metric names in table order, with a column title.
-pub const METRICS: [(&str, &str); 9] = [
+pub const METRICS: [(&str, &str); 11] = [
     ("sr", "SR %"),
     ("osr", "OSR %"),
+    ("steps_at_goal", "steps at goal"),
+    ("left_goal", "left goal %"),
     ("spl", "SPL %"),
     ("soft_spl", "soft-SPL % (clamped)"),
     ("episode_length", "length"),
@@ -108,7 +133,10 @@ pub const METRICS: [(&str, &str); 9] = [
 
 /// Whether a metric is a rate shown in percent.
 pub fn is_percent(metric: &str) -> bool {
-    matches!(metric, "sr" | "osr" | "spl" | "soft_spl" | "adr")
+    matches!(
+        metric,
+        "sr" | "osr" | "left_goal" | "spl" | "soft_spl" | "adr"
+    )
 }
 
 fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
@@ -126,6 +154,15 @@ impl SplitMetrics {
             .iter()
             .filter_map(|e| Some((e.disabled_uses?, e.max_disabled_uses?)))
             .collect();
+        // Per episode that reached the goal: (steps at goal, of which left).
+        let at_goal: Vec<(u32, u32)> = r
+            .iter()
+            .filter(|e| e.first_reached.is_some())
+            .filter_map(|e| Some((e.steps_at_goal?, e.left_goal?)))
+            .collect();
+        let (steps, left) = at_goal
+            .iter()
+            .fold((0, 0), |(s, l), &(a, b)| (s + a, l + b));
         SplitMetrics {
             episodes: r.len(),
             sr: all(|e| e.success as u8 as f64),
@@ -133,6 +170,8 @@ impl SplitMetrics {
                 r.iter()
                     .filter_map(|e| e.oracle_success.map(|o| o as u8 as f64)),
             ),
+            steps_at_goal: mean(at_goal.iter().map(|&(s, _)| s as f64)),
+            left_goal: (steps > 0).then(|| left as f64 / steps as f64),
             spl: mean(r.iter().filter_map(|e| e.spl.map(f64::from))),
             soft_spl: mean(r.iter().filter_map(|e| e.soft_spl.map(f64::from))),
             episode_length: all(|e| e.episode_length as f64),
@@ -148,6 +187,8 @@ impl SplitMetrics {
         match metric {
             "sr" => Some(self.sr),
             "osr" => self.osr,
+            "steps_at_goal" => self.steps_at_goal,
+            "left_goal" => self.left_goal,
             "spl" => self.spl,
             "soft_spl" => self.soft_spl,
             "episode_length" => Some(self.episode_length),
@@ -213,6 +254,10 @@ pub struct AggregateMetrics {
     pub sr: MeanStd,
     #[serde(default)]
     pub osr: Option<MeanStd>,
+    #[serde(default)]
+    pub steps_at_goal: Option<MeanStd>,
+    #[serde(default)]
+    pub left_goal: Option<MeanStd>,
     pub spl: Option<MeanStd>,
     pub soft_spl: Option<MeanStd>,
     pub episode_length: MeanStd,
@@ -236,6 +281,8 @@ impl AggregateMetrics {
             checkpoints: runs.len(),
             sr: req("sr"),
             osr: of("osr"),
+            steps_at_goal: of("steps_at_goal"),
+            left_goal: of("left_goal"),
             spl: of("spl"),
             soft_spl: of("soft_spl"),
             episode_length: req("episode_length"),
@@ -250,6 +297,8 @@ impl AggregateMetrics {
         match metric {
             "sr" => Some(self.sr),
             "osr" => self.osr,
+            "steps_at_goal" => self.steps_at_goal,
+            "left_goal" => self.left_goal,
             "spl" => self.spl,
             "soft_spl" => self.soft_spl,
             "episode_length" => Some(self.episode_length),
@@ -273,6 +322,13 @@ mod tests {
                 success,
                 // Episode 3 reaches the goal but never stops there.
                 oracle_success: success || id == 3,
+                // Steps at goal (of which left): 1 (0), 9 (2), -, 39 (4).
+                first_reached: [Some(38), Some(50), None, Some(60)]
+                    .get(id as usize)
+                    .copied()
+                    .flatten(),
+                steps_at_goal: [1, 9, 0, 39].get(id as usize).copied().unwrap_or(0),
+                left_goal: [0, 2, 0, 4].get(id as usize).copied().unwrap_or(0),
                 spl,
                 soft_spl: spl / 2.0,
                 path_length: 5.0,
@@ -301,6 +357,9 @@ mod tests {
         assert_eq!(m.episodes, 4);
         assert!((m.sr - 0.5).abs() < 1e-12);
         assert!((m.osr.unwrap() - 0.75).abs() < 1e-12);
+        // Over the three episodes that reached the goal.
+        assert!((m.steps_at_goal.unwrap() - 49.0 / 3.0).abs() < 1e-12);
+        assert!((m.left_goal.unwrap() - 6.0 / 49.0).abs() < 1e-12);
         assert!((m.spl.unwrap() - 0.35).abs() < 1e-6);
         assert!((m.soft_spl.unwrap() - 0.175).abs() < 1e-6);
         assert!((m.episode_length - 175.0).abs() < 1e-12);
@@ -328,6 +387,7 @@ mod tests {
         );
         let m = SplitMetrics::from_records(&[p]);
         assert_eq!((m.spl, m.soft_spl, m.osr, m.sr), (None, None, None, 0.0));
+        assert_eq!((m.steps_at_goal, m.left_goal), (None, None));
         assert_eq!(m.episode_length, 100.0);
     }
 
@@ -339,6 +399,8 @@ mod tests {
                 episodes: 100,
                 sr,
                 osr: None,
+                steps_at_goal: None,
+                left_goal: None,
                 spl: Some(sr / 2.0),
                 soft_spl: None,
                 episode_length: 50.0,

@@ -218,7 +218,8 @@ fn oracle_succeeds_under_unseen_drift_and_random_policy_does_not() {
 
 use render::tasks::NavInfo;
 
-/// Oracle success marks episodes that reached the goal, stopped or not.
+/// Oracle success marks episodes that reached the goal, stopped or not;
+/// `steps_at_goal` and `left_goal` count what the agent did there.
 #[test]
 fn oracle_success_counts_reaching_the_goal_without_stopping() {
     let name = "test/house_3_001.glb";
@@ -235,20 +236,50 @@ fn oracle_success_counts_reaching_the_goal_without_stopping() {
     for spec in pointnav(&a, name, 6, 4, DriftDist::fixed(0.4, 0.0)) {
         let stops = run(&spec, &|s| oracle_action(s));
         assert!(stops.success && stops.oracle_success, "{}", spec.id);
-        // The same oracle with `End` swapped for `Rotate(0)`: it gets there
-        // and times out.
-        let never_stops = run(&spec, &|s| match oracle_action(s) {
-            END => 3,
-            a => a,
-        });
+        // The oracle, with `End` swapped for a fixed action the moment the
+        // episode's own success test would pass.
+        let at_goal = |s: &NavSim, then: usize| {
+            if s.distance() <= s.config().pointnav_success_distance {
+                then
+            } else {
+                oracle_action(s)
+            }
+        };
+        // Stopping on arrival: `End` is its first action at the goal.
+        let prompt = run(&spec, &|s| at_goal(s, END));
+        assert!(prompt.success, "{}: {prompt:?}", spec.id);
+        assert_eq!(prompt.first_reached, Some(prompt.episode_length - 1));
+        assert_eq!((prompt.steps_at_goal, prompt.left_goal), (0, 0));
+        // `Rotate(0)` instead: it turns on the spot until it times out, and
+        // never leaves.
+        let never_stops = run(&spec, &|s| at_goal(s, 3));
         assert!(
             !never_stops.success && never_stops.oracle_success,
             "{}: {never_stops:?}",
             spec.id
         );
+        let arrived = never_stops.first_reached.unwrap();
+        assert_eq!(
+            never_stops.steps_at_goal,
+            never_stops.episode_length - arrived
+        );
+        assert_eq!(never_stops.left_goal, 0);
+        // The shortest move instead (turning about on odd steps, as a goal
+        // by a wall can block one way): under d_m = 0.4 it covers 0.45 m,
+        // more than the 0.4 m zone, so it leaves and the oracle brings it back.
+        let shuffles = run(&spec, &|s| {
+            at_goal(s, if s.steps() % 2 == 0 { 0 } else { 9 })
+        });
+        assert!(!shuffles.success && shuffles.oracle_success);
+        assert!(
+            shuffles.left_goal >= 1 && shuffles.left_goal <= shuffles.steps_at_goal,
+            "{}: {shuffles:?}",
+            spec.id
+        );
         // Turning on the spot never comes near a goal at least 1 m away.
         let spins = run(&spec, &|_| 4);
         assert!(!spins.success && !spins.oracle_success, "{}", spec.id);
+        assert_eq!((spins.first_reached, spins.steps_at_goal), (None, 0));
     }
 }
 

@@ -46,6 +46,14 @@ pub struct NavSim {
     collisions: u32,
     /// Whether `End` would have succeeded at some step so far (OSR).
     oracle_success: bool,
+    /// The first step at which `End` would have succeeded.
+    first_reached: Option<u32>,
+    /// Non-`End` actions chosen where `End` would have succeeded.
+    steps_at_goal: u32,
+    /// Of those, the ones after which it no longer would.
+    left_goal: u32,
+    /// Whether the last action was one of `steps_at_goal`.
+    acted_at_goal: bool,
     /// Δs of the last action (zeros before the first).
     odometry: [f32; 3],
     done: bool,
@@ -97,6 +105,10 @@ impl NavSim {
             disabled_uses: [0; NUM_ACTIONS],
             collisions: 0,
             oracle_success: false,
+            first_reached: None,
+            steps_at_goal: 0,
+            left_goal: 0,
+            acted_at_goal: false,
             odometry: [0.0; 3],
             done: false,
             spec,
@@ -190,7 +202,19 @@ impl NavSim {
         );
         // Checked on the state the agent chose in, so that `End` there is
         // exactly what it would have scored (success implies oracle success).
-        self.oracle_success |= self.succeeded_at_end();
+        // ObjectNav success needs the frame the agent saw, so whether an
+        // action left the goal is known only at the next step: the last
+        // action of a truncated episode is not counted in `left_goal`.
+        let at_goal = self.succeeded_at_end();
+        if self.acted_at_goal && !at_goal {
+            self.left_goal += 1;
+        }
+        if at_goal {
+            self.first_reached.get_or_insert(self.steps);
+        }
+        self.oracle_success |= at_goal;
+        self.acted_at_goal = at_goal && action != END;
+        self.steps_at_goal += self.acted_at_goal as u32;
         let (drift_m, drift_r) = self.spec.drift_at(self.steps);
         if self.spec.disabled & (1 << action) != 0 {
             self.disabled_uses[action] += 1;
@@ -252,6 +276,9 @@ impl NavSim {
             id: self.spec.id,
             success,
             oracle_success: self.oracle_success,
+            first_reached: self.first_reached,
+            steps_at_goal: self.steps_at_goal,
+            left_goal: self.left_goal,
             spl: spl(success, shortest, self.path_length),
             soft_spl: soft_spl(
                 self.start_distance,

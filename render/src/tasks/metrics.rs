@@ -11,6 +11,14 @@ pub struct EpisodeMetrics {
     /// `End` there: VLN's oracle success (Anderson et al. 2018). Its rate
     /// minus SR counts episodes that reached the goal but did not stop.
     pub oracle_success: bool,
+    /// Steps taken before `End` would first have succeeded (None: never).
+    pub first_reached: Option<u32>,
+    /// Actions other than `End` chosen where `End` would have succeeded:
+    /// time spent at the goal without stopping.
+    pub steps_at_goal: u32,
+    /// Of `steps_at_goal`, those after which `End` no longer would have
+    /// succeeded (the agent moved out of the success zone).
+    pub left_goal: u32,
     pub spl: f32,
     /// Clamped at 0 as in Habitat (the reference code does not clamp).
     pub soft_spl: f32,
