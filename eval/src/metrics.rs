@@ -1,6 +1,7 @@
-//! Per-episode records and their aggregation: per split (SR, OSR, SPL,
-//! soft-SPL, length, reward, final distance, ADR, DAU) and across
-//! checkpoints (mean ± std, as the paper reports over 3 training seeds).
+//! Per-episode records and their aggregation: per split (SR, OSR, steps
+//! at goal and the share that left it, SPL, soft-SPL, length, reward,
+//! final distance, ADR, DAU) and across checkpoints (mean ± std, as the
+//! paper reports over 3 training seeds).
 
 use render::envs::particle::EpisodeSummary;
 use render::tasks::EpisodeMetrics;
