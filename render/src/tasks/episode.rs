@@ -44,9 +44,7 @@ pub struct NavSim {
     total_reward: f32,
     disabled_uses: [u32; NUM_ACTIONS],
     collisions: u32,
-    /// Whether `End` would have succeeded at some step so far (OSR).
-    oracle_success: bool,
-    /// The first step at which `End` would have succeeded.
+    /// The first step at which `End` would have succeeded (set: OSR).
     first_reached: Option<u32>,
     /// Non-`End` actions chosen where `End` would have succeeded.
     steps_at_goal: u32,
@@ -104,7 +102,6 @@ impl NavSim {
             total_reward: 0.0,
             disabled_uses: [0; NUM_ACTIONS],
             collisions: 0,
-            oracle_success: false,
             first_reached: None,
             steps_at_goal: 0,
             left_goal: 0,
@@ -212,7 +209,6 @@ impl NavSim {
         if at_goal {
             self.first_reached.get_or_insert(self.steps);
         }
-        self.oracle_success |= at_goal;
         self.acted_at_goal = at_goal && action != END;
         self.steps_at_goal += self.acted_at_goal as u32;
         let (drift_m, drift_r) = self.spec.drift_at(self.steps);
@@ -275,7 +271,7 @@ impl NavSim {
         EpisodeMetrics {
             id: self.spec.id,
             success,
-            oracle_success: self.oracle_success,
+            oracle_success: self.first_reached.is_some(),
             first_reached: self.first_reached,
             steps_at_goal: self.steps_at_goal,
             left_goal: self.left_goal,
