@@ -179,6 +179,7 @@ fn a_finished_run_extends_with_more_steps() {
         serde_json::from_slice(&std::fs::read(run.join("train.json")).unwrap()).unwrap();
     assert_eq!(summary["env_steps"], 768);
 }
+
 #[test]
 fn bad_training_configs_are_refused_by_field() {
     let dir = tempfile::tempdir().unwrap();
