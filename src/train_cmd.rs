@@ -15,6 +15,11 @@ pub struct TrainArgs {
     /// Initial weights, e.g. a pretraining run's `checkpoint` folder.
     #[arg(long)]
     pub init: Option<PathBuf>,
+    /// Also continue the Adam moments saved with `--init` (a PPO or pretraining
+    /// checkpoint): the fine-tune then starts without the optimiser's restart,
+    /// whose first steps move every parameter by about the learning rate.
+    #[arg(long, requires = "init")]
+    pub init_optimizer: bool,
     /// Environment steps (overrides the config's `total_steps`).
     #[arg(long)]
     pub steps: Option<u64>,
@@ -24,13 +29,17 @@ pub struct TrainArgs {
     /// Overrides the config's `model`.
     #[arg(long)]
     pub model: Option<String>,
+    /// Overrides one config field, KEY=VALUE with a dotted key and a TOML
+    /// value (`--set ppo.lr=3e-5 --set env.drift.drift_m=[-0.05,0.2]`).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
     /// Continue the run in `--out` from its last checkpoint.
     #[arg(long)]
     pub resume: bool,
 }
 
 pub fn run(a: TrainArgs) -> Result<()> {
-    let mut cfg = TrainConfig::load(&a.config)?;
+    let mut cfg = TrainConfig::load_with(&a.config, &a.sets)?;
     if let Some(s) = a.steps {
         cfg.total_steps = s;
     }
@@ -45,6 +54,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         &TrainOptions {
             out: a.out.clone(),
             init: a.init,
+            init_optimizer: a.init_optimizer,
             resume: a.resume,
             progress: true,
         },

@@ -180,6 +180,70 @@ fn a_finished_run_extends_with_more_steps() {
     assert_eq!(summary["env_steps"], 768);
 }
 
+/// Adam's step count saved in a run's checkpoint.
+fn optimizer_step(run: &Path) -> f32 {
+    let t = candle_core::safetensors::load(
+        run.join("checkpoint/optimizer.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    t["step"].to_vec1::<f32>().unwrap()[0]
+}
+
+#[test]
+fn a_fine_tune_continues_its_inits_optimiser_when_asked() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "model = \"embclip\"\nseed = 2\ntotal_steps = 128\n\
+         [env]\nfamily = \"particle\"\ntask = \"point_nav\"\n\
+         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 2\nlr = 1e-3\n\
+         [model_config]\nbelief = 16\nvisual_features = 16\n",
+    )
+    .unwrap();
+    let a = dir.path().join("a");
+    ok(train(&cfg, &a, &[]));
+    let init = a.join("checkpoint");
+    let init = init.to_str().unwrap();
+    let steps = optimizer_step(&a);
+    assert!(steps > 0.0);
+
+    let kept = dir.path().join("kept");
+    ok(train(&cfg, &kept, &["--init", init, "--init-optimizer"]));
+    assert_eq!(optimizer_step(&kept), 2.0 * steps, "the step count went on");
+    let fresh = dir.path().join("fresh");
+    ok(train(&cfg, &fresh, &["--init", init]));
+    assert_eq!(
+        optimizer_step(&fresh),
+        steps,
+        "a plain --init restarts Adam"
+    );
+    assert_ne!(
+        metrics(&kept)[0]["approx_kl"],
+        metrics(&fresh)[0]["approx_kl"],
+        "the moments changed the first update"
+    );
+
+    let o = train(&cfg, &dir.path().join("x"), &["--init-optimizer"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--init"));
+    // A folder of weights without Adam's state is refused naming the file.
+    let bare = dir.path().join("bare");
+    std::fs::create_dir(&bare).unwrap();
+    for f in ["model.safetensors", "model.json"] {
+        std::fs::copy(a.join("checkpoint").join(f), bare.join(f)).unwrap();
+    }
+    let o = train(
+        &cfg,
+        &dir.path().join("y"),
+        &["--init", bare.to_str().unwrap(), "--init-optimizer"],
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("bare/optimizer.safetensors"), "{err}");
+}
+
 #[test]
 fn bad_training_configs_are_refused_by_field() {
     let dir = tempfile::tempdir().unwrap();

@@ -265,6 +265,7 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
                         &train::ppo::TrainOptions {
                             out: run_dir.clone(),
                             init: init.clone().filter(|_| !resume),
+                            init_optimizer: false,
                             resume,
                             progress: o.progress,
                         },

@@ -240,6 +240,7 @@ fn train_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
         &train::ppo::TrainOptions {
             out: run,
             init: (!resume).then(|| o.out.join("pretrain/checkpoint")),
+            init_optimizer: false,
             resume,
             progress: o.progress,
         },

@@ -118,6 +118,42 @@ impl Adam {
         self.step = step.to_vec1::<f32>()?[0] as u64;
         Ok(())
     }
+
+    /// Continues another run's moments and step count (a fine-tune that keeps
+    /// Adam's state). Fresh moments would make the first steps move every
+    /// parameter by about `lr` whatever its gradient; with this the fine-tune
+    /// starts where the other run's optimiser stood. Every parameter must find
+    /// its moments with its shape: a partly fresh state under the restored
+    /// step count would mis-correct the bias of the fresh ones.
+    pub fn continue_from(&mut self, path: &Path) -> Result<()> {
+        let map = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+            .with_context(|| format!("loading {}", path.display()))?;
+        for (i, (name, var)) in self.vars.iter().enumerate() {
+            for (key, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
+                let k = format!("{key}.{name}");
+                let t = map.get(&k).with_context(|| {
+                    format!(
+                        "{}: no moments for parameter {name} (the other run's optimiser must cover this model's parameters)",
+                        path.display()
+                    )
+                })?;
+                if t.dims() != var.dims() {
+                    anyhow::bail!(
+                        "{}: {k} has shape {:?}, parameter {name} has {:?}",
+                        path.display(),
+                        t.dims(),
+                        var.dims()
+                    );
+                }
+                *slot = t.clone();
+            }
+        }
+        let step = map
+            .get("step")
+            .with_context(|| format!("{}: no step", path.display()))?;
+        self.step = step.to_vec1::<f32>()?[0] as u64;
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -221,5 +257,57 @@ mod tests {
             loss(&vm_c).to_scalar::<f32>().unwrap(),
             loss(&vm_d).to_scalar::<f32>().unwrap()
         );
+    }
+
+    #[test]
+    fn continues_another_runs_moments_or_names_what_is_missing() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("opt.safetensors");
+        let (vm, _) = problem(0);
+        let mut a = Adam::new(&vm, 0.05).unwrap();
+        for _ in 0..4 {
+            a.step(&loss(&vm).backward().unwrap()).unwrap();
+        }
+        a.save(&path).unwrap();
+
+        let (vm_b, _) = problem(1);
+        let mut b = Adam::new(&vm_b, 0.05).unwrap();
+        b.continue_from(&path).unwrap();
+        assert_eq!(b.step, 4);
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(flat(&b.m[0]), flat(&a.m[0]));
+        assert_eq!(flat(&b.v[0]), flat(&a.v[0]));
+        assert!(flat(&b.v[0]).iter().any(|&x| x > 0.0), "the premise");
+
+        // A parameter the file does not know is refused by name.
+        let (vm_c, _) = problem(2);
+        vm_c.get(
+            (2,),
+            "extra",
+            candle_nn::Init::Const(0.0),
+            DType::F32,
+            &Device::Cpu,
+        )
+        .unwrap();
+        let mut c = Adam::new(&vm_c, 0.05).unwrap();
+        let err = format!("{:#}", c.continue_from(&path).unwrap_err());
+        assert!(
+            err.contains("extra") && err.contains("opt.safetensors"),
+            "{err}"
+        );
+
+        // So is one whose shape differs.
+        let (vm_d, _) = crate::nn::seeded_var_builder(3, &Device::Cpu);
+        vm_d.get(
+            (2, 2),
+            "w",
+            candle_nn::Init::Const(0.0),
+            DType::F32,
+            &Device::Cpu,
+        )
+        .unwrap();
+        let mut d = Adam::new(&vm_d, 0.05).unwrap();
+        let err = format!("{:#}", d.continue_from(&path).unwrap_err());
+        assert!(err.contains("shape"), "{err}");
     }
 }

@@ -126,18 +126,65 @@ pub struct TrainConfig {
     pub model_config: Option<toml::Table>,
 }
 
+/// One `--set KEY=VALUE` into the config's table.
+fn apply_set(table: &mut toml::Table, set: &str) -> Result<()> {
+    let Some((key, value)) = set.split_once('=') else {
+        bail!("--set {set:?}: expected KEY=VALUE, e.g. ppo.lr=3e-5");
+    };
+    let value = value.trim();
+    let value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_string()));
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        bail!("--set {set:?}: {key:?} is not a dotted field path");
+    }
+    let (last, parents) = parts.split_last().unwrap();
+    let mut at = table;
+    for (i, p) in parents.iter().enumerate() {
+        let entry = at
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        let Some(t) = entry.as_table_mut() else {
+            bail!("--set {set:?}: {} is not a table", parts[..=i].join("."));
+        };
+        at = t;
+    }
+    at.insert(last.to_string(), value);
+    Ok(())
+}
+
 fn default_checkpoint_every() -> u64 {
     10
 }
 
 impl TrainConfig {
     pub fn load(path: &Path) -> Result<TrainConfig> {
-        let text =
+        Self::load_with(path, &[])
+    }
+
+    /// `load` with command-line overrides `KEY=VALUE`, the key a dotted path
+    /// (`ppo.lr=3e-5`, `env.drift.drift_m=[-0.05, 0.2]`) and the value TOML
+    /// (a bare word is taken as a string); the result is checked like a file.
+    pub fn load_with(path: &Path, sets: &[String]) -> Result<TrainConfig> {
+        let mut text =
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let cfg: TrainConfig = toml::from_str(&text)
-            .with_context(|| format!("{}: invalid training config", path.display()))?;
+        let what = if sets.is_empty() {
+            path.display().to_string()
+        } else {
+            let mut table: toml::Table = toml::from_str(&text)
+                .with_context(|| format!("{}: invalid training config", path.display()))?;
+            for set in sets {
+                apply_set(&mut table, set)?;
+            }
+            text = toml::to_string(&table)?;
+            format!("{} with --set {}", path.display(), sets.join(" --set "))
+        };
+        let cfg: TrainConfig =
+            toml::from_str(&text).with_context(|| format!("{what}: invalid training config"))?;
         cfg.validate()
-            .with_context(|| format!("{}: invalid training config", path.display()))?;
+            .with_context(|| format!("{what}: invalid training config"))?;
         Ok(cfg)
     }
 
@@ -323,6 +370,50 @@ mod tests {
             }
         }
         assert!(n >= 5, "only {n} training configs found");
+    }
+
+    #[test]
+    fn set_overrides_any_field_and_names_a_bad_one() {
+        let p = Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../assets/configs/train_pointnav.toml"
+        ));
+        let sets = |s: &[&str]| s.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+        let cfg = TrainConfig::load_with(
+            p,
+            &sets(&[
+                "ppo.lr=3e-5",
+                "env.drift.drift_m = [-0.05, 0.2]",
+                "model_config.initial_embeddings=learned",
+            ]),
+        )
+        .unwrap();
+        assert_eq!(cfg.ppo.lr, 3e-5);
+        let EnvSection::Nav { drift, .. } = &cfg.env else {
+            panic!("a nav config")
+        };
+        assert_eq!(drift.drift_m, (-0.05, 0.2));
+        assert_eq!(
+            cfg.model_config.as_ref().unwrap()["initial_embeddings"].as_str(),
+            Some("learned")
+        );
+        let plain = TrainConfig::load(p).unwrap();
+        assert_eq!(cfg.ppo.epochs, plain.ppo.epochs, "the rest is the file's");
+
+        for (set, says) in [
+            ("ppo.lrr=1", "lrr"),
+            ("ppo.lr=fast", "fast"),
+            ("ppo.lr", "KEY=VALUE"),
+            ("seed.x=1", "seed is not a table"),
+            ("ppo..lr=1", "dotted"),
+            ("ppo.lr=-1", "ppo.lr"),
+        ] {
+            let err = format!(
+                "{:#}",
+                TrainConfig::load_with(p, &sets(&[set])).unwrap_err()
+            );
+            assert!(err.contains(says), "{set}: {err}");
+        }
     }
 
     #[test]

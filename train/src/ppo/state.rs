@@ -31,6 +31,11 @@ pub struct TrainState {
     pub config: super::TrainConfig,
 }
 
+/// Where a checkpoint folder keeps Adam's state.
+pub fn optimizer_path(checkpoint: &Path) -> PathBuf {
+    checkpoint.join(OPTIMIZER)
+}
+
 pub fn checkpoint_dir(run: &Path) -> PathBuf {
     run.join("checkpoint")
 }
@@ -97,7 +102,7 @@ pub fn load(
 ) -> Result<Restored> {
     checkpoint::read_meta(dir, model)?;
     checkpoint::load_weights(dir, varmap)?;
-    opt.load(&dir.join(OPTIMIZER))?;
+    opt.load(&optimizer_path(dir))?;
     let p = dir.join(STATE);
     let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
     let state: TrainState =

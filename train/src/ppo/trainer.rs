@@ -28,6 +28,9 @@ pub struct TrainOptions {
     /// Start from these weights (e.g. a pretraining run's checkpoint):
     /// every parameter with the same name and shape is loaded.
     pub init: Option<PathBuf>,
+    /// Also continue the Adam moments saved with `init` (a fine-tune
+    /// without the optimiser's restart); needs `init`.
+    pub init_optimizer: bool,
     /// Continue `out`'s checkpoint.
     pub resume: bool,
     pub progress: bool,
@@ -107,6 +110,18 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             if let Some(init) = &opts.init {
                 let n = load_matching(init, &varmap, &dev)?;
                 log::info!("initialised {n} parameters from {}", init.display());
+            }
+            if opts.init_optimizer {
+                let Some(init) = &opts.init else {
+                    bail!("--init-optimizer needs --init (the run whose optimiser to continue)");
+                };
+                opt.continue_from(&state::optimizer_path(init))
+                    .context("--init-optimizer")?;
+                log::info!(
+                    "continuing Adam's moments of {} at its step {}",
+                    init.display(),
+                    opt.step
+                );
             }
             (None, 0)
         }
