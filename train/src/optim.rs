@@ -100,43 +100,20 @@ impl Adam {
         std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))
     }
 
+    /// Moments and step count from `save`'s file: this run's own (a resume)
+    /// or another's (a fine-tune that keeps Adam's state, where fresh moments
+    /// would move every parameter by about `lr` in the first steps, whatever
+    /// its gradient). Every parameter must find its moments with its shape:
+    /// fresh moments under a restored step count would get the wrong bias
+    /// correction.
     pub fn load(&mut self, path: &Path) -> Result<()> {
         let map = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
             .with_context(|| format!("loading {}", path.display()))?;
-        for (i, (name, _)) in self.vars.iter().enumerate() {
-            let get = |k: String| {
-                map.get(&k)
-                    .cloned()
-                    .with_context(|| format!("{}: no tensor {k}", path.display()))
-            };
-            self.m[i] = get(format!("m.{name}"))?;
-            self.v[i] = get(format!("v.{name}"))?;
-        }
-        let step = map
-            .get("step")
-            .with_context(|| format!("{}: no step", path.display()))?;
-        self.step = step.to_vec1::<f32>()?[0] as u64;
-        Ok(())
-    }
-
-    /// Continues another run's moments and step count (a fine-tune that keeps
-    /// Adam's state). Fresh moments would make the first steps move every
-    /// parameter by about `lr` whatever its gradient; with this the fine-tune
-    /// starts where the other run's optimiser stood. Every parameter must find
-    /// its moments with its shape: a partly fresh state under the restored
-    /// step count would mis-correct the bias of the fresh ones.
-    pub fn continue_from(&mut self, path: &Path) -> Result<()> {
-        let map = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
-            .with_context(|| format!("loading {}", path.display()))?;
         for (i, (name, var)) in self.vars.iter().enumerate() {
-            for (key, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
-                let k = format!("{key}.{name}");
-                let t = map.get(&k).with_context(|| {
-                    format!(
-                        "{}: no moments for parameter {name} (the other run's optimiser must cover this model's parameters)",
-                        path.display()
-                    )
-                })?;
+            let get = |k: String| {
+                let t = map
+                    .get(&k)
+                    .with_context(|| format!("{}: no tensor {k}", path.display()))?;
                 if t.dims() != var.dims() {
                     anyhow::bail!(
                         "{}: {k} has shape {:?}, parameter {name} has {:?}",
@@ -145,8 +122,10 @@ impl Adam {
                         var.dims()
                     );
                 }
-                *slot = t.clone();
-            }
+                Ok(t.clone())
+            };
+            self.m[i] = get(format!("m.{name}"))?;
+            self.v[i] = get(format!("v.{name}"))?;
         }
         let step = map
             .get("step")
@@ -260,7 +239,7 @@ mod tests {
     }
 
     #[test]
-    fn continues_another_runs_moments_or_names_what_is_missing() {
+    fn loads_another_runs_moments_or_names_what_is_missing() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("opt.safetensors");
         let (vm, _) = problem(0);
@@ -272,7 +251,7 @@ mod tests {
 
         let (vm_b, _) = problem(1);
         let mut b = Adam::new(&vm_b, 0.05).unwrap();
-        b.continue_from(&path).unwrap();
+        b.load(&path).unwrap();
         assert_eq!(b.step, 4);
         let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(flat(&b.m[0]), flat(&a.m[0]));
@@ -290,7 +269,7 @@ mod tests {
         )
         .unwrap();
         let mut c = Adam::new(&vm_c, 0.05).unwrap();
-        let err = format!("{:#}", c.continue_from(&path).unwrap_err());
+        let err = format!("{:#}", c.load(&path).unwrap_err());
         assert!(
             err.contains("extra") && err.contains("opt.safetensors"),
             "{err}"
@@ -307,7 +286,7 @@ mod tests {
         )
         .unwrap();
         let mut d = Adam::new(&vm_d, 0.05).unwrap();
-        let err = format!("{:#}", d.continue_from(&path).unwrap_err());
+        let err = format!("{:#}", d.load(&path).unwrap_err());
         assert!(err.contains("shape"), "{err}");
     }
 }

@@ -115,7 +115,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 let Some(init) = &opts.init else {
                     bail!("--init-optimizer needs --init (the run whose optimiser to continue)");
                 };
-                opt.continue_from(&state::optimizer_path(init))
+                opt.load(&state::optimizer_path(init))
                     .context("--init-optimizer")?;
                 log::info!(
                     "continuing Adam's moments of {} at its step {}",
