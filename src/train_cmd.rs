@@ -15,8 +15,8 @@ pub struct TrainArgs {
     /// Initial weights, e.g. a pretraining run's `checkpoint` folder.
     #[arg(long)]
     pub init: Option<PathBuf>,
-    /// Also continue the Adam moments saved with `--init` (a PPO or pretraining
-    /// checkpoint): the fine-tune then starts without the optimiser's restart,
+    /// Also continue the Adam moments saved with `--init` (a checkpoint of the
+    /// same model): the fine-tune then starts without the optimiser's restart,
     /// whose first steps move every parameter by about the learning rate.
     #[arg(long, requires = "init")]
     pub init_optimizer: bool,

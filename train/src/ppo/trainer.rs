@@ -115,8 +115,9 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 let Some(init) = &opts.init else {
                     bail!("--init-optimizer needs --init (the run whose optimiser to continue)");
                 };
-                opt.load(&state::optimizer_path(init))
-                    .context("--init-optimizer")?;
+                opt.load(&state::optimizer_path(init)).context(
+                    "--init-optimizer: the init's Adam state must cover every trained parameter (a run of the same model); without the flag Adam starts fresh",
+                )?;
                 log::info!(
                     "continuing Adam's moments of {} at its step {}",
                     init.display(),
