@@ -258,35 +258,29 @@ mod tests {
         assert_eq!(flat(&b.v[0]), flat(&a.v[0]));
         assert!(flat(&b.v[0]).iter().any(|&x| x > 0.0), "the premise");
 
-        // A parameter the file does not know is refused by name.
-        let (vm_c, _) = problem(2);
-        vm_c.get(
-            (2,),
-            "extra",
-            candle_nn::Init::Const(0.0),
-            DType::F32,
-            &Device::Cpu,
-        )
-        .unwrap();
-        let mut c = Adam::new(&vm_c, 0.05).unwrap();
-        let err = format!("{:#}", c.load(&path).unwrap_err());
-        assert!(
-            err.contains("extra") && err.contains("opt.safetensors"),
-            "{err}"
-        );
-
-        // So is one whose shape differs.
-        let (vm_d, _) = crate::nn::seeded_var_builder(3, &Device::Cpu);
-        vm_d.get(
-            (2, 2),
-            "w",
-            candle_nn::Init::Const(0.0),
-            DType::F32,
-            &Device::Cpu,
-        )
-        .unwrap();
-        let mut d = Adam::new(&vm_d, 0.05).unwrap();
-        let err = format!("{:#}", d.load(&path).unwrap_err());
-        assert!(err.contains("shape"), "{err}");
+        // A parameter the file does not know, and one whose shape differs,
+        // are refused naming the file.
+        for (vars, says) in [
+            (&[("w", &[3usize, 2][..]), ("extra", &[2][..])][..], "extra"),
+            (&[("w", &[2, 2][..])][..], "shape"),
+        ] {
+            let (vm, _) = crate::nn::seeded_var_builder(2, &Device::Cpu);
+            for (name, shape) in vars {
+                vm.get(
+                    *shape,
+                    name,
+                    candle_nn::Init::Const(0.0),
+                    DType::F32,
+                    &Device::Cpu,
+                )
+                .unwrap();
+            }
+            let mut opt = Adam::new(&vm, 0.05).unwrap();
+            let err = format!("{:#}", opt.load(&path).unwrap_err());
+            assert!(
+                err.contains(says) && err.contains("opt.safetensors"),
+                "{err}"
+            );
+        }
     }
 }
