@@ -128,11 +128,44 @@ fn killed_visual_run_resumes_to_identical_weights_and_metrics() {
              [env]\nfamily = \"nav\"\nscenes = \"{root}/assets/scenes/val\"\ntask = \"pointnav\"\n\
              [env.rules]\nmax_steps = 20\n\
              [env.camera]\nwidth = 40\nheight = 40\n\
-             [ppo]\nnum_envs = 3\nrollout = 8\nepochs = 1\n\
+             [ppo]\nnum_envs = 3\nrollout = 8\nepochs = 1\nimitation_coef = 0.5\nimitation_steps = 96\n\
              [model_config]\nconv_channels = [4, 4, 4]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\nforward_hidden = 8\n"
         ),
         8,
     );
+}
+
+/// With `ppo.imitation_coef` the policy learns the expert's actions on its
+/// own states (the cross-entropy falls) while β decays as configured.
+#[test]
+fn imitation_of_the_expert_is_learned_and_its_weight_decays() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "model = \"embclip\"\nseed = 2\ntotal_steps = 6144\ncheckpoint_every = 100\n\
+         [env]\nfamily = \"particle\"\ntask = \"point_nav\"\n\
+         [ppo]\nnum_envs = 8\nrollout = 32\nepochs = 4\nminibatches = 2\nlr = 1e-3\n\
+         imitation_coef = 1.0\nimitation_steps = 6144\n",
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    ok(train(&cfg, &run, &[]));
+    let m = metrics(&run);
+    assert_eq!(m.len(), 24);
+    let f = |i: usize, k: &str| m[i][k].as_f64().unwrap();
+    // β = 1 - steps before the update / 6144, 256 steps per update.
+    for (i, want) in [(0, 1.0), (12, 0.5), (23, 1.0 / 24.0)] {
+        assert!(
+            (f(i, "imitation_coef") - want).abs() < 1e-6,
+            "update {i}: {:?}",
+            m[i]
+        );
+    }
+    let first = f(0, "imitation_loss");
+    let last = (21..24).map(|i| f(i, "imitation_loss")).sum::<f64>() / 3.0;
+    eprintln!("imitation loss {first:.3} -> {last:.3}");
+    assert!(last < 0.65 * first, "{first} -> {last}");
 }
 
 /// A finished run resumed with a larger `--steps` goes on from its last
@@ -253,6 +286,8 @@ fn bad_training_configs_are_refused_by_field() {
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nlr = -1.0\n", "ppo.lr"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[model_config]\nbeleif = 3\n", "model_config.beleif"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nnum_env = 3\n", "num_env"),
+        ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nimitation_coef = -1.0\n", "ppo.imitation_coef"),
+        ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"object_push\"\n[ppo]\nimitation_coef = 1.0\n", "ppo.imitation_coef: particle"),
     ];
     for (i, (text, field)) in cases.iter().enumerate() {
         let cfg = dir.path().join(format!("c{i}.toml"));

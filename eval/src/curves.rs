@@ -14,7 +14,7 @@ type Curve = (
     fn(&UpdateLog) -> Option<f32>,
 );
 
-const CURVES: [Curve; 10] = [
+const CURVES: [Curve; 11] = [
     (
         "success_rate",
         "Success rate (last 100 episodes)",
@@ -42,6 +42,12 @@ const CURVES: [Curve; 10] = [
         "Model-specific loss (RMA stage 2: latent MSE)",
         "loss",
         |l| l.model_loss,
+    ),
+    (
+        "imitation_loss",
+        "Imitation loss (cross-entropy to the expert's action)",
+        "nats",
+        |l| l.imitation_loss,
     ),
 ];
 
@@ -126,6 +132,8 @@ mod tests {
             entropy: 1.0,
             forward_loss: None,
             model_loss: None,
+            imitation_loss: None,
+            imitation_coef: None,
             approx_kl: 0.01,
             clip_fraction: 0.1,
             grad_norm: 0.5,

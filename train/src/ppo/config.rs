@@ -34,6 +34,24 @@ pub struct PpoConfig {
     /// α of `L = L_PPO + α L_forward` (models without a forward head ignore it).
     pub forward_coef: f32,
     pub normalize_advantages: bool,
+    /// β of an auxiliary imitation term `β · CE(π(·|s), a*)` against the
+    /// drift-aware expert's action a* in the states the policy visits
+    /// (on-policy distillation, "kickstarting": Schmitt et al. 2018; AllenAct's
+    /// expert-action imitation). Not the paper's protocol, which is 0 (off).
+    pub imitation_coef: f32,
+    /// β decays linearly to 0 over this many env steps (0: constant β).
+    pub imitation_steps: u64,
+}
+
+impl PpoConfig {
+    /// β of the imitation term after `env_steps` steps of training.
+    pub fn imitation_at(&self, env_steps: u64) -> f32 {
+        if self.imitation_steps == 0 {
+            return self.imitation_coef;
+        }
+        let left = 1.0 - env_steps as f64 / self.imitation_steps as f64;
+        self.imitation_coef * left.max(0.0) as f32
+    }
 }
 
 impl Default for PpoConfig {
@@ -53,6 +71,8 @@ impl Default for PpoConfig {
             max_grad_norm: 0.5,
             forward_coef: 1.0,
             normalize_advantages: true,
+            imitation_coef: 0.0,
+            imitation_steps: 0,
         }
     }
 }
@@ -233,6 +253,7 @@ impl TrainConfig {
             ("ppo.value_coef", p.value_coef),
             ("ppo.entropy_coef", p.entropy_coef),
             ("ppo.forward_coef", p.forward_coef),
+            ("ppo.imitation_coef", p.imitation_coef),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 bail!("{name} must be finite and >= 0, got {v}");
@@ -249,9 +270,17 @@ impl TrainConfig {
         }
         match &self.env {
             EnvSection::Particle {
-                config, drift_deg, ..
+                config,
+                drift_deg,
+                task,
             } => {
                 config.validate()?;
+                if p.imitation_coef > 0.0 && *task != ParticleTask::PointNav {
+                    bail!(
+                        "ppo.imitation_coef: particle {} has no memoryless expert to imitate; only pointnav does",
+                        task.name()
+                    );
+                }
                 if !(drift_deg.0.is_finite()
                     && drift_deg.1.is_finite()
                     && drift_deg.0 <= drift_deg.1)
@@ -414,6 +443,23 @@ mod tests {
             );
             assert!(err.contains(says), "{set}: {err}");
         }
+    }
+
+    #[test]
+    fn imitation_weight_decays_linearly_to_zero_or_stays() {
+        let p = PpoConfig {
+            imitation_coef: 2.0,
+            imitation_steps: 100,
+            ..Default::default()
+        };
+        let at: Vec<f32> = [0, 25, 100, 150].map(|s| p.imitation_at(s)).into();
+        assert_eq!(at, [2.0, 1.5, 0.0, 0.0]);
+        let constant = PpoConfig {
+            imitation_steps: 0,
+            ..p
+        };
+        assert_eq!(constant.imitation_at(1_000_000), 2.0);
+        assert_eq!(PpoConfig::default().imitation_at(0), 0.0, "off by default");
     }
 
     #[test]

@@ -63,6 +63,9 @@ pub trait TrainEnvs {
     fn observe(&self, cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors>;
     fn step(&mut self, actions: &[usize]) -> Result<EnvStep>;
     fn snapshot(&self) -> EnvSnapshot;
+    /// The drift-aware expert's action in every env now (the teacher of
+    /// `PpoConfig::imitation_coef`); an error where the task has none.
+    fn expert_actions(&self) -> Result<Vec<u32>>;
 }
 
 /// Builds the run's envs, fresh (`None`) or from a snapshot.
@@ -239,6 +242,30 @@ impl TrainEnvs for ParticleEnvs {
             }
         }
         Ok(out)
+    }
+    fn expert_actions(&self) -> Result<Vec<u32>> {
+        if self.task != ParticleTask::PointNav {
+            // The scripted pusher keeps a hysteresis bit per episode that a
+            // resumed run could not restore; only PointNav's expert is memoryless.
+            bail!(
+                "ppo.imitation_coef: particle {} has no memoryless expert; only pointnav does",
+                self.task.name()
+            );
+        }
+        let d = self.task.obs_dim();
+        Ok(self
+            .envs
+            .iter()
+            .enumerate()
+            .map(|(i, e)| {
+                let obs = &self.obs[i * d..(i + 1) * d];
+                render::envs::particle::scripted::pointnav_action(
+                    obs,
+                    e.spec().drift_deg,
+                    e.config(),
+                ) as u32
+            })
+            .collect())
     }
     fn snapshot(&self) -> EnvSnapshot {
         EnvSnapshot::Particle {
@@ -472,6 +499,15 @@ impl TrainEnvs for NavEnvs {
             self.obs[i] = s.obs;
         }
         Ok(out)
+    }
+    fn expert_actions(&self) -> Result<Vec<u32>> {
+        self.env
+            .sims()
+            .map(|s| {
+                let s = s.ok_or_else(|| ran_dry(&self.failure))?;
+                Ok(render::tasks::oracle::oracle_action(s) as u32)
+            })
+            .collect()
     }
     fn snapshot(&self) -> EnvSnapshot {
         let slots: Vec<(EpisodeSpec, Vec<usize>)> = self

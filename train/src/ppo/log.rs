@@ -34,6 +34,11 @@ pub struct UpdateLog {
     /// A model's own loss (RMA stage 2's latent regression).
     #[serde(default)]
     pub model_loss: Option<f32>,
+    /// The imitation term and its β this update (where imitation is on).
+    #[serde(default)]
+    pub imitation_loss: Option<f32>,
+    #[serde(default)]
+    pub imitation_coef: Option<f32>,
     pub approx_kl: f32,
     pub clip_fraction: f32,
     pub grad_norm: f32,
@@ -44,32 +49,29 @@ pub struct UpdateLog {
 #[derive(Default)]
 pub struct Accum {
     n: f32,
-    sums: [f32; 5],
+    sums: [f32; 6],
     fwd: bool,
     extra: bool,
+    imitation: Option<f32>,
     kl: f32,
     clip: f32,
     norm: f32,
 }
 
 impl Accum {
-    pub fn add(
-        &mut self,
-        s: &[(&str, f32); 5],
-        fwd: bool,
-        extra: bool,
-        kl: f32,
-        clip: f32,
-        norm: f64,
-    ) {
-        self.extra |= extra;
+    /// One minibatch's losses; `beta` is the imitation β it was weighted by.
+    pub fn add(&mut self, mb: &super::trainer::MinibatchLoss, beta: f32, norm: f64) {
+        self.extra |= mb.extra;
+        self.fwd |= mb.forward;
+        if mb.imitation {
+            self.imitation = Some(beta);
+        }
         self.n += 1.0;
-        for (i, (_, v)) in s.iter().enumerate() {
+        for (i, (_, v)) in mb.scalars.iter().enumerate() {
             self.sums[i] += v;
         }
-        self.fwd |= fwd;
-        self.kl += kl;
-        self.clip += clip;
+        self.kl += mb.ppo.approx_kl;
+        self.clip += mb.ppo.clip_fraction;
         self.norm += norm as f32;
     }
 
@@ -103,6 +105,8 @@ impl Accum {
             entropy: self.sums[2] / n,
             forward_loss: self.fwd.then(|| self.sums[3] / n),
             model_loss: self.extra.then(|| self.sums[4] / n),
+            imitation_loss: self.imitation.map(|_| self.sums[5] / n),
+            imitation_coef: self.imitation,
             approx_kl: self.kl / n,
             clip_fraction: self.clip / n,
             grad_norm: self.norm / n,

@@ -73,6 +73,15 @@ pub fn normalize(adv: &[f32]) -> Vec<f32> {
         .collect()
 }
 
+/// The imitation term: `-mean log π(a*|s)` of the expert's actions
+/// `expert` `[N]` u32 under `logits` `[N, A]` (cross-entropy to a one-hot
+/// teacher, as kickstarting and AllenAct's imitation loss write it).
+pub fn imitation_loss(logits: &Tensor, expert: &Tensor) -> Result<Tensor> {
+    let logp_all = log_softmax(logits, D::Minus1)?;
+    let onehot = crate::models::impact::one_hot(expert, logits.dim(1)?, logp_all.dtype())?;
+    (&logp_all * &onehot)?.sum(1)?.neg()?.mean_all()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -131,5 +140,32 @@ mod tests {
         let m: f32 = a.iter().sum::<f32>() / 4.0;
         let v: f32 = a.iter().map(|x| (x - m).powi(2)).sum::<f32>() / 3.0;
         assert!(m.abs() < 1e-6 && (v - 1.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn imitation_is_the_experts_mean_negative_log_probability() {
+        let dev = Device::Cpu;
+        // Row 0: p = (1/4, 3/4), expert 0; row 1: p = (1/2, 1/2), expert 1.
+        let logits = Tensor::new(&[[0.0f32, 3f32.ln()], [0.0, 0.0]], &dev).unwrap();
+        let expert = Tensor::new(&[0u32, 1], &dev).unwrap();
+        let got = imitation_loss(&logits, &expert)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let want = -(0.25f32.ln() + 0.5f32.ln()) / 2.0;
+        assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        // Its gradient pushes the expert's logit up: p - onehot.
+        let v = candle_core::Var::from_tensor(&logits).unwrap();
+        let g = imitation_loss(v.as_tensor(), &expert)
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g = g.get(v.as_tensor()).unwrap().to_vec2::<f32>().unwrap();
+        let want = [[(0.25 - 1.0) / 2.0, 0.75 / 2.0], [0.25, (0.5 - 1.0) / 2.0]];
+        for (r, w) in g.iter().zip(want) {
+            for (a, b) in r.iter().zip(w) {
+                assert!((a - b).abs() < 1e-6, "{g:?}");
+            }
+        }
     }
 }

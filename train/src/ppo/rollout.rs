@@ -31,6 +31,8 @@ pub struct Rollout {
     /// Forward-loss targets `[T·N·k]` and mask `[T·N]`.
     pub targets: Vec<f32>,
     pub target_mask: Vec<f32>,
+    /// The expert's action per row, where the update imitates it.
+    pub expert: Option<Vec<u32>>,
     /// The recurrent state before step 0.
     pub init: RecState,
     /// V of the observation after the last step (0 where that starts an episode).
@@ -62,7 +64,8 @@ pub fn sample_actions(logits: &Tensor, rng: &mut impl Rng) -> Result<(Vec<u32>, 
 }
 
 /// Steps `envs` T times with `policy`. `state` and `next_start` carry over
-/// from one rollout to the next.
+/// from one rollout to the next. With `expert`, the expert's action in each
+/// visited state is recorded too (the policy still chooses what is done).
 #[allow(clippy::too_many_arguments)] // each is one piece of the loop's state
 pub fn collect(
     policy: &dyn Policy,
@@ -72,6 +75,7 @@ pub fn collect(
     state: &mut RecState,
     next_start: &mut Vec<f32>,
     rng: &mut impl Rng,
+    expert: bool,
     dev: &Device,
 ) -> Result<Rollout> {
     let n = envs.num_envs();
@@ -94,6 +98,7 @@ pub fn collect(
         dones: Vec::with_capacity(t_len * n),
         targets: Vec::with_capacity(t_len * n * envs.target_dim()),
         target_mask: Vec::with_capacity(t_len * n),
+        expert: expert.then(|| Vec::with_capacity(t_len * n)),
         init,
         last_values: Vec::new(),
         finished: Vec::new(),
@@ -107,6 +112,9 @@ pub fn collect(
         let (actions, logp) = sample_actions(&out.logits.detach(), rng)?;
         policy.record_actions(state, &Tensor::from_slice(&actions, n, dev)?)?;
         let acts: Vec<usize> = actions.iter().map(|&a| a as usize).collect();
+        if let Some(e) = &mut r.expert {
+            e.extend(envs.expert_actions()?);
+        }
         let step = envs.step(&acts)?;
         r.values.extend(out.value.detach().to_vec1::<f32>()?);
         r.actions.extend(actions);

@@ -170,6 +170,9 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             opt.lr = p.lr * (1.0 - update as f64 / num_updates as f64);
         }
 
+        // β of the imitation term at the start of this update (0: off).
+        let imitation = p.imitation_at(env_steps);
+
         // 1. Rollout.
         let ro = collect(
             policy.as_ref(),
@@ -179,6 +182,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             &mut rec,
             &mut next_start,
             &mut rng,
+            imitation > 0.0,
             &dev,
         )?;
         env_steps += per_update;
@@ -210,7 +214,17 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             let mut order: Vec<usize> = (0..n).collect();
             order.shuffle(&mut rng);
             for chunk in order.chunks(mb_envs) {
-                let mb = minibatch_loss(policy.as_ref(), &ro, &adv, &returns, chunk, p, k, &dev)?;
+                let mb = minibatch_loss(
+                    policy.as_ref(),
+                    &ro,
+                    &adv,
+                    &returns,
+                    chunk,
+                    p,
+                    imitation,
+                    k,
+                    &dev,
+                )?;
                 let scalars = mb.scalars;
                 for (name, v) in scalars {
                     if !v.is_finite() {
@@ -224,11 +238,10 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                         );
                     }
                 }
-                let (total, fwd, l) = (mb.total.clone(), mb.forward, &mb.ppo);
-                let mut grads = total.backward()?;
+                let mut grads = mb.total.backward()?;
                 let norm = nn::clip_grad_norm(&mut grads, &vars, p.max_grad_norm)?;
                 opt.step(&grads)?;
-                acc.add(&scalars, fwd, mb.extra, l.approx_kl, l.clip_fraction, norm);
+                acc.add(&mb, imitation, norm);
             }
         }
 
@@ -290,17 +303,20 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     Ok(summary)
 }
 
-/// One minibatch's loss: `L_clip + c_v L_value - c_e H + α L_forward`
-/// over the whole sequences of the envs `chunk`.
+/// One minibatch's loss: `L_clip + c_v L_value - c_e H + α L_forward
+/// + β L_imitation` over the whole sequences of the envs `chunk`.
 pub struct MinibatchLoss {
     pub total: Tensor,
     pub ppo: super::loss::PpoLoss,
     /// Whether a forward loss was part of `total`.
     pub forward: bool,
-    /// (name, value) of the policy, value, entropy and forward losses.
-    pub scalars: [(&'static str, f32); 5],
+    /// (name, value) of the policy, value, entropy, forward, model-specific
+    /// and imitation losses.
+    pub scalars: [(&'static str, f32); 6],
     /// Whether a model-specific loss was part of `total`.
     pub extra: bool,
+    /// Whether the imitation term was part of `total`.
+    pub imitation: bool,
 }
 
 #[allow(clippy::too_many_arguments)] // the update's inputs, each used once
@@ -311,6 +327,7 @@ pub fn minibatch_loss(
     returns: &[f32],
     chunk: &[usize],
     p: &super::PpoConfig,
+    imitation: f32,
     k: usize,
     dev: &Device,
 ) -> Result<MinibatchLoss> {
@@ -370,6 +387,17 @@ pub fn minibatch_loss(
         total = (total + (&f * p.forward_coef as f64)?)?;
         fwd = Some(f);
     }
+    // Imitation of the expert on the policy's own states (kickstarting).
+    let mut imit = None;
+    if imitation > 0.0 {
+        let Some(expert) = &ro.expert else {
+            bail!("imitation is on but the rollout recorded no expert actions");
+        };
+        let expert = Tensor::from_vec(pick_u32(expert, &rows), m, dev)?;
+        let i = super::loss::imitation_loss(&out.logits, &expert)?;
+        total = (total + (&i * imitation as f64)?)?;
+        imit = Some(i);
+    }
     // A model-specific term; a model that does not train on PPO (RMA's
     // second stage) optimises it alone.
     let extra = out.extra_loss.clone();
@@ -391,14 +419,23 @@ pub fn minibatch_loss(
             "model-specific",
             extra.as_ref().map_or(Ok(0.0), |f| f.to_scalar::<f32>())?,
         ),
+        (
+            "imitation",
+            imit.as_ref().map_or(Ok(0.0), |f| f.to_scalar::<f32>())?,
+        ),
     ];
     Ok(MinibatchLoss {
         total,
         ppo: l,
         forward: fwd.is_some(),
         extra: extra.is_some(),
+        imitation: imit.is_some(),
         scalars,
     })
+}
+
+fn pick_u32(v: &[u32], rows: &[u32]) -> Vec<u32> {
+    rows.iter().map(|&r| v[r as usize]).collect()
 }
 
 /// Loads every parameter of `dir`'s weights whose name and shape match a
@@ -495,6 +532,7 @@ mod tests {
                         &mut rec,
                         &mut starts,
                         &mut rng,
+                        false,
                         &dev,
                     )
                     .unwrap(),
@@ -510,8 +548,8 @@ mod tests {
                 0.99,
                 0.95,
             );
-            let mb =
-                minibatch_loss(policy.as_ref(), &ro, &adv, &ret, &[2, 0], &p, 4, &dev).unwrap();
+            let mb = minibatch_loss(policy.as_ref(), &ro, &adv, &ret, &[2, 0], &p, 0.0, 4, &dev)
+                .unwrap();
             let has_forward = !["embclip", "action-semantics", "rma"].contains(&name);
             assert_eq!(mb.forward, has_forward, "{name}");
             let grads = mb.total.backward().unwrap();
