@@ -275,11 +275,11 @@ impl TrainConfig {
                 task,
             } => {
                 config.validate()?;
-                if p.imitation_coef > 0.0 && *task != ParticleTask::PointNav {
-                    bail!(
-                        "ppo.imitation_coef: particle {} has no memoryless expert to imitate; only pointnav does",
-                        task.name()
-                    );
+                if let (true, Some(why)) = (
+                    p.imitation_coef > 0.0,
+                    super::envs::no_particle_expert(*task),
+                ) {
+                    bail!(why);
                 }
                 if !(drift_deg.0.is_finite()
                     && drift_deg.1.is_finite()

@@ -104,6 +104,18 @@ pub fn make_envs(
 
 // ---- particle -------------------------------------------------------------
 
+/// Why particle `task` has no expert to imitate, if it has none: the
+/// scripted pusher keeps a hysteresis bit per episode that a resumed run
+/// could not restore; only PointNav's expert is memoryless.
+pub fn no_particle_expert(task: ParticleTask) -> Option<String> {
+    (task != ParticleTask::PointNav).then(|| {
+        format!(
+            "ppo.imitation_coef: particle {} has no memoryless expert to imitate; only pointnav does",
+            task.name()
+        )
+    })
+}
+
 pub struct ParticleEnvs {
     task: ParticleTask,
     drift_deg: (f32, f32),
@@ -244,13 +256,8 @@ impl TrainEnvs for ParticleEnvs {
         Ok(out)
     }
     fn expert_actions(&self) -> Result<Vec<u32>> {
-        if self.task != ParticleTask::PointNav {
-            // The scripted pusher keeps a hysteresis bit per episode that a
-            // resumed run could not restore; only PointNav's expert is memoryless.
-            bail!(
-                "ppo.imitation_coef: particle {} has no memoryless expert; only pointnav does",
-                self.task.name()
-            );
+        if let Some(why) = no_particle_expert(self.task) {
+            bail!(why);
         }
         let d = self.task.obs_dim();
         Ok(self
