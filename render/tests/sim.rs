@@ -428,3 +428,43 @@ fn vec_env_matches_single_envs_and_resets_from_the_stream() {
     );
     assert!(vec.sims().all(|s| s.is_none()));
 }
+
+/// The imitation target's action sets: the oracle's own action always, a
+/// superset as the tolerance grows, and never an action whose plan loses
+/// ground; with no tolerance, (almost always) the oracle's action alone.
+#[test]
+fn oracle_action_sets_grow_with_tolerance_and_hold_the_oracles_action() {
+    use render::tasks::oracle::oracle_action_set;
+    let name = "train/house_1_002.glb";
+    let a = assets(name);
+    let cfg = Arc::new(TaskConfig::default());
+    let drift = DriftDist {
+        drift_m: (-0.05, 0.05),
+        drift_r: (-15.0, 15.0),
+        ..DriftDist::NONE
+    };
+    let (mut states, mut singletons) = (0, 0);
+    let mut sizes = [0usize; 4];
+    for spec in pointnav(&a, name, 8, 5, drift) {
+        let mut sim = NavSim::new(a.clone(), spec.clone(), cfg.clone()).unwrap();
+        while !sim.is_done() {
+            let act = oracle_action(&sim);
+            let sets = [0.0, 0.02, 0.05, 0.1].map(|t| oracle_action_set(&sim, t));
+            for w in sets.windows(2) {
+                assert_eq!(w[0] & w[1], w[0], "{}: not a superset", spec.id);
+            }
+            for (n, s) in sizes.iter_mut().zip(sets) {
+                assert!(s & (1 << act) != 0, "{}: oracle's action left out", spec.id);
+                *n += s.count_ones() as usize;
+            }
+            if act != END {
+                assert_eq!(sets[3] & (1 << END), 0, "{}: End in a ranked set", spec.id);
+            }
+            singletons += (sets[0] == 1 << act) as usize;
+            states += 1;
+            sim.step(act);
+        }
+    }
+    assert!(singletons * 10 >= states * 9, "{singletons}/{states}");
+    assert!(sizes[3] > sizes[0], "a 10 cm tolerance adds no action");
+}

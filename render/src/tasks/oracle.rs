@@ -76,17 +76,46 @@ fn is_move(a: usize) -> bool {
 
 /// The oracle's next action for the episode `sim` is running.
 pub fn oracle_action(sim: &NavSim) -> usize {
+    decide(sim).0
+}
+
+/// The oracle's action and, as a bitmask over action indices, every other
+/// first action whose short plan ends within `tolerance` metres (geodesic
+/// distance plus step cost) of the oracle's and still gains ground: the
+/// actions an imitator may pick without being wrong. Where the oracle does
+/// not rank actions (`End`, the ObjectNav approach, a detour) only its own
+/// action is in the set; `tolerance` 0 gives exactly `1 << oracle_action`
+/// up to exact ties.
+pub fn oracle_action_set(sim: &NavSim, tolerance: f32) -> u32 {
+    let (action, ranked) = decide(sim);
+    let mut set = 1u32 << action;
+    if let Some((reach, here)) = ranked {
+        let best = reach[action];
+        for (a, r) in reach.iter().enumerate() {
+            if *r <= best + tolerance && r - STEP_COST < here - 1e-3 {
+                set |= 1 << a;
+            }
+        }
+    }
+    set
+}
+
+/// The oracle's action and, where it ranked every non-`End` first action by
+/// the closest approach of its plan, those reaches and the distance now.
+fn decide(sim: &NavSim) -> (usize, Option<([f32; END], f32)>) {
     let field = sim.field();
     let pose = sim.pose;
     let here = field.at(pose.x, pose.z);
     match &sim.spec.goal {
-        Goal::Point { .. } if here <= 0.9 * sim.config().pointnav_success_distance => return END,
+        Goal::Point { .. } if here <= 0.9 * sim.config().pointnav_success_distance => {
+            return (END, None)
+        }
         Goal::Object { category }
             if sim.assets.distance_to_category(category, pose.x, pose.z)
                 <= 0.95 * sim.config().objectnav_success_distance =>
         {
             if sim.target_visible() {
-                return END;
+                return (END, None);
             }
             // In reach but not in view: turn towards the nearest instance.
             let target = sim
@@ -110,7 +139,7 @@ pub fn oracle_action(sim: &NavSim) -> usize {
                     .min_by(|&a, &b| err(a).total_cmp(&err(b)))
                     .unwrap_or(3);
                 if err(turn) + 1.0 < crate::sim::angle_diff(pose.yaw, want).abs() {
-                    return turn;
+                    return (turn, None);
                 }
                 // Facing it and still not in view: step closer if a move
                 // gets closer, else look around.
@@ -119,10 +148,11 @@ pub fn oracle_action(sim: &NavSim) -> usize {
                     sim.assets.distance_to_category(category, p.x, p.z)
                 };
                 let here_obj = near(3);
-                return (0..3)
+                let step = (0..3)
                     .filter(|&m| near(m) < here_obj - 0.02)
                     .min_by(|&a, &b| near(a).total_cmp(&near(b)))
                     .unwrap_or(4);
+                return (step, None);
             }
         }
         _ => {}
@@ -131,22 +161,24 @@ pub fn oracle_action(sim: &NavSim) -> usize {
     // horizon (three steps near the goal, where drifted moves overshoot).
     let depth = if here < 1.0 { 3 } else { 2 };
     let mut best = (f32::INFINITY, f32::INFINITY, 3usize);
-    for first in 0..END {
+    let mut reaches = [f32::INFINITY; END];
+    for (first, slot) in reaches.iter_mut().enumerate() {
         let p1 = predict(sim, pose, first);
         let now = field.at(p1.x, p1.z);
         let reach = (now + STEP_COST).min(closest(sim, p1, depth - 1, 2, !is_move(first)));
+        *slot = reach;
         if (reach, now) < (best.0 - 1e-4, best.1) || (reach < best.0 + 1e-4 && now < best.1 - 1e-4)
         {
             best = (reach, now, first);
         }
     }
     if best.0 - STEP_COST < here - 1e-3 {
-        return best.2;
+        return (best.2, Some((reaches, here)));
     }
     // Stuck in a pocket of the drifted action lattice (e.g. every move
     // overshoots): search breadth-first for the shortest detour that ends
     // clearly closer.
-    detour(sim, pose, here).unwrap_or(best.2)
+    (detour(sim, pose, here).unwrap_or(best.2), None)
 }
 
 /// First action of the shortest action sequence from `pose` to a pose at

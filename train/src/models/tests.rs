@@ -552,3 +552,67 @@ fn rma_stage_two_trains_only_its_adapter_and_needs_no_true_drift() {
     let err = s1.step(&obs, &s1.initial_state(b).unwrap()).err().unwrap();
     assert!(err.to_string().contains("true drift"), "{err}");
 }
+
+/// Supervised, the policy path (goal embedder → GRU → actor) learns an
+/// action that depends on the goal alone: the turn that faces it. A check
+/// that imitation's gradient reaches the goal input through the GRU. The
+/// AAP starts from learned embeddings: with the paper's equal start, its
+/// order-invariant head gives every action not yet taken the same logit.
+#[test]
+fn a_goal_dependent_action_is_learned_by_imitation() {
+    use crate::policy::Sequence;
+    let cfg = ModelConfig {
+        initial_embeddings: InitialEmbeddings::Learned,
+        ..ModelConfig::tiny(40, 40)
+    };
+    let (t, b) = (8, 8);
+    let n = t * b;
+    let phi: Vec<f32> = (0..n)
+        .map(|i| ((i * 37 % 64) as f32 / 64.0 - 0.5) * 6.2)
+        .collect();
+    let g: Vec<f32> = phi
+        .iter()
+        .enumerate()
+        .flat_map(|(i, &p)| [1.0 + (i % 5) as f32, p])
+        .collect();
+    let goal_t = Tensor::from_vec(g, (n, 2), &Device::Cpu).unwrap();
+    let labels: Vec<u32> = phi
+        .iter()
+        .map(|p| 3 + ((p.to_degrees() / 30.0).round() as i32).rem_euclid(12) as u32)
+        .collect();
+    let labels = Tensor::from_vec(labels, n, &Device::Cpu).unwrap();
+    let input = frames(n, &cfg, 1);
+    let actions = Tensor::zeros((t, b), DType::U32, &Device::Cpu).unwrap();
+    let starts = Tensor::zeros((t, b), DType::F32, &Device::Cpu).unwrap();
+    let odo = odometry(n, cfg.forward_out);
+    for name in ["embclip", "aap"] {
+        let (varmap, vb) = nn::seeded_var_builder(5, &Device::Cpu);
+        let model = super::build(name, vb, &cfg).unwrap();
+        let mut opt = crate::optim::Adam::new(&varmap, 3e-3).unwrap();
+        let ce = |model: &dyn Policy| {
+            let seq = Sequence {
+                obs: Obs {
+                    input: &input,
+                    goal: Some(&goal_t),
+                    drift: None,
+                    odometry: Some(&odo),
+                },
+                actions: &actions,
+                starts: &starts,
+                t,
+                b,
+            };
+            let out = model
+                .evaluate_sequence(&seq, &model.initial_state(b).unwrap())
+                .unwrap();
+            crate::ppo::loss::imitation_loss(&out.logits, &labels).unwrap()
+        };
+        let first = ce(model.as_ref()).to_scalar::<f32>().unwrap();
+        for _ in 0..300 {
+            opt.step(&ce(model.as_ref()).backward().unwrap()).unwrap();
+        }
+        let last = ce(model.as_ref()).to_scalar::<f32>().unwrap();
+        eprintln!("{name}: imitation CE {first:.3} -> {last:.3}");
+        assert!(last < 0.3 * first, "{name}: {first} -> {last}");
+    }
+}
