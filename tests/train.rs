@@ -164,8 +164,11 @@ fn imitation_of_the_expert_is_learned_and_its_weight_decays() {
     }
     let first = f(0, "imitation_loss");
     let last = (21..24).map(|i| f(i, "imitation_loss")).sum::<f64>() / 3.0;
-    eprintln!("imitation loss {first:.3} -> {last:.3}");
+    let blind = (21..24).map(|i| f(i, "expert_entropy")).sum::<f64>() / 3.0;
+    eprintln!("imitation loss {first:.3} -> {last:.3}; expert's action entropy {blind:.3}");
     assert!(last < 0.65 * first, "{first} -> {last}");
+    // Below what matching the expert's action frequencies alone would give.
+    assert!(last < blind - 0.1, "{last} against the state-blind {blind}");
 }
 
 /// A finished run resumed with a larger `--steps` goes on from its last

@@ -14,7 +14,7 @@ type Curve = (
     fn(&UpdateLog) -> Option<f32>,
 );
 
-const CURVES: [Curve; 11] = [
+const CURVES: [Curve; 12] = [
     (
         "success_rate",
         "Success rate (last 100 episodes)",
@@ -48,6 +48,12 @@ const CURVES: [Curve; 11] = [
         "Imitation loss (cross-entropy to the expert's action)",
         "nats",
         |l| l.imitation_loss,
+    ),
+    (
+        "imitation_gain",
+        "Imitation beyond the expert's action frequencies (entropy − cross-entropy)",
+        "nats",
+        |l| Some(l.expert_entropy? - l.imitation_loss?),
     ),
 ];
 
@@ -134,6 +140,7 @@ mod tests {
             model_loss: None,
             imitation_loss: None,
             imitation_coef: None,
+            expert_entropy: None,
             approx_kl: 0.01,
             clip_fraction: 0.1,
             grad_norm: 0.5,

@@ -39,6 +39,12 @@ pub struct UpdateLog {
     pub imitation_loss: Option<f32>,
     #[serde(default)]
     pub imitation_coef: Option<f32>,
+    /// Entropy of the expert's actions over this update's rollout: the
+    /// cross-entropy of the best policy that ignores the state, so an
+    /// `imitation_loss` below it is imitation of the state, not of the
+    /// action frequencies.
+    #[serde(default)]
+    pub expert_entropy: Option<f32>,
     pub approx_kl: f32,
     pub clip_fraction: f32,
     pub grad_norm: f32,
@@ -107,12 +113,29 @@ impl Accum {
             model_loss: self.extra.then(|| self.sums[4] / n),
             imitation_loss: self.imitation.map(|_| self.sums[5] / n),
             imitation_coef: self.imitation,
+            expert_entropy: None,
             approx_kl: self.kl / n,
             clip_fraction: self.clip / n,
             grad_norm: self.norm / n,
             lr,
         }
     }
+}
+
+/// Entropy in nats of the frequencies of `actions` (`UpdateLog::expert_entropy`).
+pub fn marginal_entropy(actions: &[u32]) -> f32 {
+    let mut counts = std::collections::BTreeMap::new();
+    for &a in actions {
+        *counts.entry(a).or_insert(0usize) += 1;
+    }
+    let n = actions.len() as f64;
+    counts
+        .values()
+        .map(|&c| {
+            let p = c as f64 / n;
+            -p * p.ln()
+        })
+        .sum::<f64>() as f32
 }
 
 /// `metrics.jsonl` (the record) and `metrics.csv`. On resume both are cut
@@ -208,5 +231,19 @@ impl MetricsFiles {
         };
         writeln!(self.window, "{}", serde_json::to_string(&w)?)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::marginal_entropy;
+
+    #[test]
+    fn marginal_entropy_is_zero_for_one_action_and_ln_k_for_k_equal_ones() {
+        assert_eq!(marginal_entropy(&[3, 3, 3]), 0.0);
+        assert!((marginal_entropy(&[0, 1, 2, 3, 0, 1, 2, 3]) - 4f32.ln()).abs() < 1e-6);
+        // 3/4, 1/4.
+        let want = -(0.75f32 * 0.75f32.ln() + 0.25 * 0.25f32.ln());
+        assert!((marginal_entropy(&[5, 5, 9, 5]) - want).abs() < 1e-6);
     }
 }

@@ -255,6 +255,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             episodes,
             opt.lr,
         );
+        log.expert_entropy = ro.expert.as_deref().map(super::log::marginal_entropy);
         log.rollout_seconds = rollout_seconds;
         log.learn_seconds = t0.elapsed().as_secs_f64() - rollout_seconds;
         logs.append(&log, &recent, episodes)?;
