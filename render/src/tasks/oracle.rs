@@ -84,8 +84,8 @@ pub fn oracle_action(sim: &NavSim) -> usize {
 /// distance plus step cost) of the oracle's and still gains ground: the
 /// actions an imitator may pick without being wrong. Where the oracle does
 /// not rank actions (`End`, the ObjectNav approach, a detour) only its own
-/// action is in the set; `tolerance` 0 gives exactly `1 << oracle_action`
-/// up to exact ties.
+/// action is in the set; `tolerance` 0 gives `1 << oracle_action` up to
+/// ties within 0.1 mm (the oracle's own tie-break).
 pub fn oracle_action_set(sim: &NavSim, tolerance: f32) -> u32 {
     let (action, ranked) = decide(sim);
     let mut set = 1u32 << action;
