@@ -2,10 +2,10 @@
 //! training houses under the training drift: how spread the oracle's actions
 //! are (the cross-entropy of a policy that ignores the state), how often the
 //! straight-line goal direction names its action (by a turn-then-move rule,
-//! and as the entropy left once the GPS+compass reading is known), and how many actions
-//! come within a few centimetres of its plan (ties a learner cannot be
-//! blamed for). Measured on the oracle's own paths and on the states of a
-//! walker that is 80% random, as an early policy is.
+//! and as the entropy left once the GPS+compass reading is known), and how
+//! many actions come within a few centimetres of its plan (ties a learner
+//! cannot be blamed for). Measured on the oracle's own paths and on the
+//! states of a walker that is 80% random, as an early policy is.
 //!
 //!   cargo run --release -p render --example oracle_targets
 
