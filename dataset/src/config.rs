@@ -155,6 +155,7 @@ impl DatasetConfig {
             drift_m: self.drift_m,
             drift_r: self.drift_r,
             disabled: self.disabled,
+            random_disabled: 0.0,
         }
     }
 

@@ -82,6 +82,7 @@ fn specs_and_episodes_replay_exactly() {
         drift_m: (-0.05, 0.05),
         drift_r: (-15.0, 15.0),
         disabled: 0,
+        random_disabled: 0.0,
     };
     let specs = pointnav(&a, name, 12, 5, d);
     assert_eq!(specs, pointnav(&a, name, 12, 5, d));
@@ -185,6 +186,10 @@ fn oracle_succeeds_under_unseen_drift_and_random_policy_does_not() {
             disabled: CLOCKWISE_ROTATIONS,
             ..DriftDist::fixed(0.2, 0.0)
         },
+        DriftDist {
+            random_disabled: 1.0,
+            ..DriftDist::fixed(0.0, 0.0)
+        },
     ] {
         let specs = pointnav(&a, name, 12, 21, drift);
         let (mut oracle, mut random) = (0, 0);
@@ -217,6 +222,60 @@ fn oracle_succeeds_under_unseen_drift_and_random_policy_does_not() {
 }
 
 use render::tasks::NavInfo;
+
+/// Random disabled sets: drawn only when asked (sampling without them is
+/// unchanged), at the asked rate, never every move, never a held-out split.
+#[test]
+fn random_disabled_sets_keep_the_goal_reachable_and_the_test_splits_unseen() {
+    use render::sim::COUNTER_CLOCKWISE_ROTATIONS;
+    use render::tasks::sampler::draw_random_disabled;
+    let name = "train/house_1_002.glb";
+    let a = assets(name);
+    let none = DriftDist::fixed(0.0, 0.0);
+    let all = DriftDist {
+        random_disabled: 1.0,
+        ..none
+    };
+    let half = DriftDist {
+        random_disabled: 0.5,
+        ..none
+    };
+    assert_eq!(
+        pointnav(&a, name, 40, 3, none),
+        pointnav(
+            &a,
+            name,
+            40,
+            3,
+            DriftDist {
+                random_disabled: 0.0,
+                ..none
+            }
+        )
+    );
+    assert!(pointnav(&a, name, 40, 3, all)
+        .iter()
+        .all(|s| s.disabled != 0));
+    let some = pointnav(&a, name, 40, 3, half)
+        .iter()
+        .filter(|s| s.disabled != 0)
+        .count();
+    assert!(
+        (10..=30).contains(&some),
+        "{some}/40 episodes disable actions"
+    );
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+    let mut sizes = [0usize; 6];
+    for _ in 0..20_000 {
+        let m = draw_random_disabled(&mut rng);
+        assert_ne!(m & 0b111, 0b111, "every move disabled");
+        assert!(m != CLOCKWISE_ROTATIONS && m != COUNTER_CLOCKWISE_ROTATIONS);
+        assert_eq!(m & (1 << END), 0, "End disabled");
+        sizes[m.count_ones() as usize] += 1;
+    }
+    assert_eq!(sizes[0], 0);
+    assert!(sizes[1..].iter().all(|&n| n > 3000), "{sizes:?}");
+}
 
 /// Oracle success marks episodes that reached the goal, stopped or not;
 /// `steps_at_goal` and `left_goal` count what the agent did there.

@@ -37,12 +37,19 @@ impl Default for SamplerConfig {
 }
 
 /// The drift an episode is given: uniform in each range (a range with equal
-/// ends is a fixed value) plus a disabled-action bitmask.
+/// ends is a fixed value) plus a disabled-action bitmask, and optionally,
+/// with probability `random_disabled`, a few more actions disabled at random
+/// (`draw_random_disabled`).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DriftDist {
     pub drift_m: (f32, f32),
     pub drift_r: (f32, f32),
     pub disabled: u16,
+    /// Share of episodes that also disable 1..=5 random actions. Not in the
+    /// paper (it trains with no disabled action): it lets a drift-aware
+    /// teacher show what to do when an action stops working.
+    #[serde(default)]
+    pub random_disabled: f32,
 }
 
 impl DriftDist {
@@ -50,6 +57,7 @@ impl DriftDist {
         drift_m: (0.0, 0.0),
         drift_r: (0.0, 0.0),
         disabled: 0,
+        random_disabled: 0.0,
     };
 
     pub fn fixed(drift_m: f32, drift_r: f32) -> DriftDist {
@@ -57,6 +65,7 @@ impl DriftDist {
             drift_m: (drift_m, drift_m),
             drift_r: (drift_r, drift_r),
             disabled: 0,
+            random_disabled: 0.0,
         }
     }
 
@@ -69,6 +78,37 @@ impl DriftDist {
             }
         };
         (u(rng, self.drift_m), u(rng, self.drift_r))
+    }
+
+    /// The episode's disabled mask: `disabled`, plus a random set with
+    /// probability `random_disabled` (no draw at all when it is 0, so
+    /// sampling without it is unchanged).
+    fn draw_disabled(&self, rng: &mut impl Rng) -> u16 {
+        if self.random_disabled > 0.0 && rng.random::<f32>() < self.random_disabled {
+            self.disabled | draw_random_disabled(rng)
+        } else {
+            self.disabled
+        }
+    }
+}
+
+/// 1..=5 distinct actions among the 15 that are not `End`, never all three
+/// moves (the goal would be out of reach) and never exactly a held-out
+/// disabled split (all clockwise or all counter-clockwise rotations), so
+/// those splits stay unseen.
+pub fn draw_random_disabled(rng: &mut impl Rng) -> u16 {
+    use crate::sim::{CLOCKWISE_ROTATIONS, COUNTER_CLOCKWISE_ROTATIONS, END};
+    const MOVES: u16 = 0b111;
+    loop {
+        let k = rng.random_range(1..=5);
+        let picked = rand::seq::index::sample(rng, END, k);
+        let mask = picked.iter().fold(0u16, |m, a| m | (1 << a));
+        if mask & MOVES != MOVES
+            && mask != CLOCKWISE_ROTATIONS
+            && mask != COUNTER_CLOCKWISE_ROTATIONS
+        {
+            return mask;
+        }
     }
 }
 
@@ -100,6 +140,7 @@ fn spec(
     rng: &mut impl Rng,
 ) -> EpisodeSpec {
     let (drift_m, drift_r) = drift.draw(rng);
+    let disabled = drift.draw_disabled(rng);
     EpisodeSpec {
         id,
         scene: scene.to_string(),
@@ -108,7 +149,7 @@ fn spec(
         goal,
         drift_m,
         drift_r,
-        disabled: drift.disabled,
+        disabled,
         noise_seed: rng.random(),
         drift_change: None,
         geodesic,

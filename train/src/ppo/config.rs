@@ -122,6 +122,7 @@ fn nav_train_drift() -> DriftDist {
         drift_m: (-0.05, 0.05),
         drift_r: (-15.0, 15.0),
         disabled: 0,
+        random_disabled: 0.0,
     }
 }
 
@@ -308,6 +309,12 @@ impl TrainConfig {
                         bail!("{name} must be finite with lo <= hi, got ({lo}, {hi})");
                     }
                 }
+                if !(0.0..=1.0).contains(&drift.random_disabled) {
+                    bail!(
+                        "env.drift.random_disabled must be in [0, 1], got {}",
+                        drift.random_disabled
+                    );
+                }
             }
         }
         self.model_config().map(|_| ())
@@ -436,6 +443,7 @@ mod tests {
             ("seed.x=1", "seed is not a table"),
             ("ppo..lr=1", "dotted"),
             ("ppo.lr=-1", "ppo.lr"),
+            ("env.drift.random_disabled=1.5", "env.drift.random_disabled"),
         ] {
             let err = format!(
                 "{:#}",
