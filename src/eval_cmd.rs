@@ -41,6 +41,10 @@ pub struct EvalArgs {
     /// Seeds the per-episode action sampling (and particle starts).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Checkpoints act by the argmax of their logits instead of sampling
+    /// (the paper samples; this shows what the policy ranks first).
+    #[arg(long, conflicts_with = "agent")]
+    pub greedy: bool,
     /// Paths kept per split for the report's maps.
     #[arg(long, default_value_t = 4)]
     pub trajectories: usize,
@@ -103,6 +107,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             ParticleTaskArg::PointNav => ParticleTask::PointNav,
             ParticleTaskArg::ObjectPush => ParticleTask::ObjectPush,
         },
+        greedy: args.greedy,
         progress: true,
     };
     let results = eval::evaluate(&cfg, &args.out)?;

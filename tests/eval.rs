@@ -384,3 +384,38 @@ fn eval_errors_name_the_file_or_field() {
     let e = fails(&["report", &s(&dir.path().join("missing")), "--out", &out]);
     assert!(e.contains("results.json"), "{e}");
 }
+
+/// `--greedy` takes the argmax: the sampling seed no longer matters, and
+/// the report says how actions were chosen.
+#[test]
+fn greedy_eval_ignores_the_sampling_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let sp = s(&splits(dir.path()));
+    let ckpt = checkpoint(
+        &dir.path().join("aap"),
+        "aap",
+        &ModelConfig::tiny(64, 64),
+        1,
+    );
+    let run = |name: &str, seed: &str, greedy: bool| -> serde_json::Value {
+        let out = s(&dir.path().join(name));
+        let mut a = vec!["eval", "--checkpoint", &ckpt, "--splits", &sp];
+        a.extend(["--split", "test_dr_+90", "--episodes", "3", "--seed", seed]);
+        a.extend(["--out", &out]);
+        if greedy {
+            a.push("--greedy");
+        }
+        ok(&a);
+        serde_json::from_slice(&std::fs::read(dir.path().join(name).join("results.json")).unwrap())
+            .unwrap()
+    };
+    let (g0, g1) = (run("g0", "0", true), run("g1", "1", true));
+    assert_eq!(
+        g0["splits"], g1["splits"],
+        "greedy actions depend on --seed"
+    );
+    assert!(g0["std_note"].as_str().unwrap().contains("argmax"));
+    let (s0, s1) = (run("s0", "0", false), run("s1", "1", false));
+    assert_ne!(s0["splits"], s1["splits"], "sampled actions ignore --seed");
+    assert!(s0["std_note"].as_str().unwrap().contains("sampled"));
+}

@@ -100,13 +100,26 @@ pub fn sample_softmax(logits: &[f32], rng: &mut ChaCha8Rng) -> Result<usize> {
     Ok(w.len() - 1)
 }
 
-/// A trained (or untrained) model acting by sampling from its logits.
+/// The first index of the largest logit (a NaN is an error, as in sampling).
+pub fn argmax(logits: &[f32]) -> Result<usize> {
+    if logits.is_empty() || logits.iter().any(|l| l.is_nan()) {
+        bail!("policy logits are not finite: {logits:?}");
+    }
+    Ok(logits
+        .iter()
+        .enumerate()
+        .fold(0, |best, (i, &l)| if l > logits[best] { i } else { best }))
+}
+
+/// A trained (or untrained) model acting by sampling from its logits (or,
+/// `greedy`, taking the most likely action).
 pub struct PolicyAgent {
     name: String,
     policy: Box<dyn Policy>,
     config: ModelConfig,
     state: RecState,
     device: Device,
+    greedy: bool,
 }
 
 impl PolicyAgent {
@@ -124,7 +137,14 @@ impl PolicyAgent {
             config,
             state,
             device: Device::Cpu,
+            greedy: false,
         })
+    }
+
+    /// Act by the argmax of the logits instead of sampling from them.
+    pub fn greedy(mut self, greedy: bool) -> PolicyAgent {
+        self.greedy = greedy;
+        self
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -171,13 +191,21 @@ impl Agent for PolicyAgent {
             }
         };
         let (out, next) = self.policy.step(&tensors.as_obs(), &self.state)?;
-        self.state = next;
+        // Detached, as the trainer's rollout does: the weights are `Var`s, so
+        // an attached state kept every step's graph alive until the split
+        // ended (~350 MB per visual AAP episode, the eval's RSS growing with
+        // the split's length).
+        self.state = next.detach();
         let logits = out.logits.to_vec2::<f32>()?;
         let mut actions = vec![0usize; logits.len()];
         for (i, rng) in rngs.iter_mut().enumerate() {
             if let Some(rng) = rng {
-                actions[i] = sample_softmax(&logits[i], rng)
-                    .with_context(|| format!("{} in environment slot {i}", self.name))?;
+                actions[i] = if self.greedy {
+                    argmax(&logits[i])
+                } else {
+                    sample_softmax(&logits[i], rng)
+                }
+                .with_context(|| format!("{} in environment slot {i}", self.name))?;
             }
         }
         let a: Vec<u32> = actions.iter().map(|&a| a as u32).collect();
@@ -305,6 +333,42 @@ mod tests {
         let p1 = counts[1] as f64 / 4000.0;
         assert!((p1 - 0.75).abs() < 0.03, "{counts:?}");
         assert!(sample_softmax(&[f32::NAN, 0.0], &mut rng).is_err());
+        assert_eq!(argmax(&logits).unwrap(), 1);
+        assert_eq!(argmax(&[2.0, 5.0, 5.0]).unwrap(), 1, "first of ties");
+        assert!(argmax(&[0.0, f32::NAN]).is_err());
+    }
+
+    /// The recurrent state the agent carries holds no autograd graph: an
+    /// attached one kept every step of a split alive (GBs per split).
+    #[test]
+    fn the_carried_state_is_detached_from_the_weights() {
+        let cfg = ModelConfig::particle(6);
+        let (_vm, vb) = train::nn::seeded_var_builder(0, &Device::Cpu);
+        let policy = train::models::build("aap", vb, &cfg).unwrap();
+        let mut agent = PolicyAgent::new("aap", policy, cfg, 1).unwrap();
+        agent.begin_split(1).unwrap();
+        agent.begin_episode(0).unwrap();
+        let mut rngs = vec![Some(ChaCha8Rng::seed_from_u64(3))];
+        for step in 0..3 {
+            let states: Vec<f32> = (0..6).map(|i| (i + step) as f32 * 0.1).collect();
+            let view = View::Particle {
+                states: &states,
+                dim: 6,
+                drifts: &[90.0],
+                odometry: &[0.02, -0.01, 0.2, -0.1],
+                config: &ParticleConfig::default(),
+                task: ParticleTask::PointNav,
+            };
+            agent.act(&view, &mut rngs).unwrap();
+            let s = &agent.state;
+            for (name, t) in [
+                ("belief", &s.belief),
+                ("memory", &s.memory),
+                ("prev_feature", &s.prev_feature),
+            ] {
+                assert!(!t.track_op(), "step {step}: {name} tracks the graph");
+            }
+        }
     }
 
     /// The evaluator feeds Meta-RL the odometry its test-time inner step

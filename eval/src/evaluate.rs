@@ -52,6 +52,8 @@ pub struct EvalConfig {
     pub scripted_camera: Camera,
     /// Scripted agents in the particle env: the task.
     pub scripted_particle_task: ParticleTask,
+    /// Checkpoints act by the argmax of their logits, not by sampling.
+    pub greedy: bool,
     pub progress: bool,
 }
 
@@ -64,6 +66,7 @@ impl Default for EvalConfig {
             replay: ReplayOptions::default(),
             scripted_camera: Camera::with_size(64, 64),
             scripted_particle_task: ParticleTask::PointNav,
+            greedy: false,
             progress: false,
         }
     }
@@ -306,12 +309,10 @@ pub fn evaluate(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
     let mut runs: Vec<Vec<SplitRun>> = Vec::new();
     let mut agents: Vec<Box<dyn Agent>> = Vec::new();
     for l in loaded {
-        agents.push(Box::new(PolicyAgent::new(
-            &l.model,
-            l.policy,
-            l.config,
-            cfg.replay.envs.max(1),
-        )?));
+        agents.push(Box::new(
+            PolicyAgent::new(&l.model, l.policy, l.config, cfg.replay.envs.max(1))?
+                .greedy(cfg.greedy),
+        ));
     }
     match &cfg.agent {
         AgentSpec::Oracle => agents.push(Box::new(OracleAgent::default())),
@@ -446,6 +447,10 @@ pub fn evaluate(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
         task,
         soft_spl_note: SOFT_SPL_NOTE.into(),
         std_note: match &cfg.agent {
+            AgentSpec::Checkpoints(_) if cfg.greedy => format!(
+                "Mean ± sample std (n - 1) over {runs_per_agent} checkpoint(s); greedy: each \
+                 action the argmax of the logits"
+            ),
             AgentSpec::Checkpoints(_) => format!(
                 "Mean ± sample std (n - 1) over {runs_per_agent} checkpoint(s); actions sampled \
                  from softmax(logits) with a generator per (seed, split, episode)"
