@@ -193,8 +193,7 @@ impl Agent for PolicyAgent {
         let (out, next) = self.policy.step(&tensors.as_obs(), &self.state)?;
         // Detached, as the trainer's rollout does: the weights are `Var`s, so
         // an attached state kept every step's graph alive until the split
-        // ended (~350 MB per visual AAP episode, the eval's RSS growing with
-        // the split's length).
+        // ended (2.9 GB for 8 visual AAP episodes, and twice the time).
         self.state = next.detach();
         let logits = out.logits.to_vec2::<f32>()?;
         let mut actions = vec![0usize; logits.len()];
