@@ -35,6 +35,13 @@ pub struct PaperArgs {
     /// Evaluation episodes per split (overrides the budget's).
     #[arg(long)]
     pub episodes: Option<usize>,
+    /// The visual family's training config instead of the shipped
+    /// train_pointnav.toml (e.g. assets/configs/train_pointnav_imitation_disabled.toml).
+    #[arg(long)]
+    pub visual_config: Option<PathBuf>,
+    /// Visual AAP and LAC start from scratch, not from a pretrained encoder.
+    #[arg(long)]
+    pub no_visual_pretrain: bool,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -64,6 +71,8 @@ pub fn run_cmd(cmd: ExperimentCmd) -> Result<()> {
     if let Some(s) = a.visual_steps {
         cfg.visual_steps = s;
     }
+    cfg.visual_config = a.visual_config;
+    cfg.visual_pretrain = !a.no_visual_pretrain;
     if let Some(e) = a.episodes {
         cfg.particle_episodes = e;
         cfg.visual_episodes = e;

@@ -117,3 +117,104 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
         );
     }
 }
+
+/// A visual experiment on a user's training config, without pretraining:
+/// the runs follow that config, the AAP starts from scratch, every test
+/// split is evaluated, and the folder refuses another recipe. A particle
+/// config is refused as the visual family's, naming the file and field.
+#[test]
+fn visual_experiment_takes_its_training_config_and_keeps_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("exp");
+    let config = dir.path().join("tiny_nav.toml");
+    let scenes = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/scenes/train");
+    std::fs::write(
+        &config,
+        format!(
+            "model = \"embclip\"\nseed = 5\ntotal_steps = 10\n\n[env]\nfamily = \"nav\"\n\
+             scenes = \"{scenes}\"\ntask = \"pointnav\"\n\n[env.rules]\nmax_steps = 12\n\n\
+             [env.drift]\ndrift_m = [-0.05, 0.05]\ndrift_r = [-15.0, 15.0]\ndisabled = 0\n\
+             random_disabled = 0.5\n\n[ppo]\nnum_envs = 2\nrollout = 16\nimitation_coef = 1.0\n\
+             imitation_steps = 32\n"
+        ),
+    )
+    .unwrap();
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "experiment",
+            "paper",
+            "--families",
+            "visual",
+            "--models",
+            "aap",
+            "--seeds",
+            "0",
+            "--visual-steps",
+            "32",
+            "--episodes",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        Command::new(env!("CARGO_BIN_EXE_aap"))
+            .env("RUST_LOG", "warn")
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let recipe = ["--visual-config", config.to_str().unwrap(), "--no-visual-pretrain"];
+    let o = run(&recipe);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let log: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("experiment.json")).unwrap()).unwrap();
+    let jobs: Vec<&str> = log["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| j["job"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        jobs,
+        ["visual/train/aap/s0", "visual/eval/aap", "visual/eval/oracle"],
+        "no pretraining job"
+    );
+    let command = log["jobs"][0]["command"].as_str().unwrap();
+    assert!(command.contains("tiny_nav.toml") && !command.contains("--init"));
+    // The config's rules and teacher, the experiment's model, seed and steps.
+    let run_dir = out.join("visual/runs/aap_s0");
+    let env: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run_dir.join("checkpoint/env.json")).unwrap())
+            .unwrap();
+    assert_eq!(env["task"]["max_steps"], 12, "{env}");
+    let train: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run_dir.join("train.json")).unwrap()).unwrap();
+    assert_eq!(train["model"], "aap");
+    assert_eq!(train["env_steps"], 32);
+    assert!(train["final_log"]["imitation_coef"].as_f64().unwrap() > 0.0);
+    let res: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(out.join("visual/eval/aap/results.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(res["splits"].as_array().unwrap().len(), 20, "every test split");
+    // The same folder with the shipped recipe is refused; nothing is trained.
+    let o = run(&[]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("recipe.json") && err.contains("another --out"), "{err}");
+    let log2: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("experiment.json")).unwrap()).unwrap();
+    assert_eq!(log2["jobs"].as_array().unwrap().len(), jobs.len());
+    // A particle config is not a visual one.
+    let particle = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/assets/configs/train_particle_pointnav.toml"
+    );
+    let o = run(&["--visual-config", particle]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("train_particle_pointnav.toml") && err.contains("env.family"),
+        "{err}"
+    );
+}

@@ -70,6 +70,18 @@ pub struct ExperimentConfig {
     pub visual_steps: u64,
     pub particle_episodes: usize,
     pub visual_episodes: usize,
+    /// The visual family's training config; `None`: the shipped
+    /// `train_pointnav.toml` (the paper's protocol), on the shipped houses.
+    #[serde(default)]
+    pub visual_config: Option<PathBuf>,
+    /// Whether the visual AAP and LAC start from a pretrained action-impact
+    /// encoder (as the paper's do); off, they start from scratch like `aap train`.
+    #[serde(default = "yes")]
+    pub visual_pretrain: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl ExperimentConfig {
@@ -89,8 +101,52 @@ impl ExperimentConfig {
             visual_steps,
             particle_episodes: pe,
             visual_episodes: ve,
+            visual_config: None,
+            visual_pretrain: true,
         }
     }
+}
+
+/// The visual training recipe an experiment folder was started with.
+#[derive(Debug, PartialEq, Serialize, Deserialize)]
+struct VisualRecipe {
+    visual_config: Option<PathBuf>,
+    visual_pretrain: bool,
+}
+
+/// A `--visual-config` must train the visual (nav) family, and a folder's
+/// visual runs are only continued with the recipe they started with
+/// (`visual/recipe.json`): another one is refused rather than mixed into
+/// one table.
+fn check_visual_recipe(cfg: &ExperimentConfig, out: &Path) -> Result<()> {
+    if let Some(path) = &cfg.visual_config {
+        let t = train::ppo::TrainConfig::load(path)?;
+        if !matches!(t.env, train::ppo::EnvSection::Nav { .. }) {
+            bail!(
+                "{}: env.family must be \"nav\" for the visual family (--visual-config)",
+                path.display()
+            );
+        }
+    }
+    let now = VisualRecipe {
+        visual_config: cfg.visual_config.clone(),
+        visual_pretrain: cfg.visual_pretrain,
+    };
+    let file = out.join("visual").join("recipe.json");
+    if let Ok(bytes) = std::fs::read(&file) {
+        let was: VisualRecipe =
+            serde_json::from_slice(&bytes).with_context(|| format!("{}", file.display()))?;
+        if was != now {
+            bail!(
+                "{}: this folder's visual runs use {was:?}, not {now:?}; use another --out for another recipe",
+                file.display()
+            );
+        }
+        return Ok(());
+    }
+    let dir = out.join("visual");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    dataset::manifest::write_json_atomic(&file, &now)
 }
 
 /// One finished job.
@@ -142,6 +198,9 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
             bail!("--families: {f:?} is not one of {}", FAMILIES.join(", "));
         }
     }
+    if cfg.families.iter().any(|f| f == "visual") {
+        check_visual_recipe(cfg, &o.out)?;
+    }
     std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
     dataset::manifest::write_json_atomic(&o.out.join("config.json"), cfg)?;
     let mut log: ExperimentLog = match std::fs::read(log_path(&o.out)) {
@@ -169,10 +228,15 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
                 cfgs.join("train_particle_objectpush.toml"),
                 cfg.particle_steps,
             ),
-            _ => (cfgs.join("train_pointnav.toml"), cfg.visual_steps),
+            _ => (
+                cfg.visual_config
+                    .clone()
+                    .unwrap_or_else(|| cfgs.join("train_pointnav.toml")),
+                cfg.visual_steps,
+            ),
         };
         // Visual AAP-family models start from the pretrained action-impact encoder.
-        let pretrained = if family == "visual" {
+        let pretrained = if family == "visual" && cfg.visual_pretrain {
             let job = "visual/pretrain".to_string();
             let dir = fam.join("pretrain");
             if !done(&log, &job) {
@@ -255,7 +319,11 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
                             .get_or_insert_with(Default::default)
                             .insert("rma_stage".into(), toml::Value::Integer(2));
                     }
-                    if let train::ppo::EnvSection::Nav { scenes, .. } = &mut t.env {
+                    // A shipped config's relative scene folder, found from anywhere;
+                    // a user's config trains where it says.
+                    if let (train::ppo::EnvSection::Nav { scenes, .. }, None) =
+                        (&mut t.env, &cfg.visual_config)
+                    {
                         *scenes = o.assets.join("scenes/train");
                     }
                     let resume = train::ppo::state::find(&run_dir).is_some();
