@@ -163,7 +163,11 @@ fn visual_experiment_takes_its_training_config_and_keeps_it() {
             .output()
             .unwrap()
     };
-    let recipe = ["--visual-config", config.to_str().unwrap(), "--no-visual-pretrain"];
+    let recipe = [
+        "--visual-config",
+        config.to_str().unwrap(),
+        "--no-visual-pretrain",
+    ];
     let o = run(&recipe);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let log: serde_json::Value =
@@ -176,7 +180,11 @@ fn visual_experiment_takes_its_training_config_and_keeps_it() {
         .collect();
     assert_eq!(
         jobs,
-        ["visual/train/aap/s0", "visual/eval/aap", "visual/eval/oracle"],
+        [
+            "visual/train/aap/s0",
+            "visual/eval/aap",
+            "visual/eval/oracle"
+        ],
         "no pretraining job"
     );
     let command = log["jobs"][0]["command"].as_str().unwrap();
@@ -192,16 +200,22 @@ fn visual_experiment_takes_its_training_config_and_keeps_it() {
     assert_eq!(train["model"], "aap");
     assert_eq!(train["env_steps"], 32);
     assert!(train["final_log"]["imitation_coef"].as_f64().unwrap() > 0.0);
-    let res: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(out.join("visual/eval/aap/results.json")).unwrap(),
-    )
-    .unwrap();
-    assert_eq!(res["splits"].as_array().unwrap().len(), 20, "every test split");
+    let res: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("visual/eval/aap/results.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        res["splits"].as_array().unwrap().len(),
+        20,
+        "every test split"
+    );
     // The same folder with the shipped recipe is refused; nothing is trained.
     let o = run(&[]);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("recipe.json") && err.contains("another --out"), "{err}");
+    assert!(
+        err.contains("recipe.json") && err.contains("another --out"),
+        "{err}"
+    );
     let log2: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("experiment.json")).unwrap()).unwrap();
     assert_eq!(log2["jobs"].as_array().unwrap().len(), jobs.len());
