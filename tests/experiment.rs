@@ -3,7 +3,22 @@
 //! command, steps and wall time; a rerun skips finished jobs; the report
 //! compares every model evaluated in the folder.
 
+use std::path::Path;
 use std::process::Command;
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+}
+
+/// The finished jobs of `experiment.json`, in order.
+fn job_names(log: &serde_json::Value) -> Vec<String> {
+    log["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| j["job"].as_str().unwrap().to_string())
+        .collect()
+}
 
 #[test]
 fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
@@ -34,14 +49,8 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
     };
     let o = run();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let log: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("experiment.json")).unwrap()).unwrap();
-    let jobs: Vec<&str> = log["jobs"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|j| j["job"].as_str().unwrap())
-        .collect();
+    let log = json(&out.join("experiment.json"));
+    let jobs = job_names(&log);
     assert_eq!(
         jobs,
         [
@@ -63,24 +72,15 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
     assert!(first["command"].as_str().unwrap().contains("--seed 0"));
     assert!(first["env_steps"].as_u64().unwrap() >= 1000);
     // Two seeds evaluated together.
-    let res: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(out.join("particle/eval/embclip/results.json")).unwrap(),
-    )
-    .unwrap();
+    let res = json(&out.join("particle/eval/embclip/results.json"));
     assert_eq!(res["checkpoints"].as_array().unwrap().len(), 2);
     let html = std::fs::read_to_string(out.join("particle/report/report.html")).unwrap();
     assert!(html.contains("<td>rma</td>") && html.contains("<td>oracle</td>"));
     // RMA's second stage started from the first and trained only its adapter.
-    let stage2: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(out.join("particle/runs/rma_s0/checkpoint/model.json")).unwrap(),
-    )
-    .unwrap();
+    let stage2 = json(&out.join("particle/runs/rma_s0/checkpoint/model.json"));
     assert_eq!(stage2["config"]["rma_stage"], 2);
     // The variant trains the AAP with its action memory starting learned.
-    let learned: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(out.join("particle/runs/aap-learned_s0/checkpoint/model.json")).unwrap(),
-    )
-    .unwrap();
+    let learned = json(&out.join("particle/runs/aap-learned_s0/checkpoint/model.json"));
     assert_eq!(learned["model"], "aap");
     assert_eq!(learned["config"]["initial_embeddings"], "learned");
     assert!(
@@ -96,8 +96,7 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
     // Everything is done: a rerun adds no job.
     let again = run();
     assert!(again.status.success());
-    let log2: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("experiment.json")).unwrap()).unwrap();
+    let log2 = json(&out.join("experiment.json"));
     assert_eq!(log2["jobs"].as_array().unwrap().len(), jobs.len());
     assert_eq!(log2["reports"].as_array().unwrap().len(), 1);
     // A later invocation naming fewer models still reports every model evaluated here.
@@ -170,14 +169,8 @@ fn visual_experiment_takes_its_training_config_and_keeps_it() {
     ];
     let o = run(&recipe);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let log: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("experiment.json")).unwrap()).unwrap();
-    let jobs: Vec<&str> = log["jobs"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|j| j["job"].as_str().unwrap())
-        .collect();
+    let log = json(&out.join("experiment.json"));
+    let jobs = job_names(&log);
     assert_eq!(
         jobs,
         [
@@ -191,18 +184,13 @@ fn visual_experiment_takes_its_training_config_and_keeps_it() {
     assert!(command.contains("tiny_nav.toml") && !command.contains("--init"));
     // The config's rules and teacher, the experiment's model, seed and steps.
     let run_dir = out.join("visual/runs/aap_s0");
-    let env: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(run_dir.join("checkpoint/env.json")).unwrap())
-            .unwrap();
+    let env = json(&run_dir.join("checkpoint/env.json"));
     assert_eq!(env["task"]["max_steps"], 12, "{env}");
-    let train: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(run_dir.join("train.json")).unwrap()).unwrap();
+    let train = json(&run_dir.join("train.json"));
     assert_eq!(train["model"], "aap");
     assert_eq!(train["env_steps"], 32);
     assert!(train["final_log"]["imitation_coef"].as_f64().unwrap() > 0.0);
-    let res: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("visual/eval/aap/results.json")).unwrap())
-            .unwrap();
+    let res = json(&out.join("visual/eval/aap/results.json"));
     assert_eq!(
         res["splits"].as_array().unwrap().len(),
         20,
@@ -216,8 +204,7 @@ fn visual_experiment_takes_its_training_config_and_keeps_it() {
         err.contains("recipe.json") && err.contains("another --out"),
         "{err}"
     );
-    let log2: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("experiment.json")).unwrap()).unwrap();
+    let log2 = json(&out.join("experiment.json"));
     assert_eq!(log2["jobs"].as_array().unwrap().len(), jobs.len());
     // A particle config is not a visual one.
     let particle = concat!(
