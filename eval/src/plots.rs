@@ -182,7 +182,11 @@ fn draw_lines<DB: DrawingBackend>(
 /// Tick labels that fit side by side: 200k, 1.5M, 0.25, -90.
 fn short_number(v: f64) -> String {
     let a = v.abs();
-    let trim = |s: String| s.trim_end_matches('0').trim_end_matches('.').to_string();
+    // A tick a rounding error below zero (-0.1 + 2 · 0.05) would read "-0".
+    let trim = |s: String| match s.trim_end_matches('0').trim_end_matches('.') {
+        "-0" => "0".to_string(),
+        t => t.to_string(),
+    };
     if a >= 1e6 {
         format!("{}M", trim(format!("{:.2}", v / 1e6)))
     } else if a >= 1e4 {
@@ -331,6 +335,7 @@ mod tests {
     fn tick_labels_are_short() {
         let l: Vec<String> = [
             0.0,
+            -1e-17,
             0.05,
             -90.0,
             150.0,
@@ -341,7 +346,10 @@ mod tests {
         ]
         .map(super::short_number)
         .to_vec();
-        assert_eq!(l, ["0", "0.05", "-90", "150", "2048", "200k", "1M", "1.5M"]);
+        assert_eq!(
+            l,
+            ["0", "0", "0.05", "-90", "150", "2048", "200k", "1M", "1.5M"]
+        );
     }
 
     #[test]
