@@ -40,29 +40,87 @@ fn attn_dims(l: &Layout, heads: usize) -> Result<AttnDims> {
     })
 }
 
-/// Probabilities of one (sample, head): `p[t·n + u]`.
-fn attn_probs<T: WithDType + Float>(x: &[T], a: &AttnDims, head: usize, scale: T, p: &mut [T]) {
-    let (n, d, dh) = (a.n, a.d, a.dh);
-    let q0 = head * dh;
-    let k0 = d + head * dh;
-    for t in 0..n {
-        let q = &x[t * 3 * d + q0..t * 3 * d + q0 + dh];
-        let row = &mut p[t * n..(t + 1) * n];
-        let mut mx = T::neg_infinity();
-        for (u, r) in row.iter_mut().enumerate() {
-            let k = &x[u * 3 * d + k0..u * 3 * d + k0 + dh];
-            let s = q.iter().zip(k).fold(T::zero(), |s, (&a, &b)| s + a * b) * scale;
-            *r = s;
-            mx = Float::max(mx, s);
+/// Σ a·b with eight independent accumulators: a serial fold is one
+/// dependent add chain and does not vectorise (this op's dot products were
+/// a fifth of a particle AAP update, docs/BENCHMARKS.md).
+#[inline]
+fn dot<T: Float>(a: &[T], b: &[T]) -> T {
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let mut s = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .fold(T::zero(), |s, (&x, &y)| s + x * y);
+    let mut acc = [T::zero(); 8];
+    for (x, y) in ca.zip(cb) {
+        for i in 0..8 {
+            acc[i] = acc[i] + x[i] * y[i];
         }
-        let mut z = T::zero();
-        for r in row.iter_mut() {
-            *r = (*r - mx).exp();
-            z += *r;
+    }
+    for v in acc {
+        s = s + v;
+    }
+    s
+}
+
+/// o += w · x.
+#[inline]
+fn axpy<T: Float>(w: T, x: &[T], o: &mut [T]) {
+    for (o, &x) in o.iter_mut().zip(x) {
+        *o = *o + w * x;
+    }
+}
+
+/// One (sample, head)'s q, k and v as contiguous `[n, dh]` blocks, so the
+/// kernels below run over plain slices.
+struct HeadQkv<T> {
+    q: Vec<T>,
+    k: Vec<T>,
+    v: Vec<T>,
+}
+
+impl<T: Float> HeadQkv<T> {
+    fn new(a: &AttnDims) -> Self {
+        let z = vec![T::zero(); a.n * a.dh];
+        HeadQkv {
+            q: z.clone(),
+            k: z.clone(),
+            v: z,
         }
-        let inv = T::one() / z;
-        for r in row.iter_mut() {
-            *r *= inv;
+    }
+
+    /// Copies head `head` of one sample's `[n, 3d]` rows `xs`.
+    fn load(&mut self, xs: &[T], a: &AttnDims, head: usize) {
+        let (d, dh) = (a.d, a.dh);
+        for t in 0..a.n {
+            let row = &xs[t * 3 * d..(t + 1) * 3 * d];
+            let o = head * dh;
+            self.q[t * dh..(t + 1) * dh].copy_from_slice(&row[o..o + dh]);
+            self.k[t * dh..(t + 1) * dh].copy_from_slice(&row[d + o..d + o + dh]);
+            self.v[t * dh..(t + 1) * dh].copy_from_slice(&row[2 * d + o..2 * d + o + dh]);
+        }
+    }
+
+    /// Probabilities `p[t·n + u]` = softmax_u(q_t · k_u · scale).
+    fn probs(&self, n: usize, dh: usize, scale: T, p: &mut [T]) {
+        for t in 0..n {
+            let q = &self.q[t * dh..(t + 1) * dh];
+            let row = &mut p[t * n..(t + 1) * n];
+            let mut mx = T::neg_infinity();
+            for (u, r) in row.iter_mut().enumerate() {
+                let s = dot(q, &self.k[u * dh..(u + 1) * dh]) * scale;
+                *r = s;
+                mx = Float::max(mx, s);
+            }
+            let mut z = T::zero();
+            for r in row.iter_mut() {
+                *r = (*r - mx).exp();
+                z = z + *r;
+            }
+            let inv = T::one() / z;
+            for r in row.iter_mut() {
+                *r = *r * inv;
+            }
         }
     }
 }
@@ -74,27 +132,37 @@ fn attn_fwd<T: WithDType + Float>(
 ) -> Result<(CpuStorage, Shape)> {
     let a = attn_dims(lx, heads)?;
     let x = contiguous::<T>(x, lx)?;
-    let (n, d, dh) = (a.n, a.d, a.dh);
+    let mut out = vec![T::zero(); a.b * a.n * a.d];
+    attention_rows(x, a.n, a.d, heads, &mut out);
+    Ok((T::to_cpu_storage_owned(out), Shape::from((a.b, a.n, a.d))))
+}
+
+/// The attention core on plain rows: `x` holds samples of `n` tokens of
+/// `[q | k | v]` (`3d` wide), `out` (zeroed, `d` wide) gets the context.
+pub(super) fn attention_rows<T: Float>(x: &[T], n: usize, d: usize, heads: usize, out: &mut [T]) {
+    let a = AttnDims {
+        b: 0,
+        n,
+        d,
+        h: heads,
+        dh: d / heads,
+    };
+    let dh = a.dh;
     let scale = T::from(1.0 / (dh as f64).sqrt()).unwrap();
-    let mut out = vec![T::zero(); a.b * n * d];
     let mut p = vec![T::zero(); n * n];
+    let mut hq = HeadQkv::new(&a);
     for (xs, os) in x.chunks_exact(n * 3 * d).zip(out.chunks_exact_mut(n * d)) {
         for head in 0..a.h {
-            attn_probs(xs, &a, head, scale, &mut p);
-            let v0 = 2 * d + head * dh;
+            hq.load(xs, &a, head);
+            hq.probs(n, dh, scale, &mut p);
             for t in 0..n {
                 let o = &mut os[t * d + head * dh..t * d + head * dh + dh];
                 for u in 0..n {
-                    let w = p[t * n + u];
-                    let v = &xs[u * 3 * d + v0..u * 3 * d + v0 + dh];
-                    for (oc, &vc) in o.iter_mut().zip(v) {
-                        *oc += w * vc;
-                    }
+                    axpy(p[t * n + u], &hq.v[u * dh..(u + 1) * dh], o);
                 }
             }
         }
     }
-    Ok((T::to_cpu_storage_owned(out), Shape::from((a.b, n, d))))
 }
 
 impl CustomOp1 for AttentionOp {
@@ -129,54 +197,81 @@ fn attn_bwd<T: WithDType + Float>(
 ) -> Result<(CpuStorage, Shape)> {
     let a = attn_dims(lx, heads)?;
     let (x, g) = (contiguous::<T>(x, lx)?, contiguous::<T>(g, lg)?);
-    let (n, d, dh) = (a.n, a.d, a.dh);
-    let scale = T::from(1.0 / (dh as f64).sqrt()).unwrap();
     let mut out = vec![T::zero(); x.len()];
+    attention_rows_bwd(x, g, a.n, a.d, heads, &mut out);
+    Ok((T::to_cpu_storage_owned(out), lx.shape().clone()))
+}
+
+/// [`attention_rows`]' backward: d qkv (`out`, fully overwritten) from the
+/// rows `x` and the context's gradient `g`.
+pub(super) fn attention_rows_bwd<T: Float>(
+    x: &[T],
+    g: &[T],
+    n: usize,
+    d: usize,
+    heads: usize,
+    out: &mut [T],
+) {
+    let a = AttnDims {
+        b: 0,
+        n,
+        d,
+        h: heads,
+        dh: d / heads,
+    };
+    let dh = a.dh;
+    let scale = T::from(1.0 / (dh as f64).sqrt()).unwrap();
     let mut p = vec![T::zero(); n * n];
     let mut ds = vec![T::zero(); n * n];
+    let mut hq = HeadQkv::new(&a);
+    let mut dh_qkv = HeadQkv::new(&a);
     for ((xs, gs), dxs) in x
         .chunks_exact(n * 3 * d)
         .zip(g.chunks_exact(n * d))
         .zip(out.chunks_exact_mut(n * 3 * d))
     {
         for head in 0..a.h {
-            attn_probs(xs, &a, head, scale, &mut p);
-            let (q0, k0, v0) = (head * dh, d + head * dh, 2 * d + head * dh);
+            hq.load(xs, &a, head);
+            hq.probs(n, dh, scale, &mut p);
             let c0 = head * dh;
+            for v in [&mut dh_qkv.q, &mut dh_qkv.k, &mut dh_qkv.v] {
+                v.fill(T::zero());
+            }
             // dp = dctx vᵀ; dv = pᵀ dctx; ds = p ⊙ (dp - Σ_u p dp).
             for t in 0..n {
                 let gt = &gs[t * d + c0..t * d + c0 + dh];
-                let mut dot = T::zero();
+                let mut pdp = T::zero();
                 for u in 0..n {
-                    let v = &xs[u * 3 * d + v0..u * 3 * d + v0 + dh];
-                    let dp = gt.iter().zip(v).fold(T::zero(), |s, (&a, &b)| s + a * b);
+                    let dp = dot(gt, &hq.v[u * dh..(u + 1) * dh]);
                     let w = p[t * n + u];
                     ds[t * n + u] = dp;
-                    dot += w * dp;
-                    let dv = &mut dxs[u * 3 * d + v0..u * 3 * d + v0 + dh];
-                    for (o, &gc) in dv.iter_mut().zip(gt) {
-                        *o += w * gc;
-                    }
+                    pdp = pdp + w * dp;
+                    axpy(w, gt, &mut dh_qkv.v[u * dh..(u + 1) * dh]);
                 }
                 for u in 0..n {
-                    ds[t * n + u] = p[t * n + u] * (ds[t * n + u] - dot) * scale;
+                    ds[t * n + u] = p[t * n + u] * (ds[t * n + u] - pdp) * scale;
                 }
             }
             // dq = ds k; dk = dsᵀ q (the scale is already in ds).
             for t in 0..n {
+                let dq = &mut dh_qkv.q[t * dh..(t + 1) * dh];
                 for u in 0..n {
-                    let w = ds[t * n + u];
-                    for c in 0..dh {
-                        let kc = xs[u * 3 * d + k0 + c];
-                        let qc = xs[t * 3 * d + q0 + c];
-                        dxs[t * 3 * d + q0 + c] += w * kc;
-                        dxs[u * 3 * d + k0 + c] += w * qc;
-                    }
+                    axpy(ds[t * n + u], &hq.k[u * dh..(u + 1) * dh], dq);
                 }
+                let qt = &hq.q[t * dh..(t + 1) * dh];
+                for u in 0..n {
+                    axpy(ds[t * n + u], qt, &mut dh_qkv.k[u * dh..(u + 1) * dh]);
+                }
+            }
+            for t in 0..n {
+                let row = &mut dxs[t * 3 * d..(t + 1) * 3 * d];
+                let s = t * dh..(t + 1) * dh;
+                row[c0..c0 + dh].copy_from_slice(&dh_qkv.q[s.clone()]);
+                row[d + c0..d + c0 + dh].copy_from_slice(&dh_qkv.k[s.clone()]);
+                row[2 * d + c0..2 * d + c0 + dh].copy_from_slice(&dh_qkv.v[s]);
             }
         }
     }
-    Ok((T::to_cpu_storage_owned(out), lx.shape().clone()))
 }
 
 impl CustomOp2 for AttentionBwd {
@@ -238,6 +333,23 @@ mod tests {
         let x32 = x.to_dtype(DType::F32)?;
         let e = max_diff(&self_attention(&x32, 4)?, &composed_attention(&x32, 4)?)?;
         assert!(e < 1e-5, "{e}");
+        Ok(())
+    }
+
+    /// dh = 16 (two full 8-lane chunks) and 12 (one chunk and a remainder),
+    /// the widths the dot product's fast path takes.
+    #[test]
+    fn attention_equals_composed_at_wide_heads() -> Result<()> {
+        for (seed, d3, h) in [(21, 96, 2), (23, 72, 2)] {
+            let x = Var::from_tensor(&rand(seed, &[2, 13, d3], DType::F64)?)?;
+            let c = rand(seed + 1, &[2, 13, d3 / 3], DType::F64)?;
+            let fused = self_attention(&x, h)?;
+            let composed = composed_attention(&x, h)?;
+            assert!(max_diff(&fused, &composed)? < 1e-12);
+            let gf = (&fused * &c)?.sum_all()?.backward()?;
+            let gc = (&composed * &c)?.sum_all()?.backward()?;
+            assert!(max_diff(gf.get(&x).unwrap(), gc.get(&x).unwrap())? < 1e-12);
+        }
         Ok(())
     }
 
