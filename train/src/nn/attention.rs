@@ -102,11 +102,54 @@ impl TransformerEncoderLayer {
     }
 }
 
-impl Module for TransformerEncoderLayer {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+impl TransformerEncoderLayer {
+    /// The parameters as one flat tensor in `fused::encoder_layer`'s order
+    /// (a differentiable `cat`: gradients reach each tensor).
+    fn flat_params(&self) -> Result<Tensor> {
+        let bias = |l: &Linear| -> Result<Tensor> {
+            l.bias()
+                .cloned()
+                .ok_or_else(|| candle_core::Error::msg("encoder layer: linear without bias"))
+        };
+        let (a, l1, l2) = (&self.self_attn, &self.linear1, &self.linear2);
+        let parts = [
+            a.in_proj.weight().flatten_all()?,
+            bias(&a.in_proj)?,
+            a.out_proj.weight().flatten_all()?,
+            bias(&a.out_proj)?,
+            l1.weight().flatten_all()?,
+            bias(l1)?,
+            l2.weight().flatten_all()?,
+            bias(l2)?,
+            self.norm1.weight().clone(),
+            self.norm1.bias().clone(),
+            self.norm2.weight().clone(),
+            self.norm2.bias().clone(),
+        ];
+        Tensor::cat(&parts, 0)
+    }
+
+    /// The same layer from candle ops and the smaller fused ops (the
+    /// reference `forward` is tested against).
+    pub fn forward_composed(&self, x: &Tensor) -> Result<Tensor> {
         let x = self.norm1.forward(&(x + self.self_attn.forward(x)?)?)?;
         let ff = self.linear2.forward(&self.linear1.forward_relu(&x)?)?;
         self.norm2.forward(&(x + ff)?)
+    }
+}
+
+impl Module for TransformerEncoderLayer {
+    /// One fused op for the whole layer (`nn::fused::encoder_layer`: the
+    /// composed layer's gradient bookkeeping was a third of an AAP update).
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let ff = self.linear1.weight().dim(0)?;
+        super::fused::encoder_layer(
+            x,
+            &self.flat_params()?,
+            self.self_attn.heads,
+            ff,
+            self.norm1.eps(),
+        )
     }
 }
 
@@ -285,6 +328,50 @@ mod tests {
         for (name, var) in sorted_vars(&vm) {
             let e = max_fd_error(&var, &loss, 1e-5)?;
             assert!(e < 1e-6, "{name}: {e}");
+        }
+        Ok(())
+    }
+
+    /// The fused layer against the composed one: values and every gradient,
+    /// in f64 and at the particle AAP's widths in f32; a second backward over
+    /// the same graph (the forward's cache spent) gives the same gradients.
+    #[test]
+    fn fused_layer_equals_composed_layer() -> Result<()> {
+        use crate::nn::fused::test_util::max_diff;
+        use crate::nn::init::{seeded_var_builder_with_dtype, sorted_vars};
+        let dev = Device::Cpu;
+        for (dtype, (b, n, d, h, f), tol) in [
+            (DType::F64, (3, 5, 8, 2, 12), 1e-11),
+            (DType::F32, (4, 13, 64, 4, 128), 2e-4),
+        ] {
+            let (vm, vb) = seeded_var_builder_with_dtype(12, dtype, &dev);
+            let layer = TransformerEncoderLayer::new(vb, d, h, f)?;
+            let x = candle_core::Var::from_tensor(&rand_input(13, (b, n, d))?.to_dtype(dtype)?)?;
+            let c = rand_input(14, (b, n, d))?.to_dtype(dtype)?;
+            let fused = layer.forward(x.as_tensor())?;
+            let composed = layer.forward_composed(x.as_tensor())?;
+            assert!(max_diff(&fused, &composed)? < tol, "{dtype:?} values");
+            let lf = (&fused * &c)?.sum_all()?;
+            let gf = lf.backward()?;
+            let gf2 = lf.backward()?;
+            let gc = (&composed * &c)?.sum_all()?.backward()?;
+            let mut vars = vec![("input".to_string(), x.clone())];
+            vars.extend(sorted_vars(&vm));
+            assert_eq!(vars.len(), 13);
+            for (name, v) in vars {
+                let (a, want) = (
+                    gf.get(v.as_tensor()).unwrap(),
+                    gc.get(v.as_tensor()).unwrap(),
+                );
+                let scale = want
+                    .abs()?
+                    .max_all()?
+                    .to_dtype(DType::F64)?
+                    .to_scalar::<f64>()?;
+                let e = max_diff(a, want)? / scale.max(1.0);
+                assert!(e < tol, "{dtype:?} {name}: {e}");
+                assert_eq!(max_diff(a, gf2.get(v.as_tensor()).unwrap())?, 0.0, "{name}");
+            }
         }
         Ok(())
     }

@@ -43,15 +43,17 @@ fn last_dim(l: &Layout) -> Result<usize> {
 mod attention;
 mod bias;
 mod conv;
+mod encoder_layer;
 mod norm;
 
 pub use attention::self_attention;
 pub use bias::{add_bias, add_bias_relu};
 pub use conv::conv2d_relu;
+pub use encoder_layer::encoder_layer;
 pub use norm::{layer_norm, softmax_last_dim};
 
 #[cfg(test)]
-mod test_util {
+pub(crate) mod test_util {
     use candle_core::{DType, Device, Result, Tensor, D};
 
     pub(super) fn rand(seed: u64, shape: &[usize], dtype: DType) -> Result<Tensor> {
@@ -62,7 +64,7 @@ mod test_util {
         Tensor::from_vec(v, shape, &Device::Cpu)?.to_dtype(dtype)
     }
 
-    pub(super) fn max_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
+    pub(crate) fn max_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
         (a - b)?
             .abs()?
             .flatten_all()?
