@@ -57,14 +57,26 @@ impl OrderInvariantHead {
             .unsqueeze(1)?;
         let tokens = Tensor::cat(&[emb, &b_tok], 1)?;
         let out = self.encoder.forward(&tokens)?;
-        let logits = self
-            .logit
-            .forward(&out.narrow(1, 0, a)?)?
-            .squeeze(D::Minus1)?;
-        let value = self
-            .value
-            .forward(&out.narrow(1, a, 1)?.squeeze(1)?)?
-            .squeeze(D::Minus1)?;
+        // Both read-outs on every token, then the narrow: narrowing the
+        // `[B, A+1, d]` output instead costs two full-size zero-padded copies
+        // in the backward (candle's narrow gradient), a measured 5% of a
+        // particle AAP update. The unused products are never read.
+        let (b, n, d) = out.dims3()?;
+        let w = Tensor::cat(&[self.logit.weight(), self.value.weight()], 0)?; // [2, d]
+        let proj = out
+            .reshape((b * n, d))?
+            .matmul(&w.t()?)?
+            .reshape((b, n, 2))?;
+        let logits = proj
+            .narrow(1, 0, a)?
+            .narrow(2, 0, 1)?
+            .squeeze(D::Minus1)?
+            .contiguous()?;
+        let value = proj.narrow(1, a, 1)?.narrow(2, 1, 1)?.flatten_all()?;
+        let value = match self.value.bias() {
+            Some(bias) => value.broadcast_add(bias)?,
+            None => value,
+        };
         Ok((logits, value))
     }
 }
@@ -141,5 +153,48 @@ impl LinearActorCritic {
             self.actor.forward(x)?,
             self.critic.forward(x)?.squeeze(D::Minus1)?,
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::init::seeded_var_builder;
+    use candle_core::Device;
+
+    /// The read-out on all tokens then narrowed equals narrowing first.
+    #[test]
+    fn head_read_out_equals_narrow_first() -> Result<()> {
+        let dev = Device::Cpu;
+        let cfg = ModelConfig::particle(6);
+        let (_vm, vb) = seeded_var_builder(3, &dev);
+        let head = OrderInvariantHead::new(vb, &cfg)?;
+        let a = cfg.num_actions;
+        let emb = Tensor::randn(0f32, 1.0, (5, a, cfg.impact), &dev)?;
+        let belief = Tensor::randn(0f32, 1.0, (5, cfg.belief), &dev)?;
+        let (logits, value) = head.forward(&emb, &belief)?;
+        let b_tok = head
+            .belief_proj
+            .forward(&belief)?
+            .broadcast_add(&head.belief_type)?
+            .unsqueeze(1)?;
+        let out = head.encoder.forward(&Tensor::cat(&[&emb, &b_tok], 1)?)?;
+        let want_logits = head
+            .logit
+            .forward(&out.narrow(1, 0, a)?)?
+            .squeeze(D::Minus1)?;
+        let want_value = head
+            .value
+            .forward(&out.narrow(1, a, 1)?.squeeze(1)?)?
+            .squeeze(D::Minus1)?;
+        assert_eq!(logits.dims(), &[5, a]);
+        assert_eq!(value.dims(), &[5]);
+        let d1 = (logits - want_logits)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
+        let d2 = (value - want_value)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d1 < 1e-5 && d2 < 1e-5, "{d1} {d2}");
+        Ok(())
     }
 }
