@@ -3,6 +3,7 @@
 use super::contiguous;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
 use num_traits::Float;
+use rayon::prelude::*;
 
 // ---- multi-head self-attention core ---------------------------------------
 
@@ -17,27 +18,38 @@ struct AttentionOp {
     heads: usize,
 }
 
-struct AttnDims {
-    b: usize,
+/// One sample's shape: `n` tokens of width `d` in `h` heads of `dh`.
+#[derive(Clone, Copy)]
+pub(super) struct AttnDims {
     n: usize,
     d: usize,
     h: usize,
     dh: usize,
 }
 
-fn attn_dims(l: &Layout, heads: usize) -> Result<AttnDims> {
+impl AttnDims {
+    pub(super) fn new(n: usize, d: usize, heads: usize) -> Self {
+        AttnDims {
+            n,
+            d,
+            h: heads,
+            dh: d / heads,
+        }
+    }
+
+    /// Samples in `rows`, `[b, n, 3d]` flat.
+    fn samples<T>(&self, rows: &[T]) -> usize {
+        rows.len() / (self.n * 3 * self.d).max(1)
+    }
+}
+
+/// (samples, shape) of a `[b, n, 3d]` input.
+fn attn_dims(l: &Layout, heads: usize) -> Result<(usize, AttnDims)> {
     let (b, n, d3) = l.shape().dims3()?;
     if heads == 0 || !d3.is_multiple_of(3 * heads) {
         candle_core::bail!("attention: last dim {d3} is not 3 · heads({heads}) · dh");
     }
-    let d = d3 / 3;
-    Ok(AttnDims {
-        b,
-        n,
-        d,
-        h: heads,
-        dh: d / heads,
-    })
+    Ok((b, AttnDims::new(n, d3 / 3, heads)))
 }
 
 /// Σ a·b with eight independent accumulators: a serial fold is one
@@ -130,30 +142,53 @@ fn attn_fwd<T: WithDType + Float>(
     lx: &Layout,
     heads: usize,
 ) -> Result<(CpuStorage, Shape)> {
-    let a = attn_dims(lx, heads)?;
+    let (b, a) = attn_dims(lx, heads)?;
     let x = contiguous::<T>(x, lx)?;
-    let mut out = vec![T::zero(); a.b * a.n * a.d];
-    attention_rows(x, a.n, a.d, heads, &mut out);
-    Ok((T::to_cpu_storage_owned(out), Shape::from((a.b, a.n, a.d))))
+    let mut out = vec![T::zero(); b * a.n * a.d];
+    attention_rows(x, &a, &mut out);
+    Ok((T::to_cpu_storage_owned(out), Shape::from((b, a.n, a.d))))
 }
 
 /// The attention core on plain rows: `x` holds samples of `n` tokens of
 /// `[q | k | v]` (`3d` wide), `out` (zeroed, `d` wide) gets the context.
-pub(super) fn attention_rows<T: Float>(x: &[T], n: usize, d: usize, heads: usize, out: &mut [T]) {
-    let a = AttnDims {
-        b: 0,
-        n,
-        d,
-        h: heads,
-        dh: d / heads,
-    };
-    let dh = a.dh;
+pub(super) fn attention_rows<T: Float + Send + Sync>(x: &[T], a: &AttnDims, out: &mut [T]) {
+    attention_rows_chunked(x, a, out, samples_per_thread(a.samples(x)))
+}
+
+/// [`attention_rows`] in rayon tasks of `per` samples.
+fn attention_rows_chunked<T: Float + Send + Sync>(
+    x: &[T],
+    a: &AttnDims,
+    out: &mut [T],
+    per: usize,
+) {
+    if per >= a.samples(x) {
+        return attention_rows_serial(x, a, out);
+    }
+    x.par_chunks(per * a.n * 3 * a.d)
+        .zip(out.par_chunks_mut(per * a.n * a.d))
+        .for_each(|(xs, os)| attention_rows_serial(xs, a, os));
+}
+
+/// Samples per rayon task: the samples split evenly over the thread count
+/// candle's matmul uses (`RAYON_NUM_THREADS`, else the physical cores), so
+/// one thread runs them all in one task.
+/// Every sample is computed the same way whatever the split: the results
+/// do not depend on the thread count.
+fn samples_per_thread(samples: usize) -> usize {
+    samples
+        .div_ceil(candle_core::utils::get_num_threads().max(1))
+        .max(1)
+}
+
+fn attention_rows_serial<T: Float>(x: &[T], a: &AttnDims, out: &mut [T]) {
+    let (n, d, dh) = (a.n, a.d, a.dh);
     let scale = T::from(1.0 / (dh as f64).sqrt()).unwrap();
     let mut p = vec![T::zero(); n * n];
-    let mut hq = HeadQkv::new(&a);
+    let mut hq = HeadQkv::new(a);
     for (xs, os) in x.chunks_exact(n * 3 * d).zip(out.chunks_exact_mut(n * d)) {
         for head in 0..a.h {
-            hq.load(xs, &a, head);
+            hq.load(xs, a, head);
             hq.probs(n, dh, scale, &mut p);
             for t in 0..n {
                 let o = &mut os[t * d + head * dh..t * d + head * dh + dh];
@@ -195,43 +230,56 @@ fn attn_bwd<T: WithDType + Float>(
     lg: &Layout,
     heads: usize,
 ) -> Result<(CpuStorage, Shape)> {
-    let a = attn_dims(lx, heads)?;
+    let (_, a) = attn_dims(lx, heads)?;
     let (x, g) = (contiguous::<T>(x, lx)?, contiguous::<T>(g, lg)?);
     let mut out = vec![T::zero(); x.len()];
-    attention_rows_bwd(x, g, a.n, a.d, heads, &mut out);
+    attention_rows_bwd(x, g, &a, &mut out);
     Ok((T::to_cpu_storage_owned(out), lx.shape().clone()))
 }
 
 /// [`attention_rows`]' backward: d qkv (`out`, fully overwritten) from the
 /// rows `x` and the context's gradient `g`.
-pub(super) fn attention_rows_bwd<T: Float>(
+pub(super) fn attention_rows_bwd<T: Float + Send + Sync>(
     x: &[T],
     g: &[T],
-    n: usize,
-    d: usize,
-    heads: usize,
+    a: &AttnDims,
     out: &mut [T],
 ) {
-    let a = AttnDims {
-        b: 0,
-        n,
-        d,
-        h: heads,
-        dh: d / heads,
-    };
-    let dh = a.dh;
+    attention_rows_bwd_chunked(x, g, a, out, samples_per_thread(a.samples(x)))
+}
+
+/// [`attention_rows_bwd`] in rayon tasks of `per` samples.
+fn attention_rows_bwd_chunked<T: Float + Send + Sync>(
+    x: &[T],
+    g: &[T],
+    a: &AttnDims,
+    out: &mut [T],
+    per: usize,
+) {
+    if per >= a.samples(x) {
+        return attention_rows_bwd_serial(x, g, a, out);
+    }
+    let (n, d) = (a.n, a.d);
+    x.par_chunks(per * n * 3 * d)
+        .zip(g.par_chunks(per * n * d))
+        .zip(out.par_chunks_mut(per * n * 3 * d))
+        .for_each(|((xs, gs), os)| attention_rows_bwd_serial(xs, gs, a, os));
+}
+
+fn attention_rows_bwd_serial<T: Float>(x: &[T], g: &[T], a: &AttnDims, out: &mut [T]) {
+    let (n, d, dh) = (a.n, a.d, a.dh);
     let scale = T::from(1.0 / (dh as f64).sqrt()).unwrap();
     let mut p = vec![T::zero(); n * n];
     let mut ds = vec![T::zero(); n * n];
-    let mut hq = HeadQkv::new(&a);
-    let mut dh_qkv = HeadQkv::new(&a);
+    let mut hq = HeadQkv::new(a);
+    let mut dh_qkv = HeadQkv::new(a);
     for ((xs, gs), dxs) in x
         .chunks_exact(n * 3 * d)
         .zip(g.chunks_exact(n * d))
         .zip(out.chunks_exact_mut(n * 3 * d))
     {
         for head in 0..a.h {
-            hq.load(xs, &a, head);
+            hq.load(xs, a, head);
             hq.probs(n, dh, scale, &mut p);
             let c0 = head * dh;
             for v in [&mut dh_qkv.q, &mut dh_qkv.k, &mut dh_qkv.v] {
@@ -349,6 +397,28 @@ mod tests {
             let gf = (&fused * &c)?.sum_all()?.backward()?;
             let gc = (&composed * &c)?.sum_all()?.backward()?;
             assert!(max_diff(gf.get(&x).unwrap(), gc.get(&x).unwrap())? < 1e-12);
+        }
+        Ok(())
+    }
+
+    /// Split over threads, the kernels give bit-identical results.
+    #[test]
+    fn attention_results_do_not_depend_on_the_split() -> Result<()> {
+        let (b, n, d) = (7, 5, 16);
+        let a = AttnDims::new(n, d, 2);
+        let x = rand(25, &[b * n * 3 * d], DType::F32)?.to_vec1::<f32>()?;
+        let g = rand(26, &[b * n * d], DType::F32)?.to_vec1::<f32>()?;
+        let mut want = vec![0f32; b * n * d];
+        attention_rows_serial(&x, &a, &mut want);
+        let mut want_bwd = vec![0f32; b * n * 3 * d];
+        attention_rows_bwd_serial(&x, &g, &a, &mut want_bwd);
+        for per in [1, 2, 3, 7] {
+            let mut got = vec![0f32; b * n * d];
+            attention_rows_chunked(&x, &a, &mut got, per);
+            assert_eq!(got, want, "forward, {per} per task");
+            let mut got = vec![0f32; b * n * 3 * d];
+            attention_rows_bwd_chunked(&x, &g, &a, &mut got, per);
+            assert_eq!(got, want_bwd, "backward, {per} per task");
         }
         Ok(())
     }

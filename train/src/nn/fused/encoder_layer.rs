@@ -5,8 +5,8 @@
 //! order-invariant head's remaining cost was candle's bookkeeping, not
 //! arithmetic: every graph node's gradient is a fresh zeroed buffer plus an
 //! add (`GradStore::or_insert` then `Tensor::add`), ~19 `[rows, d]`-sized
-//! buffers per layer, a third of a particle AAP update with the page
-//! faults and copies around them. Here the layer is one node: the forward
+//! buffers per layer, about a quarter of a particle AAP update with the
+//! page faults and copies around them. Here the layer is one node: the forward
 //! keeps what the backward needs, the backward writes each gradient once,
 //! and the matmuls go straight to `gemm` (the crate candle's CPU matmul
 //! calls).
@@ -18,7 +18,7 @@
 //! `norm1.bias`, `norm2.weight`, `norm2.bias`); its gradient flows back to
 //! the layer's tensors through the `cat` that builds it.
 
-use super::attention::{attention_rows, attention_rows_bwd};
+use super::attention::{attention_rows, attention_rows_bwd, AttnDims};
 use super::contiguous;
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use num_traits::Float;
@@ -36,7 +36,7 @@ struct Dims {
 }
 
 impl Dims {
-    /// Element counts of the [`PARAMS`] pieces.
+    /// Element counts of the flat parameters' pieces (the module doc's order).
     fn sizes(&self) -> [usize; 12] {
         let (d, f) = (self.d, self.f);
         [3 * d * d, 3 * d, d * d, d, f * d, f, d * f, d, d, d, d, d]
@@ -98,7 +98,7 @@ impl<'a, T> Params<'a, T> {
 /// `c[m, n] (+)= op(a) · op(b)`, row-major; `op(a)` is `[m, k]`, stored as
 /// `[k, m]` when `ta`; `op(b)` is `[k, n]`, stored as `[n, k]` when `tb`.
 #[allow(clippy::too_many_arguments)]
-fn matmul<T: 'static + Float>(
+pub(super) fn matmul<T: 'static + Float>(
     c: &mut [T],
     (m, n, k): (usize, usize, usize),
     a: &[T],
@@ -239,7 +239,11 @@ struct Cache<T> {
     rstd2: Vec<T>,
 }
 
-fn layer_fwd<T: 'static + Float>(x: &[T], p: &Params<T>, dm: &Dims) -> (Vec<T>, Cache<T>) {
+fn layer_fwd<T: 'static + Float + Send + Sync>(
+    x: &[T],
+    p: &Params<T>,
+    dm: &Dims,
+) -> (Vec<T>, Cache<T>) {
     let (d, f) = (dm.d, dm.f);
     let rows = x.len() / d;
     let z = |w: usize| vec![T::zero(); rows * w];
@@ -247,7 +251,7 @@ fn layer_fwd<T: 'static + Float>(x: &[T], p: &Params<T>, dm: &Dims) -> (Vec<T>, 
     matmul(&mut qkv, (rows, 3 * d, d), x, false, p.wqkv, true, false);
     add_rows(&mut qkv, p.bqkv);
     let mut ctx = z(d);
-    attention_rows(&qkv, dm.n, d, dm.heads, &mut ctx);
+    attention_rows(&qkv, &AttnDims::new(dm.n, d, dm.heads), &mut ctx);
     // s1 = x + ctx Woᵀ + bo
     let mut s1 = x.to_vec();
     matmul(&mut s1, (rows, d, d), &ctx, false, p.wo, true, true);
@@ -281,7 +285,7 @@ fn layer_fwd<T: 'static + Float>(x: &[T], p: &Params<T>, dm: &Dims) -> (Vec<T>, 
 }
 
 /// `[dx | dparams]` from the input, the parameters, the cache and d out.
-fn layer_bwd<T: 'static + Float>(
+fn layer_bwd<T: 'static + Float + Send + Sync>(
     x: &[T],
     p: &Params<T>,
     c: &Cache<T>,
@@ -328,7 +332,7 @@ fn layer_bwd<T: 'static + Float>(
     let mut dctx = dx1;
     matmul(&mut dctx, (rows, d, d), &ds1, false, p.wo, false, false);
     let mut dqkv = z(3 * d);
-    attention_rows_bwd(&c.qkv, &dctx, dm.n, d, dm.heads, &mut dqkv);
+    attention_rows_bwd(&c.qkv, &dctx, &AttnDims::new(dm.n, d, dm.heads), &mut dqkv);
     matmul(dwqkv, (3 * d, d, rows), &dqkv, true, x, false, true);
     column_sums(&dqkv, dbqkv);
     dx.copy_from_slice(&ds1);
