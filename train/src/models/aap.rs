@@ -178,20 +178,11 @@ impl Policy for Aap {
             ],
             0,
         )?;
-        let mut memory = init.memory.clone();
-        let mut embs = Vec::with_capacity(t_len);
-        for t in 0..t_len {
-            let k = keep.get(t)?.unsqueeze(1)?.unsqueeze(2)?;
-            memory = self.impact.update_projected(
-                &memory.broadcast_mul(&k)?,
-                &fp.narrow(0, t * b, b)?,
-                &prev_actions.get(t)?,
-                &valid.get(t)?,
-            )?;
-            embs.push(memory.clone());
-        }
+        let memory =
+            self.impact
+                .memory_sequence(&fp, &init.memory, &prev_actions, &valid, &keep)?;
         // `End`'s row replaced once for all T·B rows, not once per step.
-        let emb = self.impact.embeddings(&Tensor::cat(&embs, 0)?)?;
+        let emb = self.impact.embeddings(&memory)?;
         let belief = self
             .state
             .belief_sequence(&r, g.as_ref(), &init.belief, &keep)?;

@@ -152,6 +152,61 @@ impl ActionImpactEncoder {
         }
     }
 
+    /// The memory after every step of a `[T, B]` rollout (`[T·B, A, H]`),
+    /// from the projected f (`[T·B, 3H]`), the start memory and, per step,
+    /// the previous action, `valid` (a step before exists) and `keep` (no
+    /// episode start): `update_projected` stepped T times, as one fused op
+    /// (`nn::fused::memory_scan`; the step loop was ~20 graph nodes a step).
+    pub fn memory_sequence(
+        &self,
+        f_proj: &Tensor,
+        init: &Tensor,
+        prev_actions: &Tensor,
+        valid: &Tensor,
+        keep: &Tensor,
+    ) -> Result<Tensor> {
+        let h0 = match &self.initial {
+            Some(h0) => Some(h0.squeeze(0)?),
+            None => None,
+        };
+        crate::nn::fused::memory_scan(
+            f_proj,
+            init,
+            self.gru.weight_hh(),
+            self.gru.bias_hh(),
+            h0.as_ref(),
+            prev_actions,
+            valid,
+            keep,
+        )
+    }
+
+    /// `memory_sequence` as the step loop over `update_projected` (the
+    /// reference the fused op is tested against).
+    pub fn memory_sequence_composed(
+        &self,
+        f_proj: &Tensor,
+        init: &Tensor,
+        prev_actions: &Tensor,
+        valid: &Tensor,
+        keep: &Tensor,
+    ) -> Result<Tensor> {
+        let (t_len, b) = keep.dims2()?;
+        let mut memory = init.clone();
+        let mut out = Vec::with_capacity(t_len);
+        for t in 0..t_len {
+            let k = keep.get(t)?.unsqueeze(1)?.unsqueeze(2)?;
+            memory = self.update_projected(
+                &memory.broadcast_mul(&k)?,
+                &f_proj.narrow(0, t * b, b)?,
+                &prev_actions.get(t)?,
+                &valid.get(t)?,
+            )?;
+            out.push(memory.clone());
+        }
+        Tensor::cat(&out, 0)
+    }
+
     /// The action embeddings the head sees: the memory, with `End`'s row
     /// replaced by its learned constant.
     pub fn embeddings(&self, mem: &Tensor) -> Result<Tensor> {
@@ -187,4 +242,82 @@ fn readings(gps: &Tensor) -> Result<Tensor> {
 pub fn one_hot(idx: &Tensor, n: usize, dtype: DType) -> Result<Tensor> {
     let range = Tensor::arange(0u32, n as u32, idx.device())?.unsqueeze(0)?;
     idx.unsqueeze(1)?.broadcast_eq(&range)?.to_dtype(dtype)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::init::{seeded_var_builder_with_dtype, sorted_vars};
+    use candle_core::{Device, Var};
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+    }
+
+    /// The fused scan against the step loop: values and the gradients of
+    /// f, the start memory and every parameter, for both starts, with
+    /// episode starts and first steps inside the rollout.
+    #[test]
+    fn fused_memory_sequence_equals_the_step_loop() -> Result<()> {
+        let dev = Device::Cpu;
+        for initial in [InitialEmbeddings::Equal, InitialEmbeddings::Learned] {
+            let cfg = ModelConfig {
+                num_actions: 4,
+                impact: 6,
+                initial_embeddings: initial,
+                ..ModelConfig::particle(6)
+            };
+            let (vm, vb) = seeded_var_builder_with_dtype(5, DType::F64, &dev);
+            let enc = ActionImpactEncoder::new(vb, &cfg)?;
+            let (t, b, a, h) = (7, 3, 4, 6);
+            let seq = |n: usize, k: f64| -> Result<Tensor> {
+                let v: Vec<f64> = (0..n).map(|i| (i as f64 * k).sin()).collect();
+                Tensor::from_vec(v, n, &dev)
+            };
+            let fp = Var::from_tensor(&seq(t * b * 3 * h, 0.37)?.reshape((t * b, 3 * h))?)?;
+            let m0 = Var::from_tensor(&seq(b * a * h, 0.91)?.reshape((b, a, h))?)?;
+            let acts: Vec<u32> = (0..t * b).map(|i| ((i * 5 + i / 3) % a) as u32).collect();
+            let prev = Tensor::from_vec(acts, (t, b), &dev)?;
+            // keep 0: an episode starts (then valid 0 too); valid 0 alone: no step before.
+            let keep: Vec<f64> = (0..t * b).map(|i| if i % 8 == 5 { 0.0 } else { 1.0 }).collect();
+            let valid: Vec<f64> = (0..t * b)
+                .map(|i| if keep[i] == 0.0 || i == 1 { 0.0 } else { 1.0 })
+                .collect();
+            let keep = Tensor::from_vec(keep, (t, b), &dev)?;
+            let valid = Tensor::from_vec(valid, (t, b), &dev)?;
+            let c = seq(t * b * a * h, 1.7)?.reshape((t * b, a, h))?;
+            let fused = enc.memory_sequence(fp.as_tensor(), m0.as_tensor(), &prev, &valid, &keep)?;
+            let composed =
+                enc.memory_sequence_composed(fp.as_tensor(), m0.as_tensor(), &prev, &valid, &keep)?;
+            assert_eq!(fused.dims(), &[t * b, a, h]);
+            assert!(max_diff(&fused, &composed) < 1e-12, "{initial:?} values");
+            // The second backward (cache spent) must agree too.
+            let lf = (&fused * &c)?.sum_all()?;
+            let (gf, gf2) = (lf.backward()?, lf.backward()?);
+            let gc = (&composed * &c)?.sum_all()?.backward()?;
+            let mut vars = vec![("f".to_string(), fp.clone()), ("m0".to_string(), m0.clone())];
+            vars.extend(sorted_vars(&vm));
+            let mut checked = 0;
+            for (name, v) in vars {
+                let Some(want) = gc.get(v.as_tensor()) else {
+                    continue; // parameters outside the scan (the input projection)
+                };
+                let got = gf.get(v.as_tensor()).expect(&name);
+                assert!(max_diff(got, want) < 1e-12, "{initial:?} {name}");
+                assert_eq!(max_diff(got, gf2.get(v.as_tensor()).unwrap()), 0.0);
+                checked += 1;
+            }
+            // f, m0, weight_hh, bias_hh (+ the learned start).
+            let want = if initial == InitialEmbeddings::Learned { 5 } else { 4 };
+            assert_eq!(checked, want, "{initial:?}");
+        }
+        Ok(())
+    }
 }

@@ -51,6 +51,16 @@ impl GruCell {
         self.hidden_size
     }
 
+    /// `W_hh` `[3h, h]` (for fused scans over the cell).
+    pub fn weight_hh(&self) -> &Tensor {
+        &self.weight_hh
+    }
+
+    /// `b_hh` `[3h]`.
+    pub fn bias_hh(&self) -> &Tensor {
+        &self.bias_hh
+    }
+
     /// `x W_ihᵀ + b_ih` for `x` of shape `[..., in]` (any leading dims, e.g. `[B, T, in]`
     /// or `[T·B, in]`), returning `[..., 3h]`. One matmul for all leading positions.
     pub fn project_input(&self, x: &Tensor) -> Result<Tensor> {
