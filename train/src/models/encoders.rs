@@ -3,7 +3,7 @@
 
 use super::config::{GoalKind, InputKind, ModelConfig};
 use crate::nn::{linear, Linear};
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{conv2d, embedding, Conv2d, Conv2dConfig, Embedding, VarBuilder};
 
 /// r_t: a CNN for frames (Nature-DQN-like, sized for 64×64 on a CPU; the
@@ -172,7 +172,7 @@ impl StateEncoder {
     }
 
     /// b_t for every step of a time-major `[T·B, ...]` sequence: the input
-    /// projection runs once over all steps, only the recurrence loops;
+    /// projection runs once over all steps, the recurrence as one fused op;
     /// `keep` `[T, B]` is 0 where the belief resets before step t.
     pub fn belief_sequence(
         &self,
@@ -182,11 +182,35 @@ impl StateEncoder {
         keep: &Tensor,
     ) -> Result<Tensor> {
         let (t_len, b) = keep.dims2()?;
-        let h = match g {
-            Some(g) => Tensor::cat(&[r, g], D::Minus1)?,
-            None => r.clone(),
-        };
-        let xp = self.gru.project_input(&h)?;
+        let xp = self.gru.project_input(&self.gru_input(r, g)?)?;
+        // The impact memory's scan with one row that every step writes
+        // (`nn::fused::memory_scan`: one op, not ~15 graph nodes a step).
+        let dev = r.device();
+        let row = Tensor::zeros((t_len, b), DType::U32, dev)?;
+        let every = Tensor::ones((t_len, b), DType::F32, dev)?;
+        crate::nn::fused::memory_scan(
+            &xp,
+            &init.unsqueeze(1)?,
+            self.gru.weight_hh(),
+            self.gru.bias_hh(),
+            None,
+            &row,
+            &every,
+            keep,
+        )?
+        .reshape((t_len * b, self.gru.hidden_size()))
+    }
+
+    /// `belief_sequence` as the step loop (the reference it is tested against).
+    pub fn belief_sequence_composed(
+        &self,
+        r: &Tensor,
+        g: Option<&Tensor>,
+        init: &Tensor,
+        keep: &Tensor,
+    ) -> Result<Tensor> {
+        let (t_len, b) = keep.dims2()?;
+        let xp = self.gru.project_input(&self.gru_input(r, g)?)?;
         let mut belief = init.clone();
         let mut out = Vec::with_capacity(t_len);
         for t in 0..t_len {
@@ -199,12 +223,76 @@ impl StateEncoder {
         Tensor::cat(&out, 0)
     }
 
+    /// The policy GRU's input: [r_t, g_t].
+    fn gru_input(&self, r: &Tensor, g: Option<&Tensor>) -> Result<Tensor> {
+        match g {
+            Some(g) => Tensor::cat(&[r, g], D::Minus1),
+            None => Ok(r.clone()),
+        }
+    }
+
     /// b_t from r_t, g_t and b_{t-1}.
     pub fn belief(&self, r_t: &Tensor, g: Option<&Tensor>, prev: &Tensor) -> Result<Tensor> {
-        let h = match g {
-            Some(g) => Tensor::cat(&[r_t, g], D::Minus1)?,
-            None => r_t.clone(),
+        self.gru.forward(&self.gru_input(r_t, g)?, prev)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::init::{seeded_var_builder_with_dtype, sorted_vars};
+    use candle_core::{Device, Var};
+
+    /// The fused belief scan against the step loop: values and the
+    /// gradients of its input, start and every parameter, with resets.
+    #[test]
+    fn fused_belief_sequence_equals_the_step_loop() -> Result<()> {
+        let dev = Device::Cpu;
+        let cfg = ModelConfig {
+            belief: 5,
+            ..ModelConfig::particle(6)
         };
-        self.gru.forward(&h, prev)
+        let (vm, vb) = seeded_var_builder_with_dtype(8, DType::F64, &dev);
+        let enc = StateEncoder::new(vb, &cfg)?;
+        let (t, b) = (6, 3);
+        let seq = |n: usize, k: f64| -> Result<Tensor> {
+            Tensor::from_vec((0..n).map(|i| (i as f64 * k).cos()).collect(), n, &dev)
+        };
+        let r = Var::from_tensor(
+            &seq(t * b * cfg.visual_features, 0.3)?.reshape((t * b, cfg.visual_features))?,
+        )?;
+        let init = Var::from_tensor(&seq(b * 5, 0.7)?.reshape((b, 5))?)?;
+        let keep: Vec<f64> = (0..t * b)
+            .map(|i| if i % 7 == 4 { 0.0 } else { 1.0 })
+            .collect();
+        let keep = Tensor::from_vec(keep, (t, b), &dev)?;
+        let c = seq(t * b * 5, 1.3)?.reshape((t * b, 5))?;
+        let fused = enc.belief_sequence(r.as_tensor(), None, init.as_tensor(), &keep)?;
+        let composed =
+            enc.belief_sequence_composed(r.as_tensor(), None, init.as_tensor(), &keep)?;
+        let diff = |a: &Tensor, b: &Tensor| -> Result<f64> {
+            (a - b)?.abs()?.max_all()?.to_scalar::<f64>()
+        };
+        assert!(diff(&fused, &composed)? < 1e-12);
+        let gf = (&fused * &c)?.sum_all()?.backward()?;
+        let gc = (&composed * &c)?.sum_all()?.backward()?;
+        let mut vars = vec![
+            ("r".to_string(), r.clone()),
+            ("init".to_string(), init.clone()),
+        ];
+        vars.extend(
+            sorted_vars(&vm)
+                .into_iter()
+                .filter(|(n, _)| n.starts_with("policy_gru")),
+        );
+        assert_eq!(vars.len(), 6);
+        for (name, v) in vars {
+            let (got, want) = (gf.get(v.as_tensor()), gc.get(v.as_tensor()));
+            assert!(
+                diff(got.expect(&name), want.expect(&name))? < 1e-12,
+                "{name}"
+            );
+        }
+        Ok(())
     }
 }
