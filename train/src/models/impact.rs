@@ -286,14 +286,17 @@ mod tests {
             let acts: Vec<u32> = (0..t * b).map(|i| ((i * 5 + i / 3) % a) as u32).collect();
             let prev = Tensor::from_vec(acts, (t, b), &dev)?;
             // keep 0: an episode starts (then valid 0 too); valid 0 alone: no step before.
-            let keep: Vec<f64> = (0..t * b).map(|i| if i % 8 == 5 { 0.0 } else { 1.0 }).collect();
+            let keep: Vec<f64> = (0..t * b)
+                .map(|i| if i % 8 == 5 { 0.0 } else { 1.0 })
+                .collect();
             let valid: Vec<f64> = (0..t * b)
                 .map(|i| if keep[i] == 0.0 || i == 1 { 0.0 } else { 1.0 })
                 .collect();
             let keep = Tensor::from_vec(keep, (t, b), &dev)?;
             let valid = Tensor::from_vec(valid, (t, b), &dev)?;
             let c = seq(t * b * a * h, 1.7)?.reshape((t * b, a, h))?;
-            let fused = enc.memory_sequence(fp.as_tensor(), m0.as_tensor(), &prev, &valid, &keep)?;
+            let fused =
+                enc.memory_sequence(fp.as_tensor(), m0.as_tensor(), &prev, &valid, &keep)?;
             let composed =
                 enc.memory_sequence_composed(fp.as_tensor(), m0.as_tensor(), &prev, &valid, &keep)?;
             assert_eq!(fused.dims(), &[t * b, a, h]);
@@ -302,7 +305,10 @@ mod tests {
             let lf = (&fused * &c)?.sum_all()?;
             let (gf, gf2) = (lf.backward()?, lf.backward()?);
             let gc = (&composed * &c)?.sum_all()?.backward()?;
-            let mut vars = vec![("f".to_string(), fp.clone()), ("m0".to_string(), m0.clone())];
+            let mut vars = vec![
+                ("f".to_string(), fp.clone()),
+                ("m0".to_string(), m0.clone()),
+            ];
             vars.extend(sorted_vars(&vm));
             let mut checked = 0;
             for (name, v) in vars {
@@ -315,7 +321,11 @@ mod tests {
                 checked += 1;
             }
             // f, m0, weight_hh, bias_hh (+ the learned start).
-            let want = if initial == InitialEmbeddings::Learned { 5 } else { 4 };
+            let want = if initial == InitialEmbeddings::Learned {
+                5
+            } else {
+                4
+            };
             assert_eq!(checked, want, "{initial:?}");
         }
         Ok(())
