@@ -23,12 +23,26 @@ fn add_bias_fwd<T: WithDType + Float>(
         candle_core::bail!("add_bias: bias has {} elements, rows have {d}", b.len());
     }
     let mut out = x.to_vec();
-    for r in out.chunks_exact_mut(d) {
-        for (v, &bi) in r.iter_mut().zip(b) {
-            *v += bi;
+    add_rows(&mut out, b);
+    Ok((T::to_cpu_storage_owned(out), lx.shape().clone()))
+}
+
+/// `y[r] += bias` for every row of `y` (rows as wide as `bias`).
+pub(super) fn add_rows<T: Float>(y: &mut [T], bias: &[T]) {
+    for row in y.chunks_exact_mut(bias.len()) {
+        for (v, &b) in row.iter_mut().zip(bias) {
+            *v = *v + b;
         }
     }
-    Ok((T::to_cpu_storage_owned(out), lx.shape().clone()))
+}
+
+/// `out += Σ_r g[r]` over the rows of `g` (rows as wide as `out`).
+pub(super) fn column_sums<T: Float>(g: &[T], out: &mut [T]) {
+    for row in g.chunks_exact(out.len()) {
+        for (o, &v) in out.iter_mut().zip(row) {
+            *o = *o + v;
+        }
+    }
 }
 
 impl CustomOp2 for AddBiasOp {
@@ -68,11 +82,7 @@ fn column_sum<T: WithDType + Float>(x: &CpuStorage, lx: &Layout) -> Result<(CpuS
     let d = last_dim(lx)?;
     let x = contiguous::<T>(x, lx)?;
     let mut out = vec![T::zero(); d];
-    for r in x.chunks_exact(d) {
-        for (o, &v) in out.iter_mut().zip(r) {
-            *o += v;
-        }
-    }
+    column_sums(x, &mut out);
     Ok((T::to_cpu_storage_owned(out), Shape::from(d)))
 }
 

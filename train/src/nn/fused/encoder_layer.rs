@@ -19,7 +19,9 @@
 //! the layer's tensors through the `cat` that builds it.
 
 use super::attention::{attention_rows, attention_rows_bwd, AttnDims};
+use super::bias::{add_rows, column_sums};
 use super::contiguous;
+use super::norm::{ln_row, ln_row_bwd};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use num_traits::Float;
 use std::any::Any;
@@ -143,23 +145,7 @@ pub(super) fn matmul<T: 'static + Float>(
     }
 }
 
-fn add_rows<T: Float>(y: &mut [T], bias: &[T]) {
-    for row in y.chunks_exact_mut(bias.len()) {
-        for (v, &b) in row.iter_mut().zip(bias) {
-            *v = *v + b;
-        }
-    }
-}
-
-fn column_sums<T: Float>(g: &[T], out: &mut [T]) {
-    for row in g.chunks_exact(out.len()) {
-        for (o, &v) in out.iter_mut().zip(row) {
-            *o = *o + v;
-        }
-    }
-}
-
-/// Layer norm of `s` rows in place of `y`, keeping x̂ and 1/σ for the backward.
+/// Layer norm of the rows of `s` into `y`, keeping x̂ and 1/σ for the backward.
 fn ln_rows<T: Float>(
     s: &[T],
     g: &[T],
@@ -169,29 +155,18 @@ fn ln_rows<T: Float>(
     rstd: &mut [T],
     y: &mut [T],
 ) {
-    let d = g.len();
-    let inv_d = T::from(1.0 / d as f64).unwrap();
-    let eps = T::from(eps).unwrap();
+    let (d, eps) = (g.len(), T::from(eps).unwrap());
     for (((sr, xr), yr), r) in s
         .chunks_exact(d)
         .zip(xhat.chunks_exact_mut(d))
         .zip(y.chunks_exact_mut(d))
         .zip(rstd.iter_mut())
     {
-        let mean = sr.iter().fold(T::zero(), |a, &v| a + v) * inv_d;
-        let var = sr
-            .iter()
-            .fold(T::zero(), |a, &v| a + (v - mean) * (v - mean))
-            * inv_d;
-        *r = T::one() / (var + eps).sqrt();
-        for i in 0..d {
-            xr[i] = (sr[i] - mean) * *r;
-            yr[i] = xr[i] * g[i] + b[i];
-        }
+        *r = ln_row(sr, g, b, eps, xr, yr);
     }
 }
 
-/// Layer norm backward: `ds` (overwritten) from `dy`; dγ, dβ accumulated.
+/// Layer norm backward over rows: `ds` (overwritten) from `dy`; dγ, dβ accumulated.
 fn ln_rows_bwd<T: Float>(
     dy: &[T],
     xhat: &[T],
@@ -202,26 +177,13 @@ fn ln_rows_bwd<T: Float>(
     ds: &mut [T],
 ) {
     let d = g.len();
-    let inv_d = T::from(1.0 / d as f64).unwrap();
     for (((dyr, xr), dsr), &r) in dy
         .chunks_exact(d)
         .zip(xhat.chunks_exact(d))
         .zip(ds.chunks_exact_mut(d))
         .zip(rstd)
     {
-        // ds = 1/σ · (gy - mean(gy) - x̂ · mean(gy · x̂)), gy = dy · γ.
-        let (mut s1, mut s2) = (T::zero(), T::zero());
-        for i in 0..d {
-            let gy = dyr[i] * g[i];
-            s1 = s1 + gy;
-            s2 = s2 + gy * xr[i];
-            dg[i] = dg[i] + dyr[i] * xr[i];
-            db[i] = db[i] + dyr[i];
-        }
-        let (m1, m2) = (s1 * inv_d, s2 * inv_d);
-        for i in 0..d {
-            dsr[i] = r * (dyr[i] * g[i] - m1 - xr[i] * m2);
-        }
+        ln_row_bwd(dyr, xr, r, g, dg, db, dsr);
     }
 }
 

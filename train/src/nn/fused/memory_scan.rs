@@ -188,11 +188,7 @@ fn scan_bwd<T: 'static + Float>(p: &Params<T>, c: &Cache<T>, dout: &[T], s: &Sch
         }
         let rows = &c.row[base * h..(base + bsz) * h];
         super::encoder_layer::matmul(dwhh, (3 * h, h, bsz), &dgh, true, rows, false, true);
-        for gb in dgh.chunks_exact(3 * h) {
-            for (o, &v) in dbhh.iter_mut().zip(gb) {
-                *o = *o + v;
-            }
-        }
+        super::bias::column_sums(&dgh, dbhh);
         super::encoder_layer::matmul(&mut drow, (bsz, h, 3 * h), &dgh, false, p.whh, false, false);
         for b in 0..bsz {
             let i = base + b;

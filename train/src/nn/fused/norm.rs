@@ -32,21 +32,71 @@ fn ln_fwd<T: WithDType + Float>(
     if w.len() != d || b.len() != d {
         candle_core::bail!("layer norm: weight/bias must have {d} elements");
     }
-    let inv_d = T::from(1.0 / d as f64).unwrap();
     let eps = T::from(eps).unwrap();
     let mut out = vec![T::zero(); x.len()];
+    let mut xhat = vec![T::zero(); d];
     for (xr, yr) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
-        let mean = xr.iter().fold(T::zero(), |s, &v| s + v) * inv_d;
-        let var = xr
-            .iter()
-            .fold(T::zero(), |s, &v| s + (v - mean) * (v - mean))
-            * inv_d;
-        let rstd = T::one() / (var + eps).sqrt();
-        for i in 0..d {
-            yr[i] = (xr[i] - mean) * rstd * w[i] + b[i];
-        }
+        ln_row(xr, w, b, eps, &mut xhat, yr);
     }
     Ok((T::to_cpu_storage_owned(out), lx.shape().clone()))
+}
+
+/// x̂ = (x - mean) / σ of one row into `xhat` (biased variance); returns 1/σ.
+fn normalize_row<T: Float>(x: &[T], eps: T, xhat: &mut [T]) -> T {
+    let inv_d = T::from(1.0 / x.len() as f64).unwrap();
+    let mean = x.iter().fold(T::zero(), |s, &v| s + v) * inv_d;
+    let var = x
+        .iter()
+        .fold(T::zero(), |s, &v| s + (v - mean) * (v - mean))
+        * inv_d;
+    let rstd = T::one() / (var + eps).sqrt();
+    for (o, &v) in xhat.iter_mut().zip(x) {
+        *o = (v - mean) * rstd;
+    }
+    rstd
+}
+
+/// One row's layer norm: x̂ into `xhat`, `y = x̂ · w + b`; returns 1/σ.
+pub(super) fn ln_row<T: Float>(
+    x: &[T],
+    w: &[T],
+    b: &[T],
+    eps: T,
+    xhat: &mut [T],
+    y: &mut [T],
+) -> T {
+    let rstd = normalize_row(x, eps, xhat);
+    for i in 0..x.len() {
+        y[i] = xhat[i] * w[i] + b[i];
+    }
+    rstd
+}
+
+/// One row's backward from x̂ and 1/σ: dx into `dx`, dw and db accumulated.
+pub(super) fn ln_row_bwd<T: Float>(
+    dy: &[T],
+    xhat: &[T],
+    rstd: T,
+    w: &[T],
+    dw: &mut [T],
+    db: &mut [T],
+    dx: &mut [T],
+) {
+    let d = dy.len();
+    let inv_d = T::from(1.0 / d as f64).unwrap();
+    // dx = rstd · (gy - mean(gy) - x̂ · mean(gy · x̂)), gy = dy · w.
+    let (mut s1, mut s2) = (T::zero(), T::zero());
+    for i in 0..d {
+        let gy = dy[i] * w[i];
+        s1 = s1 + gy;
+        s2 = s2 + gy * xhat[i];
+        dw[i] = dw[i] + dy[i] * xhat[i];
+        db[i] = db[i] + dy[i];
+    }
+    let (m1, m2) = (s1 * inv_d, s2 * inv_d);
+    for i in 0..d {
+        dx[i] = rstd * (dy[i] * w[i] - m1 - xhat[i] * m2);
+    }
 }
 
 impl CustomOp3 for LayerNormOp {
@@ -106,7 +156,6 @@ fn ln_bwd<T: WithDType + Float>(
         contiguous::<T>(g, lg)?,
     );
     let rows = x.len() / d;
-    let inv_d = T::from(1.0 / d as f64).unwrap();
     let eps = T::from(eps).unwrap();
     let mut out = vec![T::zero(); (rows + 2) * d];
     let (dx, dwb) = out.split_at_mut(rows * d);
@@ -117,26 +166,8 @@ fn ln_bwd<T: WithDType + Float>(
         .zip(g.chunks_exact(d))
         .zip(dx.chunks_exact_mut(d))
     {
-        let mean = xr.iter().fold(T::zero(), |s, &v| s + v) * inv_d;
-        let var = xr
-            .iter()
-            .fold(T::zero(), |s, &v| s + (v - mean) * (v - mean))
-            * inv_d;
-        let rstd = T::one() / (var + eps).sqrt();
-        // dx = rstd · (gy - mean(gy) - x̂ · mean(gy · x̂)), gy = dy · w.
-        let (mut s1, mut s2) = (T::zero(), T::zero());
-        for i in 0..d {
-            xhat[i] = (xr[i] - mean) * rstd;
-            let gy = gr[i] * w[i];
-            s1 += gy;
-            s2 += gy * xhat[i];
-            dw[i] += gr[i] * xhat[i];
-            db[i] += gr[i];
-        }
-        let (m1, m2) = (s1 * inv_d, s2 * inv_d);
-        for i in 0..d {
-            dxr[i] = rstd * (gr[i] * w[i] - m1 - xhat[i] * m2);
-        }
+        let rstd = normalize_row(xr, eps, &mut xhat);
+        ln_row_bwd(gr, &xhat, rstd, w, dw, db, dxr);
     }
     Ok((T::to_cpu_storage_owned(out), Shape::from((rows + 2, d))))
 }
