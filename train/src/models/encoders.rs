@@ -202,7 +202,8 @@ impl StateEncoder {
     }
 
     /// `belief_sequence` as the step loop (the reference it is tested against).
-    pub fn belief_sequence_composed(
+    #[cfg(test)]
+    pub(crate) fn belief_sequence_composed(
         &self,
         r: &Tensor,
         g: Option<&Tensor>,

@@ -183,7 +183,8 @@ impl ActionImpactEncoder {
 
     /// `memory_sequence` as the step loop over `update_projected` (the
     /// reference the fused op is tested against).
-    pub fn memory_sequence_composed(
+    #[cfg(test)]
+    pub(crate) fn memory_sequence_composed(
         &self,
         f_proj: &Tensor,
         init: &Tensor,
