@@ -170,8 +170,9 @@ mod tests {
         let (_vm, vb) = seeded_var_builder(3, &dev);
         let head = OrderInvariantHead::new(vb, &cfg)?;
         let a = cfg.num_actions;
-        let emb = Tensor::randn(0f32, 1.0, (5, a, cfg.impact), &dev)?;
-        let belief = Tensor::randn(0f32, 1.0, (5, cfg.belief), &dev)?;
+        let det = |n: usize, k: f32| -> Vec<f32> { (0..n).map(|i| (i as f32 * k).sin()).collect() };
+        let emb = Tensor::from_vec(det(5 * a * cfg.impact, 0.37), (5, a, cfg.impact), &dev)?;
+        let belief = Tensor::from_vec(det(5 * cfg.belief, 0.71), (5, cfg.belief), &dev)?;
         let (logits, value) = head.forward(&emb, &belief)?;
         let b_tok = head
             .belief_proj
