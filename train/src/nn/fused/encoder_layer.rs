@@ -20,12 +20,10 @@
 
 use super::attention::{attention_rows, attention_rows_bwd, AttnDims};
 use super::bias::{add_rows, column_sums};
-use super::contiguous;
 use super::norm::{ln_row, ln_row_bwd};
+use super::{contiguous, Stash};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use num_traits::Float;
-use std::any::Any;
-use std::sync::Mutex;
 
 /// Sizes of the layer: tokens per sample `n`, width `d`, heads, feed-forward width `f`.
 #[derive(Clone, Copy, Debug)]
@@ -304,12 +302,10 @@ fn layer_bwd<T: 'static + Float + Send + Sync>(
 
 // ---- the candle ops ------------------------------------------------------------
 
-type CacheSlot = Mutex<Option<Box<dyn Any + Send + Sync>>>;
-
 struct EncoderLayerOp {
     dims: Dims,
     /// Filled by the forward only when a backward can follow.
-    cache: CacheSlot,
+    cache: Stash,
     keep: bool,
 }
 
@@ -343,7 +339,7 @@ fn fwd<T: WithDType + Float>(
     let (xs, ps) = (contiguous::<T>(x, lx)?, contiguous::<T>(p, lp)?);
     let (out, cache) = layer_fwd(xs, &Params::new(ps, &op.dims), &op.dims);
     if op.keep {
-        *op.cache.lock().unwrap() = Some(Box::new(cache));
+        op.cache.put(cache);
     }
     Ok((T::to_cpu_storage_owned(out), lx.shape().clone()))
 }
@@ -370,11 +366,7 @@ impl CustomOp2 for EncoderLayerOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let bwd = EncoderLayerBwd {
-            dims: self.dims,
-            cache: Mutex::new(self.cache.lock().unwrap().take()),
-        };
-        let all = x.apply_op3_no_bwd(p, &grad.contiguous()?, &bwd)?;
+        let all = x.apply_op3_no_bwd(p, &grad.contiguous()?, &EncoderLayerBwd(self))?;
         let n = x.elem_count();
         let dx = all.narrow(0, 0, n)?.reshape(x.shape())?;
         let dp = all.narrow(0, n, p.elem_count())?;
@@ -382,14 +374,11 @@ impl CustomOp2 for EncoderLayerOp {
     }
 }
 
-/// (x, params, d out) → `[dx | dparams]`, flat.
-struct EncoderLayerBwd {
-    dims: Dims,
-    cache: CacheSlot,
-}
+/// (x, params, d out) → `[dx | dparams]`, flat, with the forward's stash.
+struct EncoderLayerBwd<'a>(&'a EncoderLayerOp);
 
 fn bwd<T: WithDType + Float>(
-    op: &EncoderLayerBwd,
+    op: &EncoderLayerOp,
     x: &CpuStorage,
     lx: &Layout,
     p: &CpuStorage,
@@ -403,10 +392,8 @@ fn bwd<T: WithDType + Float>(
         contiguous::<T>(g, lg)?,
     );
     let params = Params::new(ps, &op.dims);
-    let kept = op.cache.lock().unwrap().take();
-    // A second backward over the same graph finds the cache spent: recompute.
-    let cache = match kept.and_then(|c| c.downcast::<Cache<T>>().ok()) {
-        Some(c) => *c,
+    let cache = match op.cache.take::<Cache<T>>() {
+        Some(c) => c,
         None => layer_fwd(xs, &params, &op.dims).1,
     };
     let all = layer_bwd(xs, &params, &cache, gs, &op.dims);
@@ -414,7 +401,7 @@ fn bwd<T: WithDType + Float>(
     Ok((T::to_cpu_storage_owned(all), Shape::from(n)))
 }
 
-impl CustomOp3 for EncoderLayerBwd {
+impl CustomOp3 for EncoderLayerBwd<'_> {
     fn name(&self) -> &'static str {
         "fused-encoder-layer-bwd"
     }
@@ -428,7 +415,7 @@ impl CustomOp3 for EncoderLayerBwd {
         g: &CpuStorage,
         lg: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        by_dtype!(x, bwd(self, x, lx, p, lp, g, lg))
+        by_dtype!(x, bwd(self.0, x, lx, p, lp, g, lg))
     }
 }
 
@@ -453,7 +440,7 @@ pub fn encoder_layer(
             f: ff,
             eps,
         },
-        cache: Mutex::new(None),
+        cache: Stash::default(),
         keep: x.track_op() || params.track_op(),
     };
     x.contiguous()?.apply_op2(&params.contiguous()?, op)

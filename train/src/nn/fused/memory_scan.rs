@@ -16,11 +16,10 @@
 //! `[T·B, A, H]`. The GRU is `nn::GruCell`'s (PyTorch's equations) with the
 //! input already projected (`x = W_ih f + b_ih`, `[T·B, 3H]`).
 
-use super::contiguous;
+use super::{contiguous, Stash};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use num_traits::Float;
-use std::any::Any;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 /// What does not need a gradient: the schedule of the scan.
 #[derive(Clone)]
@@ -216,7 +215,7 @@ fn scan_bwd<T: 'static + Float>(p: &Params<T>, c: &Cache<T>, dout: &[T], s: &Sch
 struct MemoryScanOp {
     s: Schedule,
     /// Filled by the forward only when a backward can follow.
-    cache: Mutex<Option<Box<dyn Any + Send + Sync>>>,
+    cache: Stash,
     keep: bool,
 }
 
@@ -241,7 +240,7 @@ fn fwd<T: WithDType + Float>(
     }
     let (out, cache) = scan_fwd(xs, ms, &Params::new(ps, s), s);
     if op.keep {
-        *op.cache.lock().unwrap() = Some(Box::new(cache));
+        op.cache.put(cache);
     }
     Ok((
         T::to_cpu_storage_owned(out),
@@ -260,10 +259,8 @@ fn bwd<T: WithDType + Float>(
     let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<T>();
     let (ps, gs) = (flat(p)?, flat(grad)?);
     let params = Params::new(&ps, s);
-    let kept = op.cache.lock().unwrap().take();
-    // A second backward over the same graph finds the cache spent: recompute.
-    let cache = match kept.and_then(|c| c.downcast::<Cache<T>>().ok()) {
-        Some(c) => *c,
+    let cache = match op.cache.take::<Cache<T>>() {
+        Some(c) => c,
         None => scan_fwd(&flat(x)?, &flat(m0)?, &params, s).1,
     };
     let mut all = scan_bwd(&params, &cache, &gs, s);
@@ -360,7 +357,7 @@ pub fn memory_scan(
             keep: flag(keep)?,
             learned_start: h0.is_some(),
         },
-        cache: Mutex::new(None),
+        cache: Stash::default(),
         keep: x.track_op() || m0.track_op() || params.track_op(),
     };
     x.contiguous()?.apply_op3(&m0.contiguous()?, &params, op)

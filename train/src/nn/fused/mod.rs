@@ -33,6 +33,23 @@ macro_rules! by_dtype {
     };
 }
 
+/// What a fused op's forward keeps for its backward. Taken once: a second
+/// backward over the same graph finds it empty and recomputes.
+#[derive(Default)]
+struct Stash(std::sync::Mutex<Option<Box<dyn std::any::Any + Send + Sync>>>);
+
+impl Stash {
+    fn put<C: std::any::Any + Send + Sync>(&self, c: C) {
+        *self.0.lock().unwrap() = Some(Box::new(c));
+    }
+
+    /// The kept value, if there is one of type `C`.
+    fn take<C: std::any::Any>(&self) -> Option<C> {
+        let kept = self.0.lock().unwrap().take()?;
+        kept.downcast::<C>().ok().map(|c| *c)
+    }
+}
+
 fn last_dim(l: &Layout) -> Result<usize> {
     match l.dims().last() {
         Some(&d) if d > 0 => Ok(d),
