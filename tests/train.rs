@@ -216,6 +216,78 @@ fn a_finished_run_extends_with_more_steps() {
     assert_eq!(summary["env_steps"], 768);
 }
 
+/// `keep_checkpoint_every_steps` keeps a copy of the checkpoint at each
+/// update that passes a multiple of it; the interval may be added when a
+/// run is extended.
+#[test]
+fn checkpoints_are_kept_at_the_steps_asked_for() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "model = \"embclip\"\nseed = 2\ntotal_steps = 384\ncheckpoint_every = 4\n\
+         keep_checkpoint_every_steps = 100\n\
+         [env]\nfamily = \"particle\"\ntask = \"point_nav\"\n\
+         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 1\nlr = 1e-3\n\
+         [model_config]\nbelief = 16\nvisual_features = 16\n",
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    ok(train(&cfg, &run, &[]));
+    let kept = |run: &Path| -> Vec<(String, u64)> {
+        let mut v: Vec<(String, u64)> = std::fs::read_dir(run.join("checkpoints"))
+            .unwrap()
+            .map(|e| {
+                let p = e.unwrap().path();
+                let st: serde_json::Value =
+                    serde_json::from_slice(&std::fs::read(p.join("train_state.json")).unwrap())
+                        .unwrap();
+                let name = p.file_name().unwrap().to_string_lossy().into_owned();
+                (name, st["env_steps"].as_u64().unwrap())
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    // 64 steps per update: 128, 256 and 320 pass 100, 200 and 300.
+    let want = |steps: &[u64]| -> Vec<(String, u64)> {
+        steps
+            .iter()
+            .map(|&s| (format!("step_{s:010}"), s))
+            .collect()
+    };
+    assert_eq!(kept(&run), want(&[128, 256, 320]));
+    // The last kept copy is the checkpoint as it was then, whole.
+    let final_weights = std::fs::read(run.join("checkpoint/model.safetensors")).unwrap();
+    let at_320 = std::fs::read(run.join("checkpoints/step_0000000320/model.safetensors")).unwrap();
+    assert_ne!(
+        final_weights, at_320,
+        "the copy at 320 was overwritten by update 384"
+    );
+
+    // Extending the run may change the interval: 448 passes 400.
+    ok(train(
+        &cfg,
+        &run,
+        &[
+            "--resume",
+            "--steps",
+            "512",
+            "--set",
+            "keep_checkpoint_every_steps=200",
+        ],
+    ));
+    assert_eq!(kept(&run), want(&[128, 256, 320, 448]));
+    let o = aap()
+        .args(["eval", "--checkpoint"])
+        .arg(run.join("checkpoints/step_0000000256"))
+        .args(["--particle-drifts", "0", "--episodes", "2", "--out"])
+        .arg(dir.path().join("eval"))
+        .output()
+        .unwrap();
+    ok(o);
+}
+
 /// Adam's step count saved in a run's checkpoint.
 fn optimizer_step(run: &Path) -> f32 {
     let t = candle_core::safetensors::load(
@@ -291,6 +363,7 @@ fn bad_training_configs_are_refused_by_field() {
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nnum_env = 3\n", "num_env"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nimitation_coef = -1.0\n", "ppo.imitation_coef"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"object_push\"\n[ppo]\nimitation_coef = 1.0\n", "ppo.imitation_coef: particle"),
+        ("model = \"aap\"\ntotal_steps = 10\nkeep_checkpoint_every_steps = 0\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n", "keep_checkpoint_every_steps"),
     ];
     for (i, (text, field)) in cases.iter().enumerate() {
         let cfg = dir.path().join(format!("c{i}.toml"));

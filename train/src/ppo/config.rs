@@ -138,6 +138,11 @@ pub struct TrainConfig {
     /// Write a checkpoint every this many updates (and at the end).
     #[serde(default = "default_checkpoint_every")]
     pub checkpoint_every: u64,
+    /// Also keep a copy of the checkpoint each time the run passes a
+    /// multiple of this many env steps, in `checkpoints/step_NNNNNNNNNN/`
+    /// (the paper evaluates every 1M steps); `checkpoint/` stays the latest.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keep_checkpoint_every_steps: Option<u64>,
     pub env: EnvSection,
     #[serde(default)]
     pub ppo: PpoConfig,
@@ -268,6 +273,9 @@ impl TrainConfig {
         }
         if self.checkpoint_every == 0 {
             bail!("checkpoint_every must be at least 1");
+        }
+        if self.keep_checkpoint_every_steps == Some(0) {
+            bail!("keep_checkpoint_every_steps must be at least 1 (or left out)");
         }
         match &self.env {
             EnvSection::Particle {

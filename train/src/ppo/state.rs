@@ -79,6 +79,36 @@ pub fn save(
     Ok(())
 }
 
+/// Where `keep` puts the copy made at `env_steps`.
+pub fn kept_dir(run: &Path, env_steps: u64) -> PathBuf {
+    run.join("checkpoints")
+        .join(format!("step_{env_steps:010}"))
+}
+
+/// Copies `run`'s checkpoint to `checkpoints/step_<env_steps>/`, through a
+/// `.tmp` folder and a rename, so a kill never leaves a partial copy under
+/// the final name.
+pub fn keep(run: &Path, env_steps: u64) -> Result<PathBuf> {
+    let dest = kept_dir(run, env_steps);
+    let tmp = dest.with_extension("tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    let src = checkpoint_dir(run);
+    for entry in std::fs::read_dir(&src).with_context(|| format!("reading {}", src.display()))? {
+        let entry = entry?;
+        std::fs::copy(entry.path(), tmp.join(entry.file_name()))
+            .with_context(|| format!("copying {}", entry.path().display()))?;
+    }
+    // A run resumed from before an earlier copy passes the same step again.
+    if dest.exists() {
+        std::fs::remove_dir_all(&dest)?;
+    }
+    std::fs::rename(&tmp, &dest)?;
+    Ok(dest)
+}
+
 /// The whole checkpoint of `run`, if it has one (a swap cut short by a
 /// kill leaves `checkpoint.old`, which is then used).
 pub fn find(run: &Path) -> Option<PathBuf> {

@@ -73,9 +73,11 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         (Some(dir), true) => {
             let r = state::load(&dir, &cfg.model, &mut varmap, &mut opt, &dev)?;
             let started = &r.state.config;
-            // Only the length may differ: a larger `total_steps` extends the run.
+            // Only the length may differ (a larger `total_steps` extends the
+            // run), and which checkpoints are kept, which changes no update.
             let length_only = TrainConfig {
                 total_steps: cfg.total_steps,
+                keep_checkpoint_every_steps: cfg.keep_checkpoint_every_steps,
                 ..started.clone()
             } == *cfg;
             if !length_only {
@@ -149,6 +151,13 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         }
         None => (policy.initial_state(n)?, vec![1.0; n], 0),
     };
+    // A kill between a checkpoint and its kept copy: make the copy now.
+    if first_update > 0
+        && passes_keep(cfg.keep_checkpoint_every_steps, env_steps, per_update)
+        && !state::kept_dir(&opts.out, env_steps).exists()
+    {
+        state::keep(&opts.out, env_steps)?;
+    }
     let logs = MetricsFiles::open(&opts.out, first_update)?;
     let mut recent: VecDeque<EpisodeStats> = logs.recent_episodes.clone();
     let mut episodes = logs.episodes;
@@ -266,7 +275,8 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 .map_or("-".into(), |s| format!("{:.0}%", 100.0 * s)),
             log.entropy
         ));
-        if done % cfg.checkpoint_every == 0 || done == num_updates {
+        let keep = passes_keep(cfg.keep_checkpoint_every_steps, env_steps, per_update);
+        if done % cfg.checkpoint_every == 0 || done == num_updates || keep {
             let st = TrainState {
                 update: done,
                 env_steps,
@@ -288,6 +298,9 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 &rec,
                 &st,
             )?;
+            if keep {
+                state::keep(&opts.out, env_steps)?;
+            }
         }
         last = Some(log);
     }
@@ -462,6 +475,12 @@ fn load_matching(dir: &Path, varmap: &candle_nn::VarMap, dev: &Device) -> Result
         );
     }
     Ok(n)
+}
+
+/// Whether the update that brought the run to `env_steps` passed a multiple
+/// of `every` (the kept checkpoints' schedule).
+fn passes_keep(every: Option<u64>, env_steps: u64, per_update: u64) -> bool {
+    every.is_some_and(|k| env_steps / k > env_steps.saturating_sub(per_update) / k)
 }
 
 fn progress_bar(show: bool, total: u64, pos: u64) -> indicatif::ProgressBar {
