@@ -100,6 +100,40 @@ impl MetaRl {
         dz.sum(1)?.matmul(&self.from_context.t()?) // [B, c]
     }
 
+    /// ∂L/∂φ `[B, c]` for the envs with `fire[i] > 0`, zero for the others;
+    /// `None` when none fires.
+    ///
+    /// Only the firing rows are computed: once episodes fall out of step
+    /// (an early success resets one env), some env is at a multiple of W
+    /// at nearly every step, and the gradient of all B rows there, then
+    /// masked, made an ObjectPush update 1.5× slower by 4M steps
+    /// (docs/BENCHMARKS.md). The rows are scattered back with a one-hot
+    /// matmul (STACK.md: candle's scatter backward is wrong).
+    fn inner_step(&self, phi: &Tensor, buf: &Tensor, fire: &[f32]) -> Result<Option<Tensor>> {
+        let fired: Vec<u32> = (0..fire.len() as u32)
+            .filter(|&i| fire[i as usize] > 0.0)
+            .collect();
+        if fired.is_empty() {
+            return Ok(None);
+        }
+        if fired.len() == fire.len() {
+            return self.inner_gradient(phi, buf).map(Some);
+        }
+        let (b, k) = (fire.len(), fired.len());
+        let idx = Tensor::from_vec(fired.clone(), k, &self.device)?;
+        let rows = self.inner_gradient(
+            &phi.contiguous()?.index_select(&idx, 0)?,
+            &buf.contiguous()?.index_select(&idx, 0)?,
+        )?;
+        let mut place = vec![0f32; b * k];
+        for (j, &i) in fired.iter().enumerate() {
+            place[i as usize * k + j] = 1.0;
+        }
+        Tensor::from_vec(place, (b, k), &self.device)?
+            .matmul(&rows)
+            .map(Some)
+    }
+
     /// One step of the inner loop: stores the transition that ended at this
     /// observation and, where an env has seen a multiple of W of them,
     /// steps φ down the gradient. Returns (φ, memory after).
@@ -140,9 +174,7 @@ impl MetaRl {
             let pos = Tensor::from_vec(pos, (b, w_len, 1), &self.device)?;
             buf = (buf.broadcast_mul(&pos.affine(-1.0, 1.0)?)?
                 + pos.broadcast_mul(&entry.unsqueeze(1)?)?)?;
-            if fire.iter().any(|&f| f > 0.0) {
-                let fire = Tensor::from_vec(fire, (b, 1), &self.device)?;
-                let step = self.inner_gradient(&phi, &buf)?.broadcast_mul(&fire)?;
+            if let Some(step) = self.inner_step(&phi, &buf, &fire)? {
                 phi = (phi - (step * self.cfg.meta_lr)?)?;
             }
         }
@@ -263,18 +295,10 @@ mod tests {
     use crate::nn;
     use candle_core::D;
 
-    /// The written-out inner gradient equals candle's autograd of the
-    /// window's forward loss with respect to φ.
-    #[test]
-    fn inner_gradient_matches_autograd() {
-        let cfg = ModelConfig {
-            meta_every: 5,
-            meta_context: 6,
-            ..ModelConfig::particle(6)
-        };
-        let (_vm, vb) = nn::seeded_var_builder(4, &Device::Cpu);
-        let m = MetaRl::new(vb, &cfg).unwrap();
-        let (b, w, width) = (3, cfg.meta_every, m.width());
+    /// A window `[b, W, width]` of made-up transitions; env 2 has only two
+    /// weighted steps.
+    fn window(m: &MetaRl, cfg: &ModelConfig, b: usize) -> Tensor {
+        let (w, width) = (cfg.meta_every, m.width());
         let (hb, a, k) = (cfg.belief, cfg.num_actions, cfg.forward_out);
         let mut buf = vec![0f32; b * w * width];
         for i in 0..b {
@@ -287,11 +311,78 @@ mod tests {
                 for q in 0..k {
                     row[hb + a + q] = ((q + j + i) as f32 * 0.9).cos();
                 }
-                // Env 2 has only two weighted steps.
                 row[hb + a + k] = if i == 2 && j > 1 { 0.0 } else { 1.0 };
             }
         }
-        let buf = Tensor::from_vec(buf, (b, w, width), &Device::Cpu).unwrap();
+        Tensor::from_vec(buf, (b, w, width), &Device::Cpu).unwrap()
+    }
+
+    /// The inner step over only the firing envs equals the masked step over
+    /// all of them, in value and in the gradient the outer loss sends
+    /// through it to the forward model's weights.
+    #[test]
+    fn inner_step_of_the_firing_envs_equals_the_masked_full_step() {
+        let cfg = ModelConfig {
+            meta_every: 5,
+            meta_context: 6,
+            ..ModelConfig::particle(6)
+        };
+        let (_vm, vb) = nn::seeded_var_builder(4, &Device::Cpu);
+        let m = MetaRl::new(vb, &cfg).unwrap();
+        let b = 4;
+        let buf = window(&m, &cfg, b);
+        let phi = Tensor::from_vec(
+            (0..b * 6)
+                .map(|i| (i as f32 * 0.21).sin())
+                .collect::<Vec<_>>(),
+            (b, 6),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let fire = [0.0, 1.0, 0.0, 1.0];
+        let mask = Tensor::from_vec(fire.to_vec(), (b, 1), &Device::Cpu).unwrap();
+        let full = m
+            .inner_gradient(&phi, &buf)
+            .unwrap()
+            .broadcast_mul(&mask)
+            .unwrap();
+        let part = m.inner_step(&phi, &buf, &fire).unwrap().unwrap();
+        let max = |t: &Tensor| {
+            t.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        assert!(max(&full) > 1e-3);
+        assert!(max(&(&full - &part).unwrap()) < 1e-6, "{full} vs {part}");
+        // The gradients of a loss on the stepped φ reach the weights alike.
+        let grad_of = |step: &Tensor| {
+            let loss = (&phi - step).unwrap().sqr().unwrap().sum_all().unwrap();
+            let grads = loss.backward().unwrap();
+            grads.get(&m.from_context).unwrap().clone()
+        };
+        let (gf, gp) = (grad_of(&full), grad_of(&part));
+        assert!(max(&gf) > 1e-4);
+        assert!(max(&(&gf - &gp).unwrap()) < 1e-5 * max(&gf).max(1.0));
+        assert!(m.inner_step(&phi, &buf, &[0.0; 4]).unwrap().is_none());
+    }
+
+    /// The written-out inner gradient equals candle's autograd of the
+    /// window's forward loss with respect to φ.
+    #[test]
+    fn inner_gradient_matches_autograd() {
+        let cfg = ModelConfig {
+            meta_every: 5,
+            meta_context: 6,
+            ..ModelConfig::particle(6)
+        };
+        let (_vm, vb) = nn::seeded_var_builder(4, &Device::Cpu);
+        let m = MetaRl::new(vb, &cfg).unwrap();
+        let b = 3;
+        let buf = window(&m, &cfg, b);
+        let (hb, a, k) = (cfg.belief, cfg.num_actions, cfg.forward_out);
         let phi = candle_core::Var::from_tensor(
             &Tensor::from_vec(
                 (0..b * 6)
