@@ -317,6 +317,12 @@ mod tests {
         Tensor::from_vec(buf, (b, w, width), &Device::Cpu).unwrap()
     }
 
+    /// A made-up per-env context φ `[b, c]`.
+    fn context(b: usize, c: usize) -> Tensor {
+        let v = (0..b * c).map(|i| (i as f32 * 0.21).sin()).collect();
+        Tensor::from_vec(v, (b, c), &Device::Cpu).unwrap()
+    }
+
     /// The inner step over only the firing envs equals the masked step over
     /// all of them, in value and in the gradient the outer loss sends
     /// through it to the forward model's weights.
@@ -331,14 +337,7 @@ mod tests {
         let m = MetaRl::new(vb, &cfg).unwrap();
         let b = 4;
         let buf = window(&m, &cfg, b);
-        let phi = Tensor::from_vec(
-            (0..b * 6)
-                .map(|i| (i as f32 * 0.21).sin())
-                .collect::<Vec<_>>(),
-            (b, 6),
-            &Device::Cpu,
-        )
-        .unwrap();
+        let phi = context(b, 6);
         let fire = [0.0, 1.0, 0.0, 1.0];
         let mask = Tensor::from_vec(fire.to_vec(), (b, 1), &Device::Cpu).unwrap();
         let full = m
@@ -383,17 +382,7 @@ mod tests {
         let b = 3;
         let buf = window(&m, &cfg, b);
         let (hb, a, k) = (cfg.belief, cfg.num_actions, cfg.forward_out);
-        let phi = candle_core::Var::from_tensor(
-            &Tensor::from_vec(
-                (0..b * 6)
-                    .map(|i| (i as f32 * 0.21).sin())
-                    .collect::<Vec<_>>(),
-                (b, 6),
-                &Device::Cpu,
-            )
-            .unwrap(),
-        )
-        .unwrap();
+        let phi = candle_core::Var::from_tensor(&context(b, 6)).unwrap();
         // The loss as `forward_loss` defines it, summed over envs.
         let bj = buf.narrow(2, 0, hb).unwrap();
         let oh = buf.narrow(2, hb, a).unwrap();
