@@ -23,6 +23,10 @@ pub enum DatasetCmd {
         /// Override the config's seed.
         #[arg(long)]
         seed: Option<u64>,
+        /// Override the config's scene folders (repeat for several), e.g. the
+        /// houses of `aap scenes generate --count 200`.
+        #[arg(long)]
+        scenes: Vec<PathBuf>,
         /// This worker's slice of shards (for job arrays).
         #[arg(long, default_value_t = 0)]
         shard_index: usize,
@@ -70,6 +74,7 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
             out,
             episodes,
             seed,
+            scenes,
             shard_index,
             num_shards,
         } => {
@@ -80,6 +85,9 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
             }
             if let Some(s) = seed {
                 cfg.seed = s;
+            }
+            if !scenes.is_empty() {
+                cfg.scenes = scenes;
             }
             let opts = GenerateOptions {
                 shard_index,

@@ -76,6 +76,8 @@ enum Command {
     Play(episodes::PlayArgs),
     /// Pretrain the action-impact encoder on the forward loss from shards.
     Pretrain(pretrain_cmd::PretrainArgs),
+    /// Pretrain the frame encoder (the policy's CNN) on depth and egomotion from shards.
+    PretrainEncoder(pretrain_cmd::PretrainEncoderArgs),
     /// Fine-tune with PPO + the forward loss in vectorised environments.
     Train(train_cmd::TrainArgs),
     /// Replay held-out drift splits with checkpoints; metrics per split.
@@ -144,6 +146,7 @@ fn main() -> Result<()> {
         Some(Command::Episodes(cmd)) => episodes::run(cmd),
         Some(Command::Play(args)) => episodes::play(args),
         Some(Command::Pretrain(args)) => pretrain_cmd::run(args),
+        Some(Command::PretrainEncoder(args)) => pretrain_cmd::run_encoder(args),
         Some(Command::Train(args)) => train_cmd::run(args),
         Some(Command::Eval(args)) => eval_cmd::run(args),
         Some(Command::Report(args)) => report_cmd::run(args),

@@ -1,8 +1,9 @@
-//! `aap pretrain`.
+//! `aap pretrain` and `aap pretrain-encoder`.
 
 use anyhow::{bail, Result};
 use clap::Args;
 use std::path::PathBuf;
+use train::encoder::pretrain::{pretrain_encoder, EncoderPretrainConfig, Target};
 use train::models::ModelConfig;
 use train::pretrain::{pretrain, PretrainConfig};
 
@@ -34,6 +35,10 @@ pub struct PretrainArgs {
     pub eval_every: usize,
     #[arg(long, default_value_t = 8)]
     pub val_batches: usize,
+    /// A pretrained frame encoder (`aap pretrain-encoder --out`): the CNN is
+    /// loaded from it and frozen.
+    #[arg(long)]
+    pub encoder: Option<PathBuf>,
 }
 
 pub fn run(a: PretrainArgs) -> Result<()> {
@@ -44,13 +49,27 @@ pub fn run(a: PretrainArgs) -> Result<()> {
         );
     }
     let frames = dataset::reader::DatasetReader::open(&a.data)?.frames();
-    let model = ModelConfig {
+    let mut model = ModelConfig {
         input: train::models::InputKind::Visual {
             width: frames.width as usize,
             height: frames.height as usize,
         },
         ..ModelConfig::default()
     };
+    if let Some(e) = &a.encoder {
+        let card = train::encoder::read_card(e)?;
+        if (card.width, card.height) != (frames.width as usize, frames.height as usize) {
+            bail!(
+                "--encoder {}: takes {}x{} frames but --data holds {}x{}",
+                e.display(),
+                card.width,
+                card.height,
+                frames.width,
+                frames.height
+            );
+        }
+        card.apply(&mut model, false);
+    }
     let cfg = PretrainConfig {
         data: a.data,
         val: a.val,
@@ -64,6 +83,7 @@ pub fn run(a: PretrainArgs) -> Result<()> {
         eval_every: a.eval_every,
         val_batches: a.val_batches,
         model,
+        encoder: a.encoder,
     };
     let s = pretrain(&cfg, true)?;
     if let Some(last) = &s.last {
@@ -83,5 +103,78 @@ pub fn run(a: PretrainArgs) -> Result<()> {
         }
     }
     println!("{}", a.out.join("pretrain.json").display());
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct PretrainEncoderArgs {
+    /// Training dataset folder, stored with depth (`aap dataset generate` with `depth = true`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Validation dataset on other houses (chooses the targets and the step).
+    #[arg(long)]
+    pub val: PathBuf,
+    /// Output folder: encoder.safetensors, encoder.json, MODEL_CARD.md, summary.json.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Pretext targets, comma-separated: depth, egomotion.
+    #[arg(long, value_delimiter = ',', default_value = "depth,egomotion")]
+    pub targets: Vec<Target>,
+    #[arg(long, default_value_t = 2000)]
+    pub steps: usize,
+    /// Windows per batch.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Consecutive frames per window.
+    #[arg(long, default_value_t = 4)]
+    pub window: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 250)]
+    pub eval_every: usize,
+    #[arg(long, default_value_t = 16)]
+    pub val_batches: usize,
+    /// Output size of the CNN.
+    #[arg(long, default_value_t = 256)]
+    pub features: usize,
+}
+
+pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
+    let cfg = EncoderPretrainConfig {
+        data: a.data,
+        val: a.val,
+        out: a.out.clone(),
+        targets: a.targets,
+        steps: a.steps,
+        batch: a.batch,
+        window: a.window,
+        lr: a.lr,
+        seed: a.seed,
+        eval_every: a.eval_every,
+        val_batches: a.val_batches,
+        features: a.features,
+        ..EncoderPretrainConfig::default()
+    };
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let s = pretrain_encoder(&cfg, &command, true)?;
+    if let Some(last) = &s.last {
+        println!("step {}: train loss {:.4}", last.step, last.train_loss);
+        println!(
+            "{:<10} {:>9} {:>9} {:>10}",
+            "target", "val MSE", "mean", "explained"
+        );
+        for v in &last.val {
+            println!(
+                "{:<10} {:>9.4} {:>9.4} {:>9.1}%",
+                format!("{:?}", v.target).to_lowercase(),
+                v.mse,
+                v.baseline_mse,
+                100.0 * v.explained
+            );
+        }
+    }
+    println!("{}", a.out.join("summary.json").display());
     Ok(())
 }

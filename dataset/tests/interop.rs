@@ -162,6 +162,7 @@ fn pyarrow_and_duckdb_read_the_shards() {
         seed: 1,
         shuffle_buffer: 2,
         decode_rgb: true,
+        decode_depth: false,
     };
     let n: usize = reader
         .windows(&cfg)

@@ -167,7 +167,7 @@ impl Agent for PolicyAgent {
     }
 
     fn act(&mut self, view: &View, rngs: &mut [Option<ChaCha8Rng>]) -> Result<Decision> {
-        let tensors = match view {
+        let mut tensors = match view {
             View::Nav { obs, .. } => {
                 let blank = NavObs {
                     rgb: Vec::new(),
@@ -190,6 +190,7 @@ impl Agent for PolicyAgent {
                 t
             }
         };
+        tensors.input = self.policy.preprocess(&tensors.input)?;
         let (out, next) = self.policy.step(&tensors.as_obs(), &self.state)?;
         // Detached, as the trainer's rollout does: the weights are `Var`s, so
         // an attached state kept every step's graph alive until the split

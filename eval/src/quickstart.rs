@@ -215,6 +215,7 @@ fn pretrain_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
             eval_every: cfg.pretrain_steps.max(1),
             val_batches: 2,
             model,
+            encoder: None,
         },
         o.progress,
     )?;

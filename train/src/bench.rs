@@ -21,7 +21,7 @@ use std::time::Instant;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainBenchRow {
-    /// `visual-64x64` or `particle`.
+    /// `visual-64x64`, `visual-64x64-frozen` or `particle`.
     pub case: String,
     pub model: String,
     pub t: usize,
@@ -45,6 +45,19 @@ pub struct TrainBenchReport {
 pub fn cases() -> Vec<(&'static str, ModelConfig, usize, usize)> {
     vec![
         ("visual-64x64", ModelConfig::default(), 32, 16),
+        // A frozen pretrained CNN: the update starts from its features.
+        (
+            "visual-64x64-frozen",
+            ModelConfig {
+                frame_encoder: models::FrameEncoder::Pretrained {
+                    features: 256,
+                    frozen: true,
+                },
+                ..ModelConfig::default()
+            },
+            32,
+            16,
+        ),
         ("particle", ModelConfig::particle(6), 128, 16),
     ]
 }
@@ -134,14 +147,16 @@ pub fn time_updates(
     let d = data(cfg, t, b)?;
     let (varmap, vb) = seeded_var_builder(0, &Device::Cpu);
     let policy = models::build(model, vb, cfg)?;
-    let mut opt = Adam::new(&varmap, 2.5e-4)?;
+    let mut opt = Adam::new_filtered(&varmap, 2.5e-4, |n| models::trains(policy.as_ref(), cfg, n))?;
     let vars = opt.vars();
+    // What a rollout keeps: a frozen CNN's features, computed once.
+    let input = policy.preprocess(&d.input)?;
     let flat_actions = d.actions.flatten_all()?;
     let init = policy.initial_state(b)?;
     let mut update = || -> Result<()> {
         let seq = Sequence {
             obs: Obs {
-                input: &d.input,
+                input: &input,
                 goal: d.goal.as_ref(),
                 drift: Some(&d.drift),
                 odometry: Some(&d.odometry),

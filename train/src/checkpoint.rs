@@ -40,6 +40,31 @@ pub fn save(dir: &Path, varmap: &VarMap, meta: &CheckpointMeta) -> Result<()> {
     Ok(())
 }
 
+/// Replaces the folder `dir` with the finished folder `tmp` by renames: a
+/// kill at any point leaves `dir` or `dir.old` whole (see `find_whole`).
+pub fn swap_in(tmp: &Path, dir: &Path) -> Result<()> {
+    let old = dir.with_extension("old");
+    if dir.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old)?;
+        }
+        std::fs::rename(dir, &old).with_context(|| format!("renaming {}", dir.display()))?;
+    }
+    std::fs::rename(tmp, dir).with_context(|| format!("renaming {}", tmp.display()))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old)?;
+    }
+    Ok(())
+}
+
+/// `dir`, or the `dir.old` a cut-short `swap_in` left, whichever holds the
+/// file `marker` (written last into a folder before it is swapped in).
+pub fn find_whole(dir: &Path, marker: &str) -> Option<PathBuf> {
+    [dir.to_path_buf(), dir.with_extension("old")]
+        .into_iter()
+        .find(|d| d.join(marker).exists())
+}
+
 /// Reads the metadata and refuses a checkpoint of another model or format.
 pub fn read_meta(dir: &Path, expected_model: &str) -> Result<CheckpointMeta> {
     let (_, json) = paths(dir);

@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod checkpoint;
+pub mod encoder;
 pub mod envcfg;
 pub mod models;
 pub mod nn;

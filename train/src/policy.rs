@@ -6,7 +6,8 @@ use candle_core::{Result, Tensor};
 
 /// What the model observes this step, batched over environments.
 pub struct Obs<'a> {
-    /// `[B, 3, H, W]` frames in [0, 1], or `[B, dim]` state vectors.
+    /// `[B, 3, H, W]` frames in [0, 1], or `[B, dim]` state vectors, as
+    /// `Policy::preprocess` gives them.
     pub input: &'a Tensor,
     /// PointNav `[B, 2]` (ρ, φ) f32; ObjectNav `[B]` u32; None if the goal is in `input`.
     pub goal: Option<&'a Tensor>,
@@ -136,6 +137,11 @@ pub struct PolicyOutput {
 
 pub trait Policy {
     fn initial_state(&self, batch: usize) -> Result<RecState>;
+    /// The env's inputs (`[B, 3, H, W]` frames or state vectors) → what
+    /// `step` and `evaluate_sequence` take as `Obs::input`: the same, or,
+    /// with a frozen pretrained CNN, its features, computed once per frame
+    /// without gradient (rollouts keep them; the update never runs the CNN).
+    fn preprocess(&self, input: &Tensor) -> Result<Tensor>;
     /// One step: the output for this observation and the state after it
     /// (before the action is chosen; see `record_actions`).
     fn step(&self, obs: &Obs, state: &RecState) -> Result<(PolicyOutput, RecState)>;

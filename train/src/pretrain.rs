@@ -38,7 +38,11 @@ pub struct PretrainConfig {
     pub eval_every: usize,
     /// Windows batches used per validation.
     pub val_batches: usize,
+    /// The model; with a pretrained CNN (`FrameEncoder::Pretrained`),
+    /// `encoder` names the folder it is loaded from at the start.
     pub model: ModelConfig,
+    #[serde(default)]
+    pub encoder: Option<PathBuf>,
 }
 
 /// Validation error in one drift bucket.
@@ -122,8 +126,9 @@ fn to_batch(w: &WindowBatch, dev: &Device) -> Result<Batch> {
 /// and the per-step squared errors (for bucketing).
 fn forward_pass(model: &Aap, batch: &Batch, dev: &Device) -> Result<(Tensor, Vec<f32>)> {
     let (b, t) = (batch.b, batch.t);
+    let input = model.preprocess(&batch.frames)?;
     let obs = Obs {
-        input: &batch.frames,
+        input: &input,
         goal: Some(&batch.gps),
         drift: None,
         odometry: None,
@@ -207,6 +212,7 @@ fn baselines(reader: &DatasetReader, cfg: &PretrainConfig, a: usize) -> Result<B
         seed: cfg.seed,
         shuffle_buffer: 64,
         decode_rgb: false,
+        decode_depth: false,
     };
     let (mut sum, mut n) = ([0f64; 3], 0usize);
     let (mut asum, mut an) = (vec![[0f64; 3]; a], vec![0usize; a]);
@@ -254,6 +260,7 @@ fn evaluate(
         seed: 12345,
         shuffle_buffer: 64,
         decode_rgb: true,
+        decode_depth: false,
     };
     let mut acc: std::collections::BTreeMap<String, (usize, f64, f64, f64)> = Default::default();
     let (mut total, mut count) = (0f64, 0usize);
@@ -345,8 +352,11 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
         checkpoint::load_weights(&ckpt, &mut varmap)?;
         start = meta.step as usize;
         log::info!("resuming from {} at step {start}", ckpt.display());
+    } else if let Some(e) = &cfg.encoder {
+        crate::encoder::load_into(e, &varmap, &dev)?;
     }
-    let mut opt = crate::optim::Adam::new(&varmap, cfg.lr)?;
+    let mut opt =
+        crate::optim::Adam::new_filtered(&varmap, cfg.lr, |n| !cfg.model.is_frozen_parameter(n))?;
     if start > 0 {
         opt.load(&ckpt.join(OPTIMIZER))?;
     }
@@ -375,6 +385,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
             seed,
             shuffle_buffer: 64,
             decode_rgb: true,
+            decode_depth: false,
         })
     };
     let mut pass = 0u64;

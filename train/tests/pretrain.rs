@@ -46,6 +46,7 @@ fn pretrain_runs_resumes_and_refuses_another_config() {
         eval_every: 2,
         val_batches: 2,
         model: ModelConfig::tiny(40, 40),
+        encoder: None,
     };
     let first = pretrain(&cfg, false).unwrap();
     let rec = first.last.unwrap();

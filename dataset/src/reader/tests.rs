@@ -84,6 +84,7 @@ fn check_windows(enc: FrameEncoding) {
         seed: 7,
         shuffle_buffer: 2,
         decode_rgb: true,
+        decode_depth: false,
     };
     let spec = m.frames;
     let fb = (spec.width * spec.height * 3) as usize;
@@ -136,6 +137,48 @@ fn windows_are_episode_contiguous_raw() {
     check_windows(FrameEncoding::Raw);
 }
 
+/// Depth rides along with the frames: metres, each step's own depth frame.
+#[test]
+fn windows_decode_depth_in_metres() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = testutil::write_dataset(
+        dir.path(),
+        &testutil::config(FrameEncoding::Png, true),
+        &LENS,
+    );
+    let r = DatasetReader::open(dir.path()).unwrap();
+    let cfg = WindowConfig {
+        len: 3,
+        batch: 2,
+        seed: 1,
+        shuffle_buffer: 2,
+        decode_rgb: true,
+        decode_depth: true,
+    };
+    let px = (m.frames.width * m.frames.height) as usize;
+    let mut seen = 0;
+    for wb in all_windows(&r, &cfg) {
+        let depth = wb.depth.as_ref().unwrap();
+        assert_eq!(depth.len(), wb.batch * cfg.len * px);
+        for w in 0..wb.batch {
+            for t in 0..cfg.len {
+                let step = wb.start[w] + t as u32;
+                let frame = &depth[(w * cfg.len + t) * px..][..px];
+                // testutil writes pixel i of step s as i + 100 s millimetres.
+                for (i, d) in frame.iter().enumerate() {
+                    assert_eq!(*d, (i as u32 + step * 100) as f32 / 1000.0);
+                }
+                seen += 1;
+            }
+        }
+    }
+    assert!(seen > 0);
+    // A dataset without depth says so instead of yielding empty frames.
+    let (plain, _) = dataset(FrameEncoding::Png);
+    let e = err_text(DatasetReader::open(plain.path()).unwrap().windows(&cfg));
+    assert!(e.contains("stores none"), "{e}");
+}
+
 #[test]
 fn windows_are_deterministic_per_seed() {
     let (dir, _) = dataset(FrameEncoding::Png);
@@ -146,6 +189,7 @@ fn windows_are_deterministic_per_seed() {
         seed,
         shuffle_buffer: 3,
         decode_rgb: false,
+        decode_depth: false,
     };
     let a = all_windows(&r, &cfg(1));
     assert_eq!(a, all_windows(&r, &cfg(1)));

@@ -10,7 +10,7 @@
 //! of a pass may hold fewer than `batch` windows. One iterator is one pass;
 //! use a new seed per epoch. Same dataset + same config = same batches.
 
-use super::{decode_rgb_into, Batches, DatasetReader, Located};
+use super::{decode_depth, decode_rgb_into, Batches, DatasetReader, Located};
 use crate::schema::{col, FrameEncoding, FrameSpec};
 use anyhow::{anyhow, bail, Context, Result};
 use arrow_array::cast::AsArray;
@@ -33,6 +33,8 @@ pub struct WindowConfig {
     pub shuffle_buffer: usize,
     /// Decode frames into `WindowBatch::rgb` (otherwise the rgb column is not read).
     pub decode_rgb: bool,
+    /// Decode depth into `WindowBatch::depth` (the dataset must store depth).
+    pub decode_depth: bool,
 }
 
 impl Default for WindowConfig {
@@ -43,6 +45,7 @@ impl Default for WindowConfig {
             seed: 0,
             shuffle_buffer: 64,
             decode_rgb: true,
+            decode_depth: false,
         }
     }
 }
@@ -71,6 +74,9 @@ pub struct WindowBatch {
     /// RGB8, `batch * len * height * width * 3` bytes, window-major then step
     /// then row-major pixels; `None` unless `decode_rgb`.
     pub rgb: Option<Vec<u8>>,
+    /// Metric depth in metres, `batch * len * height * width`, laid out as
+    /// `rgb` (0 where the ray hit nothing); `None` unless `decode_depth`.
+    pub depth: Option<Vec<f32>>,
 }
 
 /// A buffered episode, frames still encoded (decoded only when windowed).
@@ -86,6 +92,9 @@ struct Episode {
     frames: Vec<u8>,
     /// `frames[off[t]..off[t + 1]]` is step t's encoded frame.
     off: Vec<usize>,
+    /// Encoded depth frames, indexed by `depth_off` like `frames`.
+    depth: Vec<u8>,
+    depth_off: Vec<usize>,
     /// Window starts not yet drawn, in order.
     starts: std::vec::IntoIter<u32>,
 }
@@ -99,6 +108,8 @@ impl Episode {
 struct Job {
     bytes: Vec<u8>,
     off: Vec<usize>,
+    depth: Vec<u8>,
+    depth_off: Vec<usize>,
     file: String,
     first_row: u64,
     id: u64,
@@ -143,6 +154,15 @@ impl Windows {
         let mut cols: Vec<&str> = COLS.to_vec();
         if cfg.decode_rgb {
             cols.push(col::RGB);
+        }
+        if cfg.decode_depth {
+            if !reader.frames().depth {
+                bail!(
+                    "{}: depth was asked for but the dataset stores none (generate it with depth = true)",
+                    reader.dir().display()
+                );
+            }
+            cols.push(col::DEPTH);
         }
         Ok(Windows {
             cfg: cfg.clone(),
@@ -206,8 +226,8 @@ impl Windows {
         let (l, row) = self.pending.as_mut().expect("pending batch");
         let b = &l.batch;
         let file = self.src.shard_file(l.shard).to_string();
-        let typed = Cols::new(b, self.cfg.decode_rgb, self.frames.encoding)
-            .map_err(|e| anyhow!("{file}: {e}"))?;
+        let typed =
+            Cols::new(b, &self.cfg, self.frames.encoding).map_err(|e| anyhow!("{file}: {e}"))?;
         while *row < b.num_rows() {
             let r = *row;
             let shard_row = l.first_row + r as u64;
@@ -234,6 +254,8 @@ impl Windows {
                     done: Vec::new(),
                     frames: Vec::new(),
                     off: vec![0],
+                    depth: Vec::new(),
+                    depth_off: vec![0],
                     starts: Vec::new().into_iter(),
                 });
             }
@@ -246,6 +268,10 @@ impl Windows {
             if let Some(f) = typed.frame(r) {
                 ep.frames.extend_from_slice(f);
                 ep.off.push(ep.frames.len());
+            }
+            if let Some(d) = typed.depth.map(|a| a.value(r)) {
+                ep.depth.extend_from_slice(d);
+                ep.depth_off.push(ep.depth.len());
             }
             *row += 1;
         }
@@ -282,6 +308,7 @@ impl Windows {
             gps: vec![],
             done: vec![],
             rgb: None,
+            depth: None,
         };
         // Encoded frames of each picked window, decoded below in parallel.
         let mut jobs: Vec<Job> = Vec::new();
@@ -306,12 +333,25 @@ impl Windows {
             wb.gps.extend_from_slice(&ep.gps[r.clone()]);
             wb.done.extend_from_slice(&ep.done[r]);
             wb.batch += 1;
-            if self.cfg.decode_rgb {
+            if self.cfg.decode_rgb || self.cfg.decode_depth {
                 // Copied out: the episode may leave the pool before decoding.
-                let (a, b) = (ep.off[s], ep.off[s + len]);
+                let cut = |bytes: &[u8], off: &[usize]| -> (Vec<u8>, Vec<usize>) {
+                    if off.len() <= s + len {
+                        return (Vec::new(), Vec::new());
+                    }
+                    let (a, b) = (off[s], off[s + len]);
+                    (
+                        bytes[a..b].to_vec(),
+                        off[s..=s + len].iter().map(|o| o - a).collect(),
+                    )
+                };
+                let (bytes, off) = cut(&ep.frames, &ep.off);
+                let (depth, depth_off) = cut(&ep.depth, &ep.depth_off);
                 jobs.push(Job {
-                    bytes: ep.frames[a..b].to_vec(),
-                    off: ep.off[s..=s + len].iter().map(|o| o - a).collect(),
+                    bytes,
+                    off,
+                    depth,
+                    depth_off,
                     file: self.src.shard_file(ep.shard).to_string(),
                     first_row: ep.first_row + s as u64,
                     id: ep.id,
@@ -343,6 +383,34 @@ impl Windows {
                     Ok(())
                 })?;
             wb.rgb = Some(rgb);
+        }
+        if self.cfg.decode_depth && wb.batch > 0 {
+            let frames = self.frames;
+            let px = frames.width as usize * frames.height as usize;
+            let mut depth = vec![0f32; wb.batch * len * px];
+            depth
+                .par_chunks_mut(len * px)
+                .zip(jobs.par_iter())
+                .try_for_each(|(out, j)| -> Result<()> {
+                    for (t, o) in out.chunks_exact_mut(px).enumerate() {
+                        let mm =
+                            decode_depth(&frames, &j.depth[j.depth_off[t]..j.depth_off[t + 1]])
+                                .with_context(|| {
+                                    format!(
+                                        "{} row {} (episode {} step {}): column depth",
+                                        j.file,
+                                        j.first_row + t as u64,
+                                        j.id,
+                                        j.start + t
+                                    )
+                                })?;
+                        for (d, m) in o.iter_mut().zip(mm) {
+                            *d = m as f32 / 1000.0;
+                        }
+                    }
+                    Ok(())
+                })?;
+            wb.depth = Some(depth);
         }
         Ok((wb.batch > 0).then_some(wb))
     }
@@ -378,10 +446,14 @@ struct Cols<'a> {
     drift_r: &'a arrow_array::PrimitiveArray<Float32Type>,
     png: Option<&'a arrow_array::BinaryArray>,
     raw: Option<&'a arrow_array::FixedSizeBinaryArray>,
+    depth: Option<&'a arrow_array::BinaryArray>,
 }
 
 impl<'a> Cols<'a> {
-    fn new(b: &'a RecordBatch, rgb: bool, enc: FrameEncoding) -> Result<Cols<'a>> {
+    fn new(b: &'a RecordBatch, cfg: &WindowConfig, enc: FrameEncoding) -> Result<Cols<'a>> {
+        let rgb = cfg.decode_rgb;
+        // The rgb column follows the fixed ones; depth comes last.
+        let depth_col = COLS.len() + usize::from(rgb);
         let c = |i: usize| b.column(i).as_ref();
         let f32c = |i: usize| {
             c(i).as_primitive_opt::<Float32Type>()
@@ -421,6 +493,15 @@ impl<'a> Cols<'a> {
                     c(11)
                         .as_fixed_size_binary_opt()
                         .ok_or_else(|| anyhow!("rgb is not FixedSizeBinary"))?,
+                )
+            } else {
+                None
+            },
+            depth: if cfg.decode_depth {
+                Some(
+                    c(depth_col)
+                        .as_binary_opt()
+                        .ok_or_else(|| anyhow!("depth is not Binary"))?,
                 )
             } else {
                 None

@@ -131,6 +131,10 @@ pub fn zero_state(cfg: &ModelConfig, b: usize, device: &Device) -> Result<RecSta
 }
 
 impl Policy for Aap {
+    fn preprocess(&self, input: &Tensor) -> Result<Tensor> {
+        self.state.visual.preprocess(input)
+    }
+
     fn initial_state(&self, b: usize) -> Result<RecState> {
         zero_state(&self.cfg, b, &self.device)
     }

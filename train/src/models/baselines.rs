@@ -32,6 +32,10 @@ impl EmbClip {
 }
 
 impl Policy for EmbClip {
+    fn preprocess(&self, input: &Tensor) -> Result<Tensor> {
+        self.state.visual.preprocess(input)
+    }
+
     fn initial_state(&self, b: usize) -> Result<RecState> {
         zero_state(&self.cfg, b, &self.device)
     }
@@ -94,6 +98,10 @@ impl ActionSemantics {
 }
 
 impl Policy for ActionSemantics {
+    fn preprocess(&self, input: &Tensor) -> Result<Tensor> {
+        self.state.visual.preprocess(input)
+    }
+
     fn initial_state(&self, b: usize) -> Result<RecState> {
         zero_state(&self.cfg, b, &self.device)
     }
@@ -194,6 +202,10 @@ impl ModelBased {
 }
 
 impl Policy for ModelBased {
+    fn preprocess(&self, input: &Tensor) -> Result<Tensor> {
+        self.state.visual.preprocess(input)
+    }
+
     fn initial_state(&self, b: usize) -> Result<RecState> {
         zero_state(&self.cfg, b, &self.device)
     }

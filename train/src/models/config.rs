@@ -40,6 +40,23 @@ pub enum InitialEmbeddings {
     Learned,
 }
 
+/// Where the policy's CNN comes from (visual inputs only).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase", deny_unknown_fields)]
+pub enum FrameEncoder {
+    /// Learned from scratch with the policy: `conv_channels`, then a layer
+    /// to `visual_features`.
+    #[default]
+    Learned,
+    /// A CNN pretrained by `aap pretrain-encoder` (`conv_channels`, then a
+    /// layer to `features`), followed by a trained layer to
+    /// `visual_features`. `frozen`: the CNN is never trained, and
+    /// `Policy::preprocess` turns frames into its features once, so a
+    /// rollout keeps features and the update never runs the CNN (the paper
+    /// freezes its CLIP ResNet-50 the same way). Not frozen: fine-tuned.
+    Pretrained { features: usize, frozen: bool },
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
@@ -52,6 +69,8 @@ pub struct ModelConfig {
     pub visual_features: usize,
     /// Conv channels of the CPU-sized visual encoder.
     pub conv_channels: [usize; 3],
+    /// Whether the CNN is learned with the policy or pretrained (and frozen).
+    pub frame_encoder: FrameEncoder,
     /// State-encoder MLP width for state inputs (paper: 64).
     pub state_hidden: usize,
     /// Goal embedding size (paper: 8 for PointNav).
@@ -97,6 +116,7 @@ impl Default for ModelConfig {
             end_action: Some(15),
             visual_features: 256,
             conv_channels: [32, 64, 64],
+            frame_encoder: FrameEncoder::Learned,
             state_hidden: 64,
             goal_dim: 8,
             belief: 256,
@@ -206,6 +226,28 @@ impl ModelConfig {
                 ));
             }
         }
+        if let FrameEncoder::Pretrained { features, .. } = self.frame_encoder {
+            if features == 0 {
+                return Err("model.frame_encoder.pretrained.features must be at least 1".into());
+            }
+            if !matches!(self.input, InputKind::Visual { .. }) {
+                return Err("model.frame_encoder: a pretrained CNN needs visual input".into());
+            }
+        }
+        if self.conv_channels.contains(&0) {
+            return Err("model.conv_channels must all be at least 1".into());
+        }
         Ok(())
+    }
+
+    /// Whether the parameter `name` belongs to a frozen pretrained CNN (the
+    /// optimiser leaves it out). Every model keeps its CNN under `visual.`;
+    /// the layer after it (`visual.adapter.`) always trains.
+    pub fn is_frozen_parameter(&self, name: &str) -> bool {
+        matches!(
+            self.frame_encoder,
+            FrameEncoder::Pretrained { frozen: true, .. }
+        ) && name.starts_with("visual.")
+            && !name.starts_with("visual.adapter.")
     }
 }

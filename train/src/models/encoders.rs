@@ -1,18 +1,23 @@
 //! The state encoder: `VisualEncoder` (a small CNN on the frame, or an MLP
 //! on a state vector) and `GoalEmbedder`, concatenated into h_t.
 
-use super::config::{GoalKind, InputKind, ModelConfig};
+use super::config::{FrameEncoder, GoalKind, InputKind, ModelConfig};
 use crate::nn::{linear, Linear};
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{conv2d, embedding, Conv2d, Conv2dConfig, Embedding, VarBuilder};
 
 /// r_t: a CNN for frames (Nature-DQN-like, sized for 64×64 on a CPU; the
-/// paper uses frozen CLIP), or a 3-layer MLP for state vectors.
+/// paper uses frozen CLIP), or a 3-layer MLP for state vectors. With a
+/// pretrained CNN (`FrameEncoder::Pretrained`) the CNN ends in its own
+/// feature size and a trained layer (`adapter`) maps that to r_t.
 pub struct VisualEncoder {
     convs: Vec<Conv2d>,
     strides: Vec<usize>,
     mlp: Vec<Linear>,
     out: Linear,
+    adapter: Option<Linear>,
+    /// The CNN is frozen: `forward` takes its features, not frames.
+    frozen: bool,
 }
 
 fn conv_out(n: usize, k: usize, s: usize) -> usize {
@@ -36,12 +41,22 @@ impl VisualEncoder {
                     w = conv_out(w, k, s);
                     h = conv_out(h, k, s);
                 }
-                let out = linear(c2 * w * h, cfg.visual_features, vb.pp("fc"))?;
+                let (cnn_out, adapter, frozen) = match cfg.frame_encoder {
+                    FrameEncoder::Learned => (cfg.visual_features, None, false),
+                    FrameEncoder::Pretrained { features, frozen } => (
+                        features,
+                        Some(linear(features, cfg.visual_features, vb.pp("adapter"))?),
+                        frozen,
+                    ),
+                };
+                let out = linear(c2 * w * h, cnn_out, vb.pp("fc"))?;
                 Ok(VisualEncoder {
                     convs,
                     strides: spec.iter().map(|s| s.3).collect(),
                     mlp: vec![],
                     out,
+                    adapter,
+                    frozen,
                 })
             }
             InputKind::State { dim } => {
@@ -56,13 +71,16 @@ impl VisualEncoder {
                     strides: vec![],
                     mlp,
                     out,
+                    adapter: None,
+                    frozen: false,
                 })
             }
         }
     }
 
-    /// `[N, 3, H, W]` frames in [0, 1] (or `[N, dim]` states) → `[N, features]`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// The CNN (or state MLP) alone: `[N, 3, H, W]` frames in [0, 1] (or
+    /// `[N, dim]` states) → `[N, features]`.
+    pub fn cnn(&self, x: &Tensor) -> Result<Tensor> {
         let mut x = x.clone();
         for (i, (c, &stride)) in self.convs.iter().zip(&self.strides).enumerate() {
             // im2col + matmul with a hand-written backward and no image gradient
@@ -78,6 +96,25 @@ impl VisualEncoder {
             x = l.forward_relu(&x)?;
         }
         self.out.forward_relu(&x)
+    }
+
+    /// What `forward` takes for these frames: the frames, or the frozen
+    /// CNN's features (no gradient).
+    pub fn preprocess(&self, x: &Tensor) -> Result<Tensor> {
+        if self.frozen {
+            Ok(self.cnn(x)?.detach())
+        } else {
+            Ok(x.clone())
+        }
+    }
+
+    /// `preprocess`'s output → r_t `[N, visual_features]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let f = if self.frozen { x.clone() } else { self.cnn(x)? };
+        match &self.adapter {
+            Some(a) => a.forward_relu(&f),
+            None => Ok(f),
+        }
     }
 }
 

@@ -12,7 +12,7 @@ pub mod rma;
 
 pub use aap::{Aap, ActorCriticHead};
 pub use baselines::{ActionSemantics, EmbClip, ModelBased};
-pub use config::{GoalKind, InitialEmbeddings, InputKind, ModelConfig};
+pub use config::{FrameEncoder, GoalKind, InitialEmbeddings, InputKind, ModelConfig};
 
 use crate::policy::Policy;
 use candle_nn::VarBuilder;
@@ -44,6 +44,13 @@ pub fn build(
         "meta-rl" => Box::new(meta_rl::MetaRl::new(vb, cfg)?),
         other => candle_core::bail!("unknown model {other:?}; known: {}", MODEL_NAMES.join(", ")),
     })
+}
+
+/// Whether the optimiser trains the parameter `name` of `policy` (built
+/// from `cfg`): not a frozen pretrained CNN's, nor one the model's own
+/// stage freezes (RMA's second).
+pub fn trains(policy: &dyn Policy, cfg: &ModelConfig, name: &str) -> bool {
+    policy.trainable(name) && !cfg.is_frozen_parameter(name)
 }
 
 #[cfg(test)]

@@ -143,6 +143,10 @@ impl Rma {
 }
 
 impl Policy for Rma {
+    fn preprocess(&self, input: &Tensor) -> Result<Tensor> {
+        self.state.visual.preprocess(input)
+    }
+
     fn initial_state(&self, b: usize) -> Result<RecState> {
         let mut s = zero_state(&self.cfg, b, &self.device)?;
         s.memory = Tensor::zeros(

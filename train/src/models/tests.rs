@@ -397,6 +397,98 @@ fn every_named_model_runs_and_every_parameter_learns() {
     }
 }
 
+/// `small()` with a pretrained CNN of 24 features, frozen or fine-tuned.
+fn pretrained(frozen: bool) -> ModelConfig {
+    ModelConfig {
+        frame_encoder: FrameEncoder::Pretrained {
+            features: 24,
+            frozen,
+        },
+        ..small()
+    }
+}
+
+/// A frozen CNN is the fine-tuned model with the CNN run ahead: the same
+/// weights give the same outputs from its features as from the frames,
+/// while no gradient reaches the CNN and the optimiser leaves it out.
+#[test]
+fn a_frozen_cnn_gives_the_same_outputs_from_features_and_gets_no_gradient() {
+    use crate::policy::Sequence;
+    let (t, b) = (4, 2);
+    for (mi, name) in MODEL_NAMES.iter().enumerate() {
+        let run = |frozen: bool| {
+            let cfg = pretrained(frozen);
+            let (vm, vb) = nn::seeded_var_builder(20 + mi as u64, &Device::Cpu);
+            let model = super::build(name, vb, &cfg).unwrap();
+            let input = model.preprocess(&frames(t * b, &cfg, 5)).unwrap();
+            let g = goal(t * b);
+            let dr = drift(t * b);
+            let odo = odometry(t * b, cfg.forward_out);
+            let actions: Vec<u32> = (0..t * b).map(|i| (i * 3 % 16) as u32).collect();
+            let actions = Tensor::from_vec(actions, (t, b), &Device::Cpu).unwrap();
+            let starts = Tensor::zeros((t, b), DType::F32, &Device::Cpu).unwrap();
+            let seq = Sequence {
+                obs: Obs {
+                    input: &input,
+                    goal: Some(&g),
+                    drift: Some(&dr),
+                    odometry: Some(&odo),
+                },
+                actions: &actions,
+                starts: &starts,
+                t,
+                b,
+            };
+            let init = model.initial_state(b).unwrap();
+            let out = model.evaluate_sequence(&seq, &init).unwrap();
+            let grads = out.logits.sum_all().unwrap().backward().unwrap();
+            let trained: Vec<String> = nn::sorted_vars(&vm)
+                .into_iter()
+                .filter(|(n, _)| super::trains(model.as_ref(), &cfg, n))
+                .map(|(n, _)| n)
+                .collect();
+            let reached: Vec<String> = nn::sorted_vars(&vm)
+                .into_iter()
+                .filter(|(_, v)| grads.get(v.as_tensor()).is_some())
+                .map(|(n, _)| n)
+                .collect();
+            (input.dims().to_vec(), out.logits, trained, reached)
+        };
+        let (dims_f, logits_f, trained_f, reached_f) = run(true);
+        let (dims_t, logits_t, trained_t, reached_t) = run(false);
+        assert_eq!(dims_f, vec![t * b, 24], "{name}: a rollout keeps features");
+        assert_eq!(dims_t.len(), 4, "{name}: fine-tuning keeps frames");
+        assert!(max_diff(&logits_f, &logits_t) < 1e-5, "{name}");
+        let cnn = |n: &String| n.starts_with("visual.") && !n.starts_with("visual.adapter.");
+        assert!(
+            trained_t.iter().any(cnn),
+            "{name}: fine-tuning trains the CNN"
+        );
+        assert!(
+            !trained_f.iter().any(cnn),
+            "{name}: the frozen CNN is not trained"
+        );
+        assert!(
+            !reached_f.iter().any(cnn),
+            "{name}: a gradient reached the frozen CNN"
+        );
+        assert!(
+            reached_t.iter().any(cnn),
+            "{name}: no gradient reached the fine-tuned CNN"
+        );
+        let adapter = "visual.adapter.weight".to_string();
+        assert!(
+            trained_f.contains(&adapter) && reached_f.contains(&adapter),
+            "{name}"
+        );
+        assert_eq!(
+            trained_t.len(),
+            trained_f.len() + 8,
+            "{name}: 3 convs + fc, weight and bias"
+        );
+    }
+}
+
 #[test]
 fn sequence_evaluation_equals_stepping_for_every_model() {
     use crate::policy::{step_by_step, Sequence};
@@ -409,7 +501,8 @@ fn sequence_evaluation_equals_stepping_for_every_model() {
         initial_embeddings: InitialEmbeddings::Learned,
         ..small()
     };
-    for (ci, cfg) in [small(), particle, learned].into_iter().enumerate() {
+    let frozen = pretrained(true);
+    for (ci, cfg) in [small(), particle, learned, frozen].into_iter().enumerate() {
         for (mi, name) in MODEL_NAMES.iter().enumerate() {
             let (_vm, vb) = nn::seeded_var_builder(10 + mi as u64, &Device::Cpu);
             let model = super::build(name, vb, &cfg).unwrap();
@@ -424,6 +517,7 @@ fn sequence_evaluation_equals_stepping_for_every_model() {
                 )
                 .unwrap(),
             };
+            let input = model.preprocess(&input).unwrap();
             let g = goal(t * b);
             let goal_in = (cfg.goal == GoalKind::PointNav).then_some(&g);
             let dr = drift(t * b);

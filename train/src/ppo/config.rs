@@ -150,6 +150,22 @@ pub struct TrainConfig {
     /// (`ModelConfig::particle` for particles, the 64² CPU AAP for visual).
     #[serde(default)]
     pub model_config: Option<toml::Table>,
+    /// A pretrained CNN for visual models (`aap pretrain-encoder`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoder: Option<EncoderSection>,
+}
+
+/// `[encoder]`: the policy's CNN comes from a pretrained frame encoder,
+/// loaded when the run starts (a resume takes it from the checkpoint).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderSection {
+    /// The folder `aap pretrain-encoder --out` wrote.
+    pub path: PathBuf,
+    /// Train the CNN with the policy; false (the default, as the paper
+    /// does with CLIP) keeps it frozen and rollouts keep its features.
+    #[serde(default)]
+    pub fine_tune: bool,
 }
 
 /// One `--set KEY=VALUE` into the config's table.
@@ -347,6 +363,24 @@ impl TrainConfig {
                 ..ModelConfig::default()
             },
         };
+        let mut base = base;
+        if let Some(e) = &self.encoder {
+            let EnvSection::Nav { camera, .. } = &self.env else {
+                bail!("[encoder]: a pretrained frame encoder needs a visual (nav) environment");
+            };
+            let card = crate::encoder::read_card(&e.path)?;
+            if (card.width, card.height) != (camera.width as usize, camera.height as usize) {
+                bail!(
+                    "[encoder] {}: the encoder takes {}x{} frames but env.camera is {}x{}",
+                    e.path.display(),
+                    card.width,
+                    card.height,
+                    camera.width,
+                    camera.height
+                );
+            }
+            card.apply(&mut base, e.fine_tune);
+        }
         let Some(over) = &self.model_config else {
             return Ok(base);
         };

@@ -13,7 +13,8 @@ use rand::Rng;
 pub struct Rollout {
     pub t: usize,
     pub n: usize,
-    /// Observations `[T·N, ...]` and goals.
+    /// Observations `[T·N, ...]` as `Policy::preprocess` gives them (a
+    /// frozen CNN's features, not frames, where the model has one), and goals.
     pub input: Tensor,
     pub goal: Option<Tensor>,
     /// The true drift per row (privileged; see `Obs::drift`).
@@ -104,7 +105,8 @@ pub fn collect(
         finished: Vec::new(),
     };
     for _ in 0..t_len {
-        let obs = envs.observe(cfg, dev)?;
+        let mut obs = envs.observe(cfg, dev)?;
+        obs.input = policy.preprocess(&obs.input)?;
         r.starts.extend_from_slice(next_start);
         state.mask(&Tensor::from_slice(next_start, n, dev)?.affine(-1.0, 1.0)?)?;
         let (out, next) = policy.step(&obs.as_obs(), state)?;
@@ -131,7 +133,8 @@ pub fn collect(
         odometry.extend(obs.odometry);
     }
     // Bootstrap value of the observation the next rollout starts from.
-    let obs = envs.observe(cfg, dev)?;
+    let mut obs = envs.observe(cfg, dev)?;
+    obs.input = policy.preprocess(&obs.input)?;
     let mut s = state.clone();
     s.mask(&Tensor::from_slice(next_start, n, dev)?.affine(-1.0, 1.0)?)?;
     let (out, _) = policy.step(&obs.as_obs(), &s)?;

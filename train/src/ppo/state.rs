@@ -64,19 +64,7 @@ pub fn save(
         .collect();
     candle_core::safetensors::save(&tensors, tmp.join(RECURRENT))?;
     dataset::manifest::write_json_atomic(&tmp.join(STATE), state)?;
-    let dir = checkpoint_dir(run);
-    let old = run.join("checkpoint.old");
-    if dir.exists() {
-        if old.exists() {
-            std::fs::remove_dir_all(&old)?;
-        }
-        std::fs::rename(&dir, &old)?;
-    }
-    std::fs::rename(&tmp, &dir)?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old)?;
-    }
-    Ok(())
+    checkpoint::swap_in(&tmp, &checkpoint_dir(run))
 }
 
 /// Where `keep` puts the copy made at `env_steps`.
@@ -112,9 +100,7 @@ pub fn keep(run: &Path, env_steps: u64) -> Result<PathBuf> {
 /// The whole checkpoint of `run`, if it has one (a swap cut short by a
 /// kill leaves `checkpoint.old`, which is then used).
 pub fn find(run: &Path) -> Option<PathBuf> {
-    [checkpoint_dir(run), run.join("checkpoint.old")]
-        .into_iter()
-        .find(|d| d.join(STATE).exists())
+    checkpoint::find_whole(&checkpoint_dir(run), STATE)
 }
 
 pub struct Restored {

@@ -59,8 +59,11 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     // Model, optimiser, and where the run starts.
     let (mut varmap, vb) = nn::seeded_var_builder(cfg.seed, &dev);
     let policy = models::build(&cfg.model, vb, &model_cfg)?;
-    // Models with frozen stages (RMA's second) name what they train.
-    let mut opt = Adam::new_filtered(&varmap, p.lr, |n| policy.trainable(n))?;
+    // Models with frozen stages (RMA's second) name what they train; a
+    // frozen pretrained CNN trains nothing.
+    let mut opt = Adam::new_filtered(&varmap, p.lr, |n| {
+        models::trains(policy.as_ref(), &model_cfg, n)
+    })?;
     if opt.vars().is_empty() {
         bail!(
             "model {:?} trains no parameter in this configuration",
@@ -112,6 +115,14 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             if let Some(init) = &opts.init {
                 let n = load_matching(init, &varmap, &dev)?;
                 log::info!("initialised {n} parameters from {}", init.display());
+            }
+            // The pretrained CNN last, so it is the card's whatever --init held.
+            if let Some(e) = &cfg.encoder {
+                let n = crate::encoder::load_into(&e.path, &varmap, &dev)?;
+                log::info!(
+                    "loaded the {n} tensors of the frame encoder {}",
+                    e.path.display()
+                );
             }
             if opts.init_optimizer {
                 let Some(init) = &opts.init else {

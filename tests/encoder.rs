@@ -1,0 +1,239 @@
+//! The pretrained frame encoder as a user runs it: shards with depth →
+//! `aap pretrain-encoder` (resumes to the same weights, refuses other
+//! settings) → `aap train` with `[encoder]` (the CNN stays exactly the
+//! pretrained one, the layer after it trains) → `aap eval` of that
+//! checkpoint.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn aap(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_aap"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .expect("running aap")
+}
+
+fn ok(args: &[&str]) -> Output {
+    let out = aap(args);
+    assert!(
+        out.status.success(),
+        "aap {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn s(p: &Path) -> String {
+    p.to_string_lossy().into_owned()
+}
+
+const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+
+/// A 40×40 dataset with depth on the validation houses.
+fn dataset(dir: &Path, name: &str, seed: u64) -> PathBuf {
+    let cfg = dir.join(format!("{name}.toml"));
+    std::fs::write(
+        &cfg,
+        format!(
+            "seed = {seed}\nepisodes = 4\nepisodes_per_shard = 2\nmax_steps = 24\n\
+             scenes = [\"{ROOT}/assets/scenes/val\"]\ndepth = true\n\
+             [camera]\nwidth = 40\nheight = 40\n"
+        ),
+    )
+    .unwrap();
+    let out = dir.join(name);
+    ok(&[
+        "dataset",
+        "generate",
+        "--config",
+        &s(&cfg),
+        "--out",
+        &s(&out),
+    ]);
+    out
+}
+
+fn pretrain(data: &Path, val: &Path, out: &Path, steps: &str, lr: &str) -> Output {
+    aap(&[
+        "pretrain-encoder",
+        "--data",
+        &s(data),
+        "--val",
+        &s(val),
+        "--out",
+        &s(out),
+        "--steps",
+        steps,
+        "--eval-every",
+        "2",
+        "--batch",
+        "2",
+        "--window",
+        "3",
+        "--val-batches",
+        "2",
+        "--features",
+        "16",
+        "--lr",
+        lr,
+    ])
+}
+
+fn tensors(path: &Path) -> std::collections::HashMap<String, Vec<f32>> {
+    candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+        .unwrap()
+        .into_iter()
+        .map(|(k, v)| (k, v.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect()
+}
+
+#[test]
+fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (train, val) = (dataset(d, "train", 1), dataset(d, "val", 2));
+
+    // Straight to 4 steps, and 2 then 4 in two runs: the same encoder.
+    let (a, b) = (d.join("enc_a"), d.join("enc_b"));
+    assert!(pretrain(&train, &val, &a, "4", "1e-3").status.success());
+    assert!(pretrain(&train, &val, &b, "2", "1e-3").status.success());
+    assert!(pretrain(&train, &val, &b, "4", "1e-3").status.success());
+    let (wa, wb) = (
+        std::fs::read(a.join("encoder.safetensors")).unwrap(),
+        std::fs::read(b.join("encoder.safetensors")).unwrap(),
+    );
+    assert!(
+        wa == wb,
+        "a resumed pretraining differs from a straight one"
+    );
+    let card: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(a.join("encoder.json")).unwrap()).unwrap();
+    assert_eq!(card["features"], 16);
+    assert_eq!(card["steps"], 4);
+    let scores = card["val_scores"].as_array().unwrap();
+    assert_eq!(scores.len(), 2, "depth and egomotion are scored");
+    for sc in scores {
+        assert!(sc["mse"].as_f64().unwrap().is_finite(), "{sc}");
+        assert!(sc["baseline_mse"].as_f64().unwrap() > 0.0, "{sc}");
+    }
+    assert!(a.join("MODEL_CARD.md").exists() && a.join("summary.json").exists());
+    let metrics = std::fs::read_to_string(b.join("metrics.jsonl")).unwrap();
+    assert_eq!(
+        metrics.lines().count(),
+        2,
+        "one record per evaluation, none twice"
+    );
+
+    // Other settings on the same folder are refused, naming the reason.
+    let other = pretrain(&train, &val, &b, "4", "3e-4");
+    assert!(!other.status.success());
+    assert!(String::from_utf8_lossy(&other.stderr).contains("other settings"));
+    // A dataset without depth is refused, naming the folder.
+    let plain = d.join("plain.toml");
+    std::fs::write(
+        &plain,
+        format!(
+            "episodes = 2\nmax_steps = 12\nscenes = [\"{ROOT}/assets/scenes/val\"]\n\
+             [camera]\nwidth = 40\nheight = 40\n"
+        ),
+    )
+    .unwrap();
+    ok(&[
+        "dataset",
+        "generate",
+        "--config",
+        &s(&plain),
+        "--out",
+        &s(&d.join("plain")),
+    ]);
+    let no_depth = pretrain(&d.join("plain"), &val, &d.join("enc_c"), "2", "1e-3");
+    assert!(!no_depth.status.success());
+    assert!(String::from_utf8_lossy(&no_depth.stderr).contains("stores none"));
+
+    // PPO with the encoder frozen: the CNN is the encoder's, bit for bit.
+    let cfg = d.join("train.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "model = \"aap\"\nseed = 1\ntotal_steps = 48\ncheckpoint_every = 1\n\
+             [env]\nfamily = \"nav\"\nscenes = \"{ROOT}/assets/scenes/val\"\ntask = \"pointnav\"\n\
+             [env.rules]\nmax_steps = 20\n\
+             [env.camera]\nwidth = 40\nheight = 40\n\
+             [ppo]\nnum_envs = 3\nrollout = 8\nepochs = 1\n\
+             [encoder]\npath = \"{}\"\n\
+             [model_config]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\nforward_hidden = 8\n",
+            s(&a)
+        ),
+    )
+    .unwrap();
+    let run = d.join("run");
+    ok(&["train", "--config", &s(&cfg), "--out", &s(&run)]);
+    let enc = tensors(&a.join("encoder.safetensors"));
+    let model = tensors(&run.join("checkpoint/model.safetensors"));
+    let init = {
+        // The same model before training: the adapter's starting weights.
+        let (vm, vb) = train::nn::seeded_var_builder(1, &candle_core::Device::Cpu);
+        let tc = train::ppo::TrainConfig::load(&cfg).unwrap();
+        let mc = tc.model_config().unwrap();
+        let _policy = train::models::build("aap", vb, &mc).unwrap();
+        let w = vm.data().lock().unwrap()["visual.adapter.weight"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        w
+    };
+    for (name, w) in &enc {
+        assert_eq!(
+            &model[&format!("visual.{name}")],
+            w,
+            "visual.{name} changed"
+        );
+    }
+    assert_ne!(
+        model["visual.adapter.weight"], init,
+        "the adapter did not train"
+    );
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("checkpoint/model.json")).unwrap()).unwrap();
+    assert_eq!(
+        meta["config"]["frame_encoder"]["pretrained"]["frozen"], true,
+        "{meta}"
+    );
+
+    // The checkpoint holds the CNN: evaluation needs nothing else.
+    let splits = d.join("splits");
+    ok(&[
+        "dataset",
+        "splits",
+        "--out",
+        &s(&splits),
+        "--train-episodes",
+        "1",
+        "--val-episodes",
+        "1",
+        "--test-episodes",
+        "2",
+    ]);
+    let out = ok(&[
+        "eval",
+        "--checkpoint",
+        &s(&run.join("checkpoint")),
+        "--splits",
+        &s(&splits),
+        "--split",
+        "test_dr_+90",
+        "--episodes",
+        "2",
+        "--out",
+        &s(&d.join("eval")),
+    ]);
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let sr = summary["splits"]["test_dr_+90"]["sr"]["mean"]
+        .as_f64()
+        .unwrap();
+    assert!((0.0..=1.0).contains(&sr), "{summary}");
+}

@@ -1,0 +1,136 @@
+//! A pretrained frame encoder: the policy's CNN trained offline on rendered
+//! shards (`aap pretrain-encoder`, `pretrain.rs`), saved as safetensors
+//! with a JSON card and a model card, and loaded into any model's `visual.`
+//! CNN, frozen by default (`FrameEncoder::Pretrained`). The paper freezes a
+//! CLIP ResNet-50; no such weights can be fetched here, so the project
+//! pretrains its own on targets the renderer gives for free.
+
+pub mod pretrain;
+
+use crate::models::{FrameEncoder, InputKind, ModelConfig};
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+pub const FORMAT_VERSION: u32 = 1;
+/// The CNN's weights, named as inside `VisualEncoder` (`conv0.weight`, ..., `fc.bias`).
+pub const WEIGHTS: &str = "encoder.safetensors";
+/// The `EncoderCard`.
+pub const CARD: &str = "encoder.json";
+/// The human-readable model card.
+pub const MODEL_CARD: &str = "MODEL_CARD.md";
+
+/// What rebuilds the CNN and what it was trained on (`encoder.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderCard {
+    pub format_version: u32,
+    pub width: usize,
+    pub height: usize,
+    pub conv_channels: [usize; 3],
+    /// Output size of the CNN (after its last layer and ReLU).
+    pub features: usize,
+    /// The pretext targets it was trained on.
+    pub targets: Vec<pretrain::Target>,
+    pub steps: usize,
+    pub seed: u64,
+    /// The training and validation datasets.
+    pub data: PathBuf,
+    pub val: PathBuf,
+    /// Validation scores at the last step.
+    pub val_scores: Vec<pretrain::Score>,
+}
+
+impl EncoderCard {
+    /// A model config with this CNN: the size and channels of the card,
+    /// `FrameEncoder::Pretrained` (frozen unless `fine_tune`).
+    pub fn apply(&self, cfg: &mut ModelConfig, fine_tune: bool) {
+        cfg.input = InputKind::Visual {
+            width: self.width,
+            height: self.height,
+        };
+        cfg.conv_channels = self.conv_channels;
+        cfg.frame_encoder = FrameEncoder::Pretrained {
+            features: self.features,
+            frozen: !fine_tune,
+        };
+    }
+
+    /// The config of the bare CNN (what `pretrain` trains).
+    pub fn cnn_config(&self) -> ModelConfig {
+        ModelConfig {
+            input: InputKind::Visual {
+                width: self.width,
+                height: self.height,
+            },
+            conv_channels: self.conv_channels,
+            visual_features: self.features,
+            frame_encoder: FrameEncoder::Learned,
+            ..ModelConfig::default()
+        }
+    }
+}
+
+/// Reads `dir/encoder.json`, refusing another format.
+pub fn read_card(dir: &Path) -> Result<EncoderCard> {
+    let path = dir.join(CARD);
+    let bytes = std::fs::read(&path).with_context(|| {
+        format!(
+            "reading {} (a folder written by `aap pretrain-encoder`)",
+            path.display()
+        )
+    })?;
+    let card: EncoderCard = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: not an encoder card", path.display()))?;
+    if card.format_version != FORMAT_VERSION {
+        bail!(
+            "{}: format_version {} but this build reads {FORMAT_VERSION}",
+            path.display(),
+            card.format_version
+        );
+    }
+    if card.features == 0 || card.conv_channels.contains(&0) {
+        bail!(
+            "{}: features and conv_channels must be at least 1",
+            path.display()
+        );
+    }
+    Ok(card)
+}
+
+/// Loads `dir`'s CNN into the `visual.` variables of a model built with
+/// `EncoderCard::apply`; every tensor of the file must find its variable
+/// with the same shape. Returns how many were loaded.
+pub fn load_into(dir: &Path, varmap: &VarMap, dev: &Device) -> Result<usize> {
+    let path = dir.join(WEIGHTS);
+    let saved = candle_core::safetensors::load(&path, dev)
+        .with_context(|| format!("loading {}", path.display()))?;
+    let data = varmap.data().lock().unwrap();
+    let mut names: Vec<&String> = saved.keys().collect();
+    names.sort();
+    for name in &names {
+        let full = format!("visual.{name}");
+        let Some(var) = data.get(&full) else {
+            bail!(
+                "{}: tensor {name:?} has no variable {full:?} in this model",
+                path.display()
+            );
+        };
+        let t = &saved[*name];
+        if t.dims() != var.dims() {
+            bail!(
+                "{}: tensor {name:?} is {:?} but the model's {full:?} is {:?}",
+                path.display(),
+                t.dims(),
+                var.dims()
+            );
+        }
+        var.set(t)?;
+    }
+    if names.is_empty() {
+        bail!("{}: holds no tensor", path.display());
+    }
+    Ok(names.len())
+}

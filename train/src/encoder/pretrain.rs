@@ -1,0 +1,782 @@
+//! `aap pretrain-encoder`: the policy's CNN trained offline on dataset
+//! shards with pretext targets the renderer gives for free, then saved for
+//! PPO and evaluation to load frozen (`super::load_into`).
+//!
+//! Targets (`Target`), each a head on the CNN's features r:
+//! - `depth`: ln of the mean depth (clamped to 0.1–10 m, no hit = 10 m) in
+//!   each cell of a G×G grid over the frame, from r_t alone;
+//! - `egomotion`: the scaled agent-frame Δs = (Δx ×10, Δz ×10, Δyaw ÷ 30°)
+//!   between consecutive frames, from [r_t, r_{t+1}] without the action
+//!   (visual odometry: what the action-impact encoder reads off r).
+//!
+//! Each target's loss is its MSE divided by the MSE of predicting its
+//! training mean, so 1 means "learned nothing" whatever the units, and the
+//! loss is their sum. Validation reports the same ratio per target.
+
+use super::{EncoderCard, FORMAT_VERSION};
+use crate::checkpoint::{find_whole, swap_in};
+use crate::models::encoders::VisualEncoder;
+use crate::nn::{self, linear, Linear};
+use crate::optim::Adam;
+use crate::pretrain::TARGET_SCALE;
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Module, Tensor, D};
+use dataset::reader::{DatasetReader, WindowBatch, WindowConfig};
+use render::sim::END;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// A pretext target (see the module doc).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Target {
+    Depth,
+    Egomotion,
+}
+
+impl std::str::FromStr for Target {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "depth" => Ok(Target::Depth),
+            "egomotion" => Ok(Target::Egomotion),
+            o => Err(format!("unknown target {o:?}; known: depth, egomotion")),
+        }
+    }
+}
+
+/// Every setting of a run; a resume must match it (but `steps` may grow).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EncoderPretrainConfig {
+    /// Training dataset (stored with depth when `depth` is a target).
+    pub data: PathBuf,
+    /// Validation dataset (other houses).
+    pub val: PathBuf,
+    pub out: PathBuf,
+    pub targets: Vec<Target>,
+    pub steps: usize,
+    /// Windows per batch.
+    pub batch: usize,
+    /// Consecutive steps per window (≥ 2: egomotion needs pairs).
+    pub window: usize,
+    pub lr: f64,
+    pub grad_clip: f64,
+    pub seed: u64,
+    pub eval_every: usize,
+    /// Batches per validation.
+    pub val_batches: usize,
+    pub conv_channels: [usize; 3],
+    /// Output size of the CNN.
+    pub features: usize,
+    /// G of the G×G depth grid.
+    pub depth_grid: usize,
+    /// Hidden width of the egomotion head.
+    pub egomotion_hidden: usize,
+}
+
+impl Default for EncoderPretrainConfig {
+    fn default() -> Self {
+        EncoderPretrainConfig {
+            data: PathBuf::new(),
+            val: PathBuf::new(),
+            out: PathBuf::new(),
+            targets: vec![Target::Depth, Target::Egomotion],
+            steps: 2000,
+            batch: 16,
+            window: 4,
+            lr: 1e-3,
+            grad_clip: 1.0,
+            seed: 0,
+            eval_every: 250,
+            val_batches: 16,
+            conv_channels: [32, 64, 64],
+            features: 256,
+            depth_grid: 8,
+            egomotion_hidden: 128,
+        }
+    }
+}
+
+impl EncoderPretrainConfig {
+    pub fn validate(&self) -> Result<()> {
+        if self.targets.is_empty() {
+            bail!("--targets must name at least one of depth, egomotion");
+        }
+        for (name, v) in [
+            ("steps", self.steps),
+            ("batch", self.batch),
+            ("eval_every", self.eval_every),
+            ("val_batches", self.val_batches),
+            ("features", self.features),
+            ("depth_grid", self.depth_grid),
+            ("egomotion_hidden", self.egomotion_hidden),
+        ] {
+            if v == 0 {
+                bail!("{name} must be at least 1");
+            }
+        }
+        if self.window < 2 {
+            bail!("window must be at least 2 (egomotion pairs consecutive frames)");
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            bail!("lr must be finite and > 0, got {}", self.lr);
+        }
+        if !(self.grad_clip.is_finite() && self.grad_clip > 0.0) {
+            bail!("grad_clip must be finite and > 0, got {}", self.grad_clip);
+        }
+        if self.conv_channels.contains(&0) {
+            bail!("conv_channels must all be at least 1");
+        }
+        Ok(())
+    }
+
+    fn has(&self, t: Target) -> bool {
+        self.targets.contains(&t)
+    }
+}
+
+/// One target's validation error.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Score {
+    pub target: Target,
+    pub mse: f64,
+    /// MSE of predicting the training mean.
+    pub baseline_mse: f64,
+    /// 1 − mse / baseline_mse: the share of the target's spread explained.
+    pub explained: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EvalRecord {
+    pub step: usize,
+    /// Mean training loss since the last record (sum of per-target ratios).
+    pub train_loss: f64,
+    pub val: Vec<Score>,
+    pub wall_seconds: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EncoderPretrainSummary {
+    pub config: EncoderPretrainConfig,
+    pub steps: usize,
+    pub wall_seconds: f64,
+    pub last: Option<EvalRecord>,
+    pub card: EncoderCard,
+}
+
+/// The CNN and one head per target.
+struct PretextNet {
+    cnn: VisualEncoder,
+    depth: Option<Linear>,
+    egomotion: Option<(Linear, Linear)>,
+}
+
+impl PretextNet {
+    fn new(
+        vb: candle_nn::VarBuilder,
+        cfg: &EncoderPretrainConfig,
+        card: &EncoderCard,
+    ) -> Result<Self> {
+        let f = cfg.features;
+        Ok(PretextNet {
+            cnn: VisualEncoder::new(vb.pp("visual"), &card.cnn_config())?,
+            depth: if cfg.has(Target::Depth) {
+                let g = cfg.depth_grid;
+                Some(linear(f, g * g, vb.pp("depth_head"))?)
+            } else {
+                None
+            },
+            egomotion: if cfg.has(Target::Egomotion) {
+                let h = cfg.egomotion_hidden;
+                Some((
+                    linear(2 * f, h, vb.pp("egomotion_head.0"))?,
+                    linear(h, 3, vb.pp("egomotion_head.1"))?,
+                ))
+            } else {
+                None
+            },
+        })
+    }
+}
+
+/// A window batch's inputs and targets as tensors.
+struct Batch {
+    /// `[B·L, 3, H, W]`.
+    frames: Tensor,
+    b: usize,
+    l: usize,
+    /// `[B·L, G²]` ln-depth per cell.
+    depth: Option<Tensor>,
+    /// `[B·(L−1), 3]` scaled Δs of each pair, and its mask (0 at `End`).
+    egomotion: Tensor,
+    egomotion_mask: Tensor,
+}
+
+/// ln of the mean clamped depth of each cell of a G×G grid, per frame.
+pub fn depth_grid(depth: &[f32], w: usize, h: usize, g: usize) -> Vec<f32> {
+    let frames = depth.len() / (w * h);
+    let mut out = Vec::with_capacity(frames * g * g);
+    for f in 0..frames {
+        let d = &depth[f * w * h..(f + 1) * w * h];
+        for gy in 0..g {
+            let (y0, y1) = (gy * h / g, ((gy + 1) * h / g).max(gy * h / g + 1));
+            for gx in 0..g {
+                let (x0, x1) = (gx * w / g, ((gx + 1) * w / g).max(gx * w / g + 1));
+                let (mut sum, mut n) = (0f32, 0f32);
+                for y in y0..y1.min(h) {
+                    for x in x0..x1.min(w) {
+                        let v = d[y * w + x];
+                        // 0 is a ray that hit nothing: as far as the clamp goes.
+                        let v = if v <= 0.0 { 10.0 } else { v.clamp(0.1, 10.0) };
+                        sum += v;
+                        n += 1.0;
+                    }
+                }
+                out.push((sum / n.max(1.0)).ln());
+            }
+        }
+    }
+    out
+}
+
+fn to_batch(w: &WindowBatch, cfg: &EncoderPretrainConfig, dev: &Device) -> Result<Batch> {
+    let (b, l, h, wd) = (w.batch, w.len, w.height as usize, w.width as usize);
+    let rgb = w.rgb.as_ref().context("windows were read without frames")?;
+    let frames = crate::obs::frames_to_tensor(rgb, b * l, h, wd, dev)?;
+    let depth = match (&w.depth, cfg.has(Target::Depth)) {
+        (Some(d), true) => {
+            let g = cfg.depth_grid;
+            Some(Tensor::from_vec(
+                depth_grid(d, wd, h, g),
+                (b * l, g * g),
+                dev,
+            )?)
+        }
+        (None, true) => bail!("windows were read without depth"),
+        _ => None,
+    };
+    let (mut ego, mut mask) = (Vec::new(), Vec::new());
+    for win in 0..b {
+        for t in 0..l - 1 {
+            let i = win * l + t;
+            let d = w.delta[i];
+            ego.extend((0..3).map(|k| d[k] * TARGET_SCALE[k]));
+            mask.push(if w.actions[i] as usize == END {
+                0f32
+            } else {
+                1.0
+            });
+        }
+    }
+    let pairs = b * (l - 1);
+    Ok(Batch {
+        frames,
+        b,
+        l,
+        depth,
+        egomotion: Tensor::from_vec(ego, (pairs, 3), dev)?,
+        egomotion_mask: Tensor::from_vec(mask, pairs, dev)?,
+    })
+}
+
+/// The training means the losses are measured against.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct Baselines {
+    /// Per grid cell, `[G²]`.
+    depth: Option<Vec<f32>>,
+    egomotion: [f32; 3],
+    /// MSE of predicting those means on the training data.
+    depth_mse: f64,
+    egomotion_mse: f64,
+}
+
+fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Baselines> {
+    let wcfg = window_config(cfg, cfg.seed ^ 0xBA5E, false);
+    let g2 = cfg.depth_grid * cfg.depth_grid;
+    let (mut dsum, mut dsq, mut dn) = (vec![0f64; g2], vec![0f64; g2], 0f64);
+    let (mut esum, mut esq, mut en) = ([0f64; 3], [0f64; 3], 0f64);
+    for w in train.windows(&wcfg)?.take(64) {
+        let w = w?;
+        if let (Some(d), true) = (&w.depth, cfg.has(Target::Depth)) {
+            let grid = depth_grid(d, w.width as usize, w.height as usize, cfg.depth_grid);
+            for frame in grid.chunks_exact(g2) {
+                for (k, v) in frame.iter().enumerate() {
+                    dsum[k] += *v as f64;
+                    dsq[k] += (*v as f64).powi(2);
+                }
+                dn += 1.0;
+            }
+        }
+        for win in 0..w.batch {
+            for t in 0..w.len - 1 {
+                let i = win * w.len + t;
+                if w.actions[i] as usize == END {
+                    continue;
+                }
+                for k in 0..3 {
+                    let v = (w.delta[i][k] * TARGET_SCALE[k]) as f64;
+                    esum[k] += v;
+                    esq[k] += v * v;
+                }
+                en += 1.0;
+            }
+        }
+    }
+    if cfg.has(Target::Depth) && dn == 0.0 || cfg.has(Target::Egomotion) && en == 0.0 {
+        bail!(
+            "{}: no training windows of {} steps",
+            cfg.data.display(),
+            cfg.window
+        );
+    }
+    // Variance around the mean = the MSE of predicting the mean; averaged
+    // over cells (components) as the losses are.
+    let var = |s: &[f64], q: &[f64], n: f64| -> f64 {
+        s.iter()
+            .zip(q)
+            .map(|(s, q)| (q / n - (s / n).powi(2)).max(1e-9))
+            .sum::<f64>()
+            / s.len() as f64
+    };
+    Ok(Baselines {
+        depth: cfg
+            .has(Target::Depth)
+            .then(|| dsum.iter().map(|s| (s / dn) as f32).collect()),
+        egomotion: esum.map(|s| (s / en.max(1.0)) as f32),
+        depth_mse: if dn > 0.0 { var(&dsum, &dsq, dn) } else { 1.0 },
+        egomotion_mse: if en > 0.0 { var(&esum, &esq, en) } else { 1.0 },
+    })
+}
+
+fn window_config(cfg: &EncoderPretrainConfig, seed: u64, rgb: bool) -> WindowConfig {
+    WindowConfig {
+        len: cfg.window,
+        batch: cfg.batch,
+        seed,
+        shuffle_buffer: 64,
+        decode_rgb: rgb,
+        decode_depth: cfg.has(Target::Depth),
+    }
+}
+
+/// Per-target MSEs of one batch (each a scalar tensor, with gradient).
+fn losses(net: &PretextNet, batch: &Batch) -> Result<Vec<(Target, Tensor)>> {
+    let r = net.cnn.cnn(&batch.frames)?;
+    let mut out = Vec::new();
+    if let (Some(head), Some(target)) = (&net.depth, &batch.depth) {
+        let pred = head.forward(&r)?;
+        out.push((Target::Depth, (pred - target)?.sqr()?.mean_all()?));
+    }
+    if let Some((h0, h1)) = &net.egomotion {
+        let (b, l) = (batch.b, batch.l);
+        let f = r.dim(1)?;
+        let r = r.reshape((b, l, f))?;
+        let pairs = Tensor::cat(&[r.narrow(1, 0, l - 1)?, r.narrow(1, 1, l - 1)?], D::Minus1)?
+            .reshape((b * (l - 1), 2 * f))?;
+        let pred = h1.forward(&h0.forward_relu(&pairs)?)?;
+        let se = (pred - &batch.egomotion)?.sqr()?.mean(1)?;
+        let m = &batch.egomotion_mask;
+        let n = m.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
+        out.push((Target::Egomotion, ((se * m)?.sum_all()? / n)?));
+    }
+    Ok(out)
+}
+
+fn baseline_of(base: &Baselines, t: Target) -> f64 {
+    match t {
+        Target::Depth => base.depth_mse,
+        Target::Egomotion => base.egomotion_mse,
+    }
+}
+
+fn evaluate(
+    net: &PretextNet,
+    val: &DatasetReader,
+    cfg: &EncoderPretrainConfig,
+    base: &Baselines,
+    dev: &Device,
+) -> Result<Vec<Score>> {
+    let mut acc: std::collections::BTreeMap<Target, (f64, f64, usize)> = Default::default();
+    for w in val
+        .windows(&window_config(cfg, 12345, true))?
+        .take(cfg.val_batches)
+    {
+        let batch = to_batch(&w?, cfg, dev)?;
+        for (t, l) in losses(net, &batch)? {
+            let e = acc.entry(t).or_default();
+            e.0 += l.to_scalar::<f32>()? as f64;
+            e.1 += baseline_mse_on(&batch, base, t)?;
+            e.2 += 1;
+        }
+    }
+    if acc.is_empty() {
+        bail!(
+            "{}: no validation windows of {} steps",
+            cfg.val.display(),
+            cfg.window
+        );
+    }
+    Ok(acc
+        .into_iter()
+        .map(|(target, (mse, b, n))| {
+            let (mse, b) = (mse / n as f64, b / n as f64);
+            Score {
+                target,
+                mse,
+                baseline_mse: b,
+                explained: 1.0 - mse / b,
+            }
+        })
+        .collect())
+}
+
+/// The MSE of predicting the training mean on this (validation) batch.
+fn baseline_mse_on(batch: &Batch, base: &Baselines, t: Target) -> Result<f64> {
+    let dev = batch.frames.device();
+    Ok(match t {
+        Target::Depth => {
+            let target = batch.depth.as_ref().context("depth batch")?;
+            let mean = base.depth.as_ref().context("depth baseline")?;
+            let m = Tensor::from_slice(mean, (1, mean.len()), dev)?;
+            target
+                .broadcast_sub(&m)?
+                .sqr()?
+                .mean_all()?
+                .to_scalar::<f32>()? as f64
+        }
+        Target::Egomotion => {
+            let m = Tensor::from_slice(&base.egomotion, (1, 3), dev)?;
+            let se = batch.egomotion.broadcast_sub(&m)?.sqr()?.mean(1)?;
+            let mask = &batch.egomotion_mask;
+            let n = mask.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
+            (se * mask)?.sum_all()?.to_scalar::<f32>()? as f64 / n
+        }
+    })
+}
+
+const NET: &str = "net.safetensors";
+const OPTIMIZER: &str = "optimizer.safetensors";
+/// Written last into a checkpoint folder: its presence marks it whole.
+const STATE: &str = "state.json";
+
+#[derive(Serialize, Deserialize)]
+struct State {
+    step: usize,
+    config: EncoderPretrainConfig,
+    baselines: Baselines,
+    /// Training wall time up to `step`, over every session.
+    wall_seconds: f64,
+}
+
+/// Trains (resuming from `out/checkpoint` when it holds a run of the same
+/// settings), then writes `out/encoder.safetensors`, `out/encoder.json`,
+/// `out/MODEL_CARD.md`, `out/metrics.jsonl` and `out/summary.json`.
+/// `command` is recorded in the model card.
+pub fn pretrain_encoder(
+    cfg: &EncoderPretrainConfig,
+    command: &str,
+    progress: bool,
+) -> Result<EncoderPretrainSummary> {
+    cfg.validate()?;
+    let dev = Device::Cpu;
+    let train = DatasetReader::open(&cfg.data)?;
+    let val = DatasetReader::open(&cfg.val)?;
+    let frames = train.frames();
+    let vf = val.frames();
+    if (vf.width, vf.height) != (frames.width, frames.height) {
+        bail!(
+            "--val {}: frames are {}x{} but --data's are {}x{}",
+            val.dir().display(),
+            vf.width,
+            vf.height,
+            frames.width,
+            frames.height
+        );
+    }
+    let mut card = EncoderCard {
+        format_version: FORMAT_VERSION,
+        width: frames.width as usize,
+        height: frames.height as usize,
+        conv_channels: cfg.conv_channels,
+        features: cfg.features,
+        targets: cfg.targets.clone(),
+        steps: cfg.steps,
+        seed: cfg.seed,
+        data: cfg.data.clone(),
+        val: cfg.val.clone(),
+        val_scores: vec![],
+    };
+    card.cnn_config()
+        .validate()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", cfg.data.display()))?;
+    std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
+    let (mut varmap, vb) = nn::seeded_var_builder(cfg.seed, &dev);
+    let net = PretextNet::new(vb, cfg, &card)?;
+    let mut opt = Adam::new(&varmap, cfg.lr)?;
+    let ckpt = cfg.out.join("checkpoint");
+    let (start, base, wall0) = match find_whole(&ckpt, STATE) {
+        Some(dir) => {
+            let p = dir.join(STATE);
+            let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+            let st: State = serde_json::from_slice(&bytes)
+                .with_context(|| format!("{}: not a pretraining state", p.display()))?;
+            let same = EncoderPretrainConfig {
+                steps: cfg.steps,
+                ..st.config.clone()
+            } == *cfg;
+            if !same {
+                bail!(
+                    "{}: the run was started with other settings; rerun with the same ones (only --steps may grow) or use a new --out",
+                    p.display()
+                );
+            }
+            if cfg.steps < st.step {
+                bail!(
+                    "{}: the run is at step {} already; --steps must be at least that",
+                    p.display(),
+                    st.step
+                );
+            }
+            let w = dir.join(NET);
+            varmap
+                .load(&w)
+                .with_context(|| format!("loading {}", w.display()))?;
+            opt.load(&dir.join(OPTIMIZER))?;
+            log::info!("resuming {} at step {}", cfg.out.display(), st.step);
+            (st.step, st.baselines, st.wall_seconds)
+        }
+        None => (0, baselines(&train, cfg)?, 0.0),
+    };
+    let vars = opt.vars();
+    // Records past the checkpoint (a kill after logging) are dropped.
+    let metrics_path = cfg.out.join("metrics.jsonl");
+    let mut records = read_records(&metrics_path)?;
+    records.retain(|r| r.step <= start);
+    write_records(&metrics_path, &records)?;
+
+    let bar = if progress {
+        indicatif::ProgressBar::new(cfg.steps as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "pretrain-encoder {bar:30} {pos}/{len} {msg} {per_sec} eta {eta}",
+        )
+        .unwrap(),
+    );
+    bar.set_position(start as u64);
+    let started = std::time::Instant::now();
+    // The batch stream depends only on the seed and the step, so a resumed
+    // run skips exactly the batches it trained on.
+    let stream = |pass: u64| train.windows(&window_config(cfg, cfg.seed ^ (pass << 20), true));
+    let mut pass = 0u64;
+    let mut windows = stream(pass)?;
+    let next_batch =
+        |windows: &mut dataset::reader::Windows, pass: &mut u64| -> Result<WindowBatch> {
+            match windows.next() {
+                Some(w) => w,
+                None => {
+                    *pass += 1;
+                    *windows = stream(*pass)?;
+                    windows.next().with_context(|| {
+                        format!(
+                            "{}: no training windows of {} steps",
+                            cfg.data.display(),
+                            cfg.window
+                        )
+                    })?
+                }
+            }
+        };
+    for _ in 0..start {
+        next_batch(&mut windows, &mut pass)?;
+    }
+    let mut recent = Vec::new();
+    for step in start..cfg.steps {
+        let batch = to_batch(&next_batch(&mut windows, &mut pass)?, cfg, &dev)?;
+        let mut loss = None::<Tensor>;
+        for (t, l) in losses(&net, &batch)? {
+            let l = (l / baseline_of(&base, t))?;
+            loss = Some(match loss {
+                Some(acc) => (acc + l)?,
+                None => l,
+            });
+        }
+        let loss = loss.context("no target gave a loss")?;
+        let value = loss.to_scalar::<f32>()? as f64;
+        if !value.is_finite() {
+            bail!(
+                "the loss is {value} at step {step}; the last good checkpoint is in {}",
+                ckpt.display()
+            );
+        }
+        let mut grads = loss.backward()?;
+        nn::clip_grad_norm(&mut grads, &vars, cfg.grad_clip)?;
+        opt.step(&grads)?;
+        recent.push(value);
+        bar.inc(1);
+        bar.set_message(format!("loss {value:.3}"));
+        let done = step + 1;
+        if done % cfg.eval_every == 0 || done == cfg.steps {
+            let rec = EvalRecord {
+                step: done,
+                train_loss: recent.iter().sum::<f64>() / recent.len().max(1) as f64,
+                val: evaluate(&net, &val, cfg, &base, &dev)?,
+                wall_seconds: wall0 + started.elapsed().as_secs_f64(),
+            };
+            recent.clear();
+            let tmp = cfg.out.join("checkpoint.tmp");
+            if tmp.exists() {
+                std::fs::remove_dir_all(&tmp)?;
+            }
+            std::fs::create_dir_all(&tmp)?;
+            varmap.save(tmp.join(NET))?;
+            opt.save(&tmp.join(OPTIMIZER))?;
+            let st = State {
+                step: done,
+                config: cfg.clone(),
+                baselines: base.clone(),
+                wall_seconds: rec.wall_seconds,
+            };
+            dataset::manifest::write_json_atomic(&tmp.join(STATE), &st)?;
+            records.push(rec);
+            write_records(&metrics_path, &records)?;
+            swap_in(&tmp, &ckpt)?;
+        }
+    }
+    bar.finish();
+    let last = records.last().cloned();
+    card.val_scores = last.as_ref().map(|r| r.val.clone()).unwrap_or_default();
+    card.steps = cfg.steps;
+    let wall = records.last().map_or(0.0, |r| r.wall_seconds);
+    save_encoder(&cfg.out, &varmap, &card, &records, command)?;
+    let summary = EncoderPretrainSummary {
+        config: cfg.clone(),
+        steps: cfg.steps,
+        wall_seconds: wall,
+        last,
+        card,
+    };
+    dataset::manifest::write_json_atomic(&cfg.out.join("summary.json"), &summary)?;
+    Ok(summary)
+}
+
+/// Writes the CNN (`visual.` stripped), its card and the model card.
+fn save_encoder(
+    out: &Path,
+    varmap: &candle_nn::VarMap,
+    card: &EncoderCard,
+    records: &[EvalRecord],
+    command: &str,
+) -> Result<()> {
+    let cnn: std::collections::HashMap<String, Tensor> = varmap
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .filter_map(|(k, v)| {
+            k.strip_prefix("visual.")
+                .map(|n| (n.to_string(), v.as_tensor().clone()))
+        })
+        .collect();
+    let weights = out.join(super::WEIGHTS);
+    let tmp = weights.with_extension("safetensors.tmp");
+    candle_core::safetensors::save(&cnn, &tmp)?;
+    std::fs::File::open(&tmp)?.sync_all()?;
+    std::fs::rename(&tmp, &weights)?;
+    let md = model_card(
+        card,
+        records,
+        command,
+        cnn.values().map(|t| t.elem_count()).sum(),
+    );
+    let p = out.join(super::MODEL_CARD);
+    let tmp = p.with_extension("md.tmp");
+    std::fs::write(&tmp, md)?;
+    std::fs::File::open(&tmp)?.sync_all()?;
+    std::fs::rename(&tmp, &p)?;
+    // The card last: its presence says the encoder is whole.
+    dataset::manifest::write_json_atomic(&out.join(super::CARD), card)
+}
+
+fn model_card(card: &EncoderCard, records: &[EvalRecord], command: &str, params: usize) -> String {
+    let mut s = String::new();
+    let [c0, c1, c2] = card.conv_channels;
+    s += "# Frame encoder\n\n";
+    s += &format!(
+        "A {}x{} RGB CNN (conv 8x8/4 → {c0}, 4x4/2 → {c1}, 3x3/1 → {c2}, ReLU; a linear layer to {} features, ReLU; {params} parameters), pretrained offline by `aap pretrain-encoder` on rendered shards, to be loaded frozen by `aap train` and `aap pretrain` (`[encoder] path`).\n\n",
+        card.width, card.height, card.features
+    );
+    s += &format!("- command: `{command}`\n");
+    s += &format!(
+        "- training data: `{}`; validation data: `{}`\n",
+        card.data.display(),
+        card.val.display()
+    );
+    let names: Vec<String> = card
+        .targets
+        .iter()
+        .map(|t| format!("{t:?}").to_lowercase())
+        .collect();
+    s += &format!(
+        "- targets: {} (see `train/src/encoder/pretrain.rs`)\n",
+        names.join(", ")
+    );
+    s += &format!("- steps: {}, seed {}\n", card.steps, card.seed);
+    if let Some(r) = records.last() {
+        s += &format!(
+            "- wall time: {:.0} s of training, resumes included\n",
+            r.wall_seconds
+        );
+    }
+    s += "\n## Validation (held-out houses)\n\n| step | target | MSE | predict the training mean | explained |\n|---|---|---|---|---|\n";
+    for r in records {
+        for v in &r.val {
+            s += &format!(
+                "| {} | {:?} | {:.4} | {:.4} | {:.1}% |\n",
+                r.step,
+                v.target,
+                v.mse,
+                v.baseline_mse,
+                100.0 * v.explained
+            );
+        }
+    }
+    s += "\n## Limits\n\nTrained on procedural houses at one camera setting; it knows nothing of real images. The features say what the targets needed (layout depth, motion between frames), not object categories.\n";
+    s
+}
+
+fn read_records(path: &Path) -> Result<Vec<EvalRecord>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        match serde_json::from_str(line) {
+            Ok(r) => out.push(r),
+            // A torn last line (a kill mid-write) is dropped; any other is an error.
+            Err(_) if i + 1 == text.lines().count() => {
+                log::warn!("{}: dropping a torn last line", path.display())
+            }
+            Err(e) => bail!("{} line {}: {e}", path.display(), i + 1),
+        }
+    }
+    Ok(out)
+}
+
+/// Rewrites the whole log through a temp file and a rename.
+fn write_records(path: &Path, records: &[EvalRecord]) -> Result<()> {
+    let mut text = String::new();
+    for r in records {
+        text += &serde_json::to_string(r)?;
+        text.push('\n');
+    }
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::File::open(&tmp)?.sync_all()?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
