@@ -174,12 +174,12 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
                     r.threads, r.baseline
                 );
                 println!(
-                    "  {:<13} {:<17} {:>4} {:>3} {:>7} {:>8} {:>10} {:>8}",
+                    "  {:<20} {:<17} {:>4} {:>3} {:>7} {:>8} {:>10} {:>8}",
                     "case", "model", "T", "B", "updates", "s/update", "samples/s", "vs base"
                 );
                 for row in &r.rows {
                     println!(
-                        "  {:<13} {:<17} {:>4} {:>3} {:>7} {:>8.3} {:>10.0} {:>7.2}x",
+                        "  {:<20} {:<17} {:>4} {:>3} {:>7} {:>8.3} {:>10.0} {:>7.2}x",
                         row.case,
                         row.model,
                         row.t,

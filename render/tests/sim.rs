@@ -223,8 +223,8 @@ fn oracle_succeeds_under_unseen_drift_and_random_policy_does_not() {
 
 use render::tasks::NavInfo;
 
-/// Random disabled sets: drawn at the asked rate, never every move, never a
-/// held-out split.
+/// Random disabled sets: drawn at the asked rate, never every move, never
+/// most of one rotation direction (the held-out splits disable all of one).
 #[test]
 fn random_disabled_sets_keep_the_goal_reachable_and_the_test_splits_unseen() {
     use render::sim::COUNTER_CLOCKWISE_ROTATIONS;
@@ -256,12 +256,15 @@ fn random_disabled_sets_keep_the_goal_reachable_and_the_test_splits_unseen() {
     for _ in 0..20_000 {
         let m = draw_random_disabled(&mut rng);
         assert_ne!(m & 0b111, 0b111, "every move disabled");
-        assert!(m != CLOCKWISE_ROTATIONS && m != COUNTER_CLOCKWISE_ROTATIONS);
+        for dir in [CLOCKWISE_ROTATIONS, COUNTER_CLOCKWISE_ROTATIONS] {
+            assert!((m & dir).count_ones() <= 2, "{m:#b}: most of one direction");
+        }
         assert_eq!(m & (1 << END), 0, "End disabled");
         sizes[m.count_ones() as usize] += 1;
     }
     assert_eq!(sizes[0], 0);
-    assert!(sizes[1..].iter().all(|&n| n > 3000), "{sizes:?}");
+    // Sets of 5 pass the rule a fifth of the time (600 of the 3,003).
+    assert!(sizes[1..].iter().all(|&n| n > 600), "{sizes:?}");
 }
 
 /// Oracle success marks episodes that reached the goal, stopped or not;

@@ -93,19 +93,22 @@ impl DriftDist {
 }
 
 /// 1..=5 distinct actions among the 15 that are not `End`, never all three
-/// moves (the goal would be out of reach) and never exactly a held-out
-/// disabled split (all clockwise or all counter-clockwise rotations), so
-/// those splits stay unseen.
+/// moves (the goal would be out of reach) and never more than 2 of the 5
+/// rotations of one direction: the held-out disabled splits disable all 5
+/// of one direction, so training never sees a set that holds most of
+/// them and those splits stay unseen.
 pub fn draw_random_disabled(rng: &mut impl Rng) -> u16 {
     use crate::sim::{CLOCKWISE_ROTATIONS, COUNTER_CLOCKWISE_ROTATIONS, END};
     const MOVES: u16 = 0b111;
+    /// The most rotations of one direction a training set may disable.
+    const MAX_PER_DIRECTION: u32 = 2;
     loop {
         let k = rng.random_range(1..=5);
         let picked = rand::seq::index::sample(rng, END, k);
         let mask = picked.iter().fold(0u16, |m, a| m | (1 << a));
         if mask & MOVES != MOVES
-            && mask != CLOCKWISE_ROTATIONS
-            && mask != COUNTER_CLOCKWISE_ROTATIONS
+            && (mask & CLOCKWISE_ROTATIONS).count_ones() <= MAX_PER_DIRECTION
+            && (mask & COUNTER_CLOCKWISE_ROTATIONS).count_ones() <= MAX_PER_DIRECTION
         {
             return mask;
         }
