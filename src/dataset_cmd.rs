@@ -123,6 +123,10 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
                     r.rgb_bytes_per_frame, r.frames.width, r.frames.height, r.frames.encoding
                 );
                 println!("  actions {:?}", r.action_histogram);
+                println!(
+                    "  {:.1}% of the actions are the oracle's",
+                    100.0 * r.oracle_agreement
+                );
                 println!("  (--json for the drift histograms and the rest)");
             }
             Ok(())

@@ -1,6 +1,7 @@
 //! `aap`: the command line. Parses arguments and calls the crates; no logic
 //! of its own lives here.
 
+mod bc_cmd;
 mod bench;
 mod dataset_cmd;
 mod episodes;
@@ -78,6 +79,8 @@ enum Command {
     Pretrain(pretrain_cmd::PretrainArgs),
     /// Pretrain the frame encoder (the policy's CNN) on depth and egomotion from shards.
     PretrainEncoder(pretrain_cmd::PretrainEncoderArgs),
+    /// Behaviour cloning from the drift-aware oracle's actions in shards.
+    Bc(bc_cmd::BcArgs),
     /// Fine-tune with PPO + the forward loss in vectorised environments.
     Train(train_cmd::TrainArgs),
     /// Replay held-out drift splits with checkpoints; metrics per split.
@@ -147,6 +150,7 @@ fn main() -> Result<()> {
         Some(Command::Play(args)) => episodes::play(args),
         Some(Command::Pretrain(args)) => pretrain_cmd::run(args),
         Some(Command::PretrainEncoder(args)) => pretrain_cmd::run_encoder(args),
+        Some(Command::Bc(args)) => bc_cmd::run(args),
         Some(Command::Train(args)) => train_cmd::run(args),
         Some(Command::Eval(args)) => eval_cmd::run(args),
         Some(Command::Report(args)) => report_cmd::run(args),

@@ -4,56 +4,23 @@
 //! pretrained one, the layer after it trains) → `aap eval` of that
 //! checkpoint.
 
+mod common;
+
+use common::{aap, ok, s, tensors, ROOT};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn aap(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_aap"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .env_remove("RUST_BACKTRACE")
-        .output()
-        .expect("running aap")
-}
-
-fn ok(args: &[&str]) -> Output {
-    let out = aap(args);
-    assert!(
-        out.status.success(),
-        "aap {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
-
-fn s(p: &Path) -> String {
-    p.to_string_lossy().into_owned()
-}
-
-const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+use std::process::Output;
 
 /// A 40×40 dataset with depth on the validation houses.
 fn dataset(dir: &Path, name: &str, seed: u64) -> PathBuf {
-    let cfg = dir.join(format!("{name}.toml"));
-    std::fs::write(
-        &cfg,
-        format!(
+    common::dataset(
+        dir,
+        name,
+        &format!(
             "seed = {seed}\nepisodes = 4\nepisodes_per_shard = 2\nmax_steps = 24\n\
              scenes = [\"{ROOT}/assets/scenes/val\"]\ndepth = true\n\
              [camera]\nwidth = 40\nheight = 40\n"
         ),
     )
-    .unwrap();
-    let out = dir.join(name);
-    ok(&[
-        "dataset",
-        "generate",
-        "--config",
-        &s(&cfg),
-        "--out",
-        &s(&out),
-    ]);
-    out
 }
 
 fn pretrain(data: &Path, val: &Path, out: &Path, steps: &str, lr: &str) -> Output {
@@ -80,14 +47,6 @@ fn pretrain(data: &Path, val: &Path, out: &Path, steps: &str, lr: &str) -> Outpu
         "--lr",
         lr,
     ])
-}
-
-fn tensors(path: &Path) -> std::collections::HashMap<String, Vec<f32>> {
-    candle_core::safetensors::load(path, &candle_core::Device::Cpu)
-        .unwrap()
-        .into_iter()
-        .map(|(k, v)| (k, v.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
-        .collect()
 }
 
 #[test]

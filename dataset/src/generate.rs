@@ -183,7 +183,15 @@ impl Behaviour {
         Behaviour { rng, probe }
     }
 
-    fn act(&mut self, b: &BehaviourConfig, sim: &NavSim) -> usize {
+    /// The action to take and the oracle's action (the label), in that order.
+    fn act(&mut self, b: &BehaviourConfig, sim: &NavSim) -> (usize, usize) {
+        // The oracle is a pure function of the state: asking it every step
+        // leaves the behaviour's random stream (and old datasets' actions) as they were.
+        let oracle = oracle_action(sim);
+        (self.choose(b, oracle), oracle)
+    }
+
+    fn choose(&mut self, b: &BehaviourConfig, oracle: usize) -> usize {
         if self.probe.is_empty() && self.rng.random::<f32>() < b.probe_prob {
             for _ in 0..b.probe_len {
                 self.probe.push_back(self.rng.random_range(0..END));
@@ -195,7 +203,7 @@ impl Behaviour {
         if self.rng.random::<f32>() < b.epsilon {
             return self.rng.random_range(0..END);
         }
-        oracle_action(sim)
+        oracle
     }
 }
 
@@ -317,6 +325,7 @@ fn run_episodes(
     let mut episodes: HashMap<u64, Vec<RawStep>> = HashMap::new();
     loop {
         let mut actions = vec![END; n];
+        let mut oracle = vec![END; n];
         let mut before = Vec::with_capacity(n);
         for (k, sim) in env.sims().enumerate() {
             before.push(sim.map(|s| (s.spec.clone(), s.pose, s.steps())));
@@ -324,7 +333,7 @@ fn run_episodes(
                 let b = behaviour
                     .entry(s.spec.id)
                     .or_insert_with(|| Behaviour::new(cfg, s.spec.id));
-                actions[k] = b.act(&cfg.behaviour, s);
+                (actions[k], oracle[k]) = b.act(&cfg.behaviour, s);
             }
         }
         if before.iter().all(Option::is_none) {
@@ -352,6 +361,7 @@ fn run_episodes(
                 disabled: spec.disabled,
                 noise_seed: spec.noise_seed,
                 action: actions[k] as u8,
+                oracle_action: oracle[k] as u8,
                 pose: [pose.x, pose.z, pose.yaw],
                 next_pose: [step.info.pose.x, step.info.pose.z, step.info.pose.yaw],
                 delta: step.info.motion.delta,

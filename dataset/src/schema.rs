@@ -7,7 +7,8 @@ use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::sync::Arc;
 
-pub const SCHEMA_VERSION: u32 = 1;
+/// 2: `oracle_action` (the drift-aware oracle's action at every state).
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// How frames are stored.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -41,6 +42,7 @@ pub mod col {
     pub const DISABLED: &str = "disabled";
     pub const NOISE_SEED: &str = "noise_seed";
     pub const ACTION: &str = "action";
+    pub const ORACLE_ACTION: &str = "oracle_action";
     pub const X: &str = "x";
     pub const Z: &str = "z";
     pub const YAW: &str = "yaw";
@@ -77,6 +79,7 @@ pub fn schema(frames: &FrameSpec) -> Arc<Schema> {
         f(col::DISABLED, UInt16),
         f(col::NOISE_SEED, UInt64),
         f(col::ACTION, UInt8),
+        f(col::ORACLE_ACTION, UInt8),
         f(col::X, Float32),
         f(col::Z, Float32),
         f(col::YAW, Float32),
@@ -127,6 +130,9 @@ pub struct StepRow {
     pub disabled: u16,
     pub noise_seed: u64,
     pub action: u8,
+    /// What the drift-aware oracle would do here (the label `aap bc`
+    /// clones; equal to `action` where the behaviour followed it).
+    pub oracle_action: u8,
     pub pose: [f32; 3],
     pub next_pose: [f32; 3],
     pub delta: [f32; 3],

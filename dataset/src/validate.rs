@@ -424,6 +424,8 @@ pub struct InspectReport {
     pub action_histogram: Vec<u64>,
     /// Rows with an action value of 16 or more.
     pub actions_out_of_range: u64,
+    /// Share of rows whose action is the oracle's (`oracle_action`).
+    pub oracle_agreement: f64,
     /// Per episode, 10 bins over the observed range.
     pub drift_m: Histogram,
     pub drift_r: Histogram,
@@ -476,9 +478,11 @@ pub fn inspect(dir: &Path) -> Result<InspectReport> {
         col::DRIFT_R,
         col::ACTION,
         col::SUCCESS,
+        col::ORACLE_ACTION,
     ];
     let mut eps: BTreeMap<u64, EpisodeAgg> = BTreeMap::new();
     let (mut actions, mut out_of_range, mut rows) = (vec![0u64; 16], 0u64, 0u64);
+    let mut agree = 0u64;
     for b in reader.batches(&cols)? {
         let b = b?;
         let id = b.column(0).as_primitive::<UInt64Type>();
@@ -486,6 +490,7 @@ pub fn inspect(dir: &Path) -> Result<InspectReport> {
         let f = |i: usize| b.column(i).as_primitive::<Float32Type>();
         let act = b.column(6).as_primitive::<UInt8Type>();
         let ok = b.column(7).as_boolean();
+        let oracle = b.column(8).as_primitive::<UInt8Type>();
         for r in 0..b.num_rows() {
             let e = eps.entry(id.value(r)).or_insert_with(|| EpisodeAgg {
                 len: 0,
@@ -499,6 +504,7 @@ pub fn inspect(dir: &Path) -> Result<InspectReport> {
             });
             e.len += 1;
             e.success |= ok.value(r);
+            agree += u64::from(act.value(r) == oracle.value(r));
             match actions.get_mut(act.value(r) as usize) {
                 Some(n) => *n += 1,
                 None => out_of_range += 1,
@@ -540,6 +546,7 @@ pub fn inspect(dir: &Path) -> Result<InspectReport> {
         depth_bytes_per_frame: m.frames.depth.then(|| per_row(depth_c)),
         action_histogram: actions,
         actions_out_of_range: out_of_range,
+        oracle_agreement: agree as f64 / rows.max(1) as f64,
         drift_m: drift(0),
         drift_r: drift(1),
         success_rate: eps.values().filter(|e| e.success).count() as f64 / n,

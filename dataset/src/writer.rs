@@ -170,6 +170,7 @@ fn to_batch(schema: &SchemaRef, frames: &FrameSpec, rows: &[StepRow]) -> Result<
         column!(UInt16Builder, |r: &StepRow| r.disabled),
         column!(UInt64Builder, |r: &StepRow| r.noise_seed),
         column!(UInt8Builder, |r: &StepRow| r.action),
+        column!(UInt8Builder, |r: &StepRow| r.oracle_action),
         column!(Float32Builder, |r: &StepRow| r.pose[0]),
         column!(Float32Builder, |r: &StepRow| r.pose[1]),
         column!(Float32Builder, |r: &StepRow| r.pose[2]),

@@ -1,11 +1,15 @@
 //! Models and learning: the Action Adaptive Policy and its parts in candle,
-//! checkpoints, and (with later issues) forward-loss pretraining and PPO.
+//! checkpoints, and the training stages: the frame encoder's pretext
+//! pretraining (`encoder`), forward-loss pretraining (`pretrain`),
+//! behaviour cloning from the oracle (`bc`) and PPO (`ppo`).
 //! Depends on `dataset` and `render`; nothing depends on it but `eval`.
 
+pub mod bc;
 pub mod bench;
 pub mod checkpoint;
 pub mod encoder;
 pub mod envcfg;
+pub mod jsonl;
 pub mod models;
 pub mod nn;
 pub mod obs;

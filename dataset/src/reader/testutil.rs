@@ -78,6 +78,7 @@ pub(crate) fn episode(spec: &FrameSpec, id: u64, len: u32) -> Vec<StepRow> {
                 disabled: 0,
                 noise_seed: id * 7,
                 action: ((id as u32 + t) % 4) as u8,
+                oracle_action: ((id as u32 + 2 * t) % 5) as u8,
                 pose: [t as f32, 0.0, 0.0],
                 next_pose: [t as f32 + 1.0, 0.0, 0.0],
                 delta: [id as f32, t as f32, 0.5],
@@ -128,6 +129,9 @@ pub(crate) fn to_batch(spec: &FrameSpec, rows: &[StepRow]) -> RecordBatch {
         )),
         Arc::new(UInt8Array::from(
             rows.iter().map(|r| r.action).collect::<Vec<_>>(),
+        )),
+        Arc::new(UInt8Array::from(
+            rows.iter().map(|r| r.oracle_action).collect::<Vec<_>>(),
         )),
         f32s(&|r| r.pose[0]),
         f32s(&|r| r.pose[1]),

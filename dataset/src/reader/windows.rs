@@ -66,6 +66,8 @@ pub struct WindowBatch {
     pub drift_r: Vec<f32>,
     /// Per step.
     pub actions: Vec<u8>,
+    /// Per step: the drift-aware oracle's action at that state.
+    pub oracle_actions: Vec<u8>,
     /// Per step: (delta_x, delta_z, delta_yaw).
     pub delta: Vec<[f32; 3]>,
     /// Per step: (gps_rho, gps_phi).
@@ -86,6 +88,7 @@ struct Episode {
     first_row: u64,
     drift: [f32; 2],
     actions: Vec<u8>,
+    oracle_actions: Vec<u8>,
     delta: Vec<[f32; 3]>,
     gps: Vec<[f32; 2]>,
     done: Vec<bool>,
@@ -129,10 +132,11 @@ pub struct Windows {
     failed: bool,
 }
 
-const COLS: [&str; 11] = [
+const COLS: [&str; 12] = [
     col::EPISODE,
     col::STEP,
     col::ACTION,
+    col::ORACLE_ACTION,
     col::DELTA_X,
     col::DELTA_Z,
     col::DELTA_YAW,
@@ -249,6 +253,7 @@ impl Windows {
                     first_row: shard_row,
                     drift: [typed.drift_m.value(r), typed.drift_r.value(r)],
                     actions: Vec::new(),
+                    oracle_actions: Vec::new(),
                     delta: Vec::new(),
                     gps: Vec::new(),
                     done: Vec::new(),
@@ -261,6 +266,7 @@ impl Windows {
             }
             let ep = self.building.as_mut().expect("building");
             ep.actions.push(typed.action.value(r));
+            ep.oracle_actions.push(typed.oracle.value(r));
             ep.delta
                 .push([typed.dx.value(r), typed.dz.value(r), typed.dyaw.value(r)]);
             ep.gps.push([typed.rho.value(r), typed.phi.value(r)]);
@@ -304,6 +310,7 @@ impl Windows {
             drift_m: vec![],
             drift_r: vec![],
             actions: vec![],
+            oracle_actions: vec![],
             delta: vec![],
             gps: vec![],
             done: vec![],
@@ -329,6 +336,8 @@ impl Windows {
             wb.drift_m.push(ep.drift[0]);
             wb.drift_r.push(ep.drift[1]);
             wb.actions.extend_from_slice(&ep.actions[r.clone()]);
+            wb.oracle_actions
+                .extend_from_slice(&ep.oracle_actions[r.clone()]);
             wb.delta.extend_from_slice(&ep.delta[r.clone()]);
             wb.gps.extend_from_slice(&ep.gps[r.clone()]);
             wb.done.extend_from_slice(&ep.done[r]);
@@ -436,6 +445,7 @@ struct Cols<'a> {
     episode: &'a arrow_array::PrimitiveArray<UInt64Type>,
     step: &'a arrow_array::PrimitiveArray<UInt32Type>,
     action: &'a arrow_array::PrimitiveArray<UInt8Type>,
+    oracle: &'a arrow_array::PrimitiveArray<UInt8Type>,
     dx: &'a arrow_array::PrimitiveArray<Float32Type>,
     dz: &'a arrow_array::PrimitiveArray<Float32Type>,
     dyaw: &'a arrow_array::PrimitiveArray<Float32Type>,
@@ -469,19 +479,22 @@ impl<'a> Cols<'a> {
             action: c(2)
                 .as_primitive_opt()
                 .ok_or_else(|| anyhow!("action is not UInt8"))?,
-            dx: f32c(3)?,
-            dz: f32c(4)?,
-            dyaw: f32c(5)?,
-            rho: f32c(6)?,
-            phi: f32c(7)?,
-            done: c(8)
+            oracle: c(3)
+                .as_primitive_opt()
+                .ok_or_else(|| anyhow!("oracle_action is not UInt8"))?,
+            dx: f32c(4)?,
+            dz: f32c(5)?,
+            dyaw: f32c(6)?,
+            rho: f32c(7)?,
+            phi: f32c(8)?,
+            done: c(9)
                 .as_boolean_opt()
                 .ok_or_else(|| anyhow!("done is not Boolean"))?,
-            drift_m: f32c(9)?,
-            drift_r: f32c(10)?,
+            drift_m: f32c(10)?,
+            drift_r: f32c(11)?,
             png: if rgb && enc == FrameEncoding::Png {
                 Some(
-                    c(11)
+                    c(COLS.len())
                         .as_binary_opt()
                         .ok_or_else(|| anyhow!("rgb is not Binary"))?,
                 )
@@ -490,7 +503,7 @@ impl<'a> Cols<'a> {
             },
             raw: if rgb && enc == FrameEncoding::Raw {
                 Some(
-                    c(11)
+                    c(COLS.len())
                         .as_fixed_size_binary_opt()
                         .ok_or_else(|| anyhow!("rgb is not FixedSizeBinary"))?,
                 )

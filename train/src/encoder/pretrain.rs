@@ -550,9 +550,9 @@ pub fn pretrain_encoder(
     let vars = opt.vars();
     // Records past the checkpoint (a kill after logging) are dropped.
     let metrics_path = cfg.out.join("metrics.jsonl");
-    let mut records = read_records(&metrics_path)?;
+    let mut records: Vec<EvalRecord> = crate::jsonl::read_records(&metrics_path)?;
     records.retain(|r| r.step <= start);
-    write_records(&metrics_path, &records)?;
+    crate::jsonl::write_records(&metrics_path, &records)?;
 
     let bar = if progress {
         indicatif::ProgressBar::new(cfg.steps as u64)
@@ -641,7 +641,7 @@ pub fn pretrain_encoder(
             };
             dataset::manifest::write_json_atomic(&tmp.join(STATE), &st)?;
             records.push(rec);
-            write_records(&metrics_path, &records)?;
+            crate::jsonl::write_records(&metrics_path, &records)?;
             swap_in(&tmp, &ckpt)?;
         }
     }
@@ -745,38 +745,4 @@ fn model_card(card: &EncoderCard, records: &[EvalRecord], command: &str, params:
     }
     s += "\n## Limits\n\nTrained on procedural houses at one camera setting; it knows nothing of real images. The features say what the targets needed (layout depth, motion between frames), not object categories.\n";
     s
-}
-
-fn read_records(path: &Path) -> Result<Vec<EvalRecord>> {
-    let text = match std::fs::read_to_string(path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
-        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
-    };
-    let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        match serde_json::from_str(line) {
-            Ok(r) => out.push(r),
-            // A torn last line (a kill mid-write) is dropped; any other is an error.
-            Err(_) if i + 1 == text.lines().count() => {
-                log::warn!("{}: dropping a torn last line", path.display())
-            }
-            Err(e) => bail!("{} line {}: {e}", path.display(), i + 1),
-        }
-    }
-    Ok(out)
-}
-
-/// Rewrites the whole log through a temp file and a rename.
-fn write_records(path: &Path, records: &[EvalRecord]) -> Result<()> {
-    let mut text = String::new();
-    for r in records {
-        text += &serde_json::to_string(r)?;
-        text.push('\n');
-    }
-    let tmp = path.with_extension("jsonl.tmp");
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::File::open(&tmp)?.sync_all()?;
-    std::fs::rename(&tmp, path)?;
-    Ok(())
 }

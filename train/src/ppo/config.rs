@@ -433,7 +433,20 @@ mod tests {
             let p = e.unwrap().path();
             let name = p.file_name().unwrap().to_string_lossy().into_owned();
             if name.starts_with("train_") && name.ends_with(".toml") {
-                let cfg = TrainConfig::load(&p).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+                // Paths in the configs are relative to the repository root,
+                // and unit tests run in `train/`.
+                let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+                let text = std::fs::read_to_string(&p).unwrap();
+                let sets: Vec<String> = text
+                    .lines()
+                    .find_map(|l| l.trim().strip_prefix("path = \"assets/"))
+                    .map(|rest| {
+                        let rel = rest.trim_end_matches('"');
+                        vec![format!("encoder.path={root}/assets/{rel}")]
+                    })
+                    .unwrap_or_default();
+                let cfg =
+                    TrainConfig::load_with(&p, &sets).unwrap_or_else(|e| panic!("{name}: {e:#}"));
                 let m = cfg.model_config().unwrap();
                 if let EnvSection::Nav { task, camera, .. } = &cfg.env {
                     if *task == TaskKind::ObjectNav {

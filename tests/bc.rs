@@ -1,0 +1,195 @@
+//! Behaviour cloning as a user runs it: oracle trajectories into shards
+//! (`oracle_action` is the oracle's own choice) → `aap bc` (learns to agree
+//! with the oracle, resumes to the same weights, refuses other settings)
+//! → its checkpoint evaluates as it is and starts `aap train --init`.
+
+mod common;
+
+use common::{aap, fails, json, ok, s, tensors, ROOT};
+use std::path::{Path, PathBuf};
+use std::process::Output;
+
+fn dataset(dir: &Path, name: &str, seed: u64, epsilon: f32) -> PathBuf {
+    common::dataset(
+        dir,
+        name,
+        &format!(
+            "seed = {seed}\nepisodes = 6\nepisodes_per_shard = 3\nmax_steps = 24\n\
+             scenes = [\"{ROOT}/assets/scenes/val\"]\n\
+             [camera]\nwidth = 40\nheight = 40\n\
+             [behaviour]\nepsilon = {epsilon}\nprobe_prob = 0.0\nprobe_all_at_start = false\n"
+        ),
+    )
+}
+
+/// A small AAP on 40×40 frames (the config `aap train` continues with).
+fn train_config(dir: &Path) -> PathBuf {
+    let cfg = dir.join("train.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "model = \"aap\"\nseed = 3\ntotal_steps = 48\ncheckpoint_every = 1\n\
+             [env]\nfamily = \"nav\"\nscenes = \"{ROOT}/assets/scenes/val\"\ntask = \"pointnav\"\n\
+             [env.rules]\nmax_steps = 20\n\
+             [env.camera]\nwidth = 40\nheight = 40\n\
+             [ppo]\nnum_envs = 3\nrollout = 8\nepochs = 1\n\
+             [model_config]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\nforward_hidden = 8\n"
+        ),
+    )
+    .unwrap();
+    cfg
+}
+
+fn bc(cfg: &Path, data: &Path, val: &Path, out: &Path, steps: &str, lr: &str) -> Output {
+    aap(&[
+        "bc",
+        "--config",
+        &s(cfg),
+        "--data",
+        &s(data),
+        "--val",
+        &s(val),
+        "--out",
+        &s(out),
+        "--steps",
+        steps,
+        "--eval-every",
+        "5",
+        "--batch",
+        "4",
+        "--window",
+        "6",
+        "--val-batches",
+        "2",
+        "--lr",
+        lr,
+    ])
+}
+
+fn inspect(dir: &Path) -> serde_json::Value {
+    serde_json::from_slice(&ok(&["dataset", "inspect", &s(dir), "--json"]).stdout).unwrap()
+}
+
+#[test]
+fn behaviour_cloning_learns_the_oracle_resumes_and_hands_over_to_ppo() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // With no random action the behaviour is the oracle: every label is the action taken.
+    let pure = dataset(d, "pure", 5, 0.0);
+    assert_eq!(inspect(&pure)["oracle_agreement"], 1.0);
+    let train = dataset(d, "train", 1, 0.3);
+    let agree = inspect(&train)["oracle_agreement"].as_f64().unwrap();
+    assert!((0.5..0.95).contains(&agree), "{agree}");
+
+    // It learns: validated on its own training data, the cross-entropy falls.
+    let cfg = train_config(d);
+    let fit = d.join("fit");
+    let out = bc(&cfg, &train, &train, &fit, "20", "3e-3");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(fit.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 4, "one record per evaluation");
+    let ce = |r: &serde_json::Value| r["val"]["cross_entropy"].as_f64().unwrap();
+    assert!(
+        ce(&lines[3]) < ce(&lines[0]) - 0.1,
+        "cross-entropy {} → {}",
+        ce(&lines[0]),
+        ce(&lines[3])
+    );
+    assert!(ce(&lines[0]) < 16f64.ln() + 0.5, "{}", ce(&lines[0]));
+    let summary = json(&fit.join("summary.json"));
+    assert_eq!(summary["steps"], 20);
+
+    // Straight to 10 steps, and 5 then 10: the same weights.
+    let val = dataset(d, "val", 2, 0.3);
+    let (a, b) = (d.join("a"), d.join("b"));
+    for (out, steps) in [(&a, "10"), (&b, "5"), (&b, "10")] {
+        let o = bc(&cfg, &train, &val, out, steps, "1e-3");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    assert_eq!(
+        tensors(&a.join("checkpoint/model.safetensors")),
+        tensors(&b.join("checkpoint/model.safetensors")),
+        "a resumed run differs from a straight one"
+    );
+    let other = bc(&cfg, &train, &val, &b, "10", "3e-4");
+    assert!(!other.status.success());
+    assert!(String::from_utf8_lossy(&other.stderr).contains("other settings"));
+
+    // The checkpoint evaluates as it is (env.json is in it) ...
+    let splits = d.join("splits");
+    ok(&[
+        "dataset",
+        "splits",
+        "--out",
+        &s(&splits),
+        "--train-episodes",
+        "1",
+        "--val-episodes",
+        "2",
+        "--test-episodes",
+        "1",
+    ]);
+    let ckpt = a.join("checkpoint");
+    let out = ok(&[
+        "eval",
+        "--checkpoint",
+        &s(&ckpt),
+        "--splits",
+        &s(&splits),
+        "--split",
+        "val",
+        "--episodes",
+        "2",
+        "--out",
+        &s(&d.join("eval")),
+    ]);
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let sr = summary["splits"]["val"]["sr"]["mean"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&sr), "{summary}");
+
+    // ... and PPO starts from it: every cloned parameter is loaded.
+    let run = d.join("run");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_aap"))
+        .args(["train", "--config", &s(&cfg), "--out", &s(&run)])
+        .args(["--init", &s(&ckpt), "--steps", "24"])
+        .env("RUST_LOG", "info")
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{log}");
+    let (before, after) = (
+        tensors(&ckpt.join("model.safetensors")),
+        tensors(&run.join("checkpoint/model.safetensors")),
+    );
+    assert_eq!(before.len(), after.len());
+    assert!(
+        log.contains(&format!("initialised {} parameters", before.len())),
+        "{log}"
+    );
+    assert!(
+        before.iter().any(|(k, v)| after[k] != *v),
+        "PPO changed nothing"
+    );
+
+    // A particle config has no shards to clone from: refused, saying why.
+    let e = fails(&[
+        "bc",
+        "--config",
+        &format!("{ROOT}/assets/configs/train_particle_pointnav.toml"),
+        "--data",
+        &s(&train),
+        "--val",
+        &s(&val),
+        "--out",
+        &s(&d.join("particle")),
+    ]);
+    assert!(e.contains("visual models"), "{e}");
+}

@@ -1,0 +1,71 @@
+//! What the end-to-end tests share: running the `aap` binary as a user
+//! does, and reading what it wrote.
+#![allow(dead_code)] // each test file uses a part
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+/// The repository root (assets, configs).
+pub const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+
+/// Runs `aap ARGS` quietly (warnings only) and returns what it did.
+pub fn aap(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_aap"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .expect("running aap")
+}
+
+/// `aap` that must succeed; the failure message carries its stderr.
+pub fn ok(args: &[&str]) -> Output {
+    let out = aap(args);
+    assert!(
+        out.status.success(),
+        "aap {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// `aap` that must fail; returns its stderr.
+pub fn fails(args: &[&str]) -> String {
+    let out = aap(args);
+    assert!(!out.status.success(), "aap {args:?} succeeded");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+pub fn s(p: &Path) -> String {
+    p.to_string_lossy().into_owned()
+}
+
+/// Every tensor of a safetensors file, flattened.
+pub fn tensors(path: &Path) -> std::collections::HashMap<String, Vec<f32>> {
+    candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+        .unwrap()
+        .into_iter()
+        .map(|(k, v)| (k, v.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect()
+}
+
+pub fn json(path: &Path) -> serde_json::Value {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_slice(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// Generates a dataset from a config written as `toml` into `dir/NAME.toml`.
+pub fn dataset(dir: &Path, name: &str, toml: &str) -> std::path::PathBuf {
+    let cfg = dir.join(format!("{name}.toml"));
+    std::fs::write(&cfg, toml).unwrap();
+    let out = dir.join(name);
+    ok(&[
+        "dataset",
+        "generate",
+        "--config",
+        &s(&cfg),
+        "--out",
+        &s(&out),
+    ]);
+    out
+}

@@ -1,0 +1,478 @@
+//! `aap bc`: behaviour cloning from the drift-aware oracle, offline, over
+//! dataset shards — the first supervised stage of the visual recipe (then
+//! `aap train` with `imitation_coef`: the oracle relabels the student's own
+//! states online, DAgger-style, while PPO and the forward loss train).
+//!
+//! Every model trains the same way: windows of consecutive steps replayed
+//! through `Policy::evaluate_sequence` from a fresh state, conditioned on
+//! the actions the behaviour really took (ε-random at times, so recoveries
+//! are in the data), with the loss
+//! `CE(π(·|s_t), a*_t) + α L_forward(Δs_t)`, a*_t the oracle's action at the
+//! recorded state (the shards' `oracle_action`). The student never reads
+//! the drift (RMA's first stage excepted: the drift is its privileged
+//! input, as in PPO). Validation on another dataset (val houses): the
+//! cross-entropy and the agreement with the oracle.
+
+use crate::checkpoint::{self, find_whole, swap_in, CheckpointMeta};
+use crate::envcfg::EnvConfig;
+use crate::models::{self, heads::forward_loss, GoalKind, InputKind, ModelConfig};
+use crate::optim::Adam;
+use crate::policy::{Obs, Policy, Sequence};
+use crate::ppo::loss::imitation_loss;
+use crate::pretrain::TARGET_SCALE;
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor, D};
+use dataset::reader::{DatasetReader, WindowBatch, WindowConfig};
+use render::sim::END;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// Every setting of a run; a resume must match it (but `steps` may grow).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BcConfig {
+    /// Training dataset (training houses and drifts, with `oracle_action`).
+    pub data: PathBuf,
+    /// Validation dataset (val houses).
+    pub val: PathBuf,
+    pub out: PathBuf,
+    /// The model (`models::MODEL_NAMES`) and its sizes.
+    pub model: String,
+    pub model_config: ModelConfig,
+    /// The pretrained frame encoder loaded at the start (`[encoder] path`).
+    pub encoder: Option<PathBuf>,
+    /// The environment the policy is for, saved as the checkpoint's
+    /// `env.json` so `aap eval` runs it as it is.
+    pub env: EnvConfig,
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Windows per batch.
+    pub batch: usize,
+    /// Consecutive steps per window (the BPTT length).
+    pub window: usize,
+    pub lr: f64,
+    /// Gradients are scaled to at most this global norm.
+    pub grad_clip: f64,
+    /// α of the forward loss (models with a forward head).
+    pub forward_coef: f64,
+    pub seed: u64,
+    /// Validate and checkpoint every this many steps (and at the end).
+    pub eval_every: usize,
+    /// Batches per validation.
+    pub val_batches: usize,
+}
+
+impl BcConfig {
+    pub fn validate(&self) -> Result<()> {
+        if !models::MODEL_NAMES.contains(&self.model.as_str()) {
+            bail!(
+                "model {:?} is unknown; known: {}",
+                self.model,
+                models::MODEL_NAMES.join(", ")
+            );
+        }
+        for (name, v) in [
+            ("steps", self.steps),
+            ("batch", self.batch),
+            ("window", self.window),
+            ("eval_every", self.eval_every),
+            ("val_batches", self.val_batches),
+        ] {
+            if v == 0 {
+                bail!("{name} must be at least 1");
+            }
+        }
+        for (name, v) in [("lr", self.lr), ("grad_clip", self.grad_clip)] {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("{name} must be finite and > 0, got {v}");
+            }
+        }
+        if !(self.forward_coef.is_finite() && self.forward_coef >= 0.0) {
+            bail!(
+                "forward_coef must be finite and ≥ 0, got {}",
+                self.forward_coef
+            );
+        }
+        if !matches!(self.model_config.input, InputKind::Visual { .. }) {
+            bail!("aap bc trains visual models (datasets hold frames); this model reads state vectors");
+        }
+        if !matches!(self.model_config.goal, GoalKind::PointNav) {
+            bail!("aap bc reads PointNav datasets (windows carry GPS+compass, not an ObjectNav target)");
+        }
+        Ok(())
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BcScore {
+    /// Mean −log π(a*|s) over the validation steps (uniform over 16: 2.77).
+    pub cross_entropy: f64,
+    /// Share of steps where the policy's most likely action is the oracle's.
+    pub agreement: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct BcRecord {
+    pub step: usize,
+    /// Mean training loss since the last record.
+    pub train_loss: f64,
+    pub val: BcScore,
+    /// Steps whose gradient was not finite and were skipped, so far.
+    pub skipped_steps: usize,
+    pub wall_seconds: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct BcSummary {
+    pub config: BcConfig,
+    pub steps: usize,
+    pub wall_seconds: f64,
+    pub last: Option<BcRecord>,
+    /// The checkpoint folder (`aap train --init`, `aap eval --checkpoint`).
+    pub checkpoint: PathBuf,
+}
+
+/// A window batch as a `Sequence`'s tensors, time-major (row `t·B + b`).
+struct Batch {
+    input: Tensor,
+    goal: Tensor,
+    drift: Tensor,
+    odometry: Tensor,
+    /// `[L, B]` u32, the actions taken.
+    actions: Tensor,
+    /// `[L, B]`, 1 at t = 0: every window starts from a fresh state.
+    starts: Tensor,
+    /// `[L·B]` u32, the oracle's actions.
+    expert: Tensor,
+    expert_ids: Vec<u32>,
+    target: Tensor,
+    target_mask: Tensor,
+    b: usize,
+    l: usize,
+}
+
+fn to_batch(policy: &dyn Policy, w: &WindowBatch, dev: &Device) -> Result<Batch> {
+    let (b, l, h, wd) = (w.batch, w.len, w.height as usize, w.width as usize);
+    let rgb = w.rgb.as_ref().context("windows were read without frames")?;
+    let oracle = &w.oracle_actions;
+    let frames = crate::obs::frames_to_tensor(rgb, b * l, h, wd, dev)?;
+    // Window-major (the reader's order) → time-major (the policy's).
+    let row = |t: usize, win: usize| win * l + t;
+    let order: Vec<u32> = (0..l)
+        .flat_map(|t| (0..b).map(move |win| row(t, win) as u32))
+        .collect();
+    let order_t = Tensor::from_slice(&order, l * b, dev)?;
+    let input = policy.preprocess(&frames)?.index_select(&order_t, 0)?;
+    let (mut goal, mut drift, mut odo) = (vec![], vec![], vec![]);
+    let (mut actions, mut expert, mut target, mut mask) = (vec![], vec![], vec![], vec![]);
+    for t in 0..l {
+        for win in 0..b {
+            let i = row(t, win);
+            goal.extend(w.gps[i]);
+            drift.push((w.drift_m[win], w.drift_r[win]));
+            // Odometry reads the previous step's Δs; none before the window.
+            let prev = if t == 0 { [0.0; 3] } else { w.delta[i - 1] };
+            odo.extend((0..3).map(|k| prev[k] * TARGET_SCALE[k]));
+            actions.push(w.actions[i] as u32);
+            expert.push(oracle[i] as u32);
+            target.extend((0..3).map(|k| w.delta[i][k] * TARGET_SCALE[k]));
+            mask.push(if w.actions[i] as usize == END {
+                0f32
+            } else {
+                1.0
+            });
+        }
+    }
+    let starts: Vec<f32> = (0..l * b).map(|i| if i < b { 1.0 } else { 0.0 }).collect();
+    Ok(Batch {
+        input,
+        goal: Tensor::from_vec(goal, (l * b, 2), dev)?,
+        drift: crate::obs::drift_tensor(&drift, dev)?,
+        odometry: Tensor::from_vec(odo, (l * b, 3), dev)?,
+        actions: Tensor::from_vec(actions, (l, b), dev)?,
+        starts: Tensor::from_vec(starts, (l, b), dev)?,
+        expert: Tensor::from_slice(&expert, l * b, dev)?,
+        expert_ids: expert,
+        target: Tensor::from_vec(target, (l * b, 3), dev)?,
+        target_mask: Tensor::from_vec(mask, l * b, dev)?,
+        b,
+        l,
+    })
+}
+
+/// The batch's total loss (with gradients), its cross-entropy and the
+/// number of steps where the policy's argmax is the oracle's action.
+fn loss(policy: &dyn Policy, batch: &Batch, cfg: &BcConfig) -> Result<(Tensor, f32, usize)> {
+    let seq = Sequence {
+        obs: Obs {
+            input: &batch.input,
+            goal: Some(&batch.goal),
+            drift: Some(&batch.drift),
+            odometry: Some(&batch.odometry),
+        },
+        actions: &batch.actions,
+        starts: &batch.starts,
+        t: batch.l,
+        b: batch.b,
+    };
+    let out = policy.evaluate_sequence(&seq, &policy.initial_state(batch.b)?)?;
+    let ce = imitation_loss(&out.logits, &batch.expert)?;
+    let mut total = ce.clone();
+    if let (Some(pred), true) = (&out.forward, cfg.forward_coef > 0.0) {
+        let flat = batch.actions.flatten_all()?;
+        let f = forward_loss(pred, &flat, &batch.target, &batch.target_mask)?;
+        total = (total + (f * cfg.forward_coef)?)?;
+    }
+    // A model-specific term, as in PPO (RMA's second stage trains it alone).
+    match (&out.extra_loss, policy.trains_rl()) {
+        (Some(e), true) => total = (total + e)?,
+        (Some(e), false) => total = e.clone(),
+        (None, _) => {}
+    }
+    let best: Vec<u32> = out.logits.argmax(D::Minus1)?.to_vec1()?;
+    let agree = best
+        .iter()
+        .zip(&batch.expert_ids)
+        .filter(|(a, b)| a == b)
+        .count();
+    Ok((total, ce.to_scalar::<f32>()?, agree))
+}
+
+fn window_config(cfg: &BcConfig, seed: u64) -> WindowConfig {
+    WindowConfig {
+        len: cfg.window,
+        batch: cfg.batch,
+        seed,
+        shuffle_buffer: 64,
+        decode_rgb: true,
+        decode_depth: false,
+    }
+}
+
+fn evaluate(
+    policy: &dyn Policy,
+    val: &DatasetReader,
+    cfg: &BcConfig,
+    dev: &Device,
+) -> Result<BcScore> {
+    let (mut ce, mut agree, mut steps, mut batches) = (0f64, 0usize, 0usize, 0usize);
+    for w in val
+        .windows(&window_config(cfg, 12345))?
+        .take(cfg.val_batches)
+    {
+        let batch = to_batch(policy, &w?, dev)?;
+        let (_, c, a) = loss(policy, &batch, cfg)?;
+        ce += c as f64;
+        agree += a;
+        steps += batch.b * batch.l;
+        batches += 1;
+    }
+    if batches == 0 {
+        bail!(
+            "{}: no validation windows of {} steps",
+            cfg.val.display(),
+            cfg.window
+        );
+    }
+    Ok(BcScore {
+        cross_entropy: ce / batches as f64,
+        agreement: agree as f64 / steps as f64,
+    })
+}
+
+const OPTIMIZER: &str = "optimizer.safetensors";
+/// Written last into a checkpoint folder: its presence marks it whole.
+const STATE: &str = "state.json";
+/// Non-finite gradients in a row that stop the run.
+const MAX_SKIPPED_IN_A_ROW: usize = 10;
+
+#[derive(Serialize, Deserialize)]
+struct State {
+    step: usize,
+    config: BcConfig,
+    skipped_steps: usize,
+    /// Training wall time up to `step`, over every session.
+    wall_seconds: f64,
+}
+
+/// Trains (resuming from `out/checkpoint` when it holds a run of the same
+/// settings) and writes `out/checkpoint/` (a model checkpoint with
+/// `env.json`), `out/metrics.jsonl` and `out/summary.json`.
+pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
+    cfg.validate()?;
+    let dev = Device::Cpu;
+    let train = DatasetReader::open(&cfg.data)?;
+    let val = DatasetReader::open(&cfg.val)?;
+    let InputKind::Visual { width, height } = cfg.model_config.input else {
+        unreachable!("validated");
+    };
+    for r in [&train, &val] {
+        let f = r.frames();
+        if (f.width as usize, f.height as usize) != (width, height) {
+            bail!(
+                "{}: frames are {}x{} but the model takes {width}x{height}",
+                r.dir().display(),
+                f.width,
+                f.height
+            );
+        }
+    }
+    std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
+    let (mut varmap, vb) = crate::nn::seeded_var_builder(cfg.seed, &dev);
+    let policy = models::build(&cfg.model, vb, &cfg.model_config)?;
+    let mut opt = Adam::new_filtered(&varmap, cfg.lr, |n| {
+        models::trains(policy.as_ref(), &cfg.model_config, n)
+    })?;
+    let ckpt = cfg.out.join("checkpoint");
+    let (start, mut skipped, wall0) = match find_whole(&ckpt, STATE) {
+        Some(dir) => {
+            let p = dir.join(STATE);
+            let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+            let st: State = serde_json::from_slice(&bytes)
+                .with_context(|| format!("{}: not a behaviour-cloning state", p.display()))?;
+            let same = BcConfig {
+                steps: cfg.steps,
+                ..st.config.clone()
+            } == *cfg;
+            if !same {
+                bail!(
+                    "{}: the run was started with other settings; rerun with the same ones (only --steps may grow) or use a new --out",
+                    p.display()
+                );
+            }
+            if cfg.steps < st.step {
+                bail!(
+                    "{}: the run is at step {} already; --steps must be at least that",
+                    p.display(),
+                    st.step
+                );
+            }
+            checkpoint::load_weights(&dir, &mut varmap)?;
+            opt.load(&dir.join(OPTIMIZER))?;
+            log::info!("resuming {} at step {}", cfg.out.display(), st.step);
+            (st.step, st.skipped_steps, st.wall_seconds)
+        }
+        None => {
+            if let Some(e) = &cfg.encoder {
+                let n = crate::encoder::load_into(e, &varmap, &dev)?;
+                log::info!("loaded {n} frame-encoder tensors from {}", e.display());
+            }
+            (0, 0, 0.0)
+        }
+    };
+    let vars = opt.vars();
+    let metrics_path = cfg.out.join("metrics.jsonl");
+    let mut records: Vec<BcRecord> = crate::jsonl::read_records(&metrics_path)?;
+    records.retain(|r| r.step <= start);
+    crate::jsonl::write_records(&metrics_path, &records)?;
+
+    let bar = if progress {
+        indicatif::ProgressBar::new(cfg.steps as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "bc {bar:30} {pos}/{len} {msg} {per_sec} eta {eta}",
+        )
+        .unwrap(),
+    );
+    bar.set_position(start as u64);
+    let started = std::time::Instant::now();
+    // The batch stream depends only on the seed and the step, so a resumed
+    // run skips exactly the batches it trained on.
+    let stream = |pass: u64| train.windows(&window_config(cfg, cfg.seed ^ (pass << 20)));
+    let mut pass = 0u64;
+    let mut windows = stream(pass)?;
+    let mut next_batch = || -> Result<WindowBatch> {
+        if let Some(w) = windows.next() {
+            return w;
+        }
+        pass += 1;
+        windows = stream(pass)?;
+        windows.next().with_context(|| {
+            format!(
+                "{}: no training windows of {} steps",
+                cfg.data.display(),
+                cfg.window
+            )
+        })?
+    };
+    for _ in 0..start {
+        next_batch()?;
+    }
+    let (mut recent, mut in_a_row) = (Vec::new(), 0usize);
+    for step in start..cfg.steps {
+        let batch = to_batch(policy.as_ref(), &next_batch()?, &dev)?;
+        let (total, _, _) = loss(policy.as_ref(), &batch, cfg)?;
+        let value = total.to_scalar::<f32>()? as f64;
+        let mut grads = total.backward()?;
+        let norm = crate::nn::clip_grad_norm(&mut grads, &vars, cfg.grad_clip)?;
+        if value.is_finite() && norm.is_finite() {
+            opt.step(&grads)?;
+            recent.push(value);
+            in_a_row = 0;
+        } else {
+            skipped += 1;
+            in_a_row += 1;
+            log::warn!("step {step}: loss {value}, gradient norm {norm}: step skipped");
+            if in_a_row >= MAX_SKIPPED_IN_A_ROW {
+                bail!(
+                    "{in_a_row} non-finite steps in a row, the last at step {step}; the last good checkpoint is in {}",
+                    ckpt.display()
+                );
+            }
+        }
+        bar.inc(1);
+        bar.set_message(format!("loss {value:.3}"));
+        let done = step + 1;
+        if done % cfg.eval_every == 0 || done == cfg.steps {
+            let rec = BcRecord {
+                step: done,
+                train_loss: recent.iter().sum::<f64>() / recent.len().max(1) as f64,
+                val: evaluate(policy.as_ref(), &val, cfg, &dev)?,
+                skipped_steps: skipped,
+                wall_seconds: wall0 + started.elapsed().as_secs_f64(),
+            };
+            recent.clear();
+            bar.println(format!(
+                "step {done}: val cross-entropy {:.3}, agreement with the oracle {:.1}%",
+                rec.val.cross_entropy,
+                100.0 * rec.val.agreement
+            ));
+            let tmp = cfg.out.join("checkpoint.tmp");
+            if tmp.exists() {
+                std::fs::remove_dir_all(&tmp)?;
+            }
+            let meta = CheckpointMeta {
+                format_version: checkpoint::FORMAT_VERSION,
+                model: cfg.model.clone(),
+                config: cfg.model_config.clone(),
+                step: done as u64,
+            };
+            checkpoint::save(&tmp, &varmap, &meta)?;
+            cfg.env.save(&tmp)?;
+            opt.save(&tmp.join(OPTIMIZER))?;
+            let st = State {
+                step: done,
+                config: cfg.clone(),
+                skipped_steps: skipped,
+                wall_seconds: rec.wall_seconds,
+            };
+            dataset::manifest::write_json_atomic(&tmp.join(STATE), &st)?;
+            records.push(rec);
+            crate::jsonl::write_records(&metrics_path, &records)?;
+            swap_in(&tmp, &ckpt)?;
+        }
+    }
+    bar.finish();
+    let last = records.last().cloned();
+    let summary = BcSummary {
+        config: cfg.clone(),
+        steps: cfg.steps,
+        wall_seconds: last.as_ref().map_or(0.0, |r| r.wall_seconds),
+        last,
+        checkpoint: ckpt,
+    };
+    dataset::manifest::write_json_atomic(&cfg.out.join("summary.json"), &summary)?;
+    Ok(summary)
+}
