@@ -32,13 +32,13 @@ pub struct BcArgs {
     pub out: PathBuf,
     #[arg(long, default_value_t = 2000)]
     pub steps: usize,
-    /// Windows per batch.
+    /// Episodes played back side by side (as PPO's envs).
     #[arg(long, default_value_t = 16)]
     pub batch: usize,
-    /// Consecutive steps per window (BPTT length); episodes shorter than
-    /// this are never seen, so keep it below the typical episode.
-    #[arg(long, default_value_t = 16)]
-    pub window: usize,
+    /// Steps per segment (BPTT length); the recurrent state carries
+    /// across segments, so episodes are seen whole.
+    #[arg(long, default_value_t = 32)]
+    pub segment: usize,
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
     #[arg(long, default_value_t = 250)]
@@ -66,7 +66,7 @@ pub fn run(a: BcArgs) -> Result<()> {
         env: t.env_config(),
         steps: a.steps,
         batch: a.batch,
-        window: a.window,
+        segment: a.segment,
         lr: a.lr,
         grad_clip: t.ppo.max_grad_norm,
         forward_coef: t.ppo.forward_coef as f64,

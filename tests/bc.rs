@@ -57,7 +57,7 @@ fn bc(cfg: &Path, data: &Path, val: &Path, out: &Path, steps: &str, lr: &str) ->
         "5",
         "--batch",
         "4",
-        "--window",
+        "--segment",
         "6",
         "--val-batches",
         "2",

@@ -3,10 +3,13 @@
 //! `aap train` with `imitation_coef`: the oracle relabels the student's own
 //! states online, DAgger-style, while PPO and the forward loss train).
 //!
-//! Every model trains the same way: windows of consecutive steps replayed
-//! through `Policy::evaluate_sequence` from a fresh state, conditioned on
-//! the actions the behaviour really took (ε-random at times, so recoveries
-//! are in the data), with the loss
+//! Every model trains the same way. Recorded episodes are played back in
+//! `batch` slots, whole and back to back, `segment` steps at a time, the
+//! recurrent state carried from one segment to the next as PPO carries it
+//! across rollouts (`stream`); each segment is replayed through
+//! `Policy::evaluate_sequence`, conditioned on the actions the behaviour
+//! really took (ε-random at times, so recoveries are in the data), with the
+//! loss
 //! `CE(π(·|s_t), a*_t) + α L_forward(Δs_t)`, a*_t the oracle's action at the
 //! recorded state (the shards' `oracle_action`). The student never reads
 //! the drift (RMA's first stage excepted: the drift is its privileged
@@ -17,15 +20,18 @@ use crate::checkpoint::{self, find_whole, swap_in, CheckpointMeta};
 use crate::envcfg::EnvConfig;
 use crate::models::{self, heads::forward_loss, GoalKind, InputKind, ModelConfig};
 use crate::optim::Adam;
-use crate::policy::{Obs, Policy, Sequence};
+use crate::policy::{Obs, Policy, RecState, Sequence};
 use crate::ppo::loss::imitation_loss;
 use crate::pretrain::TARGET_SCALE;
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor, D};
-use dataset::reader::{DatasetReader, WindowBatch, WindowConfig};
+use dataset::reader::DatasetReader;
 use render::sim::END;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
+use stream::{EpisodeStream, Segment, Slots};
+
+mod stream;
 
 /// Every setting of a run; a resume must match it (but `steps` may grow).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -45,10 +51,10 @@ pub struct BcConfig {
     pub env: EnvConfig,
     /// Optimiser steps.
     pub steps: usize,
-    /// Windows per batch.
+    /// Episodes played back side by side (PPO's envs).
     pub batch: usize,
-    /// Consecutive steps per window (the BPTT length).
-    pub window: usize,
+    /// Steps per segment (the BPTT length, PPO's rollout).
+    pub segment: usize,
     pub lr: f64,
     /// Gradients are scaled to at most this global norm.
     pub grad_clip: f64,
@@ -73,7 +79,7 @@ impl BcConfig {
         for (name, v) in [
             ("steps", self.steps),
             ("batch", self.batch),
-            ("window", self.window),
+            ("segment", self.segment),
             ("eval_every", self.eval_every),
             ("val_batches", self.val_batches),
         ] {
@@ -96,7 +102,7 @@ impl BcConfig {
             bail!("aap bc trains visual models (datasets hold frames); this model reads state vectors");
         }
         if !matches!(self.model_config.goal, GoalKind::PointNav) {
-            bail!("aap bc reads PointNav datasets (windows carry GPS+compass, not an ObjectNav target)");
+            bail!("aap bc reads PointNav datasets (it feeds GPS+compass, not an ObjectNav target)");
         }
         Ok(())
     }
@@ -131,7 +137,7 @@ pub struct BcSummary {
     pub checkpoint: PathBuf,
 }
 
-/// A window batch as a `Sequence`'s tensors, time-major (row `t·B + b`).
+/// A segment as a `Sequence`'s tensors, time-major (row `t·B + b`).
 struct Batch {
     input: Tensor,
     goal: Tensor,
@@ -139,7 +145,7 @@ struct Batch {
     odometry: Tensor,
     /// `[L, B]` u32, the actions taken.
     actions: Tensor,
-    /// `[L, B]`, 1 at t = 0: every window starts from a fresh state.
+    /// `[L, B]`, 1 where an episode starts.
     starts: Tensor,
     /// `[L·B]` u32, the oracle's actions.
     expert: Tensor,
@@ -150,46 +156,38 @@ struct Batch {
     l: usize,
 }
 
-fn to_batch(policy: &dyn Policy, w: &WindowBatch, dev: &Device) -> Result<Batch> {
-    let (b, l, h, wd) = (w.batch, w.len, w.height as usize, w.width as usize);
-    let rgb = w.rgb.as_ref().context("windows were read without frames")?;
-    let oracle = &w.oracle_actions;
-    let frames = crate::obs::frames_to_tensor(rgb, b * l, h, wd, dev)?;
-    // Window-major (the reader's order) → time-major (the policy's).
-    let row = |t: usize, win: usize| win * l + t;
-    let order: Vec<u32> = (0..l)
-        .flat_map(|t| (0..b).map(move |win| row(t, win) as u32))
-        .collect();
-    let order_t = Tensor::from_slice(&order, l * b, dev)?;
-    let input = policy.preprocess(&frames)?.index_select(&order_t, 0)?;
+fn to_batch(
+    policy: &dyn Policy,
+    seg: &Segment,
+    (w, h): (usize, usize),
+    dev: &Device,
+) -> Result<Batch> {
+    let (b, l) = (seg.b, seg.l);
+    let mut rgb = Vec::with_capacity(l * b * w * h * 3);
     let (mut goal, mut drift, mut odo) = (vec![], vec![], vec![]);
     let (mut actions, mut expert, mut target, mut mask) = (vec![], vec![], vec![], vec![]);
-    for t in 0..l {
-        for win in 0..b {
-            let i = row(t, win);
-            goal.extend(w.gps[i]);
-            drift.push((w.drift_m[win], w.drift_r[win]));
-            // Odometry reads the previous step's Δs; none before the window.
-            let prev = if t == 0 { [0.0; 3] } else { w.delta[i - 1] };
-            odo.extend((0..3).map(|k| prev[k] * TARGET_SCALE[k]));
-            actions.push(w.actions[i] as u32);
-            expert.push(oracle[i] as u32);
-            target.extend((0..3).map(|k| w.delta[i][k] * TARGET_SCALE[k]));
-            mask.push(if w.actions[i] as usize == END {
-                0f32
-            } else {
-                1.0
-            });
-        }
+    for (step, prev) in seg.steps.iter().zip(&seg.odometry) {
+        rgb.extend_from_slice(&step.rgb);
+        goal.extend(step.gps);
+        drift.push(step.drift);
+        odo.extend((0..3).map(|k| prev[k] * TARGET_SCALE[k]));
+        actions.push(step.action as u32);
+        expert.push(step.oracle as u32);
+        target.extend((0..3).map(|k| step.delta[k] * TARGET_SCALE[k]));
+        mask.push(if step.action as usize == END {
+            0f32
+        } else {
+            1.0
+        });
     }
-    let starts: Vec<f32> = (0..l * b).map(|i| if i < b { 1.0 } else { 0.0 }).collect();
+    let frames = crate::obs::frames_to_tensor(&rgb, l * b, h, w, dev)?;
     Ok(Batch {
-        input,
+        input: policy.preprocess(&frames)?,
         goal: Tensor::from_vec(goal, (l * b, 2), dev)?,
         drift: crate::obs::drift_tensor(&drift, dev)?,
         odometry: Tensor::from_vec(odo, (l * b, 3), dev)?,
         actions: Tensor::from_vec(actions, (l, b), dev)?,
-        starts: Tensor::from_vec(starts, (l, b), dev)?,
+        starts: Tensor::from_slice(&seg.starts, (l, b), dev)?,
         expert: Tensor::from_slice(&expert, l * b, dev)?,
         expert_ids: expert,
         target: Tensor::from_vec(target, (l * b, 3), dev)?,
@@ -199,22 +197,60 @@ fn to_batch(policy: &dyn Policy, w: &WindowBatch, dev: &Device) -> Result<Batch>
     })
 }
 
+impl Batch {
+    fn obs(&self) -> Obs<'_> {
+        Obs {
+            input: &self.input,
+            goal: Some(&self.goal),
+            drift: Some(&self.drift),
+            odometry: Some(&self.odometry),
+        }
+    }
+}
+
+/// The recurrent state after the segment (no gradient): what the next
+/// segment starts from, as `step` carries it in a rollout.
+fn advance(policy: &dyn Policy, batch: &Batch, init: &RecState) -> Result<RecState> {
+    let b = batch.b;
+    let mut state = init.clone();
+    for t in 0..batch.l {
+        state.mask(&batch.starts.get(t)?.affine(-1.0, 1.0)?)?;
+        let rows = |x: &Tensor| x.narrow(0, t * b, b);
+        let (input, goal, drift, odo) = (
+            rows(&batch.input)?,
+            rows(&batch.goal)?,
+            rows(&batch.drift)?,
+            rows(&batch.odometry)?,
+        );
+        let obs = Obs {
+            input: &input,
+            goal: Some(&goal),
+            drift: Some(&drift),
+            odometry: Some(&odo),
+        };
+        let (_, next) = policy.step(&obs, &state)?;
+        state = next.detach();
+        policy.record_actions(&mut state, &batch.actions.get(t)?)?;
+    }
+    Ok(state.detach())
+}
+
 /// The batch's total loss (with gradients), its cross-entropy and the
 /// number of steps where the policy's argmax is the oracle's action.
-fn loss(policy: &dyn Policy, batch: &Batch, cfg: &BcConfig) -> Result<(Tensor, f32, usize)> {
+fn loss(
+    policy: &dyn Policy,
+    batch: &Batch,
+    init: &RecState,
+    cfg: &BcConfig,
+) -> Result<(Tensor, f32, usize)> {
     let seq = Sequence {
-        obs: Obs {
-            input: &batch.input,
-            goal: Some(&batch.goal),
-            drift: Some(&batch.drift),
-            odometry: Some(&batch.odometry),
-        },
+        obs: batch.obs(),
         actions: &batch.actions,
         starts: &batch.starts,
         t: batch.l,
         b: batch.b,
     };
-    let out = policy.evaluate_sequence(&seq, &policy.initial_state(batch.b)?)?;
+    let out = policy.evaluate_sequence(&seq, init)?;
     let ce = imitation_loss(&out.logits, &batch.expert)?;
     let mut total = ce.clone();
     if let (Some(pred), true) = (&out.forward, cfg.forward_coef > 0.0) {
@@ -237,49 +273,40 @@ fn loss(policy: &dyn Policy, batch: &Batch, cfg: &BcConfig) -> Result<(Tensor, f
     Ok((total, ce.to_scalar::<f32>()?, agree))
 }
 
-fn window_config(cfg: &BcConfig, seed: u64) -> WindowConfig {
-    WindowConfig {
-        len: cfg.window,
-        batch: cfg.batch,
-        seed,
-        shuffle_buffer: 64,
-        decode_rgb: true,
-        decode_depth: false,
-    }
-}
-
+/// Cross-entropy and agreement over the first `val_batches` segments of
+/// the validation episodes, played back from fresh slots as in training.
 fn evaluate(
     policy: &dyn Policy,
     val: &DatasetReader,
     cfg: &BcConfig,
+    frame: (usize, usize),
     dev: &Device,
 ) -> Result<BcScore> {
-    let (mut ce, mut agree, mut steps, mut batches) = (0f64, 0usize, 0usize, 0usize);
-    for w in val
-        .windows(&window_config(cfg, 12345))?
-        .take(cfg.val_batches)
-    {
-        let batch = to_batch(policy, &w?, dev)?;
-        let (_, c, a) = loss(policy, &batch, cfg)?;
+    let mut stream = EpisodeStream::new(val, 12345)?;
+    let mut slots = Slots::new(cfg.batch);
+    let mut state = policy.initial_state(cfg.batch)?;
+    let (mut ce, mut agree) = (0f64, 0usize);
+    for _ in 0..cfg.val_batches {
+        let batch = to_batch(
+            policy,
+            &slots.segment(&mut stream, cfg.segment)?,
+            frame,
+            dev,
+        )?;
+        let (_, c, a) = loss(policy, &batch, &state, cfg)?;
         ce += c as f64;
         agree += a;
-        steps += batch.b * batch.l;
-        batches += 1;
-    }
-    if batches == 0 {
-        bail!(
-            "{}: no validation windows of {} steps",
-            cfg.val.display(),
-            cfg.window
-        );
+        state = advance(policy, &batch, &state)?;
     }
     Ok(BcScore {
-        cross_entropy: ce / batches as f64,
-        agreement: agree as f64 / steps as f64,
+        cross_entropy: ce / cfg.val_batches as f64,
+        agreement: agree as f64 / (cfg.val_batches * cfg.batch * cfg.segment) as f64,
     })
 }
 
 const OPTIMIZER: &str = "optimizer.safetensors";
+/// The slots' recurrent state after the last segment trained.
+const RECURRENT: &str = "recurrent.safetensors";
 /// Written last into a checkpoint folder: its presence marks it whole.
 const STATE: &str = "state.json";
 /// Non-finite gradients in a row that stop the run.
@@ -323,7 +350,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
         models::trains(policy.as_ref(), &cfg.model_config, n)
     })?;
     let ckpt = cfg.out.join("checkpoint");
-    let (start, mut skipped, wall0) = match find_whole(&ckpt, STATE) {
+    let (start, mut skipped, wall0, saved_state) = match find_whole(&ckpt, STATE) {
         Some(dir) => {
             let p = dir.join(STATE);
             let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
@@ -348,15 +375,20 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
             }
             checkpoint::load_weights(&dir, &mut varmap)?;
             opt.load(&dir.join(OPTIMIZER))?;
+            let p = dir.join(RECURRENT);
+            let tensors = candle_core::safetensors::load(&p, &dev)
+                .with_context(|| format!("loading {}", p.display()))?;
+            let rec = RecState::from_tensors(&tensors)
+                .with_context(|| format!("{}: a recurrent-state tensor is missing", p.display()))?;
             log::info!("resuming {} at step {}", cfg.out.display(), st.step);
-            (st.step, st.skipped_steps, st.wall_seconds)
+            (st.step, st.skipped_steps, st.wall_seconds, Some(rec))
         }
         None => {
             if let Some(e) = &cfg.encoder {
                 let n = crate::encoder::load_into(e, &varmap, &dev)?;
                 log::info!("loaded {n} frame-encoder tensors from {}", e.display());
             }
-            (0, 0, 0.0)
+            (0, 0, 0.0, None)
         }
     };
     let vars = opt.vars();
@@ -378,35 +410,34 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
     );
     bar.set_position(start as u64);
     let started = std::time::Instant::now();
-    // The batch stream depends only on the seed and the step, so a resumed
-    // run skips exactly the batches it trained on.
-    let stream = |pass: u64| train.windows(&window_config(cfg, cfg.seed ^ (pass << 20)));
-    let mut pass = 0u64;
-    let mut windows = stream(pass)?;
-    let mut next_batch = || -> Result<WindowBatch> {
-        if let Some(w) = windows.next() {
-            return w;
-        }
-        pass += 1;
-        windows = stream(pass)?;
-        windows.next().with_context(|| {
-            format!(
-                "{}: no training windows of {} steps",
-                cfg.data.display(),
-                cfg.window
-            )
-        })?
-    };
+    // The episode stream depends only on the seed, so a resumed run replays
+    // the data of the segments it trained on (without the model) and goes on
+    // from the recurrent state it saved.
+    let frame = (width, height);
+    let mut stream = EpisodeStream::new(&train, cfg.seed)?;
+    let mut slots = Slots::new(cfg.batch);
     for _ in 0..start {
-        next_batch()?;
+        slots.segment(&mut stream, cfg.segment)?;
     }
+    let mut state = match saved_state {
+        Some(s) => s,
+        None => policy.initial_state(cfg.batch)?,
+    };
     let (mut recent, mut in_a_row) = (Vec::new(), 0usize);
     for step in start..cfg.steps {
-        let batch = to_batch(policy.as_ref(), &next_batch()?, &dev)?;
-        let (total, _, _) = loss(policy.as_ref(), &batch, cfg)?;
+        let batch = to_batch(
+            policy.as_ref(),
+            &slots.segment(&mut stream, cfg.segment)?,
+            frame,
+            &dev,
+        )?;
+        let (total, _, _) = loss(policy.as_ref(), &batch, &state, cfg)?;
         let value = total.to_scalar::<f32>()? as f64;
         let mut grads = total.backward()?;
         let norm = crate::nn::clip_grad_norm(&mut grads, &vars, cfg.grad_clip)?;
+        // The next segment starts where this one ended, under the weights
+        // that acted in it (as a rollout's next state).
+        let next_state = advance(policy.as_ref(), &batch, &state)?;
         if value.is_finite() && norm.is_finite() {
             opt.step(&grads)?;
             recent.push(value);
@@ -422,6 +453,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
                 );
             }
         }
+        state = next_state;
         bar.inc(1);
         bar.set_message(format!("loss {value:.3}"));
         let done = step + 1;
@@ -429,7 +461,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
             let rec = BcRecord {
                 step: done,
                 train_loss: recent.iter().sum::<f64>() / recent.len().max(1) as f64,
-                val: evaluate(policy.as_ref(), &val, cfg, &dev)?,
+                val: evaluate(policy.as_ref(), &val, cfg, frame, &dev)?,
                 skipped_steps: skipped,
                 wall_seconds: wall0 + started.elapsed().as_secs_f64(),
             };
@@ -452,6 +484,12 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
             checkpoint::save(&tmp, &varmap, &meta)?;
             cfg.env.save(&tmp)?;
             opt.save(&tmp.join(OPTIMIZER))?;
+            let recurrent: std::collections::HashMap<String, Tensor> = state
+                .tensors()
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect();
+            candle_core::safetensors::save(&recurrent, tmp.join(RECURRENT))?;
             let st = State {
                 step: done,
                 config: cfg.clone(),
