@@ -70,6 +70,8 @@ pub fn run(a: BcArgs) -> Result<()> {
         lr: a.lr,
         grad_clip: t.ppo.max_grad_norm,
         forward_coef: t.ppo.forward_coef as f64,
+        value_coef: t.ppo.value_coef as f64,
+        gamma: t.ppo.gamma as f64,
         seed: t.seed,
         eval_every: a.eval_every,
         val_batches: a.val_batches,
@@ -77,11 +79,12 @@ pub fn run(a: BcArgs) -> Result<()> {
     let s = behaviour_clone(&cfg, true)?;
     if let Some(last) = &s.last {
         println!(
-            "step {}: train loss {:.4}, val cross-entropy {:.4}, agreement with the oracle {:.1}%",
+            "step {}: train loss {:.4}, val cross-entropy {:.4}, agreement with the oracle {:.1}%, value MSE {:.3}",
             last.step,
             last.train_loss,
             last.val.cross_entropy,
-            100.0 * last.val.agreement
+            100.0 * last.val.agreement,
+            last.val.value_mse
         );
     }
     println!(

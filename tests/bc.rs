@@ -84,7 +84,7 @@ fn behaviour_cloning_learns_the_oracle_resumes_and_hands_over_to_ppo() {
     // It learns: validated on its own training data, the cross-entropy falls.
     let cfg = train_config(d);
     let fit = d.join("fit");
-    let out = bc(&cfg, &train, &train, &fit, "20", "3e-3");
+    let out = bc(&cfg, &train, &train, &fit, "40", "3e-3");
     assert!(
         out.status.success(),
         "{}",
@@ -95,17 +95,22 @@ fn behaviour_cloning_learns_the_oracle_resumes_and_hands_over_to_ppo() {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    assert_eq!(lines.len(), 4, "one record per evaluation");
+    assert_eq!(lines.len(), 8, "one record per evaluation");
     let ce = |r: &serde_json::Value| r["val"]["cross_entropy"].as_f64().unwrap();
     assert!(
-        ce(&lines[3]) < ce(&lines[0]) - 0.1,
+        ce(&lines[7]) < ce(&lines[0]) - 0.1,
         "cross-entropy {} → {}",
         ce(&lines[0]),
-        ce(&lines[3])
+        ce(&lines[7])
+    );
+    let vmse = |r: &serde_json::Value| r["val"]["value_mse"].as_f64().unwrap();
+    assert!(
+        vmse(&lines[7]) < vmse(&lines[0]),
+        "the value head did not learn"
     );
     assert!(ce(&lines[0]) < 16f64.ln() + 0.5, "{}", ce(&lines[0]));
     let summary = json(&fit.join("summary.json"));
-    assert_eq!(summary["steps"], 20);
+    assert_eq!(summary["steps"], 40);
 
     // Straight to 10 steps, and 5 then 10: the same weights.
     let val = dataset(d, "val", 2, 0.3);

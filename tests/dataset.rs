@@ -279,7 +279,13 @@ fn splits_cover_the_protocol_on_disjoint_scenes() {
     assert!(read("val")
         .iter()
         .all(|s| s["scene"].as_str().unwrap().contains("/val/")));
+    let seen = read("val_seen");
+    assert!(seen.iter().all(|s| {
+        s["scene"].as_str().unwrap().contains("/val/")
+            && s["drift_m"].as_f64().unwrap().abs() <= 0.05
+            && s["drift_r"].as_f64().unwrap().abs() <= 15.0
+    }));
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("splits.json")).unwrap()).unwrap();
-    assert_eq!(summary["splits"].as_array().unwrap().len(), 22);
+    assert_eq!(summary["splits"].as_array().unwrap().len(), 23);
 }

@@ -160,6 +160,18 @@ fn plan(cfg: &SplitsConfig) -> Vec<(String, &'static str, usize, Drift)> {
         cfg.test_episodes,
         Drift::Change,
     ));
+    // Last, so the earlier splits' seeds (by position) stay as they were:
+    // the val houses at the training drifts, where a checkpoint is chosen
+    // for how well it learned the task (`val` has unseen drifts).
+    v.push((
+        "val_seen".into(),
+        "val",
+        cfg.val_episodes,
+        Drift::Uniform {
+            m: (-0.05, 0.05),
+            r: (-15.0, 15.0),
+        },
+    ));
     v
 }
 
@@ -273,10 +285,11 @@ mod tests {
             "test_dr_-135",
             "test_disabled_left",
             "test_drift_change",
+            "val_seen",
         ] {
             assert!(names.contains(&n), "{n} missing from {names:?}");
         }
-        assert_eq!(p.len(), 2 + 6 + 11 + 3);
+        assert_eq!(p.len(), 2 + 6 + 11 + 3 + 1);
         assert!(
             p.iter()
                 .filter(|s| s.0.starts_with("test"))

@@ -107,6 +107,7 @@ fn check_windows(enc: FrameEncoding) {
                 // testutil stores (episode, step) in delta: same episode, consecutive steps.
                 assert_eq!(wb.delta[i], [id as f32, step as f32, 0.5]);
                 assert_eq!(wb.actions[i], ((id as u32 + step) % 4) as u8);
+                assert_eq!(wb.reward[i], -0.01);
                 assert_eq!(wb.oracle_actions[i], ((id as u32 + 2 * step) % 5) as u8);
                 assert_eq!(wb.done[i], step + 1 == LENS[id as usize]);
                 assert_eq!(

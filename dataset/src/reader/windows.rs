@@ -72,6 +72,7 @@ pub struct WindowBatch {
     pub delta: Vec<[f32; 3]>,
     /// Per step: (gps_rho, gps_phi).
     pub gps: Vec<[f32; 2]>,
+    pub reward: Vec<f32>,
     pub done: Vec<bool>,
     /// RGB8, `batch * len * height * width * 3` bytes, window-major then step
     /// then row-major pixels; `None` unless `decode_rgb`.
@@ -91,6 +92,7 @@ struct Episode {
     oracle_actions: Vec<u8>,
     delta: Vec<[f32; 3]>,
     gps: Vec<[f32; 2]>,
+    reward: Vec<f32>,
     done: Vec<bool>,
     frames: Vec<u8>,
     /// `frames[off[t]..off[t + 1]]` is step t's encoded frame.
@@ -132,7 +134,7 @@ pub struct Windows {
     failed: bool,
 }
 
-const COLS: [&str; 12] = [
+const COLS: [&str; 13] = [
     col::EPISODE,
     col::STEP,
     col::ACTION,
@@ -145,6 +147,7 @@ const COLS: [&str; 12] = [
     col::DONE,
     col::DRIFT_M,
     col::DRIFT_R,
+    col::REWARD,
 ];
 
 impl Windows {
@@ -256,6 +259,7 @@ impl Windows {
                     oracle_actions: Vec::new(),
                     delta: Vec::new(),
                     gps: Vec::new(),
+                    reward: Vec::new(),
                     done: Vec::new(),
                     frames: Vec::new(),
                     off: vec![0],
@@ -270,6 +274,7 @@ impl Windows {
             ep.delta
                 .push([typed.dx.value(r), typed.dz.value(r), typed.dyaw.value(r)]);
             ep.gps.push([typed.rho.value(r), typed.phi.value(r)]);
+            ep.reward.push(typed.reward.value(r));
             ep.done.push(typed.done.value(r));
             if let Some(f) = typed.frame(r) {
                 ep.frames.extend_from_slice(f);
@@ -313,6 +318,7 @@ impl Windows {
             oracle_actions: vec![],
             delta: vec![],
             gps: vec![],
+            reward: vec![],
             done: vec![],
             rgb: None,
             depth: None,
@@ -340,6 +346,7 @@ impl Windows {
                 .extend_from_slice(&ep.oracle_actions[r.clone()]);
             wb.delta.extend_from_slice(&ep.delta[r.clone()]);
             wb.gps.extend_from_slice(&ep.gps[r.clone()]);
+            wb.reward.extend_from_slice(&ep.reward[r.clone()]);
             wb.done.extend_from_slice(&ep.done[r]);
             wb.batch += 1;
             if self.cfg.decode_rgb || self.cfg.decode_depth {
@@ -454,6 +461,7 @@ struct Cols<'a> {
     done: &'a arrow_array::BooleanArray,
     drift_m: &'a arrow_array::PrimitiveArray<Float32Type>,
     drift_r: &'a arrow_array::PrimitiveArray<Float32Type>,
+    reward: &'a arrow_array::PrimitiveArray<Float32Type>,
     png: Option<&'a arrow_array::BinaryArray>,
     raw: Option<&'a arrow_array::FixedSizeBinaryArray>,
     depth: Option<&'a arrow_array::BinaryArray>,
@@ -492,6 +500,7 @@ impl<'a> Cols<'a> {
                 .ok_or_else(|| anyhow!("done is not Boolean"))?,
             drift_m: f32c(10)?,
             drift_r: f32c(11)?,
+            reward: f32c(12)?,
             png: if rgb && enc == FrameEncoding::Png {
                 Some(
                     c(COLS.len())

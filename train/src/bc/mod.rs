@@ -10,8 +10,10 @@
 //! `Policy::evaluate_sequence`, conditioned on the actions the behaviour
 //! really took (ε-random at times, so recoveries are in the data), with the
 //! loss
-//! `CE(π(·|s_t), a*_t) + α L_forward(Δs_t)`, a*_t the oracle's action at the
-//! recorded state (the shards' `oracle_action`). The student never reads
+//! `CE(π(·|s_t), a*_t) + c_v ½ (V(s_t) − G_t)² + α L_forward(Δs_t)`, a*_t the
+//! oracle's action at the recorded state (the shards' `oracle_action`) and
+//! G_t the recorded discounted return, so PPO starts with a critic of the
+//! policy it fine-tunes instead of a random one. The student never reads
 //! the drift (RMA's first stage excepted: the drift is its privileged
 //! input, as in PPO). Validation on another dataset (val houses): the
 //! cross-entropy and the agreement with the oracle.
@@ -60,6 +62,11 @@ pub struct BcConfig {
     pub grad_clip: f64,
     /// α of the forward loss (models with a forward head).
     pub forward_coef: f64,
+    /// Weight of the value head's regression to the recorded discounted
+    /// returns, so PPO starts with a critic of the cloned policy.
+    pub value_coef: f64,
+    /// γ of those returns (PPO's).
+    pub gamma: f64,
     pub seed: u64,
     /// Validate and checkpoint every this many steps (and at the end).
     pub eval_every: usize,
@@ -92,11 +99,16 @@ impl BcConfig {
                 bail!("{name} must be finite and > 0, got {v}");
             }
         }
-        if !(self.forward_coef.is_finite() && self.forward_coef >= 0.0) {
-            bail!(
-                "forward_coef must be finite and ≥ 0, got {}",
-                self.forward_coef
-            );
+        for (name, v) in [
+            ("forward_coef", self.forward_coef),
+            ("value_coef", self.value_coef),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("{name} must be finite and ≥ 0, got {v}");
+            }
+        }
+        if !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma)) {
+            bail!("gamma must be in [0, 1], got {}", self.gamma);
         }
         if !matches!(self.model_config.input, InputKind::Visual { .. }) {
             bail!("aap bc trains visual models (datasets hold frames); this model reads state vectors");
@@ -114,6 +126,8 @@ pub struct BcScore {
     pub cross_entropy: f64,
     /// Share of steps where the policy's most likely action is the oracle's.
     pub agreement: f64,
+    /// Mean squared error of the value head against the discounted returns.
+    pub value_mse: f64,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -152,6 +166,8 @@ struct Batch {
     expert_ids: Vec<u32>,
     target: Tensor,
     target_mask: Tensor,
+    /// `[L·B]` discounted returns.
+    returns: Tensor,
     b: usize,
     l: usize,
 }
@@ -166,7 +182,9 @@ fn to_batch(
     let mut rgb = Vec::with_capacity(l * b * w * h * 3);
     let (mut goal, mut drift, mut odo) = (vec![], vec![], vec![]);
     let (mut actions, mut expert, mut target, mut mask) = (vec![], vec![], vec![], vec![]);
+    let mut returns = Vec::with_capacity(l * b);
     for (step, prev) in seg.steps.iter().zip(&seg.odometry) {
+        returns.push(step.ret);
         rgb.extend_from_slice(&step.rgb);
         goal.extend(step.gps);
         drift.push(step.drift);
@@ -192,6 +210,7 @@ fn to_batch(
         expert_ids: expert,
         target: Tensor::from_vec(target, (l * b, 3), dev)?,
         target_mask: Tensor::from_vec(mask, l * b, dev)?,
+        returns: Tensor::from_vec(returns, l * b, dev)?,
         b,
         l,
     })
@@ -235,14 +254,15 @@ fn advance(policy: &dyn Policy, batch: &Batch, init: &RecState) -> Result<RecSta
     Ok(state.detach())
 }
 
-/// The batch's total loss (with gradients), its cross-entropy and the
-/// number of steps where the policy's argmax is the oracle's action.
+/// One segment's losses: the total (with gradients), the cross-entropy,
+/// the value MSE and the number of steps where the policy's argmax is the
+/// oracle's action.
 fn loss(
     policy: &dyn Policy,
     batch: &Batch,
     init: &RecState,
     cfg: &BcConfig,
-) -> Result<(Tensor, f32, usize)> {
+) -> Result<(Tensor, f32, f32, usize)> {
     let seq = Sequence {
         obs: batch.obs(),
         actions: &batch.actions,
@@ -252,7 +272,8 @@ fn loss(
     };
     let out = policy.evaluate_sequence(&seq, init)?;
     let ce = imitation_loss(&out.logits, &batch.expert)?;
-    let mut total = ce.clone();
+    let value = (&out.value - &batch.returns)?.sqr()?.mean_all()?;
+    let mut total = (&ce + (&value * (0.5 * cfg.value_coef))?)?;
     if let (Some(pred), true) = (&out.forward, cfg.forward_coef > 0.0) {
         let flat = batch.actions.flatten_all()?;
         let f = forward_loss(pred, &flat, &batch.target, &batch.target_mask)?;
@@ -270,7 +291,12 @@ fn loss(
         .zip(&batch.expert_ids)
         .filter(|(a, b)| a == b)
         .count();
-    Ok((total, ce.to_scalar::<f32>()?, agree))
+    Ok((
+        total,
+        ce.to_scalar::<f32>()?,
+        value.to_scalar::<f32>()?,
+        agree,
+    ))
 }
 
 /// Cross-entropy and agreement over the first `val_batches` segments of
@@ -282,10 +308,10 @@ fn evaluate(
     frame: (usize, usize),
     dev: &Device,
 ) -> Result<BcScore> {
-    let mut stream = EpisodeStream::new(val, 12345)?;
+    let mut stream = EpisodeStream::new(val, 12345, cfg.gamma as f32)?;
     let mut slots = Slots::new(cfg.batch);
     let mut state = policy.initial_state(cfg.batch)?;
-    let (mut ce, mut agree) = (0f64, 0usize);
+    let (mut ce, mut vmse, mut agree) = (0f64, 0f64, 0usize);
     for _ in 0..cfg.val_batches {
         let batch = to_batch(
             policy,
@@ -293,13 +319,15 @@ fn evaluate(
             frame,
             dev,
         )?;
-        let (_, c, a) = loss(policy, &batch, &state, cfg)?;
+        let (_, c, v, a) = loss(policy, &batch, &state, cfg)?;
         ce += c as f64;
+        vmse += v as f64;
         agree += a;
         state = advance(policy, &batch, &state)?;
     }
     Ok(BcScore {
         cross_entropy: ce / cfg.val_batches as f64,
+        value_mse: vmse / cfg.val_batches as f64,
         agreement: agree as f64 / (cfg.val_batches * cfg.batch * cfg.segment) as f64,
     })
 }
@@ -414,7 +442,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
     // the data of the segments it trained on (without the model) and goes on
     // from the recurrent state it saved.
     let frame = (width, height);
-    let mut stream = EpisodeStream::new(&train, cfg.seed)?;
+    let mut stream = EpisodeStream::new(&train, cfg.seed, cfg.gamma as f32)?;
     let mut slots = Slots::new(cfg.batch);
     for _ in 0..start {
         slots.segment(&mut stream, cfg.segment)?;
@@ -431,7 +459,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
             frame,
             &dev,
         )?;
-        let (total, _, _) = loss(policy.as_ref(), &batch, &state, cfg)?;
+        let (total, ..) = loss(policy.as_ref(), &batch, &state, cfg)?;
         let value = total.to_scalar::<f32>()? as f64;
         let mut grads = total.backward()?;
         let norm = crate::nn::clip_grad_norm(&mut grads, &vars, cfg.grad_clip)?;

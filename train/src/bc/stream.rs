@@ -16,6 +16,10 @@ pub(super) struct Step {
     pub oracle: u8,
     pub delta: [f32; 3],
     pub drift: (f32, f32),
+    pub reward: f32,
+    /// The discounted return from this step to the episode's end,
+    /// `Σ γ^k r_{t+k}` (the value head's target).
+    pub ret: f32,
 }
 
 /// Whole episodes of a dataset, frames decoded, in a seeded order (the
@@ -29,10 +33,11 @@ pub(super) struct EpisodeStream<'a> {
     ahead: Option<(u64, Step)>,
     /// Episodes given in this pass.
     in_pass: usize,
+    gamma: f32,
 }
 
 impl<'a> EpisodeStream<'a> {
-    pub fn new(reader: &'a DatasetReader, seed: u64) -> Result<Self> {
+    pub fn new(reader: &'a DatasetReader, seed: u64, gamma: f32) -> Result<Self> {
         Ok(EpisodeStream {
             reader,
             seed,
@@ -40,6 +45,7 @@ impl<'a> EpisodeStream<'a> {
             steps: Self::open(reader, seed, 0)?,
             ahead: None,
             in_pass: 0,
+            gamma,
         })
     }
 
@@ -73,6 +79,8 @@ impl<'a> EpisodeStream<'a> {
                 oracle: w.oracle_actions[0],
                 delta: w.delta[0],
                 drift: (w.drift_m[0], w.drift_r[0]),
+                reward: w.reward[0],
+                ret: 0.0,
             },
         )))
     }
@@ -104,6 +112,11 @@ impl<'a> EpisodeStream<'a> {
                 break;
             }
             ep.push(s);
+        }
+        let mut g = 0f32;
+        for s in ep.iter_mut().rev() {
+            g = s.reward + self.gamma * g;
+            s.ret = g;
         }
         self.in_pass += 1;
         Ok(ep)
