@@ -25,18 +25,7 @@ fn dataset(dir: &Path, name: &str, seed: u64, epsilon: f32) -> PathBuf {
 /// A small AAP on 40×40 frames (the config `aap train` continues with).
 fn train_config(dir: &Path) -> PathBuf {
     let cfg = dir.join("train.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            "model = \"aap\"\nseed = 3\ntotal_steps = 48\ncheckpoint_every = 1\n\
-             [env]\nfamily = \"nav\"\nscenes = \"{ROOT}/assets/scenes/val\"\ntask = \"pointnav\"\n\
-             [env.rules]\nmax_steps = 20\n\
-             [env.camera]\nwidth = 40\nheight = 40\n\
-             [ppo]\nnum_envs = 3\nrollout = 8\nepochs = 1\n\
-             [model_config]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\nforward_hidden = 8\n"
-        ),
-    )
-    .unwrap();
+    std::fs::write(&cfg, common::tiny_visual_train_config(3, "")).unwrap();
     cfg
 }
 

@@ -1,16 +1,9 @@
 //! End-to-end: the `aap` binary as a user runs it.
 
-use std::path::Path;
-use std::process::{Command, Output};
+mod common;
 
-fn aap(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_aap"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .env_remove("RUST_BACKTRACE")
-        .output()
-        .expect("running aap")
-}
+use common::aap;
+use std::path::Path;
 
 fn ok(args: &[&str]) -> String {
     let out = aap(args);

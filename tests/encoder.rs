@@ -116,16 +116,7 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
     let cfg = d.join("train.toml");
     std::fs::write(
         &cfg,
-        format!(
-            "model = \"aap\"\nseed = 1\ntotal_steps = 48\ncheckpoint_every = 1\n\
-             [env]\nfamily = \"nav\"\nscenes = \"{ROOT}/assets/scenes/val\"\ntask = \"pointnav\"\n\
-             [env.rules]\nmax_steps = 20\n\
-             [env.camera]\nwidth = 40\nheight = 40\n\
-             [ppo]\nnum_envs = 3\nrollout = 8\nepochs = 1\n\
-             [encoder]\npath = \"{}\"\n\
-             [model_config]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\nforward_hidden = 8\n",
-            s(&a)
-        ),
+        common::tiny_visual_train_config(1, &format!("[encoder]\npath = \"{}\"\n", s(&a))),
     )
     .unwrap();
     let run = d.join("run");

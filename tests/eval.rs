@@ -2,19 +2,12 @@
 //! splits, 64×64 frames and untrained checkpoints (the evaluator must not
 //! care whether weights are trained).
 
+mod common;
+
+use common::{aap, s};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 use train::envcfg::EnvConfig;
 use train::models::ModelConfig;
-
-fn aap(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_aap"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .env_remove("RUST_BACKTRACE")
-        .output()
-        .expect("running aap")
-}
 
 fn ok(args: &[&str]) -> serde_json::Value {
     let out = aap(args);
@@ -30,10 +23,6 @@ fn fails(args: &[&str]) -> String {
     let out = aap(args);
     assert!(!out.status.success(), "aap {args:?} should fail");
     String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
-fn s(p: &Path) -> String {
-    p.to_string_lossy().into_owned()
 }
 
 /// Split files with 12 episodes per test split.

@@ -54,6 +54,20 @@ pub fn json(path: &Path) -> serde_json::Value {
     serde_json::from_slice(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
+/// A training config for a small AAP on 40×40 frames in the val houses
+/// (48 steps, 3 envs × 8), with `extra` TOML tables before `[model_config]`.
+pub fn tiny_visual_train_config(seed: u64, extra: &str) -> String {
+    format!(
+        "model = \"aap\"\nseed = {seed}\ntotal_steps = 48\ncheckpoint_every = 1\n\
+         [env]\nfamily = \"nav\"\nscenes = \"{ROOT}/assets/scenes/val\"\ntask = \"pointnav\"\n\
+         [env.rules]\nmax_steps = 20\n\
+         [env.camera]\nwidth = 40\nheight = 40\n\
+         [ppo]\nnum_envs = 3\nrollout = 8\nepochs = 1\n\
+         {extra}\
+         [model_config]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\nforward_hidden = 8\n"
+    )
+}
+
 /// Generates a dataset from a config written as `toml` into `dir/NAME.toml`.
 pub fn dataset(dir: &Path, name: &str, toml: &str) -> std::path::PathBuf {
     let cfg = dir.join(format!("{name}.toml"));

@@ -65,6 +65,70 @@ pub fn find_whole(dir: &Path, marker: &str) -> Option<PathBuf> {
         .find(|d| d.join(marker).exists())
 }
 
+/// Written last into an offline stage's checkpoint folder (`aap bc`, `aap
+/// pretrain-encoder`): its presence marks the folder whole.
+pub const STAGE_STATE: &str = "state.json";
+
+/// An offline stage's `state.json`: the step it reached and the settings it ran with.
+pub trait StageState: serde::de::DeserializeOwned {
+    type Config: PartialEq;
+    fn step(&self) -> usize;
+    /// The saved settings with the step budget set to `steps` (the one
+    /// setting a resume may change).
+    fn config_with_steps(&self, steps: usize) -> Self::Config;
+}
+
+/// The whole checkpoint folder of an offline stage under `ckpt` and its
+/// state, or None for a fresh start. A run with settings other than `cfg`
+/// (whose step budget is `steps`), or asked for fewer steps than it has
+/// done, is refused naming the file.
+pub fn resume_stage<S: StageState>(
+    ckpt: &Path,
+    cfg: &S::Config,
+    steps: usize,
+    what: &str,
+) -> Result<Option<(PathBuf, S)>> {
+    let Some(dir) = find_whole(ckpt, STAGE_STATE) else {
+        return Ok(None);
+    };
+    let p = dir.join(STAGE_STATE);
+    let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+    let st: S = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: not a {what} state", p.display()))?;
+    if st.config_with_steps(steps) != *cfg {
+        bail!(
+            "{}: the run was started with other settings; rerun with the same ones (only --steps may grow) or use a new --out",
+            p.display()
+        );
+    }
+    if steps < st.step() {
+        bail!(
+            "{}: the run is at step {} already; --steps must be at least that",
+            p.display(),
+            st.step()
+        );
+    }
+    Ok(Some((dir, st)))
+}
+
+/// Writes an offline stage's checkpoint: `fill` writes the files into a
+/// fresh temp folder, `state` goes in last, and the folder replaces `ckpt`
+/// by renames (`swap_in`).
+pub fn save_stage<S: Serialize>(
+    ckpt: &Path,
+    state: &S,
+    fill: impl FnOnce(&Path) -> Result<()>,
+) -> Result<()> {
+    let tmp = ckpt.with_extension("tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    fill(&tmp)?;
+    dataset::manifest::write_json_atomic(&tmp.join(STAGE_STATE), state)?;
+    swap_in(&tmp, ckpt)
+}
+
 /// Reads the metadata and refuses a checkpoint of another model or format.
 pub fn read_meta(dir: &Path, expected_model: &str) -> Result<CheckpointMeta> {
     let (_, json) = paths(dir);

@@ -18,7 +18,7 @@
 //! input, as in PPO). Validation on another dataset (val houses): the
 //! cross-entropy and the agreement with the oracle.
 
-use crate::checkpoint::{self, find_whole, swap_in, CheckpointMeta};
+use crate::checkpoint::{self, CheckpointMeta};
 use crate::envcfg::EnvConfig;
 use crate::models::{self, GoalKind, InputKind, ModelConfig};
 use crate::optim::Adam;
@@ -186,8 +186,6 @@ fn evaluate(
 const OPTIMIZER: &str = "optimizer.safetensors";
 /// The slots' recurrent state after the last segment trained.
 const RECURRENT: &str = "recurrent.safetensors";
-/// Written last into a checkpoint folder: its presence marks it whole.
-const STATE: &str = "state.json";
 /// Non-finite gradients in a row that stop the run.
 const MAX_SKIPPED_IN_A_ROW: usize = 10;
 
@@ -198,6 +196,19 @@ struct State {
     skipped_steps: usize,
     /// Training wall time up to `step`, over every session.
     wall_seconds: f64,
+}
+
+impl checkpoint::StageState for State {
+    type Config = BcConfig;
+    fn step(&self) -> usize {
+        self.step
+    }
+    fn config_with_steps(&self, steps: usize) -> BcConfig {
+        BcConfig {
+            steps,
+            ..self.config.clone()
+        }
+    }
 }
 
 /// Trains (resuming from `out/checkpoint` when it holds a run of the same
@@ -229,47 +240,28 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
         models::trains(policy.as_ref(), &cfg.model_config, n)
     })?;
     let ckpt = cfg.out.join("checkpoint");
-    let (start, mut skipped, wall0, saved_state) = match find_whole(&ckpt, STATE) {
-        Some(dir) => {
-            let p = dir.join(STATE);
-            let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
-            let st: State = serde_json::from_slice(&bytes)
-                .with_context(|| format!("{}: not a behaviour-cloning state", p.display()))?;
-            let same = BcConfig {
-                steps: cfg.steps,
-                ..st.config.clone()
-            } == *cfg;
-            if !same {
-                bail!(
-                    "{}: the run was started with other settings; rerun with the same ones (only --steps may grow) or use a new --out",
-                    p.display()
-                );
+    let (start, mut skipped, wall0, saved_state) =
+        match checkpoint::resume_stage::<State>(&ckpt, cfg, cfg.steps, "behaviour-cloning")? {
+            Some((dir, st)) => {
+                checkpoint::load_weights(&dir, &mut varmap)?;
+                opt.load(&dir.join(OPTIMIZER))?;
+                let p = dir.join(RECURRENT);
+                let tensors = candle_core::safetensors::load(&p, &dev)
+                    .with_context(|| format!("loading {}", p.display()))?;
+                let rec = RecState::from_tensors(&tensors).with_context(|| {
+                    format!("{}: a recurrent-state tensor is missing", p.display())
+                })?;
+                log::info!("resuming {} at step {}", cfg.out.display(), st.step);
+                (st.step, st.skipped_steps, st.wall_seconds, Some(rec))
             }
-            if cfg.steps < st.step {
-                bail!(
-                    "{}: the run is at step {} already; --steps must be at least that",
-                    p.display(),
-                    st.step
-                );
+            None => {
+                if let Some(e) = &cfg.encoder {
+                    let n = crate::encoder::load_into(e, &varmap, &dev)?;
+                    log::info!("loaded {n} frame-encoder tensors from {}", e.display());
+                }
+                (0, 0, 0.0, None)
             }
-            checkpoint::load_weights(&dir, &mut varmap)?;
-            opt.load(&dir.join(OPTIMIZER))?;
-            let p = dir.join(RECURRENT);
-            let tensors = candle_core::safetensors::load(&p, &dev)
-                .with_context(|| format!("loading {}", p.display()))?;
-            let rec = RecState::from_tensors(&tensors)
-                .with_context(|| format!("{}: a recurrent-state tensor is missing", p.display()))?;
-            log::info!("resuming {} at step {}", cfg.out.display(), st.step);
-            (st.step, st.skipped_steps, st.wall_seconds, Some(rec))
-        }
-        None => {
-            if let Some(e) = &cfg.encoder {
-                let n = crate::encoder::load_into(e, &varmap, &dev)?;
-                log::info!("loaded {n} frame-encoder tensors from {}", e.display());
-            }
-            (0, 0, 0.0, None)
-        }
-    };
+        };
     let vars = opt.vars();
     let metrics_path = cfg.out.join("metrics.jsonl");
     let mut records: Vec<BcRecord> = crate::jsonl::read_records(&metrics_path)?;
@@ -350,35 +342,32 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
                 rec.val.cross_entropy,
                 100.0 * rec.val.agreement
             ));
-            let tmp = cfg.out.join("checkpoint.tmp");
-            if tmp.exists() {
-                std::fs::remove_dir_all(&tmp)?;
-            }
             let meta = CheckpointMeta {
                 format_version: checkpoint::FORMAT_VERSION,
                 model: cfg.model.clone(),
                 config: cfg.model_config.clone(),
                 step: done as u64,
             };
-            checkpoint::save(&tmp, &varmap, &meta)?;
-            cfg.env.save(&tmp)?;
-            opt.save(&tmp.join(OPTIMIZER))?;
-            let recurrent: std::collections::HashMap<String, Tensor> = state
-                .tensors()
-                .into_iter()
-                .map(|(k, v)| (k.to_string(), v))
-                .collect();
-            candle_core::safetensors::save(&recurrent, tmp.join(RECURRENT))?;
             let st = State {
                 step: done,
                 config: cfg.clone(),
                 skipped_steps: skipped,
                 wall_seconds: rec.wall_seconds,
             };
-            dataset::manifest::write_json_atomic(&tmp.join(STATE), &st)?;
             records.push(rec);
             crate::jsonl::write_records(&metrics_path, &records)?;
-            swap_in(&tmp, &ckpt)?;
+            checkpoint::save_stage(&ckpt, &st, |tmp| {
+                checkpoint::save(tmp, &varmap, &meta)?;
+                cfg.env.save(tmp)?;
+                opt.save(&tmp.join(OPTIMIZER))?;
+                let recurrent: std::collections::HashMap<String, Tensor> = state
+                    .tensors()
+                    .into_iter()
+                    .map(|(k, v)| (k.to_string(), v))
+                    .collect();
+                candle_core::safetensors::save(&recurrent, tmp.join(RECURRENT))?;
+                Ok(())
+            })?;
         }
     }
     bar.finish();

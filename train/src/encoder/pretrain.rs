@@ -14,7 +14,7 @@
 //! loss is their sum. Validation reports the same ratio per target.
 
 use super::{EncoderCard, FORMAT_VERSION};
-use crate::checkpoint::{find_whole, swap_in};
+use crate::checkpoint;
 use crate::models::encoders::VisualEncoder;
 use crate::nn::{self, linear, Linear};
 use crate::optim::Adam;
@@ -456,8 +456,6 @@ fn baseline_mse_on(batch: &Batch, base: &Baselines, t: Target) -> Result<f64> {
 
 const NET: &str = "net.safetensors";
 const OPTIMIZER: &str = "optimizer.safetensors";
-/// Written last into a checkpoint folder: its presence marks it whole.
-const STATE: &str = "state.json";
 
 #[derive(Serialize, Deserialize)]
 struct State {
@@ -466,6 +464,19 @@ struct State {
     baselines: Baselines,
     /// Training wall time up to `step`, over every session.
     wall_seconds: f64,
+}
+
+impl checkpoint::StageState for State {
+    type Config = EncoderPretrainConfig;
+    fn step(&self) -> usize {
+        self.step
+    }
+    fn config_with_steps(&self, steps: usize) -> EncoderPretrainConfig {
+        EncoderPretrainConfig {
+            steps,
+            ..self.config.clone()
+        }
+    }
 }
 
 /// Trains (resuming from `out/checkpoint` when it holds a run of the same
@@ -514,39 +525,19 @@ pub fn pretrain_encoder(
     let net = PretextNet::new(vb, cfg, &card)?;
     let mut opt = Adam::new(&varmap, cfg.lr)?;
     let ckpt = cfg.out.join("checkpoint");
-    let (start, base, wall0) = match find_whole(&ckpt, STATE) {
-        Some(dir) => {
-            let p = dir.join(STATE);
-            let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
-            let st: State = serde_json::from_slice(&bytes)
-                .with_context(|| format!("{}: not a pretraining state", p.display()))?;
-            let same = EncoderPretrainConfig {
-                steps: cfg.steps,
-                ..st.config.clone()
-            } == *cfg;
-            if !same {
-                bail!(
-                    "{}: the run was started with other settings; rerun with the same ones (only --steps may grow) or use a new --out",
-                    p.display()
-                );
+    let (start, base, wall0) =
+        match checkpoint::resume_stage::<State>(&ckpt, cfg, cfg.steps, "pretraining")? {
+            Some((dir, st)) => {
+                let w = dir.join(NET);
+                varmap
+                    .load(&w)
+                    .with_context(|| format!("loading {}", w.display()))?;
+                opt.load(&dir.join(OPTIMIZER))?;
+                log::info!("resuming {} at step {}", cfg.out.display(), st.step);
+                (st.step, st.baselines, st.wall_seconds)
             }
-            if cfg.steps < st.step {
-                bail!(
-                    "{}: the run is at step {} already; --steps must be at least that",
-                    p.display(),
-                    st.step
-                );
-            }
-            let w = dir.join(NET);
-            varmap
-                .load(&w)
-                .with_context(|| format!("loading {}", w.display()))?;
-            opt.load(&dir.join(OPTIMIZER))?;
-            log::info!("resuming {} at step {}", cfg.out.display(), st.step);
-            (st.step, st.baselines, st.wall_seconds)
-        }
-        None => (0, baselines(&train, cfg)?, 0.0),
-    };
+            None => (0, baselines(&train, cfg)?, 0.0),
+        };
     let vars = opt.vars();
     // Records past the checkpoint (a kill after logging) are dropped.
     let metrics_path = cfg.out.join("metrics.jsonl");
@@ -626,23 +617,18 @@ pub fn pretrain_encoder(
                 wall_seconds: wall0 + started.elapsed().as_secs_f64(),
             };
             recent.clear();
-            let tmp = cfg.out.join("checkpoint.tmp");
-            if tmp.exists() {
-                std::fs::remove_dir_all(&tmp)?;
-            }
-            std::fs::create_dir_all(&tmp)?;
-            varmap.save(tmp.join(NET))?;
-            opt.save(&tmp.join(OPTIMIZER))?;
             let st = State {
                 step: done,
                 config: cfg.clone(),
                 baselines: base.clone(),
                 wall_seconds: rec.wall_seconds,
             };
-            dataset::manifest::write_json_atomic(&tmp.join(STATE), &st)?;
             records.push(rec);
             crate::jsonl::write_records(&metrics_path, &records)?;
-            swap_in(&tmp, &ckpt)?;
+            checkpoint::save_stage(&ckpt, &st, |tmp| {
+                varmap.save(tmp.join(NET))?;
+                opt.save(&tmp.join(OPTIMIZER))
+            })?;
         }
     }
     bar.finish();
