@@ -21,12 +21,20 @@ pub struct BcArgs {
     /// Overrides the config's `seed`.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Training dataset with the oracle's actions (training houses and drifts).
-    #[arg(long)]
-    pub data: PathBuf,
+    /// Training dataset with the oracle's actions (training houses and
+    /// drifts); repeat to mix several (the oracle's episodes and DAgger
+    /// rounds', episode by episode in proportion to their sizes).
+    #[arg(long, required = true)]
+    pub data: Vec<PathBuf>,
     /// Validation dataset on the val houses.
     #[arg(long)]
     pub val: PathBuf,
+    /// Start from this checkpoint's weights (an earlier round's clone).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// With --init: continue its Adam moments too.
+    #[arg(long)]
+    pub init_optimizer: bool,
     /// Output folder: checkpoint/, metrics.jsonl, summary.json.
     #[arg(long)]
     pub out: PathBuf,
@@ -60,6 +68,8 @@ pub fn run(a: BcArgs) -> Result<()> {
         data: a.data,
         val: a.val,
         out: a.out.clone(),
+        init: a.init,
+        init_optimizer: a.init_optimizer,
         model: t.model.clone(),
         model_config: t.model_config()?,
         encoder: t.encoder.as_ref().map(|e| e.path.clone()),

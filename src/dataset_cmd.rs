@@ -1,9 +1,9 @@
 //! `aap dataset generate|merge|splits|inspect|validate`.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Subcommand;
 use dataset::config::DatasetConfig;
-use dataset::generate::{generate, merge, GenerateOptions};
+use dataset::generate::{generate_with_student, merge, GenerateOptions};
 use dataset::splits::{write_splits, SplitsConfig};
 use render::sim::TaskKind;
 use std::path::PathBuf;
@@ -32,6 +32,14 @@ pub enum DatasetCmd {
         shard_index: usize,
         #[arg(long, default_value_t = 1)]
         num_shards: usize,
+        /// DAgger: a policy checkpoint (e.g. `aap bc`'s) that acts in the
+        /// episodes; the oracle still labels every step.
+        #[arg(long)]
+        student: Option<PathBuf>,
+        /// With --student: the probability per step of the oracle's action
+        /// instead of the student's (DAgger's β).
+        #[arg(long)]
+        beta: Option<f32>,
     },
     /// Join the part manifests of workers into DIR[0]/manifest.json.
     Merge { dirs: Vec<PathBuf> },
@@ -77,6 +85,8 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
             scenes,
             shard_index,
             num_shards,
+            student,
+            beta,
         } => {
             let path = config.unwrap_or_else(|| crate::assets_dir().join("configs/dataset.toml"));
             let mut cfg = DatasetConfig::load(&path)?;
@@ -89,12 +99,29 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
             if !scenes.is_empty() {
                 cfg.scenes = scenes;
             }
+            if let Some(dir) = student {
+                cfg.behaviour.student = Some(dir);
+                cfg.behaviour.student_sha256 = None;
+            }
+            if let Some(b) = beta {
+                cfg.behaviour.beta = b;
+            }
+            cfg.validate()
+                .with_context(|| format!("{}: invalid dataset config", path.display()))?;
+            let mut student = train::bc::student::PolicyStudent::for_dataset(&mut cfg)?;
             let opts = GenerateOptions {
                 shard_index,
                 num_shards,
                 progress: true,
             };
-            let m = generate(&cfg, &out, &opts)?;
+            let m = generate_with_student(
+                &cfg,
+                &out,
+                &opts,
+                student
+                    .as_mut()
+                    .map(|s| s as &mut dyn dataset::behaviour::Student),
+            )?;
             println!(
                 "{} shards, {} episodes, {} rows, {:.1} MB -> {}",
                 m.shards.len(),

@@ -9,17 +9,17 @@ use common::{aap, fails, json, ok, s, tensors, ROOT};
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
-fn dataset(dir: &Path, name: &str, seed: u64, epsilon: f32) -> PathBuf {
-    common::dataset(
-        dir,
-        name,
-        &format!(
-            "seed = {seed}\nepisodes = 6\nepisodes_per_shard = 3\nmax_steps = 24\n\
-             scenes = [\"{ROOT}/assets/scenes/val\"]\n\
-             [camera]\nwidth = 40\nheight = 40\n\
-             [behaviour]\nepsilon = {epsilon}\nprobe_prob = 0.0\nprobe_all_at_start = false\n"
-        ),
+fn dataset_toml(seed: u64, epsilon: f32) -> String {
+    format!(
+        "seed = {seed}\nepisodes = 6\nepisodes_per_shard = 3\nmax_steps = 24\n\
+         scenes = [\"{ROOT}/assets/scenes/val\"]\n\
+         [camera]\nwidth = 40\nheight = 40\n\
+         [behaviour]\nepsilon = {epsilon}\nprobe_prob = 0.0\nprobe_all_at_start = false\n"
     )
+}
+
+fn dataset(dir: &Path, name: &str, seed: u64, epsilon: f32) -> PathBuf {
+    common::dataset(dir, name, &dataset_toml(seed, epsilon))
 }
 
 /// A small AAP on 40×40 frames (the config `aap train` continues with).
@@ -30,16 +30,28 @@ fn train_config(dir: &Path) -> PathBuf {
 }
 
 fn bc(cfg: &Path, data: &Path, val: &Path, out: &Path, steps: &str, lr: &str) -> Output {
-    aap(&[
-        "bc",
-        "--config",
-        &s(cfg),
-        "--data",
-        &s(data),
+    bc_with(cfg, &[data], val, out, steps, lr, &[])
+}
+
+fn bc_with(
+    cfg: &Path,
+    data: &[&Path],
+    val: &Path,
+    out: &Path,
+    steps: &str,
+    lr: &str,
+    more: &[&str],
+) -> Output {
+    let data: Vec<String> = data.iter().flat_map(|d| ["--data".into(), s(d)]).collect();
+    let (cfg, val, out) = (s(cfg), s(val), s(out));
+    let mut args: Vec<&str> = vec!["bc", "--config", &cfg];
+    args.extend(data.iter().map(String::as_str));
+    args.extend_from_slice(more);
+    args.extend_from_slice(&[
         "--val",
-        &s(val),
+        &val,
         "--out",
-        &s(out),
+        &out,
         "--steps",
         steps,
         "--eval-every",
@@ -52,7 +64,8 @@ fn bc(cfg: &Path, data: &Path, val: &Path, out: &Path, steps: &str, lr: &str) ->
         "2",
         "--lr",
         lr,
-    ])
+    ]);
+    aap(&args)
 }
 
 fn inspect(dir: &Path) -> serde_json::Value {
@@ -186,4 +199,113 @@ fn behaviour_cloning_learns_the_oracle_resumes_and_hands_over_to_ppo() {
         &s(&d.join("particle")),
     ]);
     assert!(e.contains("visual models"), "{e}");
+}
+
+fn shard_checksums(dir: &Path) -> Vec<String> {
+    json(&dir.join("manifest.json"))["shards"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["sha256"].as_str().unwrap().to_string())
+        .collect()
+}
+
+#[test]
+fn a_dagger_round_records_the_students_states_with_the_oracles_labels() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let train = dataset(d, "data", 1, 0.3);
+    let cfg = train_config(d);
+    let clone = d.join("clone");
+    let o = bc(&cfg, &train, &train, &clone, "5", "1e-3");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let student = clone.join("checkpoint");
+    let st = s(&student);
+
+    // β = 0, no random actions: the student alone acts, the oracle labels.
+    let round = |name: &str, beta: &str| {
+        common::dataset_with(
+            d,
+            name,
+            &dataset_toml(7, 0.0),
+            &["--student", &st, "--beta", beta],
+        )
+    };
+    let r1 = round("round1", "0");
+    let agree = inspect(&r1)["oracle_agreement"].as_f64().unwrap();
+    assert!(agree < 0.9, "a 5-step clone agrees with the oracle {agree}");
+    let m = json(&r1.join("manifest.json"));
+    let b = &m["config"]["behaviour"];
+    assert_eq!(b["student"].as_str().unwrap(), st);
+    let sha = dataset::manifest::sha256_file(&student.join("model.safetensors")).unwrap();
+    assert_eq!(b["student_sha256"].as_str().unwrap(), sha);
+    // Deterministic: the same student and config give the same bytes.
+    assert_eq!(shard_checksums(&r1), shard_checksums(&round("again", "0")));
+    // β = 1: the oracle always overrides the student.
+    assert_eq!(inspect(&round("oracle", "1"))["oracle_agreement"], 1.0);
+
+    // A student for other frames, or a config naming other weights: refused.
+    let big = d.join("big.toml");
+    std::fs::write(
+        &big,
+        dataset_toml(7, 0.0).replace("width = 40", "width = 64"),
+    )
+    .unwrap();
+    let e = fails(&[
+        "dataset",
+        "generate",
+        "--config",
+        &s(&big),
+        "--out",
+        &s(&d.join("big")),
+        "--student",
+        &st,
+    ]);
+    assert!(e.contains("40x40") && e.contains("64x40"), "{e}");
+    let named = d.join("named.toml");
+    std::fs::write(
+        &named,
+        format!(
+            "{}student = \"{st}\"\nstudent_sha256 = \"{}\"\n",
+            dataset_toml(7, 0.0),
+            "0".repeat(64)
+        ),
+    )
+    .unwrap();
+    let e = fails(&[
+        "dataset",
+        "generate",
+        "--config",
+        &s(&named),
+        "--out",
+        &s(&d.join("named")),
+    ]);
+    assert!(e.contains("student_sha256"), "{e}");
+
+    // The next clone trains on both, starting from the last one.
+    let (one, two) = (d.join("one"), d.join("two"));
+    let init = ["--init", st.as_str(), "--init-optimizer"];
+    for (out, data) in [(&one, vec![train.as_path()]), (&two, vec![&train, &r1])] {
+        // 10 steps of 4 slots × 6: about a dozen episodes drawn.
+        let o = bc_with(&cfg, &data, &train, out, "10", "1e-3", &init);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let (w1, w2) = (
+        tensors(&one.join("checkpoint/model.safetensors")),
+        tensors(&two.join("checkpoint/model.safetensors")),
+    );
+    assert!(
+        w1.iter().any(|(k, v)| w2[k] != *v),
+        "the round's data changed nothing"
+    );
+    let e = bc_with(
+        &cfg,
+        &[&train],
+        &train,
+        &d.join("x"),
+        "4",
+        "1e-3",
+        &["--init-optimizer"],
+    );
+    assert!(String::from_utf8_lossy(&e.stderr).contains("--init-optimizer needs --init"));
 }

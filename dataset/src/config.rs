@@ -22,6 +22,18 @@ pub struct BehaviourConfig {
     pub probe_len: usize,
     /// Try every non-End action once (in random order) at the start of each episode.
     pub probe_all_at_start: bool,
+    /// DAgger: a policy checkpoint whose own actions the episodes follow
+    /// (where no probe or ε-random action is taken); the oracle still labels
+    /// every step. Set by `aap dataset generate --student`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub student: Option<PathBuf>,
+    /// SHA-256 of the student's weights (`model.safetensors`), so the
+    /// manifest says exactly which policy acted.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub student_sha256: Option<String>,
+    /// With a student: the probability, per step, of the oracle's action
+    /// instead of the student's (DAgger's β; 0 = the student alone).
+    pub beta: f32,
 }
 
 impl Default for BehaviourConfig {
@@ -31,6 +43,9 @@ impl Default for BehaviourConfig {
             probe_prob: 0.03,
             probe_len: 3,
             probe_all_at_start: true,
+            student: None,
+            student_sha256: None,
+            beta: 0.0,
         }
     }
 }
@@ -130,10 +145,14 @@ impl DatasetConfig {
         for (name, p) in [
             ("behaviour.epsilon", b.epsilon),
             ("behaviour.probe_prob", b.probe_prob),
+            ("behaviour.beta", b.beta),
         ] {
             if !(0.0..=1.0).contains(&p) {
                 bail!("{name} must be in [0, 1], got {p}");
             }
+        }
+        if b.student.is_none() && b.student_sha256.is_some() {
+            bail!("behaviour.student_sha256 is set but behaviour.student names no checkpoint");
         }
         self.camera
             .validate()
@@ -161,5 +180,37 @@ impl DatasetConfig {
 
     pub fn num_shards(&self) -> usize {
         self.episodes.div_ceil(self.episodes_per_shard)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_shipped_dataset_config_is_valid() {
+        let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/configs"));
+        let mut n = 0;
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            if name.starts_with("dataset") && name.ends_with(".toml") {
+                let cfg = DatasetConfig::load(&p).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+                // A shipped config names no student: `--student` gives one per round.
+                assert!(cfg.behaviour.student.is_none(), "{name}");
+                n += 1;
+            }
+        }
+        assert!(n >= 6, "only {n} dataset configs found");
+    }
+
+    #[test]
+    fn a_checksum_without_a_student_and_beta_outside_0_1_are_refused() {
+        let mut c = DatasetConfig::default();
+        c.behaviour.student_sha256 = Some("ab".into());
+        assert!(format!("{:#}", c.validate().unwrap_err()).contains("student_sha256"));
+        let mut c = DatasetConfig::default();
+        c.behaviour.beta = f32::NAN;
+        assert!(format!("{:#}", c.validate().unwrap_err()).contains("behaviour.beta"));
     }
 }

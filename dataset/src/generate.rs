@@ -8,21 +8,20 @@
 //! between machines. Rendering and simulation run on one thread; PNG
 //! encoding and writing run on the others.
 
-use crate::config::{BehaviourConfig, DatasetConfig};
+use crate::behaviour::{Behaviour, Student};
+use crate::config::DatasetConfig;
 use crate::manifest::{
     read_manifest_file, sha256_file, write_json_atomic, Manifest, ShardInfo, MANIFEST,
 };
 use crate::schema::{FrameEncoding, StepRow};
 use crate::writer::{shard_name, ShardWriter};
 use anyhow::{bail, Context, Result};
-use rand::{Rng, SeedableRng};
 use render::envs::nav::{NavObs, VecNavEnv};
 use render::gpu::Gpu;
 use render::sim::{EpisodeSpec, TaskKind, END};
-use render::tasks::oracle::oracle_action;
 use render::tasks::sampler::{sample_episodes, SamplerConfig};
-use render::tasks::{NavSim, SceneCache, TaskConfig};
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use render::tasks::{SceneCache, TaskConfig};
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -84,7 +83,30 @@ pub fn plan_episodes(
 
 /// Generates (or completes) this worker's shards in `out`.
 pub fn generate(cfg: &DatasetConfig, out: &Path, opts: &GenerateOptions) -> Result<Manifest> {
+    generate_with_student(cfg, out, opts, None)
+}
+
+/// `generate`, the episodes acted by `student` (DAgger) when the config's
+/// `behaviour.student` names one; the caller builds it from that checkpoint.
+pub fn generate_with_student(
+    cfg: &DatasetConfig,
+    out: &Path,
+    opts: &GenerateOptions,
+    mut student: Option<&mut dyn Student>,
+) -> Result<Manifest> {
     cfg.validate()?;
+    if cfg.behaviour.student.is_some() != student.is_some() {
+        bail!(
+            "behaviour.student {}: the student policy must be given exactly when the config names one",
+            match &cfg.behaviour.student {
+                Some(p) => format!("is {}", p.display()),
+                None => "is not set".into(),
+            }
+        );
+    }
+    if cfg.behaviour.student.is_some() && cfg.behaviour.student_sha256.is_none() {
+        bail!("behaviour.student_sha256 is missing: the manifest must say which weights acted");
+    }
     if opts.num_shards == 0 || opts.shard_index >= opts.num_shards {
         bail!(
             "--shard-index {} must be below --num-shards {}",
@@ -121,7 +143,14 @@ pub fn generate(cfg: &DatasetConfig, out: &Path, opts: &GenerateOptions) -> Resu
         for &k in &todo {
             let lo = k * cfg.episodes_per_shard;
             let hi = ((k + 1) * cfg.episodes_per_shard).min(specs.len());
-            let info = generate_shard(&sim, out, k, specs[lo..hi].to_vec(), &bars)?;
+            let info = generate_shard(
+                &sim,
+                out,
+                k,
+                specs[lo..hi].to_vec(),
+                student.as_mut().map(|s| &mut **s as &mut dyn Student),
+                &bars,
+            )?;
             write_json_atomic(&out.join(sidecar_name(k)), &info)?;
             done.push(info);
         }
@@ -161,52 +190,6 @@ fn complete_shard(out: &Path, k: usize) -> Result<Option<ShardInfo>> {
     Ok(None)
 }
 
-/// Per-episode behaviour: the expert, ε-random actions and probing bursts.
-struct Behaviour {
-    rng: rand_chacha::ChaCha8Rng,
-    probe: VecDeque<usize>,
-}
-
-impl Behaviour {
-    fn new(cfg: &DatasetConfig, episode: u64) -> Behaviour {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
-            cfg.seed ^ episode.wrapping_mul(0x9E37_79B9_7F4A_7C15),
-        );
-        let mut probe = VecDeque::new();
-        if cfg.behaviour.probe_all_at_start {
-            let mut all: Vec<usize> = (0..END).collect();
-            for i in (1..all.len()).rev() {
-                all.swap(i, rng.random_range(0..=i));
-            }
-            probe.extend(all);
-        }
-        Behaviour { rng, probe }
-    }
-
-    /// The action to take and the oracle's action (the label), in that order.
-    fn act(&mut self, b: &BehaviourConfig, sim: &NavSim) -> (usize, usize) {
-        // The oracle is a pure function of the state: asking it every step
-        // leaves the behaviour's random stream (and old datasets' actions) as they were.
-        let oracle = oracle_action(sim);
-        (self.choose(b, oracle), oracle)
-    }
-
-    fn choose(&mut self, b: &BehaviourConfig, oracle: usize) -> usize {
-        if self.probe.is_empty() && self.rng.random::<f32>() < b.probe_prob {
-            for _ in 0..b.probe_len {
-                self.probe.push_back(self.rng.random_range(0..END));
-            }
-        }
-        if let Some(a) = self.probe.pop_front() {
-            return a;
-        }
-        if self.rng.random::<f32>() < b.epsilon {
-            return self.rng.random_range(0..END);
-        }
-        oracle
-    }
-}
-
 /// A step before its frames are encoded.
 struct RawStep {
     row: StepRow,
@@ -227,6 +210,7 @@ fn generate_shard(
     out: &Path,
     k: usize,
     specs: Vec<EpisodeSpec>,
+    student: Option<&mut dyn Student>,
     bars: &Bars,
 ) -> Result<ShardInfo> {
     let cfg = sim.cfg;
@@ -254,7 +238,7 @@ fn generate_shard(
         }
         writer.finish()
     });
-    let produced = run_episodes(sim, specs, &tx, bars);
+    let produced = run_episodes(sim, specs, student, &tx, bars);
     drop(tx);
     let info = writer_thread
         .join()
@@ -306,6 +290,7 @@ fn png_depth(w: u32, h: u32, mm: Vec<u16>) -> Result<Vec<u8>> {
 fn run_episodes(
     sim: &Sim,
     specs: Vec<EpisodeSpec>,
+    mut student: Option<&mut dyn Student>,
     tx: &crossbeam_channel::Sender<Vec<RawStep>>,
     bars: &Bars,
 ) -> Result<()> {
@@ -323,21 +308,44 @@ fn run_episodes(
     let mut obs: Vec<Option<NavObs>> = env.reset()?;
     let mut behaviour: HashMap<u64, Behaviour> = HashMap::new();
     let mut episodes: HashMap<u64, Vec<RawStep>> = HashMap::new();
+    // The episode each slot's student state belongs to (every shard starts fresh).
+    let mut slot_episode: Vec<Option<u64>> = vec![None; n];
+    if let Some(s) = student.as_deref_mut() {
+        s.begin(n)?;
+    }
     loop {
         let mut actions = vec![END; n];
         let mut oracle = vec![END; n];
         let mut before = Vec::with_capacity(n);
+        let logits = match student.as_deref_mut() {
+            Some(s) => {
+                for (k, sim) in env.sims().enumerate() {
+                    let id = sim.map(|sim| sim.spec.id);
+                    if id.is_some() && slot_episode[k] != id {
+                        s.begin_episode(k)?;
+                    }
+                    slot_episode[k] = id;
+                }
+                let seen: Vec<Option<&NavObs>> = obs.iter().map(Option::as_ref).collect();
+                Some(s.logits(&seen)?)
+            }
+            None => None,
+        };
         for (k, sim) in env.sims().enumerate() {
             before.push(sim.map(|s| (s.spec.clone(), s.pose, s.steps())));
             if let Some(s) = sim {
                 let b = behaviour
                     .entry(s.spec.id)
                     .or_insert_with(|| Behaviour::new(cfg, s.spec.id));
-                (actions[k], oracle[k]) = b.act(&cfg.behaviour, s);
+                let own = logits.as_ref().map(|l| l[k].as_slice());
+                (actions[k], oracle[k]) = b.act(&cfg.behaviour, s, own)?;
             }
         }
         if before.iter().all(Option::is_none) {
             return Ok(());
+        }
+        if let Some(s) = student.as_deref_mut() {
+            s.record(&actions)?;
         }
         let steps = env.step(&actions)?;
         for (k, step) in steps.into_iter().enumerate() {

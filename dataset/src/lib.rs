@@ -3,6 +3,7 @@
 //! JSON manifest), the split files evaluation replays, and readers for the
 //! trainer. Depends on `render` only.
 
+pub mod behaviour;
 pub mod bench;
 pub mod config;
 pub mod generate;

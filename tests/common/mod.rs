@@ -70,16 +70,18 @@ pub fn tiny_visual_train_config(seed: u64, extra: &str) -> String {
 
 /// Generates a dataset from a config written as `toml` into `dir/NAME.toml`.
 pub fn dataset(dir: &Path, name: &str, toml: &str) -> std::path::PathBuf {
+    dataset_with(dir, name, toml, &[])
+}
+
+/// `dataset` with more `aap dataset generate` arguments (e.g. `--student`).
+#[allow(dead_code)]
+pub fn dataset_with(dir: &Path, name: &str, toml: &str, args: &[&str]) -> std::path::PathBuf {
     let cfg = dir.join(format!("{name}.toml"));
     std::fs::write(&cfg, toml).unwrap();
     let out = dir.join(name);
-    ok(&[
-        "dataset",
-        "generate",
-        "--config",
-        &s(&cfg),
-        "--out",
-        &s(&out),
-    ]);
+    let (cfg, out_s) = (s(&cfg), s(&out));
+    let mut all = vec!["dataset", "generate", "--config", &cfg, "--out", &out_s];
+    all.extend_from_slice(args);
+    ok(&all);
     out
 }

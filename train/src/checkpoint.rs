@@ -194,3 +194,32 @@ pub fn load_policy(dir: &Path, dev: &candle_core::Device) -> Result<LoadedPolicy
         varmap,
     })
 }
+
+/// Loads every parameter of `dir`'s weights whose name and shape match a
+/// variable of `varmap`; fails if none does.
+pub fn load_matching(
+    dir: &Path,
+    varmap: &candle_nn::VarMap,
+    dev: &candle_core::Device,
+) -> Result<usize> {
+    let (weights, _) = crate::checkpoint::paths(dir);
+    let saved = candle_core::safetensors::load(&weights, dev)
+        .with_context(|| format!("--init: loading {}", weights.display()))?;
+    let data = varmap.data().lock().unwrap();
+    let mut n = 0;
+    for (name, var) in data.iter() {
+        if let Some(t) = saved.get(name) {
+            if t.dims() == var.dims() {
+                var.set(t)?;
+                n += 1;
+            }
+        }
+    }
+    if n == 0 {
+        bail!(
+            "--init {}: no parameter matches this model by name and shape",
+            weights.display()
+        );
+    }
+    Ok(n)
+}

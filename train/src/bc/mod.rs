@@ -29,19 +29,28 @@ use candle_core::{Device, Tensor};
 use dataset::reader::DatasetReader;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
-use stream::{EpisodeStream, Slots};
+use stream::{MixedStream, Slots};
 
 mod batch;
 mod stream;
+pub mod student;
 
 /// Every setting of a run; a resume must match it (but `steps` may grow).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BcConfig {
-    /// Training dataset (training houses and drifts, with `oracle_action`).
-    pub data: PathBuf,
+    /// Training datasets (training houses and drifts, with
+    /// `oracle_action`): the oracle's own episodes and DAgger rounds', mixed
+    /// episode by episode in proportion to their sizes.
+    pub data: Vec<PathBuf>,
     /// Validation dataset (val houses).
     pub val: PathBuf,
     pub out: PathBuf,
+    /// A checkpoint whose weights start the run (an earlier round's clone),
+    /// instead of the seed's initialisation; the frame encoder is loaded
+    /// after it all the same.
+    pub init: Option<PathBuf>,
+    /// With `init`: continue its Adam moments too.
+    pub init_optimizer: bool,
     /// The model (`models::MODEL_NAMES`) and its sizes.
     pub model: String,
     pub model_config: ModelConfig,
@@ -109,6 +118,12 @@ impl BcConfig {
         if !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma)) {
             bail!("gamma must be in [0, 1], got {}", self.gamma);
         }
+        if self.data.is_empty() {
+            bail!("aap bc needs at least one training dataset (--data)");
+        }
+        if self.init_optimizer && self.init.is_none() {
+            bail!("--init-optimizer needs --init (the run whose optimiser to continue)");
+        }
         if !matches!(self.model_config.input, InputKind::Visual { .. }) {
             bail!("aap bc trains visual models (datasets hold frames); this model reads state vectors");
         }
@@ -159,7 +174,7 @@ fn evaluate(
     frame: (usize, usize),
     dev: &Device,
 ) -> Result<BcScore> {
-    let mut stream = EpisodeStream::new(val, 12345, cfg.gamma as f32)?;
+    let mut stream = MixedStream::new(std::slice::from_ref(val), 12345, cfg.gamma as f32)?;
     let mut slots = Slots::new(cfg.batch);
     let mut state = policy.initial_state(cfg.batch)?;
     let (mut ce, mut vmse, mut agree) = (0f64, 0f64, 0usize);
@@ -217,12 +232,16 @@ impl checkpoint::StageState for State {
 pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
     cfg.validate()?;
     let dev = Device::Cpu;
-    let train = DatasetReader::open(&cfg.data)?;
+    let train = cfg
+        .data
+        .iter()
+        .map(|d| DatasetReader::open(d))
+        .collect::<Result<Vec<_>>>()?;
     let val = DatasetReader::open(&cfg.val)?;
     let InputKind::Visual { width, height } = cfg.model_config.input else {
         unreachable!("validated");
     };
-    for r in [&train, &val] {
+    for r in train.iter().chain([&val]) {
         let f = r.frames();
         if (f.width as usize, f.height as usize) != (width, height) {
             bail!(
@@ -255,6 +274,19 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
                 (st.step, st.skipped_steps, st.wall_seconds, Some(rec))
             }
             None => {
+                if let Some(init) = &cfg.init {
+                    let n = checkpoint::load_matching(init, &varmap, &dev)?;
+                    log::info!("initialised {n} parameters from {}", init.display());
+                    if cfg.init_optimizer {
+                        let p = init.join(OPTIMIZER);
+                        opt.load(&p).with_context(|| {
+                            format!(
+                                "--init-optimizer: loading {} (a run of the same model)",
+                                p.display()
+                            )
+                        })?;
+                    }
+                }
                 if let Some(e) = &cfg.encoder {
                     let n = crate::encoder::load_into(e, &varmap, &dev)?;
                     log::info!("loaded {n} frame-encoder tensors from {}", e.display());
@@ -285,7 +317,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
     // the data of the segments it trained on (without the model) and goes on
     // from the recurrent state it saved.
     let frame = (width, height);
-    let mut stream = EpisodeStream::new(&train, cfg.seed, cfg.gamma as f32)?;
+    let mut stream = MixedStream::new(&train, cfg.seed, cfg.gamma as f32)?;
     let mut slots = Slots::new(cfg.batch);
     for _ in 0..start {
         slots.segment(&mut stream, cfg.segment)?;

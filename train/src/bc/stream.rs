@@ -123,6 +123,63 @@ impl<'a> EpisodeStream<'a> {
     }
 }
 
+/// The episodes of several datasets (the oracle's and DAgger rounds'),
+/// mixed by a `Mixer`, so the mix replays the same on a resume. One
+/// dataset is its `EpisodeStream` as it is.
+pub(super) struct MixedStream<'a> {
+    streams: Vec<EpisodeStream<'a>>,
+    mixer: Option<Mixer>,
+}
+
+impl<'a> MixedStream<'a> {
+    pub fn new(readers: &'a [DatasetReader], seed: u64, gamma: f32) -> Result<Self> {
+        let streams = readers
+            .iter()
+            .enumerate()
+            .map(|(i, r)| EpisodeStream::new(r, seed.wrapping_add(i as u64), gamma))
+            .collect::<Result<Vec<_>>>()?;
+        let mixer = if readers.len() > 1 {
+            let sizes: Vec<u64> = readers
+                .iter()
+                .map(|r| r.manifest().total_episodes)
+                .collect();
+            Some(Mixer::new(&sizes, seed)?)
+        } else {
+            None
+        };
+        Ok(MixedStream { streams, mixer })
+    }
+
+    pub fn next_episode(&mut self) -> Result<Vec<Step>> {
+        let i = self.mixer.as_mut().map_or(0, Mixer::next);
+        self.streams[i].next_episode()
+    }
+}
+
+/// Which dataset the next episode comes from: dataset i with probability
+/// proportional to its episode count, drawn by a seeded generator.
+pub(super) struct Mixer {
+    weights: rand::distr::weighted::WeightedIndex<u64>,
+    rng: rand_chacha::ChaCha8Rng,
+}
+
+impl Mixer {
+    pub fn new(sizes: &[u64], seed: u64) -> Result<Mixer> {
+        use rand::SeedableRng;
+        Ok(Mixer {
+            weights: rand::distr::weighted::WeightedIndex::new(sizes).map_err(|e| {
+                anyhow::anyhow!("the training datasets hold no episode to mix ({e})")
+            })?,
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6D69_7865),
+        })
+    }
+
+    pub fn next(&mut self) -> usize {
+        use rand::distr::Distribution;
+        self.weights.sample(&mut self.rng)
+    }
+}
+
 /// B slots of episodes being played back.
 pub(super) struct Slots {
     queues: Vec<VecDeque<Step>>,
@@ -151,7 +208,7 @@ impl Slots {
 
     /// The next `l` steps of every slot; a slot whose episode ends takes
     /// the stream's next one.
-    pub fn segment(&mut self, stream: &mut EpisodeStream, l: usize) -> Result<Segment> {
+    pub fn segment(&mut self, stream: &mut MixedStream, l: usize) -> Result<Segment> {
         let b = self.queues.len();
         let mut seg = Segment {
             steps: Vec::with_capacity(l * b),
@@ -177,5 +234,22 @@ impl Slots {
             }
         }
         Ok(seg)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Mixer;
+
+    #[test]
+    fn the_mix_follows_the_datasets_sizes_and_replays_from_its_seed() {
+        let mut m = Mixer::new(&[300, 100, 0], 9).unwrap();
+        let picks: Vec<usize> = (0..4000).map(|_| m.next()).collect();
+        let share = picks.iter().filter(|&&i| i == 1).count() as f64 / 4000.0;
+        assert!((share - 0.25).abs() < 0.03, "{share}");
+        assert!(!picks.contains(&2), "an empty dataset was drawn");
+        let mut again = Mixer::new(&[300, 100, 0], 9).unwrap();
+        assert!(picks.iter().all(|&p| p == again.next()));
+        assert!(Mixer::new(&[0, 0], 9).is_err());
     }
 }

@@ -21,7 +21,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 pub struct TrainOptions {
     pub out: PathBuf,
@@ -113,7 +113,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         ),
         (None, _) => {
             if let Some(init) = &opts.init {
-                let n = load_matching(init, &varmap, &dev)?;
+                let n = crate::checkpoint::load_matching(init, &varmap, &dev)?;
                 log::info!("initialised {n} parameters from {}", init.display());
             }
             // The pretrained CNN last, so it is the card's whatever --init held.
@@ -461,31 +461,6 @@ pub fn minibatch_loss(
 
 fn pick_u32(v: &[u32], rows: &[u32]) -> Vec<u32> {
     rows.iter().map(|&r| v[r as usize]).collect()
-}
-
-/// Loads every parameter of `dir`'s weights whose name and shape match a
-/// variable of `varmap`; fails if none does.
-fn load_matching(dir: &Path, varmap: &candle_nn::VarMap, dev: &Device) -> Result<usize> {
-    let (weights, _) = crate::checkpoint::paths(dir);
-    let saved = candle_core::safetensors::load(&weights, dev)
-        .with_context(|| format!("--init: loading {}", weights.display()))?;
-    let data = varmap.data().lock().unwrap();
-    let mut n = 0;
-    for (name, var) in data.iter() {
-        if let Some(t) = saved.get(name) {
-            if t.dims() == var.dims() {
-                var.set(t)?;
-                n += 1;
-            }
-        }
-    }
-    if n == 0 {
-        bail!(
-            "--init {}: no parameter matches this model by name and shape",
-            weights.display()
-        );
-    }
-    Ok(n)
 }
 
 /// Whether the update that brought the run to `env_steps` passed a multiple
