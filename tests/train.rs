@@ -434,3 +434,27 @@ fn a_nan_loss_stops_the_run_naming_the_loss_and_keeps_the_last_checkpoint() {
             .unwrap();
     assert_eq!(state["update"], 1, "the checkpoint of update 1 is kept");
 }
+
+#[test]
+fn non_finite_steps_are_skipped_and_ten_in_a_row_stop_the_run() {
+    // A learning rate of 1e30 blows the weights up within an update.
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "model = \"aap\"\nseed = 3\ntotal_steps = 4096\ncheckpoint_every = 1\n\
+         [env]\nfamily = \"particle\"\ntask = \"object_push\"\n\
+         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 2\nminibatches = 2\nlr = 1e30\nanneal_lr = false\n\
+         [model_config]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\n",
+    )
+    .unwrap();
+    let out = train(&cfg, &dir.path().join("run"), &[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("step skipped"), "{err}");
+    assert!(
+        err.contains("10 non-finite steps in a row, the last at update"),
+        "{err}"
+    );
+    assert!(err.contains("last good checkpoint"), "{err}");
+}

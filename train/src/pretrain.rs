@@ -361,6 +361,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
         opt.load(&ckpt.join(OPTIMIZER))?;
     }
     let vars = opt.vars();
+    let mut guard = nn::SkipNonFinite::default();
     let base = baselines(&train, cfg, cfg.model.num_actions)?;
     let bar = if progress {
         indicatif::ProgressBar::new(cfg.steps as u64)
@@ -420,16 +421,17 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
         let batch = to_batch(&w, &dev)?;
         let (loss, _) = forward_pass(&model, &batch, &dev)?;
         let value = loss.to_scalar::<f32>()? as f64;
-        if !value.is_finite() {
-            bail!(
-                "forward loss is {value} at step {step}; the last good checkpoint is {}",
-                ckpt.display()
-            );
-        }
         let mut grads = loss.backward()?;
-        nn::clip_grad_norm(&mut grads, &vars, cfg.grad_clip)?;
-        opt.step(&grads)?;
-        recent.push(value);
+        let norm = nn::clip_grad_norm(&mut grads, &vars, cfg.grad_clip)?;
+        let take = guard.check(
+            &format!("step {}", step + 1),
+            &[("forward loss", value), ("gradient norm", norm)],
+            || format!("the last good checkpoint is {}", ckpt.display()),
+        )?;
+        if take {
+            opt.step(&grads)?;
+            recent.push(value);
+        }
         bar.inc(1);
         bar.set_message(format!("loss {value:.4}"));
         let done = step + 1;

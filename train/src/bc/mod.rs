@@ -201,8 +201,6 @@ fn evaluate(
 const OPTIMIZER: &str = "optimizer.safetensors";
 /// The slots' recurrent state after the last segment trained.
 const RECURRENT: &str = "recurrent.safetensors";
-/// Non-finite gradients in a row that stop the run.
-const MAX_SKIPPED_IN_A_ROW: usize = 10;
 
 #[derive(Serialize, Deserialize)]
 struct State {
@@ -259,7 +257,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
         models::trains(policy.as_ref(), &cfg.model_config, n)
     })?;
     let ckpt = cfg.out.join("checkpoint");
-    let (start, mut skipped, wall0, saved_state) =
+    let (start, skipped, wall0, saved_state) =
         match checkpoint::resume_stage::<State>(&ckpt, cfg, cfg.steps, "behaviour-cloning")? {
             Some((dir, st)) => {
                 checkpoint::load_weights(&dir, &mut varmap)?;
@@ -326,7 +324,8 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
         Some(s) => s,
         None => policy.initial_state(cfg.batch)?,
     };
-    let (mut recent, mut in_a_row) = (Vec::new(), 0usize);
+    let mut recent = Vec::new();
+    let mut guard = crate::nn::SkipNonFinite::resumed(skipped);
     for step in start..cfg.steps {
         let batch = to_batch(
             policy.as_ref(),
@@ -341,20 +340,14 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
         // The next segment starts where this one ended, under the weights
         // that acted in it (as a rollout's next state).
         let next_state = advance(policy.as_ref(), &batch, &state)?;
-        if value.is_finite() && norm.is_finite() {
+        let take = guard.check(
+            &format!("step {}", step + 1),
+            &[("loss", value), ("gradient norm", norm)],
+            || format!("the last good checkpoint is in {}", ckpt.display()),
+        )?;
+        if take {
             opt.step(&grads)?;
             recent.push(value);
-            in_a_row = 0;
-        } else {
-            skipped += 1;
-            in_a_row += 1;
-            log::warn!("step {step}: loss {value}, gradient norm {norm}: step skipped");
-            if in_a_row >= MAX_SKIPPED_IN_A_ROW {
-                bail!(
-                    "{in_a_row} non-finite steps in a row, the last at step {step}; the last good checkpoint is in {}",
-                    ckpt.display()
-                );
-            }
         }
         state = next_state;
         bar.inc(1);
@@ -365,7 +358,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
                 step: done,
                 train_loss: recent.iter().sum::<f64>() / recent.len().max(1) as f64,
                 val: evaluate(policy.as_ref(), &val, cfg, frame, &dev)?,
-                skipped_steps: skipped,
+                skipped_steps: guard.skipped,
                 wall_seconds: wall0 + started.elapsed().as_secs_f64(),
             };
             recent.clear();
@@ -383,7 +376,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
             let st = State {
                 step: done,
                 config: cfg.clone(),
-                skipped_steps: skipped,
+                skipped_steps: guard.skipped,
                 wall_seconds: rec.wall_seconds,
             };
             records.push(rec);

@@ -539,6 +539,7 @@ pub fn pretrain_encoder(
             None => (0, baselines(&train, cfg)?, 0.0),
         };
     let vars = opt.vars();
+    let mut guard = nn::SkipNonFinite::default();
     // Records past the checkpoint (a kill after logging) are dropped.
     let metrics_path = cfg.out.join("metrics.jsonl");
     let mut records: Vec<EvalRecord> = crate::jsonl::read_records(&metrics_path)?;
@@ -596,16 +597,17 @@ pub fn pretrain_encoder(
         }
         let loss = loss.context("no target gave a loss")?;
         let value = loss.to_scalar::<f32>()? as f64;
-        if !value.is_finite() {
-            bail!(
-                "the loss is {value} at step {step}; the last good checkpoint is in {}",
-                ckpt.display()
-            );
-        }
         let mut grads = loss.backward()?;
-        nn::clip_grad_norm(&mut grads, &vars, cfg.grad_clip)?;
-        opt.step(&grads)?;
-        recent.push(value);
+        let norm = nn::clip_grad_norm(&mut grads, &vars, cfg.grad_clip)?;
+        let take = guard.check(
+            &format!("step {}", step + 1),
+            &[("loss", value), ("gradient norm", norm)],
+            || format!("the last good checkpoint is in {}", ckpt.display()),
+        )?;
+        if take {
+            opt.step(&grads)?;
+            recent.push(value);
+        }
         bar.inc(1);
         bar.set_message(format!("loss {value:.3}"));
         let done = step + 1;

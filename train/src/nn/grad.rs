@@ -65,6 +65,56 @@ pub fn grads_all_nonzero(grads: &GradStore, varmap: &VarMap) -> Vec<String> {
 
 /// Test helper: compare the analytic gradient of a scalar `loss` w.r.t. `var` against
 /// central finite differences (f64 vars). Returns the worst `|a-n| / (1 + |n|)`.
+/// Optimiser steps whose loss or gradient norm is not finite are skipped
+/// (and logged) instead of poisoning Adam's moments; `MAX_IN_A_ROW` in a
+/// row stop the run, naming the step. One guard per run, shared by every
+/// training stage.
+#[derive(Clone, Debug, Default)]
+pub struct SkipNonFinite {
+    /// Steps skipped so far.
+    pub skipped: usize,
+    in_a_row: usize,
+}
+
+impl SkipNonFinite {
+    pub const MAX_IN_A_ROW: usize = 10;
+
+    /// A guard that has skipped `skipped` steps already (a resumed run).
+    pub fn resumed(skipped: usize) -> SkipNonFinite {
+        SkipNonFinite {
+            skipped,
+            in_a_row: 0,
+        }
+    }
+
+    /// Whether the step `at` ("update 12", "step 40") may be taken, given
+    /// its named values (losses, the gradient norm). An error after
+    /// `MAX_IN_A_ROW` non-finite steps in a row; `last_good` says where the
+    /// last good checkpoint is.
+    pub fn check(
+        &mut self,
+        at: &str,
+        values: &[(&str, f64)],
+        last_good: impl FnOnce() -> String,
+    ) -> anyhow::Result<bool> {
+        let Some((name, v)) = values.iter().find(|(_, v)| !v.is_finite()) else {
+            self.in_a_row = 0;
+            return Ok(true);
+        };
+        self.skipped += 1;
+        self.in_a_row += 1;
+        log::warn!("{at}: the {name} is {v}; step skipped");
+        if self.in_a_row >= Self::MAX_IN_A_ROW {
+            anyhow::bail!(
+                "{} non-finite steps in a row, the last at {at} (the {name} is {v}); {}",
+                self.in_a_row,
+                last_good()
+            );
+        }
+        Ok(false)
+    }
+}
+
 #[cfg(test)]
 pub(crate) fn max_fd_error(
     var: &Var,
@@ -162,5 +212,26 @@ mod tests {
             "candle's LayerNorm now has gradients: {bad:?}"
         );
         Ok(())
+    }
+
+    #[test]
+    fn non_finite_steps_are_skipped_and_ten_in_a_row_stop_naming_the_last() {
+        let mut g = SkipNonFinite::default();
+        let ok = |n: f64| [("loss", 1.0), ("gradient norm", n)];
+        assert!(g.check("step 1", &ok(2.0), String::new).unwrap());
+        assert!(!g.check("step 2", &ok(f64::NAN), String::new).unwrap());
+        // A good step resets the run of bad ones.
+        assert!(g.check("step 3", &ok(2.0), String::new).unwrap());
+        for i in 0..SkipNonFinite::MAX_IN_A_ROW - 1 {
+            let at = format!("step {}", 4 + i);
+            assert!(!g.check(&at, &[("loss", f64::INFINITY)], String::new).unwrap());
+        }
+        let e = g
+            .check("step 99", &ok(f64::NAN), || "the last good one is c/".into())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("10 non-finite steps in a row") && e.contains("step 99"), "{e}");
+        assert!(e.contains("gradient norm") && e.contains("c/"), "{e}");
+        assert_eq!(g.skipped, 11);
     }
 }

@@ -71,6 +71,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         );
     }
     let vars = opt.vars();
+    let mut guard = nn::SkipNonFinite::default();
     let existing = state::find(&opts.out);
     let (restored, first_update) = match (existing, opts.resume) {
         (Some(dir), true) => {
@@ -245,21 +246,24 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                     k,
                     &dev,
                 )?;
-                let scalars = mb.scalars;
-                for (name, v) in scalars {
-                    if !v.is_finite() {
-                        let kept = match state::find(&opts.out) {
-                            Some(d) => format!("the last good checkpoint is {}", d.display()),
-                            None => "no checkpoint had been written yet".to_string(),
-                        };
-                        bail!(
-                            "the {name} loss is {v} at update {}; stopping ({kept})",
-                            update + 1
-                        );
-                    }
-                }
                 let mut grads = mb.total.backward()?;
                 let norm = nn::clip_grad_norm(&mut grads, &vars, p.max_grad_norm)?;
+                let names: Vec<String> =
+                    mb.scalars.iter().map(|(n, _)| format!("{n} loss")).collect();
+                let mut values: Vec<(&str, f64)> = (names.iter())
+                    .zip(&mb.scalars)
+                    .map(|(n, (_, v))| (n.as_str(), *v as f64))
+                    .collect();
+                values.push(("gradient norm", norm));
+                let take = guard.check(&format!("update {}", update + 1), &values, || {
+                    match state::find(&opts.out) {
+                        Some(d) => format!("the last good checkpoint is {}", d.display()),
+                        None => "no checkpoint had been written yet".to_string(),
+                    }
+                })?;
+                if !take {
+                    continue;
+                }
                 opt.step(&grads)?;
                 acc.add(&mb, imitation, norm);
             }
