@@ -289,3 +289,70 @@ fn splits_cover_the_protocol_on_disjoint_scenes() {
         serde_json::from_slice(&std::fs::read(out.join("splits.json")).unwrap()).unwrap();
     assert_eq!(summary["splits"].as_array().unwrap().len(), 23);
 }
+
+#[test]
+fn a_folder_refuses_another_config_and_names_from_files_stay_in_their_folder() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny.toml");
+    let text = format!(
+        "episodes = 2\nepisodes_per_shard = 1\nmax_steps = 10\nscenes = [\"{root}/assets/scenes/val\"]\n"
+    );
+    std::fs::write(&config, &text).unwrap();
+    let (cfg, out) = (config.to_str().unwrap(), dir.path().join("data"));
+    let gen = |extra: &[&str]| {
+        aap()
+            .args(["dataset", "generate", "--config", cfg, "--out"])
+            .arg(&out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    assert!(gen(&[]).status.success());
+    let before = files(&out);
+    // Another seed into the same folder: refused, naming the field; nothing changed.
+    let o = gen(&["--seed", "9"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("another config") && err.contains("seed"),
+        "{err}"
+    );
+    assert_eq!(files(&out), before);
+    // The same config again: accepted, the same bytes.
+    assert!(gen(&[]).status.success());
+    assert_eq!(files(&out), before);
+
+    // `validate` sees a config file that is not the manifest's.
+    let cfg_file = out.join("dataset_config.json");
+    let mut c: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&cfg_file).unwrap()).unwrap();
+    c["seed"] = 9.into();
+    std::fs::write(&cfg_file, serde_json::to_vec(&c).unwrap()).unwrap();
+    let v = aap()
+        .args(["dataset", "validate"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let report = String::from_utf8_lossy(&v.stdout);
+    assert!(report.contains("dataset_config.json"), "{report}");
+
+    // A manifest whose shard name leaves the folder is refused by name.
+    let m_path = out.join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&m_path).unwrap()).unwrap();
+    m["shards"][0]["file"] = "../outside.parquet".into();
+    std::fs::write(&m_path, serde_json::to_vec(&m).unwrap()).unwrap();
+    // `merge` reads the workers' part manifests.
+    std::fs::copy(&m_path, out.join("manifest.part-0-of-1.json")).unwrap();
+    for args in [vec!["dataset", "validate"], vec!["dataset", "merge"]] {
+        let o = aap().args(&args).arg(&out).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?} accepted it");
+        assert!(
+            err.contains("shards[0].file") && err.contains("plain file name"),
+            "{err}"
+        );
+    }
+    assert!(!dir.path().join("outside.parquet").exists());
+}

@@ -225,6 +225,18 @@ fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_sectio
         "--out",
         &d("report"),
     ]);
+    // A split name read from a results file never becomes a path out of the report.
+    let evil = dir.path().join("eval_evil");
+    std::fs::create_dir_all(&evil).unwrap();
+    let text = std::fs::read_to_string(dir.path().join("eval_oracle/results.json")).unwrap();
+    let text = text.replace("\"test_dm_+0.1\"", "\"../../evil\"");
+    std::fs::write(evil.join("results.json"), text).unwrap();
+    let e = fails(&["report", &s(&evil), "--out", &d("report_evil")]);
+    assert!(
+        e.contains("splits[0].name") && e.contains("plain file name"),
+        "{e}"
+    );
+    assert!(!dir.path().join("evil_0_0.png").exists());
     let html = std::fs::read_to_string(dir.path().join("report/report.html")).unwrap();
     for id in ["dm", "dr", "disabled", "splits", "examples", "probe"] {
         assert!(

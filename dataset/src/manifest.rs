@@ -78,7 +78,26 @@ pub fn read_manifest_file(path: &Path) -> Result<Manifest> {
             SCHEMA_VERSION
         );
     }
+    for (i, shard) in m.shards.iter().enumerate() {
+        plain_file_name(&shard.file)
+            .with_context(|| format!("{}: shards[{i}].file", path.display()))?;
+    }
     Ok(m)
+}
+
+/// Refuses a name read out of a file that is not one plain file name (no
+/// directory part, no `..`, not absolute, nothing odd), so a path built
+/// from it stays in the folder it is joined to.
+pub fn plain_file_name(name: &str) -> Result<&str> {
+    let ok = !name.is_empty()
+        && name != "."
+        && name != ".."
+        && !name.contains(['/', '\\', ':', '\0'])
+        && !name.chars().any(char::is_control);
+    if !ok {
+        bail!("{name:?} is not a plain file name");
+    }
+    Ok(name)
 }
 
 /// Writes JSON atomically: temporary name, fsync, rename.
@@ -116,4 +135,30 @@ fn git_revision() -> Option<String> {
     out.status
         .success()
         .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::plain_file_name;
+
+    #[test]
+    fn names_that_leave_their_folder_are_refused() {
+        for bad in [
+            "",
+            ".",
+            "..",
+            "../x",
+            "a/b",
+            "/etc/passwd",
+            "a\\b",
+            "c:x",
+            "a\nb",
+            "a\0b",
+        ] {
+            assert!(plain_file_name(bad).is_err(), "{bad:?}");
+        }
+        for good in ["shard-00001.parquet", "results.json", "..x", "a b.png"] {
+            assert_eq!(plain_file_name(good).unwrap(), good);
+        }
+    }
 }

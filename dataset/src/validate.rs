@@ -126,6 +126,24 @@ pub fn validate(dir: &Path) -> Result<ValidateReport> {
             m.config.frame_spec()
         ));
     }
+    let cfg_file = dir.join(crate::generate::CONFIG_FILE);
+    if cfg_file.exists() {
+        let same = std::fs::read(&cfg_file)
+            .ok()
+            .and_then(|b| serde_json::from_slice::<crate::config::DatasetConfig>(&b).ok())
+            .map(|c| c == m.config);
+        match same {
+            Some(true) => {}
+            Some(false) => errors.push(format!(
+                "{}: the config its shards were generated from is not the manifest's",
+                crate::generate::CONFIG_FILE
+            )),
+            None => errors.push(format!(
+                "{}: unreadable or not a dataset config",
+                crate::generate::CONFIG_FILE
+            )),
+        }
+    }
     let mut seen = HashSet::new();
     for s in &m.shards {
         if s.file != crate::writer::shard_name(s.index) || !seen.insert(s.index) {

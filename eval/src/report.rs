@@ -8,6 +8,7 @@ use crate::metrics::METRICS;
 use crate::plots::{self, Plot, ScatterGroup, Series};
 use crate::results::{write_atomic, EnvKind, EvalResults, SplitResult, Trajectory};
 use anyhow::{bail, Context, Result};
+use dataset::manifest::plain_file_name;
 use render::tasks::SceneCache;
 use serde::Serialize;
 use std::fmt::Write as _;
@@ -80,7 +81,8 @@ impl Page {
         let dir = self.dir.join("plots");
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         for (ext, bytes) in [("png", p.png.as_slice()), ("svg", p.svg.as_bytes())] {
-            let f = dir.join(format!("{name}.{ext}"));
+            // Names come from results files: never a path out of `plots/`.
+            let f = dir.join(plain_file_name(&format!("{name}.{ext}"))?);
             write_atomic(&f, bytes)?;
             self.plots.push(f);
         }
@@ -416,7 +418,11 @@ fn examples_section(
             let Some(t) = t else { continue };
             let r = &results[k].1;
             let task = r.task.clone().unwrap_or_default();
-            let file = maps.join(format!("{}_{}_{k}.png", split, t.spec.id));
+            // Split names come from results.json: never a path out of `maps/`.
+            let file = maps.join(plain_file_name(&format!(
+                "{}_{}_{k}.png",
+                split, t.spec.id
+            ))?);
             let png = map_png(&scenes, &task, t, &file)?;
             let _ = write!(
                 page.html,
@@ -430,7 +436,10 @@ fn examples_section(
                 match s.strip(&scenes, &task, camera, t, 6) {
                     Ok(strip) => {
                         let png = plots::encode_png(&strip)?;
-                        let f = maps.join(format!("{}_{}_{k}_frames.png", split, t.spec.id));
+                        let f = maps.join(plain_file_name(&format!(
+                            "{}_{}_{k}_frames.png",
+                            split, t.spec.id
+                        ))?);
                         write_atomic(&f, &png)?;
                         let _ = write!(page.html, "<br>{}", img(&png, "frames", "strip"));
                     }

@@ -107,8 +107,14 @@ impl EvalResults {
             ),
             None => bail!("{}: field `format_version` is missing", file.display()),
         }
-        serde_json::from_value(v)
-            .with_context(|| format!("{}: not an evaluation result", file.display()))
+        let r: EvalResults = serde_json::from_value(v)
+            .with_context(|| format!("{}: not an evaluation result", file.display()))?;
+        // Split names become file names in reports.
+        for (i, s) in r.splits.iter().enumerate() {
+            dataset::manifest::plain_file_name(&s.name)
+                .with_context(|| format!("{}: splits[{i}].name", file.display()))?;
+        }
+        Ok(r)
     }
 
     /// Writes the three result files into `dir`.

@@ -224,13 +224,20 @@ mod tests {
         assert!(g.check("step 3", &ok(2.0), String::new).unwrap());
         for i in 0..SkipNonFinite::MAX_IN_A_ROW - 1 {
             let at = format!("step {}", 4 + i);
-            assert!(!g.check(&at, &[("loss", f64::INFINITY)], String::new).unwrap());
+            assert!(!g
+                .check(&at, &[("loss", f64::INFINITY)], String::new)
+                .unwrap());
         }
         let e = g
-            .check("step 99", &ok(f64::NAN), || "the last good one is c/".into())
+            .check("step 99", &ok(f64::NAN), || {
+                "the last good one is c/".into()
+            })
             .unwrap_err()
             .to_string();
-        assert!(e.contains("10 non-finite steps in a row") && e.contains("step 99"), "{e}");
+        assert!(
+            e.contains("10 non-finite steps in a row") && e.contains("step 99"),
+            "{e}"
+        );
         assert!(e.contains("gradient norm") && e.contains("c/"), "{e}");
         assert_eq!(g.skipped, 11);
     }

@@ -248,19 +248,25 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 )?;
                 let mut grads = mb.total.backward()?;
                 let norm = nn::clip_grad_norm(&mut grads, &vars, p.max_grad_norm)?;
-                let names: Vec<String> =
-                    mb.scalars.iter().map(|(n, _)| format!("{n} loss")).collect();
+                let names: Vec<String> = mb
+                    .scalars
+                    .iter()
+                    .map(|(n, _)| format!("{n} loss"))
+                    .collect();
                 let mut values: Vec<(&str, f64)> = (names.iter())
                     .zip(&mb.scalars)
                     .map(|(n, (_, v))| (n.as_str(), *v as f64))
                     .collect();
                 values.push(("gradient norm", norm));
-                let take = guard.check(&format!("update {}", update + 1), &values, || {
-                    match state::find(&opts.out) {
-                        Some(d) => format!("the last good checkpoint is {}", d.display()),
-                        None => "no checkpoint had been written yet".to_string(),
-                    }
-                })?;
+                let take =
+                    guard.check(
+                        &format!("update {}", update + 1),
+                        &values,
+                        || match state::find(&opts.out) {
+                            Some(d) => format!("the last good checkpoint is {}", d.display()),
+                            None => "no checkpoint had been written yet".to_string(),
+                        },
+                    )?;
                 if !take {
                     continue;
                 }
