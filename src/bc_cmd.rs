@@ -47,7 +47,7 @@ pub struct BcArgs {
     /// across segments, so episodes are seen whole.
     #[arg(long, default_value_t = 32)]
     pub segment: usize,
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(value_parser = crate::finite_f64, long, default_value_t = 1e-3)]
     pub lr: f64,
     #[arg(long, default_value_t = 250)]
     pub eval_every: usize,

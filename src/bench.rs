@@ -12,7 +12,7 @@ pub enum BenchCmd {
         #[arg(long)]
         scene: Option<PathBuf>,
         /// Seconds measured per row.
-        #[arg(long, default_value_t = 2.0)]
+        #[arg(value_parser = crate::finite_f64, long, default_value_t = 2.0)]
         seconds: f64,
         #[arg(long)]
         json: bool,
@@ -57,7 +57,7 @@ pub enum BenchCmd {
         #[arg(long)]
         case: Option<String>,
         /// Seconds measured per row (after one warm-up update).
-        #[arg(long, default_value_t = 3.0)]
+        #[arg(value_parser = crate::finite_f64, long, default_value_t = 3.0)]
         seconds: f64,
         #[arg(long)]
         json: bool,
@@ -68,7 +68,7 @@ pub enum BenchCmd {
         #[arg(long)]
         scene: Option<PathBuf>,
         /// Seconds measured per row.
-        #[arg(long, default_value_t = 2.0)]
+        #[arg(value_parser = crate::finite_f64, long, default_value_t = 2.0)]
         seconds: f64,
         #[arg(long)]
         json: bool,

@@ -38,7 +38,7 @@ pub enum DatasetCmd {
         student: Option<PathBuf>,
         /// With --student: the probability per step of the oracle's action
         /// instead of the student's (DAgger's β).
-        #[arg(long)]
+        #[arg(value_parser = crate::finite_f32, long)]
         beta: Option<f32>,
     },
     /// Join the part manifests of workers into DIR[0]/manifest.json.

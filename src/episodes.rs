@@ -25,10 +25,10 @@ pub enum EpisodesCmd {
         #[arg(long)]
         out: PathBuf,
         /// Movement drift d_m in metres (fixed for every episode).
-        #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+        #[arg(value_parser = crate::finite_f32, long, default_value_t = 0.0, allow_hyphen_values = true)]
         drift_m: f32,
         /// Rotation drift d_r in degrees (fixed for every episode).
-        #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+        #[arg(value_parser = crate::finite_f32, long, default_value_t = 0.0, allow_hyphen_values = true)]
         drift_r: f32,
     },
 }
@@ -75,16 +75,16 @@ pub struct PlayArgs {
     /// Comma-separated action indices (0-2 Move, 3-14 Rotate 0..330, 15 End).
     #[arg(long, value_delimiter = ',')]
     pub actions: Vec<usize>,
-    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    #[arg(value_parser = crate::finite_f32, long, default_value_t = 0.0, allow_hyphen_values = true)]
     pub drift_m: f32,
-    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    #[arg(value_parser = crate::finite_f32, long, default_value_t = 0.0, allow_hyphen_values = true)]
     pub drift_r: f32,
     /// Start pose; default: a sampled PointNav episode's start and goal.
-    #[arg(long, allow_hyphen_values = true, requires = "z")]
+    #[arg(value_parser = crate::finite_f32, long, allow_hyphen_values = true, requires = "z")]
     pub x: Option<f32>,
-    #[arg(long, allow_hyphen_values = true, requires = "x")]
+    #[arg(value_parser = crate::finite_f32, long, allow_hyphen_values = true, requires = "x")]
     pub z: Option<f32>,
-    #[arg(long, allow_hyphen_values = true, default_value_t = 0.0)]
+    #[arg(value_parser = crate::finite_f32, long, allow_hyphen_values = true, default_value_t = 0.0)]
     pub yaw: f32,
     /// Seed of the sampled episode and of the actuator noise.
     #[arg(long, default_value_t = 0)]

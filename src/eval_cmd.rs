@@ -31,7 +31,7 @@ pub struct EvalArgs {
     pub split: Vec<String>,
     /// Particle env: comma-separated rotation drifts in degrees (default for
     /// particle checkpoints: the paper's ±120, ±135, ±150, 180).
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    #[arg(value_parser = crate::finite_f32, long, value_delimiter = ',', allow_hyphen_values = true)]
     pub particle_drifts: Vec<f32>,
     /// First N episodes of each split (default: all; particle: 100).
     #[arg(long)]

@@ -99,6 +99,25 @@ enum Command {
 
 /// The shipped assets: `./assets` when run from the repository, else the
 /// copy next to the sources this binary was built from.
+/// Every floating-point argument's parser: a number, and finite (NaN or an
+/// infinity would be written to spec files as `null`, or poison a run).
+pub fn finite_f64(s: &str) -> std::result::Result<f64, String> {
+    let v: f64 = s.trim().parse().map_err(|e| format!("{s:?}: {e}"))?;
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(format!("{s:?} is not a finite number"))
+    }
+}
+
+pub fn finite_f32(s: &str) -> std::result::Result<f32, String> {
+    let v = finite_f64(s)?;
+    if v.abs() > f32::MAX as f64 {
+        return Err(format!("{s:?} is out of range"));
+    }
+    Ok(v as f32)
+}
+
 pub fn assets_dir() -> PathBuf {
     let local = PathBuf::from("assets");
     if local.join("scenes").is_dir() {

@@ -27,7 +27,7 @@ pub struct PretrainArgs {
     /// Steps per window.
     #[arg(long, default_value_t = 16)]
     pub window: usize,
-    #[arg(long, default_value_t = 3e-4)]
+    #[arg(value_parser = crate::finite_f64, long, default_value_t = 3e-4)]
     pub lr: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -128,7 +128,7 @@ pub struct PretrainEncoderArgs {
     /// Consecutive frames per window.
     #[arg(long, default_value_t = 4)]
     pub window: usize,
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(value_parser = crate::finite_f64, long, default_value_t = 1e-3)]
     pub lr: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

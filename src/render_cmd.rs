@@ -14,13 +14,13 @@ pub struct CameraArgs {
     #[arg(long, default_value_t = 224)]
     pub height: u32,
     /// Horizontal field of view, degrees.
-    #[arg(long, default_value_t = 79.0)]
+    #[arg(value_parser = crate::finite_f32, long, default_value_t = 79.0)]
     pub hfov: f32,
     /// Camera height above the floor, metres.
-    #[arg(long, default_value_t = 1.5)]
+    #[arg(value_parser = crate::finite_f32, long, default_value_t = 1.5)]
     pub eye_height: f32,
     /// Degrees the camera looks down from horizontal.
-    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    #[arg(value_parser = crate::finite_f32, long, default_value_t = 0.0, allow_hyphen_values = true)]
     pub pitch: f32,
 }
 
@@ -40,12 +40,12 @@ impl CameraArgs {
 #[derive(Args)]
 pub struct RenderArgs {
     pub scene: PathBuf,
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(value_parser = crate::finite_f32, long, allow_hyphen_values = true)]
     pub x: f32,
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(value_parser = crate::finite_f32, long, allow_hyphen_values = true)]
     pub z: f32,
     /// Degrees clockwise seen from above; 0 looks along -Z.
-    #[arg(long, allow_hyphen_values = true, default_value_t = 0.0)]
+    #[arg(value_parser = crate::finite_f32, long, allow_hyphen_values = true, default_value_t = 0.0)]
     pub yaw: f32,
     #[command(flatten)]
     pub camera: CameraArgs,

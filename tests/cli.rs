@@ -2,7 +2,7 @@
 
 mod common;
 
-use common::aap;
+use common::{aap, s};
 use std::path::Path;
 
 fn ok(args: &[&str]) -> String {
@@ -303,4 +303,58 @@ fn episodes_play_and_bench_sim() {
             > 0.0
     );
     assert!(!report["particle"]["rows"].as_array().unwrap().is_empty());
+}
+
+#[test]
+fn every_floating_point_argument_must_be_finite() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = s(&dir.path().join("x"));
+    for (args, flag) in [
+        (
+            vec![
+                "eval",
+                "--agent",
+                "oracle",
+                "--particle-drifts",
+                "nan,3",
+                "--out",
+                &out,
+            ],
+            "--particle-drifts",
+        ),
+        (
+            vec![
+                "episodes",
+                "sample",
+                "--scenes",
+                "assets/scenes/val",
+                "--drift-m",
+                "inf",
+                "--out",
+                &out,
+            ],
+            "--drift-m",
+        ),
+        (
+            vec![
+                "bc", "--config", "c.toml", "--data", "d", "--val", "v", "--out", &out, "--lr",
+                "NaN",
+            ],
+            "--lr",
+        ),
+        (
+            vec!["dataset", "generate", "--out", &out, "--beta", "inf"],
+            "--beta",
+        ),
+    ] {
+        let e = common::fails(&args);
+        assert!(
+            e.contains(flag) && e.contains("not a finite number"),
+            "{args:?}: {e}"
+        );
+    }
+    assert!(
+        !dir.path().join("x").exists(),
+        "a refused command wrote its output"
+    );
 }
