@@ -199,8 +199,16 @@ fn a_finished_run_extends_with_more_steps() {
     let refused = train(&cfg, &run, &["--resume", "--steps", "768", "--seed", "3"]);
     assert!(String::from_utf8_lossy(&refused.stderr).contains("another config"));
 
+    // A kill mid-append leaves a torn last line: the resume drops it.
+    for f in ["metrics.jsonl", "window.jsonl"] {
+        let mut text = std::fs::read_to_string(run.join(f)).unwrap();
+        text.push_str("{\"update\":7,\"env_st");
+        std::fs::write(run.join(f), text).unwrap();
+    }
     ok(train(&cfg, &run, &["--resume", "--steps", "768"]));
     let extended = metrics(&run);
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 13, "a header and one row per update");
     assert_eq!(extended.len(), 12);
     assert_eq!(
         extended[..6],
@@ -408,34 +416,6 @@ fn an_impossible_episode_sampler_is_reported_with_its_reason() {
 }
 
 #[test]
-fn a_nan_loss_stops_the_run_naming_the_loss_and_keeps_the_last_checkpoint() {
-    let dir = tempfile::tempdir().unwrap();
-    let cfg = dir.path().join("nan.toml");
-    // One Adam step per update at lr 1e30: update 1 is computed with sane
-    // weights (and checkpointed), update 2 with exploded ones.
-    std::fs::write(
-        &cfg,
-        "model = \"embclip\"\ntotal_steps = 640\ncheckpoint_every = 1\n\
-         [env]\nfamily = \"particle\"\ntask = \"point_nav\"\n\
-         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 1\nlr = 1e30\nanneal_lr = false\nmax_grad_norm = 1e30\n",
-    )
-    .unwrap();
-    let run = dir.path().join("run");
-    let o = train(&cfg, &run, &[]);
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        err.contains("loss is") && err.contains("at update 2"),
-        "{err}"
-    );
-    assert!(err.contains("last good checkpoint"), "{err}");
-    let state: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(run.join("checkpoint/train_state.json")).unwrap())
-            .unwrap();
-    assert_eq!(state["update"], 1, "the checkpoint of update 1 is kept");
-}
-
-#[test]
 fn non_finite_steps_are_skipped_and_ten_in_a_row_stop_the_run() {
     // A learning rate of 1e30 blows the weights up within an update.
     let dir = tempfile::tempdir().unwrap();
@@ -457,4 +437,16 @@ fn non_finite_steps_are_skipped_and_ten_in_a_row_stop_the_run() {
         "{err}"
     );
     assert!(err.contains("last good checkpoint"), "{err}");
+    // The checkpoint of the last update that finished is kept.
+    let failed: u64 = err
+        .split("the last at update ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap();
+    let state: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.path().join("run/checkpoint/train_state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["update"], failed - 1, "{err}");
 }

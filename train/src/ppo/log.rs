@@ -138,6 +138,13 @@ pub fn marginal_entropy(actions: &[u32]) -> f32 {
         .sum::<f64>() as f32
 }
 
+fn append(p: &Path) -> Result<std::fs::File> {
+    std::fs::OpenOptions::new()
+        .append(true)
+        .open(p)
+        .with_context(|| format!("opening {}", p.display()))
+}
+
 /// `metrics.jsonl` (the record) and `metrics.csv`. On resume both are cut
 /// back to the checkpoint's update, so a resumed run's files equal an
 /// uninterrupted run's (timings aside); the recent-episode window is kept
@@ -161,49 +168,39 @@ impl MetricsFiles {
     pub fn open(out: &Path, keep_until: u64) -> Result<MetricsFiles> {
         let jp = out.join("metrics.jsonl");
         let wp = out.join("window.jsonl");
-        let read = |p: &Path| -> Result<Vec<String>> {
-            Ok(match std::fs::read_to_string(p) {
-                Ok(s) => s.lines().map(str::to_string).collect(),
-                Err(_) => Vec::new(),
-            })
-        };
-        let mut kept: Vec<UpdateLog> = Vec::new();
-        for (i, line) in read(&jp)?.iter().enumerate() {
-            let l: UpdateLog = serde_json::from_str(line)
-                .with_context(|| format!("{} line {}", jp.display(), i + 1))?;
-            if l.update <= keep_until {
-                kept.push(l);
-            }
-        }
-        let mut window = None;
-        let mut kept_w = Vec::new();
-        for (i, line) in read(&wp)?.iter().enumerate() {
-            let w: WindowLine = serde_json::from_str(line)
-                .with_context(|| format!("{} line {}", wp.display(), i + 1))?;
-            if w.update <= keep_until {
-                kept_w.push(line.clone());
-                window = Some(w);
-            }
-        }
-        if keep_until > 0 && window.as_ref().map(|w| w.update) != Some(keep_until) {
+        // Read tolerantly (a torn last line from a kill is dropped), cut back
+        // to the checkpoint, rewritten atomically, then appended to.
+        let mut kept: Vec<UpdateLog> = crate::jsonl::read_records(&jp)?;
+        kept.retain(|l| l.update <= keep_until);
+        let mut kept_w: Vec<WindowLine> = crate::jsonl::read_records(&wp)?;
+        kept_w.retain(|w| w.update <= keep_until);
+        if keep_until > 0 && kept_w.last().map(|w| w.update) != Some(keep_until) {
             bail!(
                 "{}: no record of update {keep_until}; the run's files do not match its checkpoint",
                 wp.display()
             );
         }
-        let mut jsonl = std::fs::File::create(&jp)?;
-        for l in &kept {
-            writeln!(jsonl, "{}", serde_json::to_string(l)?)?;
-        }
-        let mut csv = csv::Writer::from_path(out.join("metrics.csv"))?;
-        for l in &kept {
-            csv.serialize(l)?;
-        }
-        csv.flush()?;
-        let mut wf = std::fs::File::create(&wp)?;
-        for l in &kept_w {
-            writeln!(wf, "{l}")?;
-        }
+        crate::jsonl::write_records(&jp, &kept)?;
+        crate::jsonl::write_records(&wp, &kept_w)?;
+        let cp = out.join("metrics.csv");
+        let csv = if kept.is_empty() {
+            csv::Writer::from_path(&cp)?
+        } else {
+            let tmp = cp.with_extension("csv.tmp");
+            let mut w = csv::Writer::from_path(&tmp)?;
+            for l in &kept {
+                w.serialize(l)?;
+            }
+            w.flush()?;
+            drop(w);
+            std::fs::File::open(&tmp)?.sync_all()?;
+            std::fs::rename(&tmp, &cp).with_context(|| format!("renaming {}", tmp.display()))?;
+            csv::WriterBuilder::new()
+                .has_headers(false)
+                .from_writer(append(&cp)?)
+        };
+        let (jsonl, wf) = (append(&jp)?, append(&wp)?);
+        let window = kept_w.pop();
         let (recent, episodes) =
             window.map_or((VecDeque::new(), 0), |w| (w.recent.into(), w.episodes));
         Ok(MetricsFiles {
