@@ -23,7 +23,7 @@ pub const TARGET_SCALE: [f32; 3] = [10.0, 10.0, 1.0 / 30.0];
 /// Adam's state, next to the model in the checkpoint folder.
 const OPTIMIZER: &str = "optimizer.safetensors";
 
-#[derive(Clone, Debug, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PretrainConfig {
     pub data: PathBuf,
     /// Held-out-drift dataset for validation.
@@ -340,28 +340,33 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
     let ckpt = cfg.out.join("checkpoint");
     let (mut varmap, vb) = nn::seeded_var_builder(cfg.seed, &dev);
     let model = Aap::new(vb, &cfg.model)?;
-    let mut start = 0;
-    if checkpoint::paths(&ckpt).1.exists() {
-        let meta = checkpoint::read_meta(&ckpt, "aap")?;
-        if meta.config != cfg.model {
-            bail!(
-                "{}: saved with another model config; use a new --out",
-                ckpt.display()
-            );
-        }
-        checkpoint::load_weights(&ckpt, &mut varmap)?;
-        start = meta.step as usize;
-        log::info!("resuming from {} at step {start}", ckpt.display());
-    } else if let Some(e) = &cfg.encoder {
-        crate::encoder::load_into(e, &varmap, &dev)?;
-    }
     let mut opt =
         crate::optim::Adam::new_filtered(&varmap, cfg.lr, |n| !cfg.model.is_frozen_parameter(n))?;
-    if start > 0 {
-        opt.load(&ckpt.join(OPTIMIZER))?;
-    }
+    let (start, skipped, wall0) =
+        match checkpoint::resume_stage::<State>(&ckpt, cfg, cfg.steps, "forward-loss pretraining")?
+        {
+            Some((dir, st)) => {
+                checkpoint::load_weights(&dir, &mut varmap)?;
+                opt.load(&dir.join(OPTIMIZER))?;
+                log::info!("resuming from {} at step {}", dir.display(), st.step);
+                (st.step, st.skipped_steps, st.wall_seconds)
+            }
+            None => {
+                if checkpoint::paths(&ckpt).1.exists() {
+                    bail!(
+                        "{}: a checkpoint without {} (an older build's); use a new --out",
+                        ckpt.display(),
+                        checkpoint::STAGE_STATE
+                    );
+                }
+                if let Some(e) = &cfg.encoder {
+                    crate::encoder::load_into(e, &varmap, &dev)?;
+                }
+                (0, 0, 0.0)
+            }
+        };
     let vars = opt.vars();
-    let mut guard = nn::SkipNonFinite::default();
+    let mut guard = nn::SkipNonFinite::resumed(skipped);
     let base = baselines(&train, cfg, cfg.model.num_actions)?;
     let bar = if progress {
         indicatif::ProgressBar::new(cfg.steps as u64)
@@ -402,11 +407,11 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
         }
     }
     let mut recent = Vec::new();
-    let mut last = None;
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(cfg.out.join("metrics.jsonl"))?;
+    let metrics_path = cfg.out.join("metrics.jsonl");
+    let mut records: Vec<EvalRecord> = crate::jsonl::read_records(&metrics_path)?;
+    records.retain(|r| r.step <= start);
+    crate::jsonl::write_records(&metrics_path, &records)?;
+    let mut last = records.last().cloned();
     for step in start..cfg.steps {
         let w = match windows.next() {
             Some(w) => w?,
@@ -442,19 +447,27 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
                 train_mse: recent.iter().sum::<f64>() / recent.len().max(1) as f64,
                 val_mse,
                 buckets,
-                wall_seconds: started.elapsed().as_secs_f64(),
+                wall_seconds: wall0 + started.elapsed().as_secs_f64(),
             };
             recent.clear();
-            use std::io::Write;
-            writeln!(metrics, "{}", serde_json::to_string(&rec)?)?;
+            records.push(rec.clone());
+            crate::jsonl::write_records(&metrics_path, &records)?;
             let meta = CheckpointMeta {
                 format_version: checkpoint::FORMAT_VERSION,
                 model: "aap".into(),
                 config: cfg.model.clone(),
                 step: done as u64,
             };
-            checkpoint::save(&ckpt, &varmap, &meta)?;
-            opt.save(&ckpt.join(OPTIMIZER))?;
+            let st = State {
+                step: done,
+                config: cfg.clone(),
+                skipped_steps: guard.skipped,
+                wall_seconds: rec.wall_seconds,
+            };
+            checkpoint::save_stage(&ckpt, &st, |tmp| {
+                checkpoint::save(tmp, &varmap, &meta)?;
+                opt.save(&tmp.join(OPTIMIZER))
+            })?;
             last = Some(rec);
         }
     }
@@ -462,11 +475,34 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
     let summary = PretrainSummary {
         config: cfg.clone(),
         steps: cfg.steps,
-        wall_seconds: started.elapsed().as_secs_f64(),
+        wall_seconds: last.as_ref().map_or(wall0, |r: &EvalRecord| r.wall_seconds),
         last,
     };
     dataset::manifest::write_json_atomic(&cfg.out.join("pretrain.json"), &summary)?;
     Ok(summary)
+}
+
+/// `checkpoint/state.json`: where a run is and the settings it runs with.
+#[derive(Serialize, Deserialize)]
+struct State {
+    step: usize,
+    config: PretrainConfig,
+    skipped_steps: usize,
+    /// Training wall time up to `step`, over every session.
+    wall_seconds: f64,
+}
+
+impl checkpoint::StageState for State {
+    type Config = PretrainConfig;
+    fn step(&self) -> usize {
+        self.step
+    }
+    fn config_with_steps(&self, steps: usize) -> PretrainConfig {
+        PretrainConfig {
+            steps,
+            ..self.config.clone()
+        }
+    }
 }
 
 /// The folder of a run's checkpoint.
