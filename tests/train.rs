@@ -372,6 +372,11 @@ fn bad_training_configs_are_refused_by_field() {
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nimitation_coef = -1.0\n", "ppo.imitation_coef"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"object_push\"\n[ppo]\nimitation_coef = 1.0\n", "ppo.imitation_coef: particle"),
         ("model = \"aap\"\ntotal_steps = 10\nkeep_checkpoint_every_steps = 0\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n", "keep_checkpoint_every_steps"),
+        // Typos in nested tables are refused too.
+        ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[env.config]\nagent_sizee = 1.0\n", "agent_sizee"),
+        ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"nav\"\nscenes = \"x\"\ntask = \"pointnav\"\n[env.rules]\nmax_stepz = 3\n", "max_stepz"),
+        ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"nav\"\nscenes = \"x\"\ntask = \"pointnav\"\n[env.drift]\ndrift_mm = [0.0, 0.0]\n", "drift_mm"),
+        ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"nav\"\nscenes = \"x\"\ntask = \"pointnav\"\n[env.sampler]\nmin_geodesik = 1.0\n", "min_geodesik"),
     ];
     for (i, (text, field)) in cases.iter().enumerate() {
         let cfg = dir.path().join(format!("c{i}.toml"));

@@ -32,7 +32,7 @@ pub fn category_index(name: &str) -> Option<u8> {
 
 /// The task's rules, shared by every episode of a run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct TaskConfig {
     pub max_steps: u32,
     /// PointNav: `End` within this geodesic distance of the goal succeeds.

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SamplerConfig {
     pub min_geodesic: f32,
     pub max_geodesic: f32,
@@ -41,6 +41,7 @@ impl Default for SamplerConfig {
 /// with probability `random_disabled`, a few more actions disabled at random
 /// (`draw_random_disabled`).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DriftDist {
     pub drift_m: (f32, f32),
     pub drift_r: (f32, f32),

@@ -126,7 +126,7 @@ impl ParticleTask {
 /// World and task constants. Defaults: the calibration's point mass and
 /// MPE's defaults for sizes, masses and contact.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct ParticleConfig {
     pub dt: f32,
     /// Fraction of velocity lost per step (MPE `world.damping`).
