@@ -65,7 +65,7 @@ pub fn render(args: RenderArgs) -> Result<()> {
     }
     let scene = render::load_scene(&args.scene)?;
     let mut renderer = Renderer::new(Arc::new(Gpu::new()?));
-    let gpu_scene = renderer.upload(&scene);
+    let gpu_scene = renderer.upload(&scene)?;
     let outputs = Outputs {
         rgb: args.rgb.is_some(),
         depth: args.depth.is_some(),

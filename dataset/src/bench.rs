@@ -69,7 +69,7 @@ pub fn bench_dataset(
         let scene_path = render::scene::scene_files(&base.scenes[0])?.remove(0);
         let scene = load_scene(&scene_path)?;
         let mut renderer = Renderer::new(gpu.clone());
-        let up = renderer.upload(&scene);
+        let up = renderer.upload(&scene)?;
         let poses = render::bench::sample_poses(&scene, base.num_envs * 8, 3);
         let views: Vec<View> = poses
             .iter()

@@ -49,7 +49,7 @@ impl FrameStrips {
     ) -> Result<image::RgbImage> {
         let assets = scenes.get(&t.spec.scene, task)?;
         if !self.uploads.contains_key(&t.spec.scene) {
-            let g = self.renderer.upload(&assets.scene);
+            let g = self.renderer.upload(&assets.scene)?;
             self.uploads.insert(t.spec.scene.clone(), g);
         }
         let scene = &self.uploads[&t.spec.scene];

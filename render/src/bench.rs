@@ -62,7 +62,7 @@ pub fn bench_render(
 ) -> Result<RenderBenchReport> {
     let gpu = Arc::new(Gpu::new()?);
     let mut renderer = Renderer::new(gpu.clone());
-    let uploaded = renderer.upload(scene);
+    let uploaded = renderer.upload(scene)?;
     let poses = sample_poses(scene, 256, 7);
     let mut rows = Vec::new();
     for res in [64u32, 128, 224] {

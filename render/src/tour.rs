@@ -64,7 +64,7 @@ pub fn render_tour(
         .with_context(|| format!("creating {}", frames_dir.display()))?;
     let gpu = Arc::new(Gpu::new()?);
     let mut renderer = Renderer::new(gpu.clone());
-    let uploaded = renderer.upload(scene);
+    let uploaded = renderer.upload(scene)?;
     let poses: Vec<Pose> = standpoints(scene)
         .into_iter()
         .flat_map(|(x, z)| {

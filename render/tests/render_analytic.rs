@@ -9,7 +9,7 @@ use support::*;
 fn render_one(path: &std::path::Path, camera: &Camera, pose: Pose) -> Frame {
     let scene = load_scene(path).unwrap();
     let mut r = Renderer::new(gpu());
-    let s = r.upload(&scene);
+    let s = r.upload(&scene).unwrap();
     r.render(camera, &[View { scene: &s, pose }], Outputs::ALL)
         .unwrap()
         .remove(0)
@@ -207,7 +207,7 @@ fn batches_equal_single_views_and_reruns_are_byte_identical() {
         .collect();
 
     let mut r = Renderer::new(gpu());
-    let s = r.upload(&scene);
+    let s = r.upload(&scene).unwrap();
     let views: Vec<View> = poses.iter().map(|&pose| View { scene: &s, pose }).collect();
     let batch = r.render(&cam, &views, Outputs::ALL).unwrap();
     assert_eq!(batch.len(), 17);
@@ -227,7 +227,7 @@ fn batches_equal_single_views_and_reruns_are_byte_identical() {
     assert_ne!(batch[0].rgb, batch[8].rgb);
 
     let mut r2 = Renderer::new(gpu());
-    let s2 = r2.upload(&scene);
+    let s2 = r2.upload(&scene).unwrap();
     let views2: Vec<View> = poses
         .iter()
         .map(|&pose| View { scene: &s2, pose })
@@ -246,7 +246,7 @@ fn square_batches_of_six_views_are_not_black() {
         .collect();
     for n in [6, 12] {
         let mut r = Renderer::new(gpu());
-        let s = r.upload(&scene);
+        let s = r.upload(&scene).unwrap();
         let views: Vec<View> = poses[..n]
             .iter()
             .map(|&pose| View { scene: &s, pose })
@@ -270,7 +270,7 @@ fn outputs_select_what_is_read_back() {
     let path = room(dir.path());
     let scene = load_scene(&path).unwrap();
     let mut r = Renderer::new(gpu());
-    let s = r.upload(&scene);
+    let s = r.upload(&scene).unwrap();
     let f = r
         .render(
             &Camera::with_size(16, 16),

@@ -47,17 +47,18 @@ impl Eyes {
         })
     }
 
-    fn upload(&mut self, sim: &NavSim) {
+    fn upload(&mut self, sim: &NavSim) -> Result<()> {
         if !self.uploads.contains_key(&sim.spec.scene) {
-            let g = self.renderer.upload(&sim.assets.scene);
+            let g = self.renderer.upload(&sim.assets.scene)?;
             self.uploads.insert(sim.spec.scene.clone(), g);
         }
+        Ok(())
     }
 
     /// Renders every sim in one batch and returns their observations.
     fn observe(&mut self, sims: &mut [&mut NavSim]) -> Result<Vec<NavObs>> {
         for s in sims.iter() {
-            self.upload(s);
+            self.upload(s)?;
         }
         let mask = sims.iter().any(|s| s.spec.task == TaskKind::ObjectNav);
         let outputs = Outputs {

@@ -252,7 +252,8 @@ impl Renderer {
     }
 
     /// Uploads a scene once; any number of views may then share it.
-    pub fn upload(&self, scene: &Scene) -> GpuScene {
+    /// A scene beyond the adapter's limits is an error naming the file.
+    pub fn upload(&self, scene: &Scene) -> anyhow::Result<GpuScene> {
         GpuScene::new(&self.gpu, &self.texture_layout, scene)
     }
 

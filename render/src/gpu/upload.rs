@@ -15,8 +15,75 @@ pub struct GpuScene {
     pub triangles: usize,
 }
 
+/// Whether `scene` fits this adapter: every buffer and texture within its
+/// limits, so creation cannot fail validation (which wgpu reports by
+/// panicking). The error names the scene file and the element.
+fn check_limits(limits: &wgpu::Limits, scene: &Scene) -> anyhow::Result<()> {
+    let name = scene.path.display();
+    for (what, bytes) in [
+        (
+            "vertex buffer",
+            std::mem::size_of_val(scene.vertices.as_slice()) as u64,
+        ),
+        (
+            "index buffer",
+            std::mem::size_of_val(scene.indices.as_slice()) as u64,
+        ),
+    ] {
+        if bytes > limits.max_buffer_size {
+            anyhow::bail!(
+                "{name}: its {what} is {bytes} bytes, above this adapter's largest buffer ({} bytes)",
+                limits.max_buffer_size
+            );
+        }
+    }
+    let max = limits.max_texture_dimension_2d;
+    for (i, t) in scene.textures.iter().enumerate() {
+        if t.width == 0 || t.height == 0 || t.width > max || t.height > max {
+            anyhow::bail!(
+                "{name}: texture {i} is {}x{}, outside this adapter's 2-D textures (1 to {max} texels a side)",
+                t.width,
+                t.height
+            );
+        }
+        if t.rgba.len() as u64 != t.width as u64 * t.height as u64 * 4 {
+            anyhow::bail!(
+                "{name}: texture {i} holds {} bytes for {}x{} RGBA",
+                t.rgba.len(),
+                t.width,
+                t.height
+            );
+        }
+    }
+    Ok(())
+}
+
 impl GpuScene {
-    pub(crate) fn new(gpu: &Gpu, layout: &wgpu::BindGroupLayout, scene: &Scene) -> GpuScene {
+    /// Uploads `scene`; a scene beyond the adapter's limits, or one whose
+    /// creation the device still refuses (out of memory), is an error
+    /// naming the file.
+    pub(crate) fn new(
+        gpu: &Gpu,
+        layout: &wgpu::BindGroupLayout,
+        scene: &Scene,
+    ) -> anyhow::Result<GpuScene> {
+        check_limits(&gpu.limits, scene)?;
+        let device = &gpu.device;
+        // What the checks cannot foresee (memory) is caught here instead of
+        // by wgpu's panicking default handler.
+        let memory = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let uploaded = Self::create(gpu, layout, scene);
+        // Scopes pop innermost first.
+        let validation = pollster::block_on(validation.pop());
+        let memory = pollster::block_on(memory.pop());
+        if let Some(e) = validation.or(memory) {
+            anyhow::bail!("{}: the GPU refused the scene: {e}", scene.path.display());
+        }
+        Ok(uploaded)
+    }
+
+    fn create(gpu: &Gpu, layout: &wgpu::BindGroupLayout, scene: &Scene) -> GpuScene {
         let device = &gpu.device;
         let vertices = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some("scene vertices"),
@@ -197,6 +264,52 @@ fn texture_bind_group(gpu: &Gpu, layout: &wgpu::BindGroupLayout, t: &Texture) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn scenes_beyond_the_adapters_limits_are_refused_naming_the_file_and_texture() {
+        let limits = wgpu::Limits::downlevel_webgl2_defaults();
+        let max = limits.max_texture_dimension_2d;
+        let texture = |w: u32, h: u32| Texture {
+            width: w,
+            height: h,
+            rgba: vec![0; (w * h * 4) as usize],
+            sampler: Sampler::default(),
+        };
+        let scene = |textures: Vec<Texture>| Scene {
+            path: "big.glb".into(),
+            vertices: vec![],
+            indices: vec![],
+            draws: vec![],
+            textures,
+            instances: vec![],
+            bounds: crate::scene::Aabb::EMPTY,
+            extras: None,
+        };
+        assert!(check_limits(&limits, &scene(vec![texture(4, 4)])).is_ok());
+        let e = check_limits(&limits, &scene(vec![texture(4, 4), texture(max + 1, 1)]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("big.glb")
+                && e.contains("texture 1")
+                && e.contains(&format!("{}x1", max + 1)),
+            "{e}"
+        );
+        let mut short = texture(2, 2);
+        short.rgba.pop();
+        let e = check_limits(&limits, &scene(vec![short]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("15 bytes for 2x2"), "{e}");
+        let tiny = wgpu::Limits {
+            max_buffer_size: 8,
+            ..limits
+        };
+        let mut s = scene(vec![]);
+        s.indices = vec![0; 3];
+        let e = check_limits(&tiny, &s).unwrap_err().to_string();
+        assert!(e.contains("index buffer is 12 bytes"), "{e}");
+    }
 
     #[test]
     fn mip_chain_halves_to_one_texel_and_averages() {
