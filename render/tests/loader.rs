@@ -324,3 +324,57 @@ fn node_transforms_and_categories() {
     assert_eq!(s.instances[0].aabb.min, [10.0, 0.0, 5.0]);
     assert_eq!(s.instances[0].aabb.max, [12.0, 2.0, 5.0]);
 }
+
+fn png(w: u32, h: u32) -> Vec<u8> {
+    let img = image::RgbaImage::from_pixel(w, h, image::Rgba([9, 8, 7, 255]));
+    let mut out = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+        .unwrap();
+    out
+}
+
+/// One image shared by two textures (other samplers) decodes once and
+/// both keep its pixels; an image wider than `MAX_IMAGE_SIDE` is refused
+/// from its header, naming the texture, before it is decoded.
+#[test]
+fn images_are_capped_before_decoding_and_shared_images_reused() {
+    use render::scene::MAX_IMAGE_SIDE;
+    let dir = tempfile::tempdir().unwrap();
+    let mut b = GltfBuilder::default();
+    let m = b.unlit_textured(&png(2, 2));
+    let q = b.quad(wall_facing_camera(-1.0, 1.0, 0.0, 2.0, -2.0), m);
+    b.node("wall", "Wall", vec![q]);
+    let mut j = b.json();
+    // A second texture on the same image, and a second material using it.
+    j["samplers"]
+        .as_array_mut()
+        .unwrap()
+        .push(json!({"magFilter": 9729}));
+    j["textures"]
+        .as_array_mut()
+        .unwrap()
+        .push(json!({"source": 0, "sampler": 1}));
+    let mut second = j["materials"][0].clone();
+    second["pbrMetallicRoughness"]["baseColorTexture"]["index"] = json!(1);
+    j["materials"].as_array_mut().unwrap().push(second);
+    let mut prim = j["meshes"][0]["primitives"][0].clone();
+    prim["material"] = json!(1);
+    j["meshes"][0]["primitives"]
+        .as_array_mut()
+        .unwrap()
+        .push(prim);
+    let s = load_scene(&b.write_json(dir.path(), "shared", &j)).unwrap();
+    assert_eq!(s.textures.len(), 2);
+    assert_eq!(s.textures[0].rgba, s.textures[1].rgba);
+    assert_ne!(s.textures[0].sampler, s.textures[1].sampler);
+
+    let mut b = GltfBuilder::default();
+    let m = b.unlit_textured(&png(MAX_IMAGE_SIDE + 1, 1));
+    let q = b.quad(wall_facing_camera(-1.0, 1.0, 0.0, 2.0, -2.0), m);
+    b.node("wall", "Wall", vec![q]);
+    let e = refused(&b.write(dir.path(), "wide"));
+    assert!(
+        e.contains("wide") && e.contains("texture 0") && e.contains("cannot decode"),
+        "{e}"
+    );
+}

@@ -21,12 +21,27 @@ pub fn load_scene(path: &Path) -> Result<Scene, SceneError> {
     Loader::new(path).load(&bytes)
 }
 
+/// What one scene file may hold (checked while loading, before the
+/// memory is spent): far above any house (the shipped ones have ~10k
+/// triangles and a few small textures), far below what exhausts a machine.
+pub const MAX_VERTICES: usize = 1 << 23;
+pub const MAX_TRIANGLES: usize = 1 << 23;
+/// Decoded RGBA bytes over all textures.
+pub const MAX_TEXTURE_BYTES: u64 = 512 << 20;
+/// An image's largest side, checked from its header before it is decoded.
+pub const MAX_IMAGE_SIDE: u32 = 8192;
+
 struct Loader {
     file: PathBuf,
     base: PathBuf,
     buffers: Vec<Vec<u8>>,
     /// gltf texture index → index into `textures` (decoded on first use).
     texture_map: BTreeMap<usize, usize>,
+    /// gltf image index → its decoded (width, height, RGBA): textures that
+    /// share an image (other samplers) decode it once.
+    images: BTreeMap<usize, (u32, u32, std::sync::Arc<Vec<u8>>)>,
+    texture_bytes: u64,
+    triangles: usize,
     textures: Vec<Texture>,
     vertices: Vec<Vertex>,
     /// Triangles bucketed by (double-sided, texture) so a view needs one
@@ -47,6 +62,9 @@ impl Loader {
             base,
             buffers: Vec::new(),
             texture_map: BTreeMap::new(),
+            images: BTreeMap::new(),
+            texture_bytes: 0,
+            triangles: 0,
             textures: Vec::new(),
             vertices: Vec::new(),
             buckets: BTreeMap::new(),
@@ -221,7 +239,8 @@ impl Loader {
         if acc.count() > 0 {
             let need = (acc.count() - 1)
                 .checked_mul(stride)
-                .and_then(|n| n.checked_add(acc.offset() + elem));
+                .and_then(|n| n.checked_add(acc.offset()))
+                .and_then(|n| n.checked_add(elem));
             if need.is_none_or(|n| n > view.length()) {
                 return Err(self.err(
                     element,
@@ -244,16 +263,14 @@ impl Loader {
         }
         let image = tex.source();
         let element = format!("texture {} (image {})", tex.index(), image.index());
-        let bytes = match image.source() {
-            gltf::image::Source::View { view, .. } => {
-                let start = view.offset();
-                self.buffers[view.buffer().index()][start..start + view.length()].to_vec()
+        let (width, height, rgba) = match self.images.get(&image.index()) {
+            Some(decoded) => decoded.clone(),
+            None => {
+                let decoded = self.decode_image(&element, &image)?;
+                self.images.insert(image.index(), decoded.clone());
+                decoded
             }
-            gltf::image::Source::Uri { uri, .. } => self.read_uri(&element, uri)?,
         };
-        let rgba = image::load_from_memory(&bytes)
-            .map_err(|e| self.err(&element, format!("cannot decode: {e}")))?
-            .to_rgba8();
         let s = tex.sampler();
         let sampler = Sampler {
             wrap_s: s.wrap_s().as_gl_enum(),
@@ -262,14 +279,54 @@ impl Loader {
             min_filter: s.min_filter().map_or(9729, |f| f.as_gl_enum()),
         };
         self.textures.push(Texture {
-            width: rgba.width(),
-            height: rgba.height(),
-            rgba: rgba.into_raw(),
+            width,
+            height,
+            rgba: rgba.as_ref().clone(),
             sampler,
         });
         let i = self.textures.len() - 1;
         self.texture_map.insert(tex.index(), i);
         Ok(i)
+    }
+
+    /// Decodes an image, its size checked from the header first and the
+    /// decoded bytes counted against `MAX_TEXTURE_BYTES`.
+    fn decode_image(
+        &mut self,
+        element: &str,
+        image: &gltf::Image,
+    ) -> Result<(u32, u32, std::sync::Arc<Vec<u8>>), SceneError> {
+        let bytes = match image.source() {
+            gltf::image::Source::View { view, .. } => {
+                // Views were checked against their buffers (`check_views`).
+                let start = view.offset();
+                self.buffers[view.buffer().index()][start..start + view.length()].to_vec()
+            }
+            gltf::image::Source::Uri { uri, .. } => self.read_uri(element, uri)?,
+        };
+        let mut reader = image::ImageReader::new(std::io::Cursor::new(&bytes))
+            .with_guessed_format()
+            .map_err(|e| self.err(element, format!("cannot read: {e}")))?;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(MAX_IMAGE_SIDE);
+        limits.max_image_height = Some(MAX_IMAGE_SIDE);
+        reader.limits(limits);
+        let rgba = reader
+            .decode()
+            .map_err(|e| self.err(element, format!("cannot decode: {e}")))?
+            .to_rgba8();
+        self.texture_bytes += rgba.len() as u64;
+        if self.texture_bytes > MAX_TEXTURE_BYTES {
+            return Err(self.err(
+                element,
+                format!("the textures exceed {MAX_TEXTURE_BYTES} decoded bytes"),
+            ));
+        }
+        Ok((
+            rgba.width(),
+            rgba.height(),
+            std::sync::Arc::new(rgba.into_raw()),
+        ))
     }
 
     fn add_instance(
@@ -378,6 +435,22 @@ impl Loader {
             None => (0..count as u32).collect(),
         };
         let tris = triangulate(prim.mode(), &raw_indices).map_err(|m| self.err(&element, m))?;
+        // Welded (with normals) a primitive adds at most its vertex count;
+        // unwelded, three vertices per triangle.
+        self.triangles += tris.len();
+        let corners = tris.len().saturating_mul(3);
+        let added = if normal_acc.is_some() {
+            count.min(corners)
+        } else {
+            corners
+        };
+        let vertices = self.vertices.len().saturating_add(added);
+        if self.triangles > MAX_TRIANGLES || vertices > MAX_VERTICES {
+            return Err(self.err(
+                &element,
+                format!("the scene exceeds {MAX_TRIANGLES} triangles or {MAX_VERTICES} vertices"),
+            ));
+        }
 
         let buffers = &self.buffers;
         let reader = prim.reader(|b| buffers.get(b.index()).map(Vec::as_slice));
