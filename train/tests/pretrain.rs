@@ -1,6 +1,6 @@
 //! Pretraining end to end on a tiny generated dataset: it trains, writes
 //! metrics and a checkpoint, resumes where it stopped, and refuses a
-//! checkpoint written for another model config.
+//! run with other settings (model or learning rate); a torn metrics line is dropped.
 
 use dataset::config::DatasetConfig;
 use dataset::generate::{generate, GenerateOptions};
@@ -60,6 +60,11 @@ fn pretrain_runs_resumes_and_refuses_another_config() {
         "{:?}",
         rec.buckets
     );
+    // A kill while a line was appended by an older build: a torn last line,
+    // dropped by the resume.
+    let m = out.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&m).unwrap();
+    std::fs::write(&m, format!("{text}{{\"step\":3,\"tr")).unwrap();
     cfg.steps = 4;
     let second = pretrain(&cfg, false).unwrap();
     assert_eq!(second.last.unwrap().step, 4);
@@ -104,8 +109,15 @@ fn pretrain_runs_resumes_and_refuses_another_config() {
         w(&out) == w(&straight),
         "resumed and uninterrupted runs differ"
     );
-    cfg.model.impact = 32;
-    cfg.model.oi_heads = 4;
-    let err = pretrain(&cfg, false).unwrap_err().to_string();
-    assert!(err.contains("another model config"), "{err}");
+    // Other settings are refused: the model, or only the learning rate.
+    let mut other = cfg.clone();
+    other.model.impact = 32;
+    other.model.oi_heads = 4;
+    let err = pretrain(&other, false).unwrap_err().to_string();
+    assert!(err.contains("other settings"), "{err}");
+    let mut other = cfg.clone();
+    other.lr *= 2.0;
+    let err = pretrain(&other, false).unwrap_err().to_string();
+    assert!(err.contains("other settings"), "{err}");
+    assert!(out.join("checkpoint/state.json").exists());
 }
