@@ -17,6 +17,10 @@ pub enum DatasetCmd {
         config: Option<PathBuf>,
         #[arg(long)]
         out: PathBuf,
+        /// Override one config field, `KEY=VALUE` with a dotted key
+        /// (`behaviour.beta=0.5`, `camera.width=128`); checked like the file.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
         /// Override the config's episode count.
         #[arg(long)]
         episodes: Option<usize>,
@@ -80,6 +84,7 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
         DatasetCmd::Generate {
             config,
             out,
+            sets,
             episodes,
             seed,
             scenes,
@@ -89,7 +94,7 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
             beta,
         } => {
             let path = config.unwrap_or_else(|| crate::assets_dir().join("configs/dataset.toml"));
-            let mut cfg = DatasetConfig::load(&path)?;
+            let mut cfg = DatasetConfig::load_with(&path, &sets)?;
             if let Some(n) = episodes {
                 cfg.episodes = n;
             }

@@ -356,3 +356,51 @@ fn a_folder_refuses_another_config_and_names_from_files_stay_in_their_folder() {
     }
     assert!(!dir.path().join("outside.parquet").exists());
 }
+
+#[test]
+fn set_overrides_a_dataset_config_field_and_is_checked_like_the_file() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(
+        &config,
+        format!("episodes = 4\nepisodes_per_shard = 2\nmax_steps = 8\nscenes = [\"{root}/assets/scenes/val\"]\n"),
+    )
+    .unwrap();
+    let out = dir.path().join("data");
+    let gen = |sets: &[&str]| {
+        let mut c = aap();
+        c.args([
+            "dataset",
+            "generate",
+            "--config",
+            config.to_str().unwrap(),
+            "--out",
+        ])
+        .arg(&out);
+        for s in sets {
+            c.args(["--set", s]);
+        }
+        c.output().unwrap()
+    };
+    for (set, field) in [
+        ("behaviour.beta=2", "behaviour.beta"),
+        ("behaviour.epsilonn=0.1", "epsilonn"),
+    ] {
+        let o = gen(&[set]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{set} accepted");
+        assert!(
+            err.contains(field) && err.contains(&format!("--set {set}")),
+            "{err}"
+        );
+    }
+    assert!(!out.exists(), "a refused config wrote its folder");
+    assert!(gen(&["episodes=2", "behaviour.epsilon=0.0"])
+        .status
+        .success());
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["config"]["episodes"], 2);
+    assert_eq!(m["config"]["behaviour"]["epsilon"], 0.0);
+}

@@ -103,15 +103,70 @@ impl Default for DatasetConfig {
     }
 }
 
+/// One `--set KEY=VALUE` into the config's table.
+pub fn apply_set(table: &mut toml::Table, set: &str) -> Result<()> {
+    let Some((key, value)) = set.split_once('=') else {
+        bail!("--set {set:?}: expected KEY=VALUE, e.g. ppo.lr=3e-5");
+    };
+    let value = value.trim();
+    let value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_string()));
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        bail!("--set {set:?}: {key:?} is not a dotted field path");
+    }
+    let (last, parents) = parts.split_last().unwrap();
+    let mut at = table;
+    for (i, p) in parents.iter().enumerate() {
+        let entry = at
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        let Some(t) = entry.as_table_mut() else {
+            bail!("--set {set:?}: {} is not a table", parts[..=i].join("."));
+        };
+        at = t;
+    }
+    at.insert(last.to_string(), value);
+    Ok(())
+}
+
+/// A config file's TOML with command-line overrides `KEY=VALUE` applied
+/// (the key a dotted path, `ppo.lr=3e-5`, `behaviour.beta=0.5`; the value
+/// TOML, a bare word taken as a string), and how to name it in errors. The
+/// one home of `--set` for every config: the caller parses the text with
+/// its own strict struct, so an override is checked like the file.
+pub fn read_toml_with_sets(path: &Path, sets: &[String]) -> Result<(String, String)> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    if sets.is_empty() {
+        return Ok((text, path.display().to_string()));
+    }
+    let mut table: toml::Table =
+        toml::from_str(&text).with_context(|| format!("{}: not TOML", path.display()))?;
+    for set in sets {
+        apply_set(&mut table, set)?;
+    }
+    Ok((
+        toml::to_string(&table)?,
+        format!("{} with --set {}", path.display(), sets.join(" --set ")),
+    ))
+}
+
 impl DatasetConfig {
     /// Reads a TOML config; unknown or invalid fields are errors naming the file and field.
     pub fn load(path: &Path) -> Result<DatasetConfig> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let cfg: DatasetConfig = toml::from_str(&text)
-            .with_context(|| format!("{}: invalid dataset config", path.display()))?;
+        Self::load_with(path, &[])
+    }
+
+    /// `load` with `--set KEY=VALUE` overrides (`read_toml_with_sets`).
+    pub fn load_with(path: &Path, sets: &[String]) -> Result<DatasetConfig> {
+        let (text, what) = read_toml_with_sets(path, sets)?;
+        let cfg: DatasetConfig =
+            toml::from_str(&text).with_context(|| format!("{what}: invalid dataset config"))?;
         cfg.validate()
-            .with_context(|| format!("{}: invalid dataset config", path.display()))?;
+            .with_context(|| format!("{what}: invalid dataset config"))?;
         Ok(cfg)
     }
 

@@ -168,35 +168,6 @@ pub struct EncoderSection {
     pub fine_tune: bool,
 }
 
-/// One `--set KEY=VALUE` into the config's table.
-fn apply_set(table: &mut toml::Table, set: &str) -> Result<()> {
-    let Some((key, value)) = set.split_once('=') else {
-        bail!("--set {set:?}: expected KEY=VALUE, e.g. ppo.lr=3e-5");
-    };
-    let value = value.trim();
-    let value = toml::from_str::<toml::Table>(&format!("v = {value}"))
-        .ok()
-        .and_then(|mut t| t.remove("v"))
-        .unwrap_or_else(|| toml::Value::String(value.to_string()));
-    let parts: Vec<&str> = key.trim().split('.').collect();
-    if parts.iter().any(|p| p.is_empty()) {
-        bail!("--set {set:?}: {key:?} is not a dotted field path");
-    }
-    let (last, parents) = parts.split_last().unwrap();
-    let mut at = table;
-    for (i, p) in parents.iter().enumerate() {
-        let entry = at
-            .entry(p.to_string())
-            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        let Some(t) = entry.as_table_mut() else {
-            bail!("--set {set:?}: {} is not a table", parts[..=i].join("."));
-        };
-        at = t;
-    }
-    at.insert(last.to_string(), value);
-    Ok(())
-}
-
 fn default_checkpoint_every() -> u64 {
     10
 }
@@ -210,19 +181,7 @@ impl TrainConfig {
     /// (`ppo.lr=3e-5`, `env.drift.drift_m=[-0.05, 0.2]`) and the value TOML
     /// (a bare word is taken as a string); the result is checked like a file.
     pub fn load_with(path: &Path, sets: &[String]) -> Result<TrainConfig> {
-        let mut text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let what = if sets.is_empty() {
-            path.display().to_string()
-        } else {
-            let mut table: toml::Table = toml::from_str(&text)
-                .with_context(|| format!("{}: invalid training config", path.display()))?;
-            for set in sets {
-                apply_set(&mut table, set)?;
-            }
-            text = toml::to_string(&table)?;
-            format!("{} with --set {}", path.display(), sets.join(" --set "))
-        };
+        let (text, what) = dataset::config::read_toml_with_sets(path, sets)?;
         let cfg: TrainConfig =
             toml::from_str(&text).with_context(|| format!("{what}: invalid training config"))?;
         cfg.validate()
