@@ -6,6 +6,7 @@
 pub mod behaviour;
 pub mod bench;
 pub mod config;
+pub mod folder;
 pub mod generate;
 pub mod manifest;
 pub mod reader;

@@ -126,7 +126,7 @@ pub fn validate(dir: &Path) -> Result<ValidateReport> {
             m.config.frame_spec()
         ));
     }
-    let cfg_file = dir.join(crate::generate::CONFIG_FILE);
+    let cfg_file = dir.join(crate::folder::CONFIG_FILE);
     if cfg_file.exists() {
         let same = std::fs::read(&cfg_file)
             .ok()
@@ -136,11 +136,11 @@ pub fn validate(dir: &Path) -> Result<ValidateReport> {
             Some(true) => {}
             Some(false) => errors.push(format!(
                 "{}: the config its shards were generated from is not the manifest's",
-                crate::generate::CONFIG_FILE
+                crate::folder::CONFIG_FILE
             )),
             None => errors.push(format!(
                 "{}: unreadable or not a dataset config",
-                crate::generate::CONFIG_FILE
+                crate::folder::CONFIG_FILE
             )),
         }
     }
