@@ -141,7 +141,8 @@ fn draw_lines<DB: DrawingBackend>(
         .configure_mesh()
         .x_desc(x_label)
         .y_desc(y_label)
-        .x_label_formatter(&|v| short_number(*v))
+        .x_label_formatter(&|v| short_number_with(*v, tick_decimals(xs.1 - xs.0).max(2)))
+        .y_label_formatter(&|v| short_number_with(*v, tick_decimals(ys.1 - ys.0)))
         .light_line_style(RGBColor(238, 238, 238))
         .label_style(("sans-serif", 13))
         .draw()
@@ -179,8 +180,18 @@ fn draw_lines<DB: DrawingBackend>(
     Ok(())
 }
 
-/// Tick labels that fit side by side: 200k, 1.5M, 0.25, -90.
-fn short_number(v: f64) -> String {
+/// Decimals a tick label on an axis spanning `span` needs so neighbouring
+/// ticks read differently (plotters puts up to ~20 ticks on a 1-2-5 grid).
+fn tick_decimals(span: f64) -> usize {
+    if !(span.is_finite() && span > 0.0) {
+        return 2;
+    }
+    (-(span / 20.0).log10()).ceil().clamp(0.0, 6.0) as usize
+}
+
+/// Tick labels that fit side by side: 200k, 1.5M, 0.25, -90; `decimals`
+/// below 10,000 (trailing zeros trimmed).
+fn short_number_with(v: f64, decimals: usize) -> String {
     let a = v.abs();
     // A tick a rounding error below zero (-0.1 + 2 · 0.05) would read "-0".
     let trim = |s: String| match s.trim_end_matches('0').trim_end_matches('.') {
@@ -192,7 +203,7 @@ fn short_number(v: f64) -> String {
     } else if a >= 1e4 {
         format!("{}k", trim(format!("{:.1}", v / 1e3)))
     } else {
-        trim(format!("{v:.2}"))
+        trim(format!("{v:.decimals$}"))
     }
 }
 
@@ -279,6 +290,8 @@ fn draw_scatter<DB: DrawingBackend>(
         .configure_mesh()
         .x_desc("PC 1")
         .y_desc("PC 2")
+        .x_label_formatter(&|v| short_number_with(*v, tick_decimals(xs.1 - xs.0)))
+        .y_label_formatter(&|v| short_number_with(*v, tick_decimals(ys.1 - ys.0)))
         .light_line_style(RGBColor(238, 238, 238))
         .label_style(("sans-serif", 12))
         .draw()
@@ -344,12 +357,27 @@ mod tests {
             1_000_000.0,
             1_500_000.0,
         ]
-        .map(super::short_number)
+        .map(|v| super::short_number_with(v, 2))
         .to_vec();
         assert_eq!(
             l,
             ["0", "0", "0.05", "-90", "150", "2048", "200k", "1M", "1.5M"]
         );
+    }
+
+    #[test]
+    fn neighbouring_ticks_of_a_narrow_axis_read_differently() {
+        use super::{short_number_with, tick_decimals};
+        // The report once labelled an axis from 0.195 to 0.215 "0.2 0.2 0.21".
+        let d = tick_decimals(0.215 - 0.195);
+        let labels: Vec<String> = [0.196, 0.198, 0.2, 0.202, 0.204]
+            .map(|v| short_number_with(v, d))
+            .to_vec();
+        assert_eq!(labels, ["0.196", "0.198", "0.2", "0.202", "0.204"]);
+        // Wide axes keep short labels.
+        assert_eq!(tick_decimals(100.0), 0);
+        assert_eq!(short_number_with(25.0, tick_decimals(100.0)), "25");
+        assert_eq!(short_number_with(0.05, tick_decimals(1.0)), "0.05");
     }
 
     #[test]
