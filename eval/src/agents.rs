@@ -169,15 +169,8 @@ impl Agent for PolicyAgent {
     fn act(&mut self, view: &View, rngs: &mut [Option<ChaCha8Rng>]) -> Result<Decision> {
         let mut tensors = match view {
             View::Nav { obs, .. } => {
-                let blank = NavObs {
-                    rgb: Vec::new(),
-                    depth: None,
-                    gps_compass: [0.0; 2],
-                    target: None,
-                    odometry: [0.0; 3],
-                };
-                let refs: Vec<&NavObs> = obs.iter().map(|o| o.as_ref().unwrap_or(&blank)).collect();
-                train::obs::nav_obs_tensors(&refs, &self.config, &self.device)?
+                let slots: Vec<Option<&NavObs>> = obs.iter().map(Option::as_ref).collect();
+                train::obs::nav_slot_tensors(&slots, &self.config, &self.device)?
             }
             View::Particle {
                 states, odometry, ..

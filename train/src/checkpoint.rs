@@ -66,7 +66,7 @@ pub fn find_whole(dir: &Path, marker: &str) -> Option<PathBuf> {
 }
 
 /// Written last into an offline stage's checkpoint folder (`aap bc`, `aap
-/// pretrain-encoder`): its presence marks the folder whole.
+/// pretrain`, `aap pretrain-encoder`): its presence marks the folder whole.
 pub const STAGE_STATE: &str = "state.json";
 
 /// An offline stage's `state.json`: the step it reached and the settings it ran with.
@@ -76,6 +76,33 @@ pub trait StageState: serde::de::DeserializeOwned {
     /// The saved settings with the step budget set to `steps` (the one
     /// setting a resume may change).
     fn config_with_steps(&self, steps: usize) -> Self::Config;
+}
+
+/// A stage config whose step budget is the one setting a resume may change.
+pub trait StepBudget: Clone {
+    fn with_steps(&self, steps: usize) -> Self;
+}
+
+/// The `state.json` of a stage that keeps nothing but its progress (`aap
+/// bc`, `aap pretrain`).
+#[derive(Serialize, serde::Deserialize)]
+pub struct StageProgress<C> {
+    pub step: usize,
+    pub config: C,
+    /// Steps skipped for a non-finite loss or gradient, so far.
+    pub skipped_steps: usize,
+    /// Training wall time up to `step`, over every session.
+    pub wall_seconds: f64,
+}
+
+impl<C: StepBudget + PartialEq + serde::de::DeserializeOwned> StageState for StageProgress<C> {
+    type Config = C;
+    fn step(&self) -> usize {
+        self.step
+    }
+    fn config_with_steps(&self, steps: usize) -> C {
+        self.config.with_steps(steps)
+    }
 }
 
 /// The whole checkpoint folder of an offline stage under `ckpt` and its

@@ -87,6 +87,24 @@ pub fn nav_obs_tensors(obs: &[&NavObs], cfg: &ModelConfig, dev: &Device) -> Resu
     })
 }
 
+/// `nav_obs_tensors` over environment slots, an inactive slot (`None`)
+/// fed as a black frame with zero readings so the batch keeps its shape.
+pub fn nav_slot_tensors(
+    obs: &[Option<&NavObs>],
+    cfg: &ModelConfig,
+    dev: &Device,
+) -> Result<ObsTensors> {
+    let blank = NavObs {
+        rgb: Vec::new(),
+        depth: None,
+        gps_compass: [0.0; 2],
+        target: None,
+        odometry: [0.0; 3],
+    };
+    let refs: Vec<&NavObs> = obs.iter().map(|o| o.unwrap_or(&blank)).collect();
+    nav_obs_tensors(&refs, cfg, dev)
+}
+
 /// State-vector observations `[B·dim]` row-major.
 pub fn state_obs_tensors(states: &[f32], cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors> {
     let InputKind::State { dim } = cfg.input else {

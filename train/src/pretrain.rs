@@ -482,28 +482,17 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
     Ok(summary)
 }
 
-/// `checkpoint/state.json`: where a run is and the settings it runs with.
-#[derive(Serialize, Deserialize)]
-struct State {
-    step: usize,
-    config: PretrainConfig,
-    skipped_steps: usize,
-    /// Training wall time up to `step`, over every session.
-    wall_seconds: f64,
-}
-
-impl checkpoint::StageState for State {
-    type Config = PretrainConfig;
-    fn step(&self) -> usize {
-        self.step
-    }
-    fn config_with_steps(&self, steps: usize) -> PretrainConfig {
+impl checkpoint::StepBudget for PretrainConfig {
+    fn with_steps(&self, steps: usize) -> PretrainConfig {
         PretrainConfig {
             steps,
-            ..self.config.clone()
+            ..self.clone()
         }
     }
 }
+
+/// `checkpoint/state.json`: where a run is and the settings it runs with.
+type State = checkpoint::StageProgress<PretrainConfig>;
 
 /// The folder of a run's checkpoint.
 pub fn checkpoint_dir(run: &Path) -> PathBuf {

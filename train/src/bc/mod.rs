@@ -202,27 +202,17 @@ const OPTIMIZER: &str = "optimizer.safetensors";
 /// The slots' recurrent state after the last segment trained.
 const RECURRENT: &str = "recurrent.safetensors";
 
-#[derive(Serialize, Deserialize)]
-struct State {
-    step: usize,
-    config: BcConfig,
-    skipped_steps: usize,
-    /// Training wall time up to `step`, over every session.
-    wall_seconds: f64,
-}
-
-impl checkpoint::StageState for State {
-    type Config = BcConfig;
-    fn step(&self) -> usize {
-        self.step
-    }
-    fn config_with_steps(&self, steps: usize) -> BcConfig {
+impl checkpoint::StepBudget for BcConfig {
+    fn with_steps(&self, steps: usize) -> BcConfig {
         BcConfig {
             steps,
-            ..self.config.clone()
+            ..self.clone()
         }
     }
 }
+
+/// `checkpoint/state.json`: where a run is and the settings it runs with.
+type State = checkpoint::StageProgress<BcConfig>;
 
 /// Trains (resuming from `out/checkpoint` when it holds a run of the same
 /// settings) and writes `out/checkpoint/` (a model checkpoint with

@@ -92,15 +92,7 @@ impl Student for PolicyStudent {
     }
 
     fn logits(&mut self, obs: &[Option<&NavObs>]) -> Result<Vec<Vec<f32>>> {
-        let blank = NavObs {
-            rgb: Vec::new(),
-            depth: None,
-            gps_compass: [0.0; 2],
-            target: None,
-            odometry: [0.0; 3],
-        };
-        let refs: Vec<&NavObs> = obs.iter().map(|o| o.unwrap_or(&blank)).collect();
-        let mut t = crate::obs::nav_obs_tensors(&refs, &self.config, &self.device)?;
+        let mut t = crate::obs::nav_slot_tensors(obs, &self.config, &self.device)?;
         t.input = self.policy.preprocess(&t.input)?;
         let state = self.state()?.clone();
         let (out, next) = self.policy.step(&t.as_obs(), &state)?;
