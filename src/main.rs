@@ -7,6 +7,7 @@ mod dataset_cmd;
 mod episodes;
 mod eval_cmd;
 mod experiment_cmd;
+mod export_cmd;
 mod plot_cmd;
 mod pretrain_cmd;
 mod quickstart_cmd;
@@ -85,6 +86,9 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Replay held-out drift splits with checkpoints; metrics per split.
     Eval(eval_cmd::EvalArgs),
+    /// Make a trained checkpoint shippable: its files and a model card
+    /// whose tables come from evaluations of those weights.
+    Export(export_cmd::ExportArgs),
     /// One self-contained HTML report comparing evaluation folders.
     Report(report_cmd::ReportArgs),
     /// Experiments: the paper's comparison over models and seeds (resumable).
@@ -173,6 +177,7 @@ fn main() -> Result<()> {
         Some(Command::Train(args)) => train_cmd::run(args),
         Some(Command::Eval(args)) => eval_cmd::run(args),
         Some(Command::Report(args)) => report_cmd::run(args),
+        Some(Command::Export(args)) => export_cmd::run(args),
         Some(Command::Plot(args)) => plot_cmd::run(args),
         Some(Command::Experiment(cmd)) => experiment_cmd::run_cmd(cmd),
         Some(Command::Bench(cmd)) => bench::run(cmd),

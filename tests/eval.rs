@@ -245,6 +245,34 @@ fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_sectio
         );
     }
     assert!(html.contains("<svg"), "no inline SVG plot");
+    // The first screen: one row per split of any model, the best learned
+    // model bolded on each, never the oracle's reference 100%.
+    let at = |id: &str| html.find(&format!("<section id=\"{id}\">")).unwrap();
+    assert!(at("summary") < at("dm"), "the summary comes first");
+    let summary = &html[at("summary")..at("dm")];
+    let emb = common::json(&dir.path().join("eval_embclip/results.json"));
+    let names: Vec<&str> = emb["splits"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert!(names.len() >= 3);
+    for n in &names {
+        assert!(
+            summary.contains(&format!("<tr><td>{n}</td>")),
+            "{n}: {summary}"
+        );
+    }
+    assert!(
+        summary.matches("<td><b>").count() >= names.len(),
+        "{summary}"
+    );
+    assert!(
+        !summary.contains("<b>100.0"),
+        "the oracle is bolded: {summary}"
+    );
+    assert!(dir.path().join("report/plots/summary_sr.png").is_file());
     let images = html.matches("src=\"data:image/png;base64,").count();
     // A map and a frame strip per model, for two example episodes.
     assert!(images >= 6, "{images} inline PNGs");
@@ -419,4 +447,120 @@ fn greedy_eval_ignores_the_sampling_seed() {
     let (s0, s1) = (run("s0", "0", false), run("s1", "1", false));
     assert_ne!(s0["splits"], s1["splits"], "sampled actions ignore --seed");
     assert!(s0["std_note"].as_str().unwrap().contains("sampled"));
+}
+
+#[test]
+fn export_ships_only_the_policy_with_a_card_read_from_its_own_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let sp = s(&splits(dir.path()));
+    let tiny = ModelConfig::tiny(64, 64);
+    let run = dir.path().join("run/checkpoint");
+    let ck = checkpoint(&run, "aap", &tiny, 5);
+    let other = checkpoint(&dir.path().join("other"), "aap", &tiny, 6);
+    // What a training run leaves beside the weights must not ship.
+    std::fs::write(run.join("optimizer.safetensors"), b"not shipped").unwrap();
+    EnvConfig::Nav {
+        task: render::tasks::TaskConfig::default(),
+        camera: render::camera::Camera {
+            width: 64,
+            height: 64,
+            ..Default::default()
+        },
+    }
+    .save(&run)
+    .unwrap();
+    let d = |p: &str| s(&dir.path().join(p));
+    let eval = |out: &str, c: &str| {
+        ok(&[
+            "eval",
+            "--checkpoint",
+            c,
+            "--splits",
+            &sp,
+            "--split",
+            "test_dr_+90",
+            "--split",
+            "test_disabled_left",
+            "--episodes",
+            "3",
+            "--out",
+            out,
+        ])
+    };
+    let before = eval(&d("eval_run"), &ck);
+    eval(&d("eval_other"), &other);
+    let shipped = d("shipped/aap");
+    let recipe = dir.path().join("recipe.md");
+    std::fs::write(&recipe, "Cloned, then PPO.\n").unwrap();
+    let out = common::ok(&[
+        "export",
+        "--checkpoint",
+        &ck,
+        "--out",
+        &shipped,
+        "--eval",
+        &d("eval_run"),
+        "--recipe",
+        &s(&recipe),
+    ]);
+    let card: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let mut files: Vec<String> = std::fs::read_dir(&shipped)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    files.sort();
+    assert_eq!(
+        files,
+        [
+            "MODEL_CARD.md",
+            "card.json",
+            "env.json",
+            "model.json",
+            "model.safetensors"
+        ]
+    );
+    assert_eq!(common::json(&Path::new(&shipped).join("card.json")), card);
+    // The card's rows are this checkpoint's measured numbers.
+    let rows = card["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    let sr = |v: &serde_json::Value, split: &str| sr(v, split);
+    for r in rows {
+        let split = r["split"].as_str().unwrap();
+        assert_eq!(r["sr"].as_f64().unwrap(), sr(&before, split), "{split}");
+        assert_eq!(r["episodes"], 3);
+    }
+    assert!(
+        rows.iter().any(|r| r["drift"]
+            .as_str()
+            .unwrap()
+            .ends_with("disabled; d_m +0.20 m, d_r +0°")),
+        "{rows:?}"
+    );
+    let md = std::fs::read_to_string(Path::new(&shipped).join("MODEL_CARD.md")).unwrap();
+    assert!(
+        md.contains("Cloned, then PPO.") && md.contains("| test_dr_+90 |"),
+        "{md}"
+    );
+    // The shipped folder evaluates exactly as the run's checkpoint did.
+    let after = eval(&d("eval_shipped"), &shipped);
+    assert_eq!(before["splits"], after["splits"]);
+    // Results of other weights are refused, naming the folder; the earlier
+    // export is left whole.
+    let err = common::fails(&[
+        "export",
+        "--checkpoint",
+        &ck,
+        "--out",
+        &shipped,
+        "--eval",
+        &d("eval_other"),
+    ]);
+    assert!(
+        err.contains("eval_other") && err.contains("do not include"),
+        "{err}"
+    );
+    assert!(Path::new(&shipped).join("card.json").is_file());
+    // A checkpoint without env.json cannot say what it sees.
+    let err = common::fails(&["export", "--checkpoint", &other, "--out", &d("x")]);
+    assert!(err.contains("env.json"), "{err}");
 }

@@ -17,9 +17,10 @@
 //! - [`results`]: the result files.
 //! - [`plots`]: SVG + PNG line charts and scatters (plotters, shipped font).
 //! - [`evaluate`]: `aap eval` end to end.
-//! - [`report`]: the HTML report; [`examples`]: its maps and frame strips.
+//! - [`report`]: the HTML report ([`summary`]: its first screen); [`examples`]: its maps and frame strips.
 //! - [`probe`]: PCA of action embeddings labelled by true effect;
 //!   [`decode`]: how well that effect decodes from them (cross-validated ridge).
+//! - [`model_card`]: `aap export`, a checkpoint made shippable with its card.
 //! - [`bench`]: evaluation speed; untrained checkpoints for tests.
 
 pub mod agents;
@@ -30,6 +31,7 @@ pub mod evaluate;
 pub mod examples;
 pub mod experiment;
 pub mod metrics;
+pub mod model_card;
 pub mod plots;
 pub mod pooled;
 pub mod probe;
@@ -37,6 +39,7 @@ pub mod quickstart;
 pub mod replay;
 pub mod report;
 pub mod results;
+pub mod summary;
 
 pub use evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
 pub use results::EvalResults;

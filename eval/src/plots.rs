@@ -1,5 +1,6 @@
 //! Plots as SVG text and PNG bytes: metric-vs-drift lines with error bars
-//! (one line per model, like the paper's figures) and the probe's scatter.
+//! (one line per model, like the paper's figures), grouped bars per split
+//! (the report's summary) and the probe's scatter.
 //! plotters draws with the shipped DejaVu Sans (ab_glyph, no system fonts);
 //! PNGs are rendered into an RGB buffer and encoded with `image`.
 
@@ -180,6 +181,115 @@ fn draw_lines<DB: DrawingBackend>(
     Ok(())
 }
 
+/// One model's bars: a `(mean, std)` per category, `None` where it was not
+/// evaluated.
+#[derive(Clone, Debug)]
+pub struct BarSeries {
+    pub label: String,
+    pub values: Vec<Option<(f64, f64)>>,
+}
+
+/// Grouped bars: one group per category (e.g. split), one bar per model,
+/// ± std whiskers. Categories need no numeric x, and a model with one value
+/// still shows (a line plot of one point is empty).
+pub fn bar_chart(
+    title: &str,
+    y_label: &str,
+    categories: &[String],
+    series: &[BarSeries],
+    y_range: (f64, f64),
+) -> Result<Plot> {
+    struct Bars<'a>(&'a str, &'a str, &'a [String], &'a [BarSeries], (f64, f64));
+    impl Figure for Bars<'_> {
+        fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<()> {
+            draw_bars(root, self.0, self.1, self.2, self.3, self.4)
+        }
+    }
+    both(&Bars(title, y_label, categories, series, y_range))
+}
+
+fn draw_bars<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    y_label: &str,
+    categories: &[String],
+    series: &[BarSeries],
+    ys: (f64, f64),
+) -> Result<()> {
+    root.fill(&WHITE).map_err(err)?;
+    let n = categories.len().max(1);
+    // Many categories: labels turned upright so they do not overlap.
+    let upright = n > 6;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(if upright { 110 } else { 40 })
+        .y_label_area_size(52)
+        .build_cartesian_2d(-0.5..n as f64 - 0.5, ys.0..ys.1)
+        .map_err(err)?;
+    let label_font = ("sans-serif", 12).into_font();
+    let label_style = if upright {
+        label_font.transform(FontTransform::Rotate90)
+    } else {
+        label_font
+    };
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .y_desc(y_label)
+        .x_labels(n + 1)
+        .x_label_formatter(&|v| {
+            let i = v.round();
+            if (v - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < categories.len() {
+                categories[i as usize].clone()
+            } else {
+                String::new()
+            }
+        })
+        .y_label_formatter(&|v| short_number_with(*v, tick_decimals(ys.1 - ys.0)))
+        .x_label_style(label_style)
+        .y_label_style(("sans-serif", 13))
+        .light_line_style(RGBColor(238, 238, 238))
+        .draw()
+        .map_err(err)?;
+    let k = series.len().max(1) as f64;
+    let w = 0.8 / k;
+    for (j, s) in series.iter().enumerate() {
+        let c = colour(j);
+        let x0 = |i: usize| i as f64 - 0.4 + j as f64 * w;
+        let bars: Vec<(usize, f64, f64)> = s
+            .values
+            .iter()
+            .enumerate()
+            .filter_map(|(i, v)| v.map(|(m, sd)| (i, m, sd)))
+            .collect();
+        chart
+            .draw_series(
+                bars.iter()
+                    .map(|&(i, m, _)| Rectangle::new([(x0(i), ys.0), (x0(i) + w, m)], c.filled())),
+            )
+            .map_err(err)?
+            .label(s.label.clone())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.filled()));
+        chart
+            .draw_series(bars.iter().filter(|b| b.2 > 0.0).map(|&(i, m, sd)| {
+                let x = x0(i) + w / 2.0;
+                ErrorBar::new_vertical(x, m - sd, m, m + sd, BLACK.stroke_width(1), 6)
+            }))
+            .map_err(err)?;
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
 /// Decimals a tick label on an axis spanning `span` needs so neighbouring
 /// ticks read differently (plotters puts up to ~20 ticks on a 1-2-5 grid).
 fn tick_decimals(span: f64) -> usize {
@@ -194,9 +304,17 @@ fn tick_decimals(span: f64) -> usize {
 fn short_number_with(v: f64, decimals: usize) -> String {
     let a = v.abs();
     // A tick a rounding error below zero (-0.1 + 2 · 0.05) would read "-0".
-    let trim = |s: String| match s.trim_end_matches('0').trim_end_matches('.') {
-        "-0" => "0".to_string(),
-        t => t.to_string(),
+    // Zeros are trimmed after a decimal point only: "10" stays "10".
+    let trim = |s: String| {
+        let t = if s.contains('.') {
+            s.trim_end_matches('0').trim_end_matches('.')
+        } else {
+            &s
+        };
+        match t {
+            "-0" => "0".to_string(),
+            t => t.to_string(),
+        }
     };
     if a >= 1e6 {
         format!("{}M", trim(format!("{:.2}", v / 1e6)))
@@ -377,6 +495,11 @@ mod tests {
         // Wide axes keep short labels.
         assert_eq!(tick_decimals(100.0), 0);
         assert_eq!(short_number_with(25.0, tick_decimals(100.0)), "25");
+        // An SR axis 0-100 once read "1 2 ... 9 1": whole numbers keep their zeros.
+        let sr: Vec<String> = [0.0, 10.0, 20.0, 100.0, -0.2]
+            .map(|v| short_number_with(v, tick_decimals(100.0)))
+            .to_vec();
+        assert_eq!(sr, ["0", "10", "20", "100", "0"]);
         assert_eq!(short_number_with(0.05, tick_decimals(1.0)), "0.05");
     }
 
@@ -435,5 +558,27 @@ mod tests {
         }];
         let p = scatter("probe", &g).unwrap();
         assert!(p.svg.contains("<circle"));
+        // Bars: a model evaluated on one category only still gets its bar.
+        let cats: Vec<String> = ["dm_+0.2", "dr_+90"].map(String::from).to_vec();
+        let bars = vec![
+            BarSeries {
+                label: "aap".into(),
+                values: vec![Some((66.0, 4.0)), Some((44.0, 0.0))],
+            },
+            BarSeries {
+                label: "demo".into(),
+                values: vec![None, Some((10.0, 0.0))],
+            },
+        ];
+        let p = bar_chart("SR per split", "SR %", &cats, &bars, (0.0, 100.0)).unwrap();
+        assert!(
+            p.svg.contains("dr_+90") && p.svg.contains("demo"),
+            "{}",
+            p.svg
+        );
+        // Three bars (and two legend swatches) in the series' colours.
+        let blue = p.svg.matches("#1F77B4").count();
+        let red = p.svg.matches("#D62728").count();
+        assert!(blue >= 2 && red >= 1, "{blue} {red}");
     }
 }

@@ -222,8 +222,15 @@ pub fn report(eval_dirs: &[PathBuf], out: &Path) -> Result<ReportSummary> {
          figure.plot{{display:inline-block;margin:4px}}figure.plot svg{{max-width:100%;height:auto}}\
          .map{{max-width:320px}}.strip{{height:96px;image-rendering:pixelated}}\
          .row{{display:flex;flex-wrap:wrap;gap:16px}}.card{{border:1px solid #ddd;padding:8px}}</style>\n\
-         </head><body>\n<h1>Moving forward by moving backward: evaluation report</h1>\n<ul>\n"
+         </head><body>\n<h1>Moving forward by moving backward: evaluation report</h1>\n"
     );
+    // The first screen: what was run, who did best where.
+    let summary = crate::summary::summary(&results, &labels, esc)?;
+    page.section("summary", "Summary");
+    page.html.push_str(&summary.html);
+    page.plot("summary_sr", &summary.figure)?;
+    page.end();
+    page.html.push_str("<h2>Evaluations</h2>\n<ul>\n");
     for ((dir, r), label) in results.iter().zip(&labels) {
         let _ = writeln!(
             page.html,
