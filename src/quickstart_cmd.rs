@@ -18,7 +18,7 @@ pub enum Budget {
 pub struct QuickstartArgs {
     #[arg(long, default_value = "out/quickstart")]
     pub out: PathBuf,
-    /// Redo this stage and the ones after it (dataset, pretrain, train, eval, report).
+    /// Redo this stage and the ones after it (dataset, pretrain, train, eval, shipped, report).
     #[arg(long)]
     pub from: Option<String>,
     #[arg(long, value_enum, default_value_t)]

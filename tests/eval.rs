@@ -152,6 +152,11 @@ fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_sectio
         split_args[3],
         split_args[4],
         split_args[5],
+        // A second d_m and d_r: lines need two points.
+        "--split",
+        "test_dm_-0.1",
+        "--split",
+        "test_dr_-45",
         "--out",
         &d("eval_embclip"),
     ]);

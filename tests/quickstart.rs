@@ -1,6 +1,6 @@
 //! The quickstart pipeline end to end at a tiny size: dataset → pretrain →
-//! PPO → eval → report; a rerun skips finished stages; `--from` redoes a
-//! stage and the ones after it.
+//! PPO → eval → the shipped checkpoints' eval → report; a rerun skips
+//! finished stages; `--from` redoes a stage and the ones after it.
 
 use std::process::Command;
 
@@ -44,19 +44,31 @@ fn tiny_quickstart_runs_every_stage_and_resumes() {
     assert!(html.contains("<html") && html.contains("aap") && html.contains("oracle"));
     assert_eq!(
         stages(&out),
-        ["dataset", "pretrain", "train", "eval", "report"]
+        ["dataset", "pretrain", "train", "eval", "shipped", "report"]
     );
     for f in [
         "data/train/manifest.json",
         "pretrain/checkpoint/model.safetensors",
         "train/checkpoint/env.json",
         "train/metrics.jsonl",
-        "eval/aap/results.json",
-        "eval/oracle/results.json",
+        "eval/aap_demo/results.json",
+        "eval/oracle_demo/results.json",
     ] {
         assert!(out.join(f).exists(), "{f} missing");
     }
-    let results = std::fs::read(out.join("eval/aap/results.json")).unwrap();
+    let results = std::fs::read(out.join("eval/aap_demo/results.json")).unwrap();
+    // Every shipped checkpoint is evaluated beside the oracle, and reported.
+    let shipped: Vec<String> = std::fs::read_dir("assets/checkpoints")
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert!(shipped.len() >= 2, "{shipped:?}");
+    for name in shipped.iter().map(String::as_str).chain(["oracle"]) {
+        let r = out.join("shipped/eval").join(name).join("results.json");
+        assert!(r.is_file(), "{} missing", r.display());
+        let dir = r.parent().unwrap().display().to_string();
+        assert!(html.contains(&dir), "{dir} not in the report");
+    }
 
     // Everything done: a rerun only reports.
     let again = aap(&["quickstart", "--budget", "tiny", "--out", o]);
@@ -79,12 +91,12 @@ fn tiny_quickstart_runs_every_stage_and_resumes() {
         String::from_utf8_lossy(&redo.stderr)
     );
     assert_eq!(
-        std::fs::read(out.join("eval/aap/results.json")).unwrap(),
+        std::fs::read(out.join("eval/aap_demo/results.json")).unwrap(),
         results
     );
     assert_eq!(
         stages(&out),
-        ["dataset", "pretrain", "train", "eval", "report"]
+        ["dataset", "pretrain", "train", "eval", "shipped", "report"]
     );
 
     let bad = aap(&[

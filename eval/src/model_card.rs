@@ -18,7 +18,7 @@ pub const CARD_JSON: &str = "card.json";
 /// One split's numbers for the exported weights.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CardRow {
-    /// The evaluation folder it comes from.
+    /// The evaluation folder it comes from (`$AAP_RUNS/…` when under it).
     pub results: String,
     pub split: String,
     /// "d_m +0.10", "d_r -45°", "left turns disabled", ...
@@ -38,7 +38,7 @@ pub struct Card {
     /// SHA-256 of `model.safetensors`, as `aap dataset generate --student`
     /// records it.
     pub weights_sha256: String,
-    /// The checkpoint folder it was exported from.
+    /// The checkpoint folder it was exported from (`$AAP_RUNS/…` when under it).
     pub source: String,
     /// Total bytes of the exported files.
     pub bytes: u64,
@@ -79,7 +79,7 @@ pub fn export(from: &Path, out: &Path, evals: &[PathBuf], recipe: Option<&str>) 
         step: loaded.meta.step,
         parameters,
         weights_sha256: dataset::manifest::sha256_file(&weights)?,
-        source: src.display().to_string(),
+        source: portable(&src),
         bytes: 0,
         rows,
     };
@@ -125,7 +125,7 @@ fn rows_for(eval: &Path, ckpt: &Path) -> Result<Vec<CardRow>> {
         .map(|s| {
             let m = &s.per_checkpoint[k];
             Ok(CardRow {
-                results: eval.display().to_string(),
+                results: portable(eval),
                 split: s.name.clone(),
                 drift: drift_of(s, m.episodes)?,
                 episodes: m.episodes,
@@ -185,6 +185,23 @@ fn drift_of(s: &crate::results::SplitResult, episodes: usize) -> Result<String> 
         }
     };
     Ok(drift_words(m, r, s.disabled))
+}
+
+/// A path as the card shows it: under `$AAP_RUNS` (the folder long runs
+/// live in) relative to it, so a card says nothing of one machine's layout.
+fn portable(p: &Path) -> String {
+    let root = std::env::var_os("AAP_RUNS").map(PathBuf::from);
+    portable_under(p, root.as_deref())
+}
+
+fn portable_under(p: &Path, root: Option<&Path>) -> String {
+    let full = std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
+    if let Some(root) = root.and_then(|r| std::fs::canonicalize(r).ok()) {
+        if let Ok(rest) = full.strip_prefix(&root) {
+            return format!("$AAP_RUNS/{}", rest.display());
+        }
+    }
+    p.display().to_string()
 }
 
 fn pct(v: Option<f64>) -> String {
@@ -260,6 +277,23 @@ fn markdown(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn paths_under_the_runs_folder_are_written_relative_to_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("runs/aap_s0");
+        std::fs::create_dir_all(&run).unwrap();
+        assert_eq!(
+            portable_under(&run, Some(dir.path())),
+            "$AAP_RUNS/runs/aap_s0"
+        );
+        let elsewhere = tempfile::tempdir().unwrap();
+        assert_eq!(
+            portable_under(&run, Some(elsewhere.path())),
+            run.display().to_string()
+        );
+        assert_eq!(portable_under(&run, None), run.display().to_string());
+    }
 
     #[test]
     fn drift_words_name_what_the_split_changes() {

@@ -1,7 +1,10 @@
 //! The whole loop in one command (`cargo run --release`): generate drifted
 //! trajectories, pretrain the action-impact encoder on them, fine-tune with
 //! PPO + the forward loss, evaluate on unseen-drift splits next to the
-//! scripted oracle, and write the HTML report. Each stage records that it
+//! scripted oracle; evaluate the shipped checkpoints (`assets/checkpoints`,
+//! trained for hours by the recipe in docs/RESULTS.md) and the oracle on a
+//! few more splits, so the report shows what a trained policy does; and
+//! write the HTML report. Each stage records that it
 //! finished in `quickstart.json`; a rerun skips finished stages and resumes
 //! an interrupted one, and `--from STAGE` redoes a stage and those after it.
 
@@ -10,7 +13,11 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-pub const STAGES: [&str; 5] = ["dataset", "pretrain", "train", "eval", "report"];
+pub const STAGES: [&str; 6] = ["dataset", "pretrain", "train", "eval", "shipped", "report"];
+
+/// Where the shipped checkpoints live inside `assets/`: one folder each,
+/// made by `aap export` (its `card.json` marks it whole).
+pub const SHIPPED: &str = "checkpoints";
 
 /// Sizes of each stage. `default()` fits ~10 minutes on 2 CPU cores; `tiny()` is the
 /// end-to-end test's.
@@ -28,6 +35,9 @@ pub struct QuickstartConfig {
     /// Episode step limit in training and evaluation (the paper's 500 is
     /// far beyond what an agent trained for minutes needs to show).
     pub max_steps: u32,
+    /// Splits on which the shipped checkpoints and the oracle are evaluated.
+    pub shipped_splits: Vec<String>,
+    pub shipped_episodes: usize,
     pub seed: u64,
 }
 
@@ -46,6 +56,19 @@ impl Default for QuickstartConfig {
                 .to_vec(),
             eval_episodes: 8,
             max_steps: 200,
+            // d_m inside and outside the training range, d_r likewise, and
+            // the right turns disabled.
+            shipped_splits: [
+                "test_dm_+0.05",
+                "test_dm_+0.2",
+                "test_dr_+15",
+                "test_dr_+90",
+                "test_dr_+180",
+                "test_disabled_right",
+            ]
+            .map(String::from)
+            .to_vec(),
+            shipped_episodes: 20,
             seed: 0,
         }
     }
@@ -64,6 +87,8 @@ impl QuickstartConfig {
             eval_splits: vec!["test_dr_+90".into(), "test_disabled_right".into()],
             eval_episodes: 2,
             max_steps: 24,
+            shipped_splits: vec!["test_dr_+90".into()],
+            shipped_episodes: 1,
             seed: 0,
         }
     }
@@ -97,6 +122,7 @@ fn outputs(stage: &str, out: &Path) -> Vec<PathBuf> {
         "pretrain" => vec![out.join("pretrain")],
         "train" => vec![out.join("train")],
         "eval" => vec![out.join("splits"), out.join("eval")],
+        "shipped" => vec![out.join("shipped")],
         _ => vec![out.join("report")],
     }
 }
@@ -138,6 +164,7 @@ pub fn quickstart(cfg: &QuickstartConfig, opts: &QuickstartOptions) -> Result<Qu
             "pretrain" => pretrain_stage(cfg, opts)?,
             "train" => train_stage(cfg, opts)?,
             "eval" => eval_stage(cfg, opts)?,
+            "shipped" => shipped_stage(cfg, opts)?,
             _ => summary.report = Some(report_stage(opts)?),
         }
         summary
@@ -252,27 +279,18 @@ fn train_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
 fn eval_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
     use crate::evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
     let splits = o.out.join("splits");
-    dataset::splits::write_splits(
-        &o.assets.join("scenes"),
-        &splits,
-        &dataset::splits::SplitsConfig {
-            seed: cfg.seed,
-            train_episodes: 1,
-            val_episodes: 1,
-            test_episodes: cfg.eval_episodes,
-            ..Default::default()
-        },
-    )?;
+    write_splits(cfg, o, &splits, cfg.eval_episodes)?;
     let source = SplitSource::Nav {
         dir: splits,
         names: cfg.eval_splits.clone(),
     };
+    // `_demo`: in the report they stand beside the shipped checkpoints'.
     for (name, agent) in [
         (
-            "aap",
+            "aap_demo",
             AgentSpec::Checkpoints(vec![o.out.join("train/checkpoint")]),
         ),
-        ("oracle", AgentSpec::Oracle),
+        ("oracle_demo", AgentSpec::Oracle),
     ] {
         evaluate(
             &EvalConfig {
@@ -288,8 +306,93 @@ fn eval_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
     Ok(())
 }
 
+fn write_splits(cfg: &QuickstartConfig, o: &QuickstartOptions, dir: &Path, n: usize) -> Result<()> {
+    dataset::splits::write_splits(
+        &o.assets.join("scenes"),
+        dir,
+        &dataset::splits::SplitsConfig {
+            seed: cfg.seed,
+            train_episodes: 1,
+            val_episodes: 1,
+            test_episodes: n,
+            ..Default::default()
+        },
+    )?;
+    Ok(())
+}
+
+/// The shipped checkpoints (`assets/checkpoints/<name>/`, each with its
+/// `card.json`), by name.
+pub fn shipped_checkpoints(assets: &Path) -> Result<Vec<(String, PathBuf)>> {
+    let dir = assets.join(SHIPPED);
+    let mut v = Vec::new();
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Ok(v);
+    };
+    for e in entries {
+        let p = e
+            .with_context(|| format!("listing {}", dir.display()))?
+            .path();
+        if p.join(crate::model_card::CARD_JSON).is_file() {
+            let name = p
+                .file_name()
+                .unwrap_or_default()
+                .to_string_lossy()
+                .into_owned();
+            v.push((name, p));
+        }
+    }
+    v.sort();
+    Ok(v)
+}
+
+/// The shipped checkpoints and the oracle on `shipped_splits`; each agent's
+/// folder is written whole, so a rerun redoes only the missing ones.
+fn shipped_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
+    use crate::evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
+    let root = o.out.join("shipped");
+    let splits = root.join("splits");
+    write_splits(cfg, o, &splits, cfg.shipped_episodes)?;
+    let source = SplitSource::Nav {
+        dir: splits,
+        names: cfg.shipped_splits.clone(),
+    };
+    let mut agents: Vec<(String, AgentSpec)> = shipped_checkpoints(&o.assets)?
+        .into_iter()
+        .map(|(n, p)| (n, AgentSpec::Checkpoints(vec![p])))
+        .collect();
+    agents.push(("oracle".into(), AgentSpec::Oracle));
+    for (name, agent) in agents {
+        let dir = root.join("eval").join(&name);
+        if dir.join(crate::results::RESULTS_JSON).is_file() {
+            continue;
+        }
+        evaluate(
+            &EvalConfig {
+                agent,
+                splits: source.clone(),
+                episodes: Some(cfg.shipped_episodes),
+                progress: o.progress,
+                ..EvalConfig::default()
+            },
+            &dir,
+        )?;
+    }
+    Ok(())
+}
+
+/// The shipped evaluations first (what trained policies do), then the
+/// demo's own short run.
 fn report_stage(o: &QuickstartOptions) -> Result<PathBuf> {
+    let mut dirs = Vec::new();
+    let shipped = o.out.join("shipped/eval");
+    if let Ok(entries) = std::fs::read_dir(&shipped) {
+        let mut v: Vec<PathBuf> = entries.filter_map(|e| Some(e.ok()?.path())).collect();
+        v.sort();
+        dirs.extend(v);
+    }
     let e = o.out.join("eval");
-    let s = crate::report::report(&[e.join("aap"), e.join("oracle")], &o.out.join("report"))?;
+    dirs.extend([e.join("aap_demo"), e.join("oracle_demo")]);
+    let s = crate::report::report(&dirs, &o.out.join("report"))?;
     Ok(s.html)
 }

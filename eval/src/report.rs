@@ -305,7 +305,9 @@ pub fn report(eval_dirs: &[PathBuf], out: &Path) -> Result<ReportSummary> {
                     })
                 })
                 .collect();
-            if !series.is_empty() {
+            // A line needs two drifts; single values are in the summary's
+            // table and bars.
+            if series.iter().any(|s| s.points.len() >= 2) {
                 let p = plots::line_chart(
                     &format!("{name} vs {}", x_label.split(' ').next().unwrap_or("")),
                     x_label,
