@@ -220,6 +220,27 @@ fn draw_bars<DB: DrawingBackend>(
     let n = categories.len().max(1);
     // Many categories: labels turned upright so they do not overlap.
     let upright = n > 6;
+    // The legend goes below the bars, three entries a row: inside the plot
+    // it would hide the 100% bars of the oracle.
+    let rows = series.len().div_ceil(3) as u32;
+    let (_, height) = root.dim_in_pixel();
+    let (top, bottom) = root.split_vertically(height.saturating_sub(12 + 20 * rows));
+    for (j, s) in series.iter().enumerate() {
+        let (col, row) = ((j % 3) as i32, (j / 3) as i32);
+        let (x, y) = (60 + col * 190, 4 + row * 20);
+        let c = colour(j);
+        bottom
+            .draw(&Rectangle::new([(x, y + 3), (x + 12, y + 15)], c.filled()))
+            .map_err(err)?;
+        bottom
+            .draw(&Text::new(
+                s.label.clone(),
+                (x + 18, y + 2),
+                ("sans-serif", 13),
+            ))
+            .map_err(err)?;
+    }
+    let root = top;
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 20))
         .margin(12)
@@ -268,9 +289,7 @@ fn draw_bars<DB: DrawingBackend>(
                 bars.iter()
                     .map(|&(i, m, _)| Rectangle::new([(x0(i), ys.0), (x0(i) + w, m)], c.filled())),
             )
-            .map_err(err)?
-            .label(s.label.clone())
-            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.filled()));
+            .map_err(err)?;
         chart
             .draw_series(bars.iter().filter(|b| b.2 > 0.0).map(|&(i, m, sd)| {
                 let x = x0(i) + w / 2.0;
@@ -278,14 +297,6 @@ fn draw_bars<DB: DrawingBackend>(
             }))
             .map_err(err)?;
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 13))
-        .draw()
-        .map_err(err)?;
     root.present().map_err(err)?;
     Ok(())
 }

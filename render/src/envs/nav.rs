@@ -273,16 +273,28 @@ impl VecNavEnv {
 pub struct NavEnv {
     eyes: Eyes,
     cfg: Arc<TaskConfig>,
-    scenes: SceneCache,
+    scenes: Arc<SceneCache>,
     sim: Option<NavSim>,
 }
 
 impl NavEnv {
     pub fn new(gpu: Arc<Gpu>, cfg: TaskConfig, camera: Camera, depth: bool) -> Result<NavEnv> {
+        Self::with_scenes(gpu, cfg, camera, depth, Arc::default())
+    }
+
+    /// Like `new`, sharing loaded scenes with whoever else holds `scenes`
+    /// (e.g. the episode sampler). The cache must be filled with `cfg`.
+    pub fn with_scenes(
+        gpu: Arc<Gpu>,
+        cfg: TaskConfig,
+        camera: Camera,
+        depth: bool,
+        scenes: Arc<SceneCache>,
+    ) -> Result<NavEnv> {
         Ok(NavEnv {
             eyes: Eyes::new(gpu, &cfg, camera, depth)?,
             cfg: Arc::new(cfg),
-            scenes: SceneCache::default(),
+            scenes,
             sim: None,
         })
     }

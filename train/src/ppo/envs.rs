@@ -344,9 +344,29 @@ impl NavSpecStream {
         })
     }
 
+    /// The loaded scenes the stream samples from (shareable with the envs
+    /// that run its episodes).
+    pub fn cache(&self) -> Arc<SceneCache> {
+        self.cache.clone()
+    }
+
+    /// Why sampling stopped, if the stream ran dry.
+    pub fn failure_reason(&self) -> Option<String> {
+        self.failure
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
     /// Where the stream records why it ran dry (shared by its clones).
     fn failure(&self) -> Arc<std::sync::Mutex<Option<String>>> {
         self.failure.clone()
+    }
+
+    /// Restarts the stream from another seed (ids from 0 again).
+    pub fn reseed(&mut self, seed: u64) {
+        self.seed = seed;
+        self.seek(0);
     }
 
     /// Positions the stream so the next spec has id `pos`.

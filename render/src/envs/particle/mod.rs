@@ -289,7 +289,7 @@ pub struct EpisodeSummary {
 }
 
 /// Per-step info.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct ParticleInfo {
     /// The agent's true state change over this step, `[Δpos(2), Δvel(2)]`,
     /// raw (world frame = the point mass's own frame: it has no heading).

@@ -1,0 +1,200 @@
+//! A trained checkpoint acting in someone's Python loop: `Policy.load`,
+//! `reset()` at an episode's start, `act(obs)` keeping the recurrent state.
+//! It runs through the evaluator's own agent (`eval::agents::PolicyAgent`),
+//! so its actions are `aap eval`'s on the same observations.
+
+use crate::{bad, err};
+use eval::agents::{Agent, PolicyAgent, View};
+use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use render::envs::nav::NavObs;
+use render::envs::particle::{ParticleConfig, ParticleTask};
+use train::envcfg::EnvConfig;
+use train::models::InputKind;
+
+enum Kind {
+    Nav {
+        width: usize,
+        height: usize,
+    },
+    Particle {
+        task: ParticleTask,
+        config: ParticleConfig,
+        dim: usize,
+    },
+}
+
+/// Unsendable: candle's model objects stay on the thread that made them.
+#[pyclass(module = "aap._core", unsendable)]
+pub struct Policy {
+    agent: PolicyAgent,
+    kind: Kind,
+    rng: ChaCha8Rng,
+    model: String,
+    /// The last action's effect a particle observation does not carry.
+    odometry: [f32; 4],
+}
+
+fn array_f32(d: &Bound<'_, PyDict>, key: &str, len: usize) -> PyResult<Vec<f32>> {
+    let v = d
+        .get_item(key)?
+        .ok_or_else(|| bad(format!("obs[{key:?}] is missing")))?;
+    let a: Vec<f32> = v
+        .extract()
+        .or_else(|_| v.call_method0("tolist")?.extract())
+        .map_err(|_| bad(format!("obs[{key:?}]: expected {len} floats")))?;
+    if a.len() != len {
+        return Err(bad(format!(
+            "obs[{key:?}]: {} values, expected {len}",
+            a.len()
+        )));
+    }
+    Ok(a)
+}
+
+#[pymethods]
+impl Policy {
+    /// `greedy`: act by the argmax of the logits (else sample, as `aap
+    /// eval` does); `seed` seeds the sampling.
+    #[staticmethod]
+    #[pyo3(signature = (checkpoint, greedy=false, seed=0))]
+    fn load(checkpoint: std::path::PathBuf, greedy: bool, seed: u64) -> PyResult<Policy> {
+        let dev = candle_core::Device::Cpu;
+        let loaded = train::checkpoint::load_policy(&checkpoint, &dev).map_err(err)?;
+        let cfg = loaded.meta.config.clone();
+        let env = EnvConfig::load(&checkpoint).map_err(err)?;
+        let kind = match (cfg.input, env) {
+            (InputKind::Visual { width, height }, _) => Kind::Nav { width, height },
+            (InputKind::State { dim }, Some(EnvConfig::Particle { task, config })) => {
+                Kind::Particle { task, config, dim }
+            }
+            (InputKind::State { dim }, _) => Kind::Particle {
+                task: if dim == ParticleTask::PointNav.obs_dim() {
+                    ParticleTask::PointNav
+                } else {
+                    ParticleTask::ObjectPush
+                },
+                config: ParticleConfig::default(),
+                dim,
+            },
+        };
+        let model = loaded.meta.model.clone();
+        let agent = PolicyAgent::new(&model, loaded.policy, cfg, 1)
+            .map_err(err)?
+            .greedy(greedy);
+        let mut p = Policy {
+            agent,
+            kind,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            model,
+            odometry: [0.0; 4],
+        };
+        p.reset(None)?;
+        Ok(p)
+    }
+
+    /// A new episode: the recurrent state and the previous action cleared
+    /// (and the sampling generator reseeded if `seed` is given).
+    #[pyo3(signature = (seed=None))]
+    fn reset(&mut self, seed: Option<u64>) -> PyResult<()> {
+        if let Some(s) = seed {
+            self.rng = ChaCha8Rng::seed_from_u64(s);
+        }
+        self.odometry = [0.0; 4];
+        self.agent.begin_split(1).map_err(err)?;
+        self.agent.begin_episode(0).map_err(err)
+    }
+
+    /// The action for this observation: a navigation env's dict (`rgb`
+    /// H×W×3 uint8, `gps_compass`, `odometry`) or a particle env's vector.
+    /// For particles, `delta` is the last action's true state change (the
+    /// env's `info["delta"]`; zeros at the start) that Meta-RL adapts from.
+    #[pyo3(signature = (obs, delta=None))]
+    fn act(&mut self, obs: &Bound<'_, PyAny>, delta: Option<Vec<f32>>) -> PyResult<usize> {
+        let mut rngs = [Some(self.rng.clone())];
+        let decision = match &self.kind {
+            Kind::Nav { width, height } => {
+                let d = obs
+                    .downcast::<PyDict>()
+                    .map_err(|_| bad("a navigation policy takes the env's observation dict"))?;
+                let rgb_obj = d
+                    .get_item("rgb")?
+                    .ok_or_else(|| bad("obs[\"rgb\"] is missing"))?;
+                let rgb: PyReadonlyArrayDyn<u8> = rgb_obj
+                    .extract()
+                    .map_err(|_| bad("obs[\"rgb\"]: expected a uint8 array"))?;
+                let want = [*height, *width, 3];
+                if rgb.shape() != want {
+                    return Err(bad(format!(
+                        "obs[\"rgb\"]: shape {:?}, the model sees {want:?}",
+                        rgb.shape()
+                    )));
+                }
+                let gps = array_f32(d, "gps_compass", 2)?;
+                let odo = match d.get_item("odometry")? {
+                    Some(_) => array_f32(d, "odometry", 3)?,
+                    None => vec![0.0; 3],
+                };
+                let target = match d.get_item("target")? {
+                    Some(t) => Some(t.extract::<u8>()?),
+                    None => None,
+                };
+                let o = NavObs {
+                    rgb: rgb
+                        .as_slice()
+                        .map_err(|_| bad("obs[\"rgb\"] is not contiguous"))?
+                        .to_vec(),
+                    depth: None,
+                    gps_compass: [gps[0], gps[1]],
+                    target,
+                    odometry: [odo[0], odo[1], odo[2]],
+                };
+                let slots = [Some(o)];
+                let view = View::Nav {
+                    obs: &slots,
+                    sims: &[None],
+                };
+                self.agent.act(&view, &mut rngs).map_err(err)?
+            }
+            Kind::Particle { task, config, dim } => {
+                let state: Vec<f32> = obs
+                    .extract()
+                    .or_else(|_| obs.call_method0("tolist")?.extract())
+                    .map_err(|_| bad("a particle policy takes the env's observation vector"))?;
+                if state.len() != *dim {
+                    return Err(bad(format!(
+                        "{} observation values, the model takes {dim}",
+                        state.len()
+                    )));
+                }
+                if let Some(dl) = delta {
+                    if dl.len() != 4 {
+                        return Err(bad("delta: 4 values (Δpos, Δvel)"));
+                    }
+                    self.odometry.copy_from_slice(&dl);
+                }
+                let view = View::Particle {
+                    states: &state,
+                    dim: *dim,
+                    drifts: &[0.0],
+                    odometry: &self.odometry,
+                    config,
+                    task: *task,
+                };
+                self.agent.act(&view, &mut rngs).map_err(err)?
+            }
+        };
+        if let Some(r) = rngs[0].take() {
+            self.rng = r;
+        }
+        Ok(decision.actions[0])
+    }
+
+    #[getter]
+    fn model(&self) -> &str {
+        &self.model
+    }
+}

@@ -1,0 +1,67 @@
+"""A shipped checkpoint in a Python loop: the same actions as `aap eval`
+on the same episode, reproducible sampling, clear errors."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+import aap
+from conftest import ROOT
+
+TEST = os.path.join(ROOT, "assets", "scenes", "test")
+
+
+@pytest.mark.parametrize("name", ["aap_pointnav", "embclip_pointnav"])
+def test_actions_equal_aap_eval_on_the_same_episode(name, run_aap, splits, tmp_path):
+    ckpt = aap.shipped(name)
+    run_aap("eval", "--checkpoint", ckpt, "--splits", splits, "--split", "test_dr_+90", "--episodes", 1,
+            "--envs", 1, "--greedy", "--trajectories", 1, "--out", tmp_path)
+    traj = json.load(open(tmp_path / "results.json"))["splits"][0]["trajectories"][0]
+    policy = aap.Policy.load(ckpt, greedy=True)
+    assert policy.model == name.split("_")[0]
+    env = aap.NavEnv(scenes=TEST)
+    obs, _ = env.reset(options={"spec": traj["spec"]})
+    policy.reset()
+    actions = []
+    for _ in range(len(traj["actions"])):
+        a = policy.act(obs)
+        actions.append(a)
+        obs, _, term, trunc, info = env.step(a)
+        if term or trunc:
+            break
+    assert actions == traj["actions"]
+    assert info["success"] == traj["success"]
+
+
+def test_sampling_is_seeded_and_reset_clears_the_memory():
+    env = aap.NavEnv(scenes=TEST)
+    policy = aap.Policy.load(aap.shipped("aap_pointnav"), seed=5)
+
+    def episode(seed):
+        obs, _ = env.reset(seed=11)
+        policy.reset(seed=seed)
+        out = []
+        for _ in range(40):
+            a = policy.act(obs)
+            out.append(a)
+            obs, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                break
+        return out
+
+    assert episode(5) == episode(5)
+    assert episode(5) != episode(6)
+
+
+def test_bad_observations_are_refused_by_name():
+    policy = aap.Policy.load(aap.shipped("embclip_pointnav"))
+    good = {"rgb": np.zeros((64, 64, 3), np.uint8), "gps_compass": np.zeros(2, np.float32)}
+    assert 0 <= policy.act(good) < aap.NUM_ACTIONS
+    with pytest.raises(ValueError, match="rgb"):
+        policy.act({**good, "rgb": np.zeros((32, 32, 3), np.uint8)})
+    with pytest.raises(ValueError, match="gps_compass"):
+        policy.act({"rgb": good["rgb"]})
+    with pytest.raises(RuntimeError, match="model.json"):
+        aap.Policy.load(ROOT)
