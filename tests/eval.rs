@@ -505,6 +505,9 @@ fn export_ships_only_the_policy_with_a_card_read_from_its_own_results() {
         &shipped,
         "--eval",
         &d("eval_run"),
+        // The same results twice: one row per split still.
+        "--eval",
+        &d("eval_run"),
         "--recipe",
         &s(&recipe),
     ]);

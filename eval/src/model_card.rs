@@ -64,9 +64,19 @@ pub fn export(from: &Path, out: &Path, evals: &[PathBuf], recipe: Option<&str>) 
         )
     })?;
     let (weights, json) = checkpoint::paths(&src);
-    let mut rows = Vec::new();
+    let mut rows: Vec<CardRow> = Vec::new();
     for e in evals {
-        rows.extend(rows_for(e, &src)?);
+        for r in rows_for(e, &src)? {
+            // The same split measured alike in two folders is one row;
+            // differing measurements both stay.
+            let same = |o: &CardRow| {
+                (&o.split, o.episodes, o.sr, o.spl, o.soft_spl)
+                    == (&r.split, r.episodes, r.sr, r.spl, r.soft_spl)
+            };
+            if !rows.iter().any(same) {
+                rows.push(r);
+            }
+        }
     }
     let parameters = loaded
         .varmap
@@ -181,7 +191,15 @@ fn drift_of(s: &crate::results::SplitResult, episodes: usize) -> Result<String> 
                         (lo.min(v), hi.max(v))
                     })
             };
-            (span(&|e| e.drift_m), span(&|e| e.drift_r))
+            let mut w = drift_words(
+                span(&|e| e.drift_m),
+                span(&|e| e.drift_r),
+                s.disabled,
+            );
+            if specs.iter().take(episodes).any(|e| e.drift_change.is_some()) {
+                w += ", then changing within the episode";
+            }
+            return Ok(w);
         }
     };
     Ok(drift_words(m, r, s.disabled))

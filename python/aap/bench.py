@@ -4,7 +4,9 @@ actions other than End):
 
     python -m aap.bench [--envs 16] [--seconds 5] [--aap target/release/aap]
 
-Prints a JSON summary with both rates and the Python overhead.
+Python and Rust runs alternate (`--repeats` pairs) so a change in the
+machine's load hits both; prints a JSON summary with every run, the
+medians and the Python overhead.
 """
 
 from __future__ import annotations
@@ -46,20 +48,29 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--aap", default=os.path.join(assets(), "..", "target", "release", "aap"))
     p.add_argument("--scene", default=os.path.join(assets(), "scenes", "train", "house_1_000.glb"))
+    p.add_argument("--repeats", type=int, default=3, help="alternated Python / Rust pairs; medians reported")
     a = p.parse_args()
-    py = python_rate(a.scene, a.envs, a.seconds, 64)
-    out = subprocess.run([a.aap, "bench", "sim", "--json", "--scene", a.scene, "--seconds", str(a.seconds)],
-                         capture_output=True, text=True, check=True)
-    rust = json.loads(out.stdout)
-    row = next(r for r in rust["navigation"] if r["mode"] == "RGB 64x64" and r["envs"] == a.envs)
-    ratio = py["steps_per_second"] / row["steps_per_second"]
+    pys, rusts, adapter = [], [], None
+    for _ in range(a.repeats):
+        pys.append(python_rate(a.scene, a.envs, a.seconds, 64))
+        out = subprocess.run([a.aap, "bench", "sim", "--json", "--scene", a.scene, "--seconds", str(a.seconds)],
+                             capture_output=True, text=True, check=True)
+        rust = json.loads(out.stdout)
+        adapter = rust["adapter"]
+        rusts.append(next(r for r in rust["navigation"] if r["mode"] == "RGB 64x64" and r["envs"] == a.envs))
+    py = float(np.median([r["steps_per_second"] for r in pys]))
+    rs = float(np.median([r["steps_per_second"] for r in rusts]))
     print(json.dumps({
-        "adapter": rust["adapter"],
+        "adapter": adapter,
         "scene": a.scene,
-        "python": py,
-        "rust": row,
-        "python_over_rust": ratio,
-        "overhead": 1.0 - ratio,
+        "envs": a.envs,
+        "seconds_per_run": a.seconds,
+        "python_steps_per_second": [r["steps_per_second"] for r in pys],
+        "rust_steps_per_second": [r["steps_per_second"] for r in rusts],
+        "python_median": py,
+        "rust_median": rs,
+        "python_over_rust": py / rs,
+        "overhead": 1.0 - py / rs,
     }, indent=2))
 
 
