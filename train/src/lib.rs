@@ -17,3 +17,4 @@ pub mod optim;
 pub mod policy;
 pub mod ppo;
 pub mod pretrain;
+pub mod tensorboard;

@@ -316,6 +316,25 @@ fn evaluate(
 }
 
 /// Trains (resuming from `out/checkpoint` if it exists) and writes
+/// TensorBoard's view of `metrics.jsonl`: every number of each evaluation
+/// under `pretrain/`, at its step (rewritten with the JSON lines).
+fn write_events(out: &Path, records: &[EvalRecord]) -> Result<()> {
+    let points = records
+        .iter()
+        .map(|r| {
+            let mut scalars = Vec::new();
+            crate::tensorboard::scalars("pretrain", &serde_json::to_value(r)?, &mut scalars);
+            Ok(crate::tensorboard::Point {
+                step: r.step as u64,
+                seconds: r.wall_seconds,
+                scalars,
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    crate::tensorboard::EventWriter::rewrite(out, &points)?;
+    Ok(())
+}
+
 /// `out/metrics.jsonl` (one line per evaluation) and `out/pretrain.json`.
 pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary> {
     if cfg.steps == 0 || cfg.batch == 0 || cfg.window < 2 || cfg.eval_every == 0 {
@@ -411,6 +430,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
     let mut records: Vec<EvalRecord> = crate::jsonl::read_records(&metrics_path)?;
     records.retain(|r| r.step <= start);
     crate::jsonl::write_records(&metrics_path, &records)?;
+    write_events(&cfg.out, &records)?;
     let mut last = records.last().cloned();
     for step in start..cfg.steps {
         let w = match windows.next() {
@@ -452,6 +472,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
             recent.clear();
             records.push(rec.clone());
             crate::jsonl::write_records(&metrics_path, &records)?;
+            write_events(&cfg.out, &records)?;
             let meta = CheckpointMeta {
                 format_version: checkpoint::FORMAT_VERSION,
                 model: "aap".into(),

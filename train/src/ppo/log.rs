@@ -1,6 +1,6 @@
 //! What a training run writes as it goes: one `UpdateLog` per update to
-//! `metrics.jsonl` and `metrics.csv`, and the recent-episode window, cut
-//! back to the checkpoint on resume.
+//! `metrics.jsonl`, `metrics.csv` and TensorBoard's event file, and the
+//! recent-episode window, all cut back to the checkpoint on resume.
 
 use super::envs::EpisodeStats;
 use anyhow::{bail, Context, Result};
@@ -151,6 +151,10 @@ fn append(p: &Path) -> Result<std::fs::File> {
 /// in `episodes.jsonl` for the same reason.
 pub struct MetricsFiles {
     jsonl: std::fs::File,
+    events: crate::tensorboard::EventWriter,
+    /// Rollout and learning seconds of the logged updates: the events'
+    /// wall times (see `tensorboard`).
+    seconds: f64,
     csv: csv::Writer<std::fs::File>,
     window: std::fs::File,
     pub recent_episodes: VecDeque<EpisodeStats>,
@@ -199,12 +203,20 @@ impl MetricsFiles {
                 .has_headers(false)
                 .from_writer(append(&cp)?)
         };
+        let mut seconds = 0.0;
+        let points: Vec<_> = kept
+            .iter()
+            .map(|l| point(l, &mut seconds))
+            .collect::<Result<_>>()?;
+        let events = crate::tensorboard::EventWriter::rewrite(out, &points)?;
         let (jsonl, wf) = (append(&jp)?, append(&wp)?);
         let window = kept_w.pop();
         let (recent, episodes) =
             window.map_or((VecDeque::new(), 0), |w| (w.recent.into(), w.episodes));
         Ok(MetricsFiles {
             jsonl,
+            events,
+            seconds,
             csv,
             window: wf,
             recent_episodes: recent,
@@ -219,6 +231,7 @@ impl MetricsFiles {
         episodes: u64,
     ) -> Result<()> {
         writeln!(self.jsonl, "{}", serde_json::to_string(l)?)?;
+        self.events.append(&point(l, &mut self.seconds)?)?;
         self.csv.serialize(l)?;
         self.csv.flush()?;
         let w = WindowLine {
@@ -229,6 +242,19 @@ impl MetricsFiles {
         writeln!(self.window, "{}", serde_json::to_string(&w)?)?;
         Ok(())
     }
+}
+
+/// An update's TensorBoard point: every number of its log line under
+/// `train/`, at its env steps.
+fn point(l: &UpdateLog, seconds: &mut f64) -> Result<crate::tensorboard::Point> {
+    *seconds += l.rollout_seconds + l.learn_seconds;
+    let mut scalars = Vec::new();
+    crate::tensorboard::scalars("train", &serde_json::to_value(l)?, &mut scalars);
+    Ok(crate::tensorboard::Point {
+        step: l.env_steps,
+        seconds: *seconds,
+        scalars,
+    })
 }
 
 #[cfg(test)]
