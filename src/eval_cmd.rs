@@ -1,6 +1,6 @@
 //! `aap eval`: replay held-out splits with checkpoints (or a scripted agent).
 
-use anyhow::Result;
+use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use eval::{AgentSpec, EvalConfig, SplitSource};
 use render::envs::particle::ParticleTask;
@@ -64,6 +64,13 @@ pub struct EvalArgs {
     pub particle_task: ParticleTaskArg,
     #[arg(long)]
     pub out: PathBuf,
+    /// Also append each split's SR, SPL and soft-SPL to this training
+    /// run's TensorBoard events (one checkpoint), at the checkpoint's env
+    /// steps (from its `train_state.json`, else `--tensorboard-step`).
+    #[arg(long, requires = "checkpoint")]
+    pub tensorboard: Option<PathBuf>,
+    #[arg(long, requires = "tensorboard")]
+    pub tensorboard_step: Option<u64>,
 }
 
 /// Spelled as in the configs (`point_nav`), or kebab-case.
@@ -75,7 +82,39 @@ pub enum ParticleTaskArg {
     ObjectPush,
 }
 
+/// The env steps a checkpoint was saved at (its `train_state.json`).
+fn checkpoint_env_steps(ckpt: &std::path::Path) -> Result<u64> {
+    let p = ckpt.join("train_state.json");
+    let bytes = std::fs::read(&p).with_context(|| {
+        format!(
+            "--tensorboard: reading {} for the step (or give --tensorboard-step)",
+            p.display()
+        )
+    })?;
+    let v: serde_json::Value =
+        serde_json::from_slice(&bytes).with_context(|| format!("{}: not JSON", p.display()))?;
+    v.get("env_steps")
+        .and_then(|s| s.as_u64())
+        .with_context(|| format!("{}: field `env_steps` is missing", p.display()))
+}
+
 pub fn run(args: EvalArgs) -> Result<()> {
+    let tensorboard = match &args.tensorboard {
+        None => None,
+        Some(run) => {
+            if args.checkpoint.len() != 1 {
+                bail!(
+                    "--tensorboard: one --checkpoint (the run's), not {}",
+                    args.checkpoint.len()
+                );
+            }
+            let step = match args.tensorboard_step {
+                Some(s) => s,
+                None => checkpoint_env_steps(&args.checkpoint[0])?,
+            };
+            Some((run.clone(), step))
+        }
+    };
     let agent = match args.agent {
         Some(ScriptedAgent::Oracle) => AgentSpec::Oracle,
         Some(ScriptedAgent::Random) => AgentSpec::Random,
@@ -111,6 +150,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         progress: true,
     };
     let results = eval::evaluate(&cfg, &args.out)?;
+    if let Some((run, step)) = tensorboard {
+        results.append_tensorboard(&run, step)?;
+    }
     println!(
         "{}",
         serde_json::to_string_pretty(&results.summary(&args.out))?

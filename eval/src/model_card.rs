@@ -191,12 +191,12 @@ fn drift_of(s: &crate::results::SplitResult, episodes: usize) -> Result<String> 
                         (lo.min(v), hi.max(v))
                     })
             };
-            let mut w = drift_words(
-                span(&|e| e.drift_m),
-                span(&|e| e.drift_r),
-                s.disabled,
-            );
-            if specs.iter().take(episodes).any(|e| e.drift_change.is_some()) {
+            let mut w = drift_words(span(&|e| e.drift_m), span(&|e| e.drift_r), s.disabled);
+            if specs
+                .iter()
+                .take(episodes)
+                .any(|e| e.drift_change.is_some())
+            {
                 w += ", then changing within the episode";
             }
             return Ok(w);

@@ -117,6 +117,37 @@ impl EvalResults {
         Ok(r)
     }
 
+    /// Appends SR, SPL and soft-SPL of every split (mean over checkpoints)
+    /// to the TensorBoard events of the training run `run`, at `step` (its
+    /// env steps), under `eval/<split>/`.
+    pub fn append_tensorboard(&self, run: &Path, step: u64) -> Result<()> {
+        let mut scalars = Vec::new();
+        for s in &self.splits {
+            let a = &s.aggregate;
+            for (m, v) in [
+                ("sr", Some(&a.sr)),
+                ("spl", a.spl.as_ref()),
+                ("soft_spl", a.soft_spl.as_ref()),
+            ] {
+                if let Some(v) = v {
+                    scalars.push((format!("eval/{}/{m}", s.name), v.mean as f32));
+                }
+            }
+        }
+        let seconds = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64());
+        let mut w = train::tensorboard::EventWriter::open_append(
+            run,
+            train::tensorboard::EVAL_EVENTS_FILE,
+        )?;
+        w.append(&train::tensorboard::Point {
+            step,
+            seconds,
+            scalars,
+        })
+    }
+
     /// Writes the three result files into `dir`.
     pub fn write(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

@@ -49,6 +49,14 @@ def test_ppo_events_equal_metrics_jsonl_and_survive_a_resume(run_aap, tmp_path):
         assert [s for s, _ in got[tag]] == [s for s, _ in pts], tag
         for (_, a), (_, b) in zip(got[tag], pts):
             assert a == pytest.approx(b, rel=1e-6, abs=1e-12), tag
+    # `aap eval --tensorboard` adds the held-out numbers at the checkpoint's steps.
+    run_aap("eval", "--checkpoint", out / "checkpoint", "--particle-drifts", "120,180", "--episodes", 4,
+            "--tensorboard", out, "--out", tmp_path / "eval")
+    res = json.load(open(tmp_path / "eval" / "results.json"))
+    got = scalars(out)
+    for split in res["splits"]:
+        tag = f"eval/{split['name']}/sr"
+        assert got[tag] == [(640, pytest.approx(split["aggregate"]["sr"]["mean"]))], tag
 
 
 def test_pretrain_events_equal_metrics_jsonl(run_aap, tmp_path):

@@ -21,6 +21,9 @@ use std::path::{Path, PathBuf};
 
 /// The event file of a run folder (the name must contain "tfevents").
 pub const EVENTS_FILE: &str = "events.out.tfevents.aap";
+/// Where `aap eval --tensorboard` appends a run's held-out numbers
+/// (TensorBoard merges every event file of a folder).
+pub const EVAL_EVENTS_FILE: &str = "events.out.tfevents.aap-eval";
 
 fn masked_crc(bytes: &[u8]) -> u32 {
     let c = crc32c::crc32c(bytes);
@@ -143,6 +146,22 @@ impl EventWriter {
             .append(true)
             .open(&path)
             .with_context(|| format!("opening {}", path.display()))?;
+        Ok(EventWriter { path, file })
+    }
+
+    /// Opens `dir/name` for appending, writing the header first if the
+    /// file is new.
+    pub fn open_append(dir: &Path, name: &str) -> Result<EventWriter> {
+        let path = dir.join(name);
+        let fresh = !path.exists();
+        let mut file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        if fresh {
+            file.write_all(&header())?;
+        }
         Ok(EventWriter { path, file })
     }
 
