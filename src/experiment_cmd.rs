@@ -42,6 +42,11 @@ pub struct PaperArgs {
     /// Visual AAP and LAC start from scratch, not from a pretrained encoder.
     #[arg(long)]
     pub no_visual_pretrain: bool,
+    /// Override a field of the visual family's training config, e.g.
+    /// `--visual-set ppo.lr=1e-3` (dotted key, TOML value; repeatable;
+    /// a folder's visual runs continue only with the same overrides).
+    #[arg(long = "visual-set", value_name = "KEY=VALUE")]
+    pub visual_set: Vec<String>,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -73,6 +78,7 @@ pub fn run_cmd(cmd: ExperimentCmd) -> Result<()> {
     }
     cfg.visual_config = a.visual_config;
     cfg.visual_pretrain = !a.no_visual_pretrain;
+    cfg.visual_sets = a.visual_set;
     if let Some(e) = a.episodes {
         cfg.particle_episodes = e;
         cfg.visual_episodes = e;

@@ -117,9 +117,10 @@ fn tiny_particle_experiment_records_jobs_and_reruns_nothing() {
     }
 }
 
-/// A visual experiment on a user's training config, without pretraining:
-/// the runs follow that config, the AAP starts from scratch, every test
-/// split is evaluated, and the folder refuses another recipe. A particle
+/// A visual experiment on a user's training config and an override,
+/// without pretraining: the runs follow that config, the AAP starts from
+/// scratch, every test split is evaluated, and the folder refuses another
+/// recipe (another override included). A particle
 /// config is refused as the visual family's, naming the file and field.
 #[test]
 fn visual_experiment_takes_its_training_config_and_keeps_it() {
@@ -166,6 +167,8 @@ fn visual_experiment_takes_its_training_config_and_keeps_it() {
         "--visual-config",
         config.to_str().unwrap(),
         "--no-visual-pretrain",
+        "--visual-set",
+        "env.rules.max_steps=14",
     ];
     let o = run(&recipe);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -185,7 +188,10 @@ fn visual_experiment_takes_its_training_config_and_keeps_it() {
     // The config's rules and teacher, the experiment's model, seed and steps.
     let run_dir = out.join("visual/runs/aap_s0");
     let env = json(&run_dir.join("checkpoint/env.json"));
-    assert_eq!(env["task"]["max_steps"], 12, "{env}");
+    assert_eq!(
+        env["task"]["max_steps"], 14,
+        "--visual-set overrides the file: {env}"
+    );
     let train = json(&run_dir.join("train.json"));
     assert_eq!(train["model"], "aap");
     assert_eq!(train["env_steps"], 32);
@@ -206,6 +212,34 @@ fn visual_experiment_takes_its_training_config_and_keeps_it() {
     );
     let log2 = json(&out.join("experiment.json"));
     assert_eq!(log2["jobs"].as_array().unwrap().len(), jobs.len());
+    // Without the override it is another recipe: refused too.
+    let o = run(&recipe[..3]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("recipe.json"));
+    // An override is checked like the file: an unknown key is named.
+    let fresh = dir.path().join("exp2");
+    let o = Command::new(env!("CARGO_BIN_EXE_aap"))
+        .env("RUST_LOG", "warn")
+        .args([
+            "experiment",
+            "paper",
+            "--families",
+            "visual",
+            "--models",
+            "aap",
+        ])
+        .args(["--visual-config", config.to_str().unwrap()])
+        .args([
+            "--visual-set",
+            "env.rules.nope=1",
+            "--out",
+            fresh.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("nope"), "{err}");
     // A particle config is not a visual one.
     let particle = concat!(
         env!("CARGO_MANIFEST_DIR"),

@@ -78,6 +78,10 @@ pub struct ExperimentConfig {
     /// encoder (as the paper's do); off, they start from scratch like `aap train`.
     #[serde(default = "yes")]
     pub visual_pretrain: bool,
+    /// `KEY=VALUE` overrides of the visual family's training config
+    /// (dotted keys, TOML values; checked like the file).
+    #[serde(default)]
+    pub visual_sets: Vec<String>,
 }
 
 fn yes() -> bool {
@@ -103,6 +107,7 @@ impl ExperimentConfig {
             visual_episodes: ve,
             visual_config: None,
             visual_pretrain: true,
+            visual_sets: Vec::new(),
         }
     }
 }
@@ -112,6 +117,8 @@ impl ExperimentConfig {
 struct VisualRecipe {
     visual_config: Option<PathBuf>,
     visual_pretrain: bool,
+    #[serde(default)]
+    visual_sets: Vec<String>,
 }
 
 /// A `--visual-config` must train the visual (nav) family, and a folder's
@@ -120,7 +127,7 @@ struct VisualRecipe {
 /// one table.
 fn check_visual_recipe(cfg: &ExperimentConfig, out: &Path) -> Result<()> {
     if let Some(path) = &cfg.visual_config {
-        let t = train::ppo::TrainConfig::load(path)?;
+        let t = train::ppo::TrainConfig::load_with(path, &cfg.visual_sets)?;
         if !matches!(t.env, train::ppo::EnvSection::Nav { .. }) {
             bail!(
                 "{}: env.family must be \"nav\" for the visual family (--visual-config)",
@@ -131,6 +138,7 @@ fn check_visual_recipe(cfg: &ExperimentConfig, out: &Path) -> Result<()> {
     let now = VisualRecipe {
         visual_config: cfg.visual_config.clone(),
         visual_pretrain: cfg.visual_pretrain,
+        visual_sets: cfg.visual_sets.clone(),
     };
     let file = out.join("visual").join("recipe.json");
     if let Ok(bytes) = std::fs::read(&file) {
@@ -304,7 +312,12 @@ pub fn run(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<ExperimentLo
                         continue;
                     }
                     let run_dir = fam.join("runs").join(&dir_name);
-                    let mut t = train::ppo::TrainConfig::load(&config_file)?;
+                    let sets: &[String] = if family == "visual" {
+                        &cfg.visual_sets
+                    } else {
+                        &[]
+                    };
+                    let mut t = train::ppo::TrainConfig::load_with(&config_file, sets)?;
                     let (base, variant) = resolve(model).expect("checked above");
                     t.model = base.to_string();
                     if let Some((k, v)) = variant {
