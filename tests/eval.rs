@@ -125,9 +125,25 @@ fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_sectio
     assert!(taken.values().any(|&n| n > 0), "{taken:?}");
     assert!(first["splits"]["test_disabled_right"]["adr"].is_object());
     assert!(first["splits"]["test_dm_+0.1"].get("adr").is_none());
-    for f in ["results.json", "results.csv", "results.md"] {
+    for f in [
+        "results.json",
+        "results.csv",
+        "results.md",
+        "provenance.json",
+    ] {
         assert!(dir.path().join("eval_aap").join(f).is_file(), "{f}");
     }
+    // A navigation evaluation names the adapter it rendered with.
+    let prov = common::json(&dir.path().join("eval_aap/provenance.json"));
+    assert!(
+        prov["adapter"].as_str().is_some_and(|a| !a.is_empty()),
+        "{prov}"
+    );
+    assert!(prov["command"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|a| a == "eval"));
     let md = std::fs::read_to_string(dir.path().join("eval_aap/results.md")).unwrap();
     assert!(
         md.contains("| test_disabled_right | 4 |")

@@ -222,6 +222,21 @@ fn a_finished_run_extends_with_more_steps() {
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run.join("train.json")).unwrap()).unwrap();
     assert_eq!(summary["env_steps"], 768);
+    // Provenance: the exact command line, this machine's threads, no GPU
+    // for a particle run.
+    let p = &summary["provenance"];
+    let command: Vec<&str> = p["command"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a.as_str().unwrap())
+        .collect();
+    assert!(
+        command.contains(&"train") && command.contains(&"--resume"),
+        "{p}"
+    );
+    assert!(p["threads"]["cores"].as_u64().unwrap() >= 1, "{p}");
+    assert!(p["adapter"].is_null() && p["device"] == "cpu", "{p}");
 }
 
 /// `keep_checkpoint_every_steps` keeps a copy of the checkpoint at each

@@ -9,6 +9,7 @@ pub mod config;
 pub mod folder;
 pub mod generate;
 pub mod manifest;
+pub mod provenance;
 pub mod reader;
 pub mod schema;
 pub mod splits;

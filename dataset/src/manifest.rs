@@ -46,7 +46,7 @@ impl Manifest {
             schema_version: SCHEMA_VERSION,
             frames: config.frame_spec(),
             config: config.clone(),
-            git_revision: git_revision(),
+            git_revision: crate::provenance::git_revision(),
             planned_shards: config.num_shards(),
             total_rows: shards.iter().map(|s| s.rows).sum(),
             total_episodes: shards.iter().map(|s| s.episodes).sum(),
@@ -125,16 +125,6 @@ pub fn sha256_file(path: &Path) -> Result<String> {
         h.update(&buf[..n]);
     }
     Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
-}
-
-fn git_revision() -> Option<String> {
-    let out = std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .output()
-        .ok()?;
-    out.status
-        .success()
-        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
 
 #[cfg(test)]

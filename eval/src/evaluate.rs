@@ -464,5 +464,12 @@ pub fn evaluate(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
         seconds: t0.elapsed().as_secs_f64(),
     };
     results.write(out)?;
+    // Beside, not inside, results.json: that file is identical across
+    // reruns, this one names the host and the command.
+    let provenance = match results.env {
+        crate::results::EnvKind::Nav => dataset::provenance::Provenance::with_gpu(),
+        crate::results::EnvKind::Particle => dataset::provenance::Provenance::here(None),
+    };
+    dataset::manifest::write_json_atomic(&out.join(crate::results::PROVENANCE_JSON), &provenance)?;
     Ok(results)
 }

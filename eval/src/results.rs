@@ -16,6 +16,8 @@ pub const FORMAT_VERSION: u32 = 1;
 pub const RESULTS_JSON: &str = "results.json";
 pub const RESULTS_CSV: &str = "results.csv";
 pub const RESULTS_MD: &str = "results.md";
+/// Revision, host, adapter, threads and command line of the evaluation.
+pub const PROVENANCE_JSON: &str = "provenance.json";
 
 /// How soft-SPL is computed, stated in every result file.
 pub const SOFT_SPL_NOTE: &str =

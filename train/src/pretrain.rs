@@ -72,6 +72,9 @@ pub struct PretrainSummary {
     pub steps: usize,
     pub wall_seconds: f64,
     pub last: Option<EvalRecord>,
+    /// Revision, host, threads and command line of this process.
+    #[serde(default)]
+    pub provenance: Option<dataset::provenance::Provenance>,
 }
 
 /// One batch of windows as tensors.
@@ -498,6 +501,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
         steps: cfg.steps,
         wall_seconds: last.as_ref().map_or(wall0, |r: &EvalRecord| r.wall_seconds),
         last,
+        provenance: Some(dataset::provenance::Provenance::here(None)),
     };
     dataset::manifest::write_json_atomic(&cfg.out.join("pretrain.json"), &summary)?;
     Ok(summary)

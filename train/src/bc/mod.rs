@@ -163,6 +163,9 @@ pub struct BcSummary {
     pub last: Option<BcRecord>,
     /// The checkpoint folder (`aap train --init`, `aap eval --checkpoint`).
     pub checkpoint: PathBuf,
+    /// Revision, host, threads and command line of this process.
+    #[serde(default)]
+    pub provenance: Option<dataset::provenance::Provenance>,
 }
 
 /// Cross-entropy and agreement over the first `val_batches` segments of
@@ -393,6 +396,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
         wall_seconds: last.as_ref().map_or(0.0, |r| r.wall_seconds),
         last,
         checkpoint: ckpt,
+        provenance: Some(dataset::provenance::Provenance::here(None)),
     };
     dataset::manifest::write_json_atomic(&cfg.out.join("summary.json"), &summary)?;
     Ok(summary)

@@ -162,6 +162,9 @@ pub struct EncoderPretrainSummary {
     pub wall_seconds: f64,
     pub last: Option<EvalRecord>,
     pub card: EncoderCard,
+    /// Revision, host, threads and command line of this process.
+    #[serde(default)]
+    pub provenance: Option<dataset::provenance::Provenance>,
 }
 
 /// The CNN and one head per target.
@@ -645,6 +648,7 @@ pub fn pretrain_encoder(
         wall_seconds: wall,
         last,
         card,
+        provenance: Some(dataset::provenance::Provenance::here(None)),
     };
     dataset::manifest::write_json_atomic(&cfg.out.join("summary.json"), &summary)?;
     Ok(summary)

@@ -44,6 +44,9 @@ pub struct TrainSummary {
     pub wall_seconds: f64,
     pub final_log: Option<UpdateLog>,
     pub checkpoint: PathBuf,
+    /// Revision, host, adapter, threads and command line of this process.
+    #[serde(default)]
+    pub provenance: Option<dataset::provenance::Provenance>,
 }
 
 pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
@@ -333,6 +336,10 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         wall_seconds: started.elapsed().as_secs_f64(),
         final_log: last,
         checkpoint: state::checkpoint_dir(&opts.out),
+        provenance: Some(match cfg.env {
+            super::EnvSection::Nav { .. } => dataset::provenance::Provenance::with_gpu(),
+            _ => dataset::provenance::Provenance::here(None),
+        }),
     };
     dataset::manifest::write_json_atomic(&opts.out.join("train.json"), &summary)?;
     Ok(summary)
