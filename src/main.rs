@@ -74,7 +74,7 @@ enum Command {
     /// Sample episode specs.
     #[command(subcommand)]
     Episodes(episodes::EpisodesCmd),
-    /// Play an action sequence; writes frames and a top-down map.
+    /// Play an action sequence; writes frames, a top-down map and a GIF of both.
     Play(episodes::PlayArgs),
     /// Pretrain the action-impact encoder on the forward loss from shards.
     Pretrain(pretrain_cmd::PretrainArgs),

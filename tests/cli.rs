@@ -290,6 +290,17 @@ fn episodes_play_and_bench_sim() {
     assert!(std::path::Path::new(&d("play/frames/007.png")).exists());
     let map = image::open(d("play/map.png")).unwrap();
     assert!(map.width() > 50 && map.height() > 50);
+    // The GIF: one frame per observation (start + 7 steps), each the view
+    // beside the map.
+    use image::AnimationDecoder;
+    let gif = std::io::BufReader::new(std::fs::File::open(d("play/episode.gif")).unwrap());
+    let frames = image::codecs::gif::GifDecoder::new(gif)
+        .unwrap()
+        .into_frames()
+        .collect_frames()
+        .unwrap();
+    assert_eq!(frames.len(), 8);
+    assert!(frames[0].buffer().width() > map.width());
     let err = fails(&["play", &scene, "--actions", "2,99", "--out", &d("play2")]);
     assert!(err.contains("99"), "{err}");
 

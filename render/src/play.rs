@@ -1,6 +1,6 @@
 //! `aap play`: run a fixed action sequence in a scene and write what the
 //! agent saw plus a top-down map of where it went, so a person can check
-//! what the simulator did.
+//! what the simulator did; `episode.gif` shows both step by step.
 
 use crate::camera::{Camera, Pose};
 use crate::envs::nav::NavEnv;
@@ -33,10 +33,13 @@ pub struct PlaySummary {
     pub episode: Option<EpisodeMetrics>,
     pub map: PathBuf,
     pub frames: PathBuf,
+    /// Each frame beside the map of the path so far, 10 frames a second.
+    pub gif: PathBuf,
 }
 
 /// Plays `actions` from the spec's start (stopping early if the episode
-/// ends) and writes `frames/NNN.png`, `map.png` and `play.json` into `out`.
+/// ends) and writes `frames/NNN.png`, `map.png`, `episode.gif` and
+/// `play.json` into `out`.
 pub fn play(
     spec: &EpisodeSpec,
     actions: &[usize],
@@ -47,12 +50,15 @@ pub fn play(
     let frames = out.join("frames");
     std::fs::create_dir_all(&frames).with_context(|| format!("creating {}", frames.display()))?;
     let mut env = NavEnv::new(Arc::new(Gpu::new()?), cfg, *camera, false)?;
-    let save = |i: usize, rgb: &[u8]| -> Result<()> {
+    let mut seen = Vec::new();
+    let mut save = |i: usize, rgb: &[u8]| -> Result<()> {
         let p = frames.join(format!("{i:03}.png"));
-        RgbImage::from_raw(camera.width, camera.height, rgb.to_vec())
-            .context("frame size")?
-            .save(&p)
-            .with_context(|| format!("writing {}", p.display()))
+        let img =
+            RgbImage::from_raw(camera.width, camera.height, rgb.to_vec()).context("frame size")?;
+        img.save(&p)
+            .with_context(|| format!("writing {}", p.display()))?;
+        seen.push(img);
+        Ok(())
     };
     let obs = env.reset(spec)?;
     save(0, &obs.rgb)?;
@@ -83,12 +89,15 @@ pub fn play(
     let grid = &env.sim().expect("reset").assets.grid;
     let map = out.join("map.png");
     draw_map(grid, &poses, spec, &map)?;
+    let gif = out.join("episode.gif");
+    write_gif(grid, spec, &poses, &seen, &gif)?;
     let summary = PlaySummary {
         spec: spec.clone(),
         steps,
         episode,
         map,
         frames,
+        gif,
     };
     std::fs::write(out.join("play.json"), serde_json::to_vec_pretty(&summary)?)?;
     Ok(summary)
@@ -96,6 +105,57 @@ pub fn play(
 
 /// The grid from above with the path (blue), headings, start (green) and goal (red).
 pub fn draw_map(grid: &NavGrid, poses: &[Pose], spec: &EpisodeSpec, path: &Path) -> Result<()> {
+    map_image(grid, poses, spec)
+        .save(path)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// An animated GIF: frame t (scaled to the map's height) beside the map of
+/// the path up to pose t, 10 frames a second, looping.
+pub fn write_gif(
+    grid: &NavGrid,
+    spec: &EpisodeSpec,
+    poses: &[Pose],
+    frames: &[RgbImage],
+    path: &Path,
+) -> Result<()> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    use image::{Delay, Frame};
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 10);
+    enc.set_repeat(Repeat::Infinite)?;
+    for (t, f) in frames.iter().enumerate() {
+        let map = map_image(grid, &poses[..(t + 1).min(poses.len())], spec);
+        // Whole-pixel scaling keeps the agent's low-resolution view crisp.
+        let k = (map.height() / f.height().max(1)).max(1);
+        let (fw, fh) = (f.width() * k, f.height() * k);
+        let big = image::imageops::resize(f, fw, fh, image::imageops::FilterType::Nearest);
+        let mut canvas = image::RgbaImage::from_pixel(
+            fw + 8 + map.width(),
+            fh.max(map.height()),
+            image::Rgba([255, 255, 255, 255]),
+        );
+        image::imageops::overlay(
+            &mut canvas,
+            &image::DynamicImage::ImageRgb8(big).to_rgba8(),
+            0,
+            0,
+        );
+        let m = image::DynamicImage::ImageRgb8(map).to_rgba8();
+        image::imageops::overlay(&mut canvas, &m, (fw + 8) as i64, 0);
+        enc.encode_frame(Frame::from_parts(
+            canvas,
+            0,
+            0,
+            Delay::from_numer_denom_ms(100, 1),
+        ))
+        .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn map_image(grid: &NavGrid, poses: &[Pose], spec: &EpisodeSpec) -> RgbImage {
     let ppc = 4;
     let mut img = grid.top_down(ppc);
     let px = |x: f32, z: f32| grid.to_pixel(x, z, ppc);
@@ -113,8 +173,7 @@ pub fn draw_map(grid: &NavGrid, poses: &[Pose], spec: &EpisodeSpec, path: &Path)
     if let crate::sim::Goal::Point { x, z } = spec.goal {
         dot(&mut img, px(x, z), Rgb([220, 40, 40]));
     }
-    img.save(path)
-        .with_context(|| format!("writing {}", path.display()))
+    img
 }
 
 fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
