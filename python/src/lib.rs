@@ -22,6 +22,21 @@ pub(crate) fn bad(msg: impl Into<String>) -> PyErr {
     PyValueError::new_err(msg.into())
 }
 
+/// Actions from Python, checked: one per environment (`n`), each in 0..`k`.
+pub(crate) fn actions(raw: &[i64], n: usize, k: usize) -> PyResult<Vec<usize>> {
+    if raw.len() != n {
+        return Err(bad(format!("{} actions for {n} environments", raw.len())));
+    }
+    raw.iter()
+        .map(|&x| {
+            usize::try_from(x)
+                .ok()
+                .filter(|&a| a < k)
+                .ok_or_else(|| bad(format!("action {x} out of range 0..{k}")))
+        })
+        .collect()
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<nav::NavEnv>()?;

@@ -182,16 +182,9 @@ impl NavEnv {
         py: Python<'py>,
         action: i64,
     ) -> PyResult<(Bound<'py, PyDict>, f32, bool, bool, String)> {
-        if !(0..render::sim::NUM_ACTIONS as i64).contains(&action) {
-            return Err(bad(format!(
-                "action {action} out of range 0..{}",
-                render::sim::NUM_ACTIONS
-            )));
-        }
+        let a = crate::actions(&[action], 1, render::sim::NUM_ACTIONS)?[0];
         let env = &mut self.env;
-        let step = py
-            .allow_threads(|| env.step(action as usize))
-            .map_err(err)?;
+        let step = py.allow_threads(|| env.step(a)).map_err(err)?;
         let (h, w) = (self.camera.height as usize, self.camera.width as usize);
         Ok((
             nav_obs(py, step.obs, h, w)?,
@@ -298,19 +291,7 @@ impl NavVecEnv {
             .get_mut()
             .map_err(|_| bad("a previous call panicked"))?;
         let n = env.num_envs();
-        if actions.len() != n {
-            return Err(bad(format!(
-                "{} actions for {n} environments",
-                actions.len()
-            )));
-        }
-        let mut a = Vec::with_capacity(n);
-        for &x in &actions {
-            if !(0..render::sim::NUM_ACTIONS as i64).contains(&x) {
-                return Err(bad(format!("action {x} out of range 0..16")));
-            }
-            a.push(x as usize);
-        }
+        let a = crate::actions(&actions, n, render::sim::NUM_ACTIONS)?;
         let steps = py.allow_threads(|| env.step(&a)).map_err(err)?;
         let mut rewards = vec![0f32; n];
         let mut term = vec![false; n];

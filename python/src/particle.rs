@@ -91,14 +91,11 @@ impl ParticleEnv {
         py: Python<'py>,
         action: i64,
     ) -> PyResult<(Bound<'py, PyAny>, f32, bool, bool, String)> {
-        let n = render::envs::particle::NUM_ACTIONS as i64;
-        if !(0..n).contains(&action) {
-            return Err(bad(format!("action {action} out of range 0..{n}")));
-        }
+        let a = crate::actions(&[action], 1, render::envs::particle::NUM_ACTIONS)?[0];
         if self.env.is_done() {
             return Err(bad("the episode has ended: reset first"));
         }
-        let s = self.env.step(action as usize).map_err(err)?;
+        let s = self.env.step(a).map_err(err)?;
         let info = serde_json::to_string(&s.info).map_err(|e| err(e.into()))?;
         Ok((
             s.obs.as_slice().to_vec().into_pyarray(py).into_any(),
@@ -184,20 +181,7 @@ impl ParticleVecEnv {
             .env
             .get_mut()
             .map_err(|_| bad("a previous call panicked"))?;
-        if actions.len() != n {
-            return Err(bad(format!(
-                "{} actions for {n} environments",
-                actions.len()
-            )));
-        }
-        let k = render::envs::particle::NUM_ACTIONS as i64;
-        let mut a = Vec::with_capacity(n);
-        for &x in &actions {
-            if !(0..k).contains(&x) {
-                return Err(bad(format!("action {x} out of range 0..{k}")));
-            }
-            a.push(x as usize);
-        }
+        let a = crate::actions(&actions, n, render::envs::particle::NUM_ACTIONS)?;
         env.step(&a).map_err(err)?;
         let info = PyDict::new(py);
         let dd = render::envs::particle::DELTA_DIM;
