@@ -71,6 +71,18 @@ pub struct EvalArgs {
     pub tensorboard: Option<PathBuf>,
     #[arg(long, requires = "tensorboard")]
     pub tensorboard_step: Option<u64>,
+    /// Print the splits as jobs (index, status, split) and exit.
+    #[arg(long)]
+    pub list_jobs: bool,
+    /// Replay only the I-th of every N splits into OUT/jobs/ (a job array's
+    /// task, e.g. $SLURM_ARRAY_TASK_ID); then `--collect` with the same arguments.
+    #[arg(long, requires = "num_jobs", conflicts_with_all = ["collect", "list_jobs"])]
+    pub job_index: Option<usize>,
+    #[arg(long, requires = "job_index")]
+    pub num_jobs: Option<usize>,
+    /// Write the result files from the parts the job array wrote to OUT/jobs/.
+    #[arg(long, conflicts_with = "list_jobs")]
+    pub collect: bool,
 }
 
 /// Spelled as in the configs (`point_nav`), or kebab-case.
@@ -149,7 +161,28 @@ pub fn run(args: EvalArgs) -> Result<()> {
         greedy: args.greedy,
         progress: true,
     };
-    let results = eval::evaluate(&cfg, &args.out)?;
+    if args.list_jobs {
+        println!("index\tstatus\tsplit");
+        for j in eval::split_jobs::list_jobs(&cfg, &args.out)? {
+            let status = if j.done { "done" } else { "pending" };
+            println!("{}\t{status}\t{}", j.index, j.split);
+        }
+        return Ok(());
+    }
+    if let (Some(i), Some(n)) = (args.job_index, args.num_jobs) {
+        let done = eval::split_jobs::evaluate_shard(&cfg, &args.out, i, n)?;
+        eprintln!(
+            "eval: task {i} of {n} replayed {} split(s){}; when every task is done, rerun with --collect",
+            done.len(),
+            if done.is_empty() { " (its parts were already written)" } else { "" }
+        );
+        return Ok(());
+    }
+    let results = if args.collect {
+        eval::split_jobs::collect(&cfg, &args.out)?
+    } else {
+        eval::evaluate(&cfg, &args.out)?
+    };
     if let Some((run, step)) = tensorboard {
         results.append_tensorboard(&run, step)?;
     }

@@ -2,13 +2,21 @@
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
-use eval::experiment::{run, Budget, ExperimentConfig, ExperimentOptions};
+use eval::experiment::{
+    collect, list, run, run_selected, Budget, ExperimentConfig, ExperimentOptions, Phase, Selection,
+};
 use std::path::PathBuf;
 
 #[derive(Subcommand)]
 pub enum ExperimentCmd {
     /// The paper's comparison: every model x seed, trained and evaluated on every unseen drift.
-    Paper(PaperArgs),
+    Paper(Box<PaperArgs>),
+    /// Build experiment.json and the reports from whatever jobs have
+    /// finished (after a job array, or any time to see progress).
+    Collect {
+        #[arg(long, default_value = "out/experiment")]
+        out: PathBuf,
+    },
 }
 
 #[derive(Args)]
@@ -47,6 +55,20 @@ pub struct PaperArgs {
     /// a folder's visual runs continue only with the same overrides).
     #[arg(long = "visual-set", value_name = "KEY=VALUE")]
     pub visual_set: Vec<String>,
+    /// Print the jobs (index, phase, status, name, dependencies) and exit.
+    #[arg(long)]
+    pub list_jobs: bool,
+    /// Only the jobs of this phase: pretrain, train or eval (a job array
+    /// per phase, each waiting for the one before).
+    #[arg(long)]
+    pub phase: Option<Phase>,
+    /// Run only the I-th of every N jobs (of `--phase`): a job array's task
+    /// index, e.g. $SLURM_ARRAY_TASK_ID. No report: run `collect` after.
+    #[arg(long, requires = "num_jobs")]
+    pub job_index: Option<usize>,
+    /// The job array's size (e.g. $SLURM_ARRAY_TASK_COUNT).
+    #[arg(long, requires = "job_index")]
+    pub num_jobs: Option<usize>,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -56,7 +78,17 @@ pub enum BudgetArg {
 }
 
 pub fn run_cmd(cmd: ExperimentCmd) -> Result<()> {
-    let ExperimentCmd::Paper(a) = cmd;
+    let a = match cmd {
+        ExperimentCmd::Paper(a) => *a,
+        ExperimentCmd::Collect { out } => {
+            let log = collect(&out)?;
+            println!("{} jobs finished", log.jobs.len());
+            for r in &log.reports {
+                println!("report: {}", r.display());
+            }
+            return Ok(());
+        }
+    };
     let mut cfg = ExperimentConfig::paper(match a.budget {
         BudgetArg::Small => Budget::Small,
         BudgetArg::Full => Budget::Full,
@@ -83,14 +115,40 @@ pub fn run_cmd(cmd: ExperimentCmd) -> Result<()> {
         cfg.particle_episodes = e;
         cfg.visual_episodes = e;
     }
-    let log = run(
-        &cfg,
-        &ExperimentOptions {
-            assets: crate::assets_dir(),
-            out: a.out,
-            progress: true,
-        },
-    )?;
+    let o = ExperimentOptions {
+        assets: crate::assets_dir(),
+        out: a.out,
+        progress: true,
+    };
+    let sel = Selection {
+        phase: a.phase,
+        shard: a.job_index.zip(a.num_jobs),
+    };
+    if a.list_jobs {
+        println!("index\tphase\tstatus\tjob\tneeds");
+        for (i, (job, status)) in list(&cfg, &o, &sel)?.iter().enumerate() {
+            println!(
+                "{i}\t{}\t{}\t{}\t{}",
+                job.phase.name(),
+                status.name(),
+                job.name,
+                job.deps.join(",")
+            );
+        }
+        return Ok(());
+    }
+    if sel.phase.is_some() || sel.shard.is_some() {
+        let ran = run_selected(&cfg, &o, &sel)?;
+        if ran.is_empty() {
+            eprintln!("experiment: nothing to do here (every selected job has finished)");
+        }
+        eprintln!(
+            "experiment: tables and reports: aap experiment collect --out {}",
+            o.out.display()
+        );
+        return Ok(());
+    }
+    let log = run(&cfg, &o)?;
     for r in &log.reports {
         println!("report: {}", r.display());
     }

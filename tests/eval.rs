@@ -588,3 +588,105 @@ fn export_ships_only_the_policy_with_a_card_read_from_its_own_results() {
     let err = common::fails(&["export", "--checkpoint", &other, "--out", &d("x")]);
     assert!(err.contains("env.json"), "{err}");
 }
+
+/// `aap eval` as a job array over splits: two tasks at once on one
+/// folder, `--collect` refusing while a split is missing and then writing
+/// the bytes one process writes; a task's rerun replays nothing; a part
+/// written with other settings is refused, not mixed in.
+#[test]
+fn eval_job_array_over_splits_collects_the_bytes_of_one_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cks = Vec::new();
+    for seed in [3, 4] {
+        let ck = dir.path().join(format!("particle_s{seed}"));
+        checkpoint(&ck, "aap", &ModelConfig::particle(6), seed);
+        EnvConfig::Particle {
+            task: render::envs::particle::ParticleTask::PointNav,
+            config: Default::default(),
+        }
+        .save(&ck)
+        .unwrap();
+        cks.push(s(&ck));
+    }
+    let args = |out: &Path, extra: &[&str]| -> Vec<String> {
+        let mut a: Vec<String> = vec!["eval".into()];
+        for c in &cks {
+            a.extend(["--checkpoint".to_string(), c.clone()]);
+        }
+        a.extend(
+            [
+                "--particle-drifts",
+                "0,120,-135,180",
+                "--episodes",
+                "4",
+                "--probe-step",
+                "2",
+                "--out",
+                &s(out),
+            ]
+            .map(String::from),
+        );
+        a.extend(extra.iter().map(|x| x.to_string()));
+        a
+    };
+    let run = |v: Vec<String>| aap(&v.iter().map(String::as_str).collect::<Vec<_>>());
+    let one = dir.path().join("one");
+    assert!(run(args(&one, &[])).status.success());
+    let arr = dir.path().join("array");
+    // Task 1 of 2 alone: collect names what is missing.
+    assert!(run(args(&arr, &["--job-index", "1", "--num-jobs", "2"]))
+        .status
+        .success());
+    let o = run(args(&arr, &["--collect"]));
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("2 of 4 splits") && err.contains("0: particle_dr_0"),
+        "{err}"
+    );
+    let o = run(args(&arr, &["--list-jobs"]));
+    let text = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        text.contains("0\tpending\tparticle_dr_0") && text.contains("1\tdone\tparticle_dr_+120"),
+        "{text}"
+    );
+    // Both tasks at once (task 1's parts are there: it replays nothing).
+    let tasks: Vec<_> = (0..2)
+        .map(|i| {
+            let v = args(&arr, &["--job-index", &i.to_string(), "--num-jobs", "2"]);
+            std::process::Command::new(env!("CARGO_BIN_EXE_aap"))
+                .args(v)
+                .env("RUST_LOG", "warn")
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    let outs: Vec<_> = tasks
+        .into_iter()
+        .map(|t| t.wait_with_output().unwrap())
+        .collect();
+    for o in &outs {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    assert!(String::from_utf8_lossy(&outs[1].stderr).contains("replayed 0 split(s)"));
+    assert!(run(args(&arr, &["--collect"])).status.success());
+    for f in ["results.json", "results.csv", "results.md"] {
+        assert_eq!(
+            std::fs::read(one.join(f)).unwrap(),
+            std::fs::read(arr.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    // Other settings into the same folder: refused, naming the part.
+    let mut other = args(&arr, &["--job-index", "0", "--num-jobs", "2"]);
+    let at = other.iter().position(|a| a == "--episodes").unwrap();
+    other[at + 1] = "3".into();
+    let o = run(other);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("jobs/particle_dr_0.json") && err.contains("other settings"),
+        "{err}"
+    );
+}

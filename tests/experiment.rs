@@ -3,12 +3,10 @@
 //! command, steps and wall time; a rerun skips finished jobs; the report
 //! compares every model evaluated in the folder.
 
-use std::path::Path;
-use std::process::Command;
+mod common;
 
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
-}
+use common::{fails, json, ok, s};
+use std::process::Command;
 
 /// The finished jobs of `experiment.json`, in order.
 fn job_names(log: &serde_json::Value) -> Vec<String> {
@@ -251,5 +249,137 @@ fn visual_experiment_takes_its_training_config_and_keeps_it() {
     assert!(
         err.contains("train_particle_pointnav.toml") && err.contains("env.family"),
         "{err}"
+    );
+}
+
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
+/// A job array: jobs dealt to tasks by `--job-index/--num-jobs`, two
+/// processes at once on one folder per phase, an eval task started before
+/// its training refused by name, then `collect` builds the log and the
+/// report, with the numbers one process gets.
+#[test]
+fn job_array_tasks_share_a_folder_and_collect_gives_one_process_numbers() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = |out: &std::path::Path| -> Vec<String> {
+        [
+            "experiment",
+            "paper",
+            "--families",
+            "particle",
+            "--models",
+            "embclip,aap",
+            "--seeds",
+            "0,1",
+            "--particle-steps",
+            "1000",
+            "--episodes",
+            "3",
+            "--out",
+            &s(out),
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let with = |out: &std::path::Path, extra: &[&str]| -> Vec<String> {
+        let mut a = base(out);
+        a.extend(extra.iter().map(|x| x.to_string()));
+        a
+    };
+    let arr = dir.path().join("array");
+    let listed = ok(&strs(&with(&arr, &["--list-jobs"])));
+    let text = String::from_utf8_lossy(&listed.stdout).into_owned();
+    assert_eq!(text.lines().count(), 1 + 4 + 3, "{text}");
+    assert!(
+        text.contains("0\ttrain\tpending\tparticle/train/embclip/s0\t"),
+        "{text}"
+    );
+    assert!(
+        text.contains(
+            "eval\tpending\tparticle/eval/aap\tparticle/train/aap/s0,particle/train/aap/s1"
+        ),
+        "{text}"
+    );
+    // Evaluation before training: refused, naming the missing job.
+    let err = fails(&strs(&with(
+        &arr,
+        &["--phase", "eval", "--job-index", "0", "--num-jobs", "1"],
+    )));
+    assert!(err.contains("needs particle/train/embclip/s0"), "{err}");
+    let err = fails(&strs(&with(&arr, &["--job-index", "2", "--num-jobs", "2"])));
+    assert!(err.contains("--job-index 2"), "{err}");
+    // Each phase as an array of two tasks running at the same time.
+    for phase in ["train", "eval"] {
+        let tasks: Vec<_> = (0..2)
+            .map(|i| {
+                let i = i.to_string();
+                Command::new(env!("CARGO_BIN_EXE_aap"))
+                    .env("RUST_LOG", "warn")
+                    .args(with(
+                        &arr,
+                        &["--phase", phase, "--job-index", &i, "--num-jobs", "2"],
+                    ))
+                    .stderr(std::process::Stdio::piped())
+                    .spawn()
+                    .unwrap()
+            })
+            .collect();
+        for t in tasks {
+            let o = t.wait_with_output().unwrap();
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        }
+    }
+    assert!(
+        !arr.join("experiment.json").exists(),
+        "tasks write records only"
+    );
+    let out = ok(&["experiment", "collect", "--out", &s(&arr)]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("7 jobs finished"));
+    let log = json(&arr.join("experiment.json"));
+    let mut jobs = job_names(&log);
+    jobs.sort();
+    assert_eq!(
+        jobs,
+        [
+            "particle/eval/aap",
+            "particle/eval/embclip",
+            "particle/eval/oracle",
+            "particle/train/aap/s0",
+            "particle/train/aap/s1",
+            "particle/train/embclip/s0",
+            "particle/train/embclip/s1",
+        ]
+    );
+    let html = std::fs::read_to_string(arr.join("particle/report/report.html")).unwrap();
+    assert!(html.contains("<td>embclip</td>") && html.contains("<td>oracle</td>"));
+    let listed = ok(&strs(&with(&arr, &["--list-jobs"])));
+    let text = String::from_utf8_lossy(&listed.stdout).into_owned();
+    assert_eq!(text.matches("\tdone\t").count(), 7, "{text}");
+    // One process on a fresh folder gets the same numbers; on the array's
+    // folder it has nothing left to do.
+    let one = dir.path().join("one");
+    ok(&strs(&base(&one)));
+    for agent in ["embclip", "aap", "oracle"] {
+        let a = json(&arr.join(format!("particle/eval/{agent}/results.json")));
+        let b = json(&one.join(format!("particle/eval/{agent}/results.json")));
+        for (x, y) in a["splits"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(b["splits"].as_array().unwrap())
+        {
+            assert_eq!(x["aggregate"], y["aggregate"], "{agent} {}", x["name"]);
+        }
+    }
+    let again = ok(&strs(&base(&arr)));
+    assert!(!String::from_utf8_lossy(&again.stderr).contains("done in"));
+    assert_eq!(
+        json(&arr.join("experiment.json"))["jobs"]
+            .as_array()
+            .unwrap()
+            .len(),
+        7
     );
 }

@@ -4,6 +4,7 @@
 
 use crate::config::DatasetConfig;
 use crate::manifest::{read_manifest_file, write_json_atomic, MANIFEST};
+use crate::schema::SCHEMA_VERSION;
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 
@@ -15,6 +16,18 @@ pub const CONFIG_FILE: &str = "dataset_config.json";
 /// config is accepted, any other is refused naming the fields that differ.
 pub fn claim(out: &Path, cfg: &DatasetConfig) -> Result<()> {
     let path = out.join(CONFIG_FILE);
+    // Shards of an older schema are still read, but never mixed with new ones.
+    if out.join(MANIFEST).exists() {
+        let m = read_manifest_file(&out.join(MANIFEST))?;
+        if m.schema_version != SCHEMA_VERSION {
+            bail!(
+                "{} holds a dataset of schema version {} and this build writes {SCHEMA_VERSION}; \
+                 it is still readable as it is, but generate into a new --out",
+                out.display(),
+                m.schema_version
+            );
+        }
+    }
     let old: Option<(PathBuf, DatasetConfig)> = if path.exists() {
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
         let c = serde_json::from_slice(&bytes)

@@ -2,7 +2,7 @@
 //! so a reader knows what to expect and a rerun knows what is complete.
 
 use crate::config::DatasetConfig;
-use crate::schema::{FrameSpec, SCHEMA_VERSION};
+use crate::schema::{FrameSpec, READABLE_VERSIONS, SCHEMA_VERSION};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -70,12 +70,11 @@ pub fn read_manifest_file(path: &Path) -> Result<Manifest> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let m: Manifest = serde_json::from_slice(&bytes)
         .with_context(|| format!("{}: not a dataset manifest", path.display()))?;
-    if m.schema_version != SCHEMA_VERSION {
+    if !READABLE_VERSIONS.contains(&m.schema_version) {
         bail!(
-            "{}: schema_version {} but this build reads {}",
+            "{}: schema_version {} but this build reads {READABLE_VERSIONS:?}",
             path.display(),
             m.schema_version,
-            SCHEMA_VERSION
         );
     }
     for (i, shard) in m.shards.iter().enumerate() {
@@ -100,17 +99,44 @@ pub fn plain_file_name(name: &str) -> Result<&str> {
     Ok(name)
 }
 
-/// Writes JSON atomically: temporary name, fsync, rename.
+/// Writes JSON atomically (see [`write_atomic`]), pretty, with a final newline.
 pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> Result<()> {
-    let tmp = path.with_extension("json.tmp");
-    {
+    let mut bytes = serde_json::to_vec_pretty(value)?;
+    bytes.push(b'\n');
+    write_atomic(path, &bytes)
+}
+
+/// Writes a file atomically: a temporary name beside it, fsync, rename.
+/// The temporary name is unique to the process and call, so writers in
+/// several processes (a job array on one folder) never share one; readers
+/// see the old file or the new one, never a part.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(format!(".{}-{n}.tmp", std::process::id()));
+    let tmp = path.with_file_name(name);
+    let written = (|| -> Result<()> {
         let mut f =
             std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(&serde_json::to_vec_pretty(value)?)?;
-        f.write_all(b"\n")?;
-        f.sync_all()?;
+        f.write_all(bytes)
+            .with_context(|| format!("writing {}", tmp.display()))?;
+        f.sync_all()
+            .with_context(|| format!("syncing {}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
     }
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))
+    written
+}
+
+/// Lower-case hex SHA-256 of `bytes`.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 pub fn sha256_file(path: &Path) -> Result<String> {

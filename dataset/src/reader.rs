@@ -14,7 +14,7 @@ mod windows;
 pub use windows::{WindowBatch, WindowConfig, Windows};
 
 use crate::manifest::{read_manifest, sha256_file, Manifest, ShardInfo};
-use crate::schema::{self, FrameEncoding, FrameSpec, SCHEMA_VERSION};
+use crate::schema::{self, FrameEncoding, FrameSpec, READABLE_VERSIONS};
 use anyhow::{anyhow, bail, Context, Result};
 use arrow_array::RecordBatch;
 use arrow_schema::Schema;
@@ -336,7 +336,16 @@ pub(crate) fn open_builder(path: &Path) -> Result<ParquetRecordBatchReaderBuilde
 /// names, types and nullability in order, the schema version and the frame
 /// spec in its metadata.
 pub(crate) fn check_schema(file: &Schema, frames: &FrameSpec) -> std::result::Result<(), String> {
-    let want = schema::schema(frames);
+    let version = file.metadata().get("aap.schema_version");
+    let Some(v) = version
+        .and_then(|v| v.parse::<u32>().ok())
+        .filter(|v| READABLE_VERSIONS.contains(v))
+    else {
+        return Err(format!(
+            "schema metadata aap.schema_version is {version:?}, this build reads {READABLE_VERSIONS:?}"
+        ));
+    };
+    let want = schema::schema_of_version(frames, v);
     let got_names: Vec<&str> = file.fields().iter().map(|f| f.name().as_str()).collect();
     let want_names: Vec<&str> = want.fields().iter().map(|f| f.name().as_str()).collect();
     if got_names != want_names {
@@ -357,12 +366,6 @@ pub(crate) fn check_schema(file: &Schema, frames: &FrameSpec) -> std::result::Re
                 w.is_nullable()
             ));
         }
-    }
-    let version = file.metadata().get("aap.schema_version");
-    if version != Some(&SCHEMA_VERSION.to_string()) {
-        return Err(format!(
-            "schema metadata aap.schema_version is {version:?}, this build reads {SCHEMA_VERSION}"
-        ));
     }
     let spec: Option<FrameSpec> = file
         .metadata()

@@ -1,14 +1,59 @@
 //! The one place the row schema is defined. One row per step: the frame the
 //! agent saw, the action it took, and what the action really did.
-//! Bump `SCHEMA_VERSION` on any change; readers refuse other versions.
+//! Bump `SCHEMA_VERSION` on any change; readers refuse versions outside
+//! `READABLE_VERSIONS`.
 
-use arrow_schema::{DataType, Field, Schema};
+use arrow_array::{Array, ArrayRef, BinaryArray, StructArray};
+use arrow_schema::{DataType, Field, Fields, Schema};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::sync::Arc;
 
 /// 2: `oracle_action` (the drift-aware oracle's action at every state).
-pub const SCHEMA_VERSION: u32 = 2;
+/// 3: PNG frames (`rgb`, `depth`) stored as Hugging Face image structs
+/// `{bytes, path}` (path null), so `datasets` decodes them as images.
+pub const SCHEMA_VERSION: u32 = 3;
+
+/// What this build reads: version 2 stored PNG frames as plain `Binary`.
+pub const READABLE_VERSIONS: [u32; 2] = [2, 3];
+
+/// The storage of a PNG frame column from version 3 on: the `Image`
+/// feature's arrow type in `datasets`, fields nullable as it declares them.
+fn image_type() -> DataType {
+    DataType::Struct(image_fields())
+}
+
+fn image_fields() -> Fields {
+    Fields::from(vec![
+        Field::new("bytes", DataType::Binary, true),
+        Field::new("path", DataType::Utf8, true),
+    ])
+}
+
+/// A PNG frame column of the current version from encoded frames.
+pub fn png_column<'a>(frames: impl Iterator<Item = &'a [u8]>) -> ArrayRef {
+    let bytes: BinaryArray = frames.map(Some).collect();
+    let n = bytes.len();
+    let path = arrow_array::StringArray::new_null(n);
+    std::sync::Arc::new(StructArray::new(
+        image_fields(),
+        vec![
+            std::sync::Arc::new(bytes) as ArrayRef,
+            std::sync::Arc::new(path),
+        ],
+        None,
+    ))
+}
+
+/// The PNG bytes of a frame column of any readable version (an image
+/// struct's `bytes`, or version 2's plain `Binary`); `None` if it is neither.
+pub fn png_values(column: &dyn Array) -> Option<&BinaryArray> {
+    use arrow_array::cast::AsArray;
+    match column.as_struct_opt() {
+        Some(s) => s.column_by_name("bytes")?.as_binary_opt::<i32>(),
+        None => column.as_binary_opt::<i32>(),
+    }
+}
 
 /// How frames are stored.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -66,8 +111,20 @@ pub mod col {
 /// The arrow schema of a shard with these frames; metadata carries the
 /// schema version and the frame spec so a shard describes itself.
 pub fn schema(frames: &FrameSpec) -> Arc<Schema> {
+    schema_of_version(frames, SCHEMA_VERSION)
+}
+
+/// The schema a shard of `version` (one of `READABLE_VERSIONS`) has.
+pub fn schema_of_version(frames: &FrameSpec, version: u32) -> Arc<Schema> {
     use DataType::*;
     let f = |name: &str, t: DataType| Field::new(name, t, false);
+    let png = |name: &str| {
+        if version >= 3 {
+            Field::new(name, image_type(), true)
+        } else {
+            f(name, Binary)
+        }
+    };
     let mut fields = vec![
         f(col::EPISODE, UInt64),
         f(col::STEP, UInt32),
@@ -97,7 +154,7 @@ pub fn schema(frames: &FrameSpec) -> Arc<Schema> {
         f(col::SUCCESS, Boolean),
         f(col::COLLISION, Boolean),
         match frames.encoding {
-            FrameEncoding::Png => f(col::RGB, Binary),
+            FrameEncoding::Png => png(col::RGB),
             FrameEncoding::Raw => f(
                 col::RGB,
                 FixedSizeBinary((frames.width * frames.height * 3) as i32),
@@ -105,16 +162,56 @@ pub fn schema(frames: &FrameSpec) -> Arc<Schema> {
         },
     ];
     if frames.depth {
-        fields.push(f(col::DEPTH, Binary));
+        fields.push(png(col::DEPTH));
     }
-    let metadata = HashMap::from([
-        ("aap.schema_version".to_string(), SCHEMA_VERSION.to_string()),
+    let mut metadata = HashMap::from([
+        ("aap.schema_version".to_string(), version.to_string()),
         (
             "aap.frames".to_string(),
             serde_json::to_string(frames).expect("frame spec serialises"),
         ),
     ]);
+    if let Some(features) = huggingface_features(&fields, frames).filter(|_| version >= 3) {
+        metadata.insert("huggingface".to_string(), features);
+    }
     Arc::new(Schema::new_with_metadata(fields, metadata))
+}
+
+/// The `huggingface` schema metadata that makes `datasets.load_dataset(
+/// "parquet", ...)` decode PNG frames as images (`datasets` takes a
+/// feature from the metadata only where its arrow type equals the
+/// column's, hence the image structs) and keep every other column's type.
+/// Raw RGB8 frames are not an image format `datasets` decodes, so a raw
+/// shard carries none and loads with `rgb` as bytes.
+fn huggingface_features(fields: &[Field], frames: &FrameSpec) -> Option<String> {
+    if frames.encoding != FrameEncoding::Png {
+        return None;
+    }
+    let mut features = serde_json::Map::new();
+    for field in fields {
+        let feature = match (field.name().as_str(), field.data_type()) {
+            (col::RGB | col::DEPTH, _) => serde_json::json!({"_type": "Image"}),
+            (_, t) => serde_json::json!({"dtype": value_dtype(t), "_type": "Value"}),
+        };
+        features.insert(field.name().clone(), feature);
+    }
+    // serde_json's map sorts its keys; `datasets` takes the column order
+    // from the file's schema, so the order here does not matter.
+    Some(serde_json::json!({"info": {"features": features}}).to_string())
+}
+
+/// The `datasets` name of an arrow type (its `Value(dtype)`).
+fn value_dtype(t: &DataType) -> &'static str {
+    match t {
+        DataType::UInt64 => "uint64",
+        DataType::UInt32 => "uint32",
+        DataType::UInt16 => "uint16",
+        DataType::UInt8 => "uint8",
+        DataType::Float32 => "float32",
+        DataType::Boolean => "bool",
+        DataType::Utf8 => "string",
+        other => unreachable!("no column of the schema is {other:?}"),
+    }
 }
 
 /// One step as the generator records it.
@@ -146,4 +243,62 @@ pub struct StepRow {
     pub rgb: Vec<u8>,
     /// 16-bit PNG, millimetres.
     pub depth: Option<Vec<u8>>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(encoding: FrameEncoding, depth: bool) -> FrameSpec {
+        FrameSpec {
+            width: 8,
+            height: 8,
+            encoding,
+            depth,
+        }
+    }
+
+    #[test]
+    fn png_shards_describe_their_frames_as_images_for_hugging_face() {
+        let s = schema(&spec(FrameEncoding::Png, true));
+        let meta: serde_json::Value = serde_json::from_str(&s.metadata()["huggingface"]).unwrap();
+        let features = meta["info"]["features"].as_object().unwrap();
+        assert_eq!(features.len(), s.fields().len(), "one feature per column");
+        assert_eq!(features["rgb"]["_type"], "Image");
+        assert_eq!(features["depth"]["_type"], "Image");
+        assert_eq!(features["episode_id"]["dtype"], "uint64");
+        assert_eq!(features["done"]["dtype"], "bool");
+        assert_eq!(features["scene"]["dtype"], "string");
+        assert_eq!(s.field_with_name("rgb").unwrap().data_type(), &image_type());
+        // Version 2 (still read) stored plain binary and no features.
+        let v2 = schema_of_version(&spec(FrameEncoding::Png, true), 2);
+        assert_eq!(
+            v2.field_with_name("depth").unwrap().data_type(),
+            &DataType::Binary
+        );
+        assert!(!v2.metadata().contains_key("huggingface"));
+        // Raw frames are not an image format; they carry no features.
+        let raw = schema(&spec(FrameEncoding::Raw, false));
+        assert!(!raw.metadata().contains_key("huggingface"));
+    }
+}
+
+#[cfg(test)]
+mod png_tests {
+    use super::*;
+
+    #[test]
+    fn png_values_reads_image_structs_and_plain_binary_alike() {
+        let frames: [&[u8]; 3] = [b"a", b"bc", b""];
+        let v3 = png_column(frames.into_iter());
+        let v2: BinaryArray = frames.into_iter().map(Some).collect();
+        for col in [v3.as_ref(), &v2 as &dyn Array] {
+            let b = png_values(col).unwrap();
+            assert_eq!((0..3).map(|r| b.value(r)).collect::<Vec<_>>(), frames);
+        }
+        // A slice keeps rows aligned (arrow slices struct children with it).
+        let sliced = v3.slice(1, 2);
+        assert_eq!(png_values(sliced.as_ref()).unwrap().value(0), b"bc");
+        assert!(png_values(&arrow_array::UInt8Array::from(vec![1u8])).is_none());
+    }
 }

@@ -318,16 +318,15 @@ fn check_batch(
         .ok_or_else(|| anyhow!("done is not Boolean"))?;
     let frame = |r: usize| -> &[u8] {
         let c = b.column(3);
-        c.as_binary_opt::<i32>()
+        crate::schema::png_values(c.as_ref())
             .map(|a| a.value(r))
             .or_else(|| c.as_fixed_size_binary_opt().map(|a| a.value(r)))
             .unwrap_or(&[])
     };
     let depth = if frames.depth {
         Some(
-            b.column(4)
-                .as_binary_opt::<i32>()
-                .ok_or_else(|| anyhow!("depth is not Binary"))?,
+            crate::schema::png_values(b.column(4).as_ref())
+                .ok_or_else(|| anyhow!("depth is not a PNG image column"))?,
         )
     } else {
         None
@@ -476,7 +475,8 @@ pub fn inspect(dir: &Path) -> Result<InspectReport> {
         let b = open_builder(&dir.join(&s.file))?;
         for rg in b.metadata().row_groups() {
             for c in rg.columns() {
-                match c.column_path().string().as_str() {
+                // A frame column is a struct from schema 3 on (`rgb.bytes`, `rgb.path`).
+                match c.column_path().parts()[0].as_str() {
                     col::RGB => {
                         (rgb_c, rgb_u) =
                             (rgb_c + c.compressed_size(), rgb_u + c.uncompressed_size())

@@ -6,8 +6,8 @@ use crate::manifest::{sha256_file, ShardInfo};
 use crate::schema::{schema, FrameEncoding, FrameSpec, StepRow};
 use anyhow::{Context, Result};
 use arrow_array::builder::{
-    BinaryBuilder, BooleanBuilder, FixedSizeBinaryBuilder, Float32Builder, StringBuilder,
-    UInt16Builder, UInt32Builder, UInt64Builder, UInt8Builder,
+    BooleanBuilder, FixedSizeBinaryBuilder, Float32Builder, StringBuilder, UInt16Builder,
+    UInt32Builder, UInt64Builder, UInt8Builder,
 };
 use arrow_array::{ArrayRef, RecordBatch};
 use arrow_schema::SchemaRef;
@@ -142,13 +142,7 @@ fn to_batch(schema: &SchemaRef, frames: &FrameSpec, rows: &[StepRow]) -> Result<
         target.append_option(r.target);
     }
     let rgb: ArrayRef = match frames.encoding {
-        FrameEncoding::Png => {
-            let mut b = BinaryBuilder::new();
-            for r in rows {
-                b.append_value(&r.rgb);
-            }
-            Arc::new(b.finish())
-        }
+        FrameEncoding::Png => crate::schema::png_column(rows.iter().map(|r| r.rgb.as_slice())),
         FrameEncoding::Raw => {
             let mut b =
                 FixedSizeBinaryBuilder::with_capacity(n, (frames.width * frames.height * 3) as i32);
@@ -190,15 +184,12 @@ fn to_batch(schema: &SchemaRef, frames: &FrameSpec, rows: &[StepRow]) -> Result<
         rgb,
     ];
     if frames.depth {
-        let mut b = BinaryBuilder::new();
-        for r in rows {
-            b.append_value(
-                r.depth
-                    .as_deref()
-                    .context("a row has no depth frame but the dataset stores depth")?,
-            );
-        }
-        cols.push(Arc::new(b.finish()));
+        let depth = rows
+            .iter()
+            .map(|r| r.depth.as_deref())
+            .collect::<Option<Vec<&[u8]>>>()
+            .context("a row has no depth frame but the dataset stores depth")?;
+        cols.push(crate::schema::png_column(depth.into_iter()));
     }
     Ok(RecordBatch::try_new(schema.clone(), cols)?)
 }

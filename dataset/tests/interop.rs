@@ -5,7 +5,6 @@
 //! `DatasetReader`. Needs python3 with pyarrow and duckdb (`.ci/run`
 //! installs them): without them the test fails rather than skipping.
 
-use arrow_array::Array;
 use dataset::config::DatasetConfig;
 use dataset::generate::{generate, GenerateOptions};
 use dataset::reader::{decode_rgb, DatasetReader, WindowConfig};
@@ -44,7 +43,7 @@ fn require_python_deps() {
 const PYARROW: &str = r#"
 import sys, pyarrow.parquet as pq
 t = pq.read_table(sys.argv[1])
-open(sys.argv[2], "wb").write(t.column("rgb")[0].as_py())
+open(sys.argv[2], "wb").write(t.column("rgb")[0].as_py()["bytes"])
 print(t.num_rows)
 print(",".join(t.schema.names))
 print(t.schema.metadata[b"aap.schema_version"].decode())
@@ -91,11 +90,7 @@ fn pyarrow_and_duckdb_read_the_shards() {
     let mut shard_rows = m.shards.iter().map(|s| s.rows);
     for b in reader.batches(&[col::RGB]).unwrap() {
         let b = b.unwrap();
-        let rgb = b
-            .column(0)
-            .as_any()
-            .downcast_ref::<arrow_array::BinaryArray>()
-            .expect("PNG frames");
+        let rgb = dataset::schema::png_values(b.column(0).as_ref()).expect("PNG frames");
         while next_first < seen + b.num_rows() as u64 {
             firsts.push(rgb.value((next_first - seen) as usize).to_vec());
             next_first += shard_rows.next().unwrap_or(u64::MAX / 2);

@@ -199,18 +199,45 @@ enum Splits {
     },
 }
 
-impl Splits {
-    fn episodes(&self) -> usize {
-        match self {
-            Splits::Nav { splits, .. } => splits.iter().map(|s| s.2.len()).sum(),
-            Splits::Particle { splits, .. } => splits.iter().map(|s| s.1.len()).sum(),
-        }
-    }
+/// An evaluation resolved: its agents (one per checkpoint, or the
+/// scripted one) and its splits, ready to replay.
+pub(crate) struct Prepared {
+    model: String,
+    agents: Vec<Box<dyn Agent>>,
+    splits: Splits,
+    /// The checkpoints' weights, by SHA-256 (empty for scripted agents).
+    pub(crate) weights: Vec<String>,
 }
 
 /// Runs the evaluation; `out` receives the result files.
 pub fn evaluate(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
     let t0 = Instant::now();
+    let mut p = prepare(cfg)?;
+    let bar = progress_bar(cfg, p.episodes(None));
+    let mut parts = Vec::new();
+    for j in 0..p.split_names().len() {
+        parts.push(p.replay_split(j, cfg, &bar)?);
+    }
+    bar.finish_and_clear();
+    assemble(cfg, &p, parts, t0, out)
+}
+
+pub(crate) fn progress_bar(cfg: &EvalConfig, episodes: usize) -> ProgressBar {
+    if cfg.progress {
+        ProgressBar::new(episodes as u64).with_style(
+            ProgressStyle::with_template(
+                "{msg:24} [{bar:32}] {pos}/{len} episodes {per_sec} eta {eta}",
+            )
+            .expect("template")
+            .progress_chars("=> "),
+        )
+    } else {
+        ProgressBar::hidden()
+    }
+}
+
+/// Loads the checkpoints and resolves the splits of `cfg`.
+pub(crate) fn prepare(cfg: &EvalConfig) -> Result<Prepared> {
     let loaded: Vec<Loaded> = match &cfg.agent {
         AgentSpec::Checkpoints(dirs) => {
             if dirs.is_empty() {
@@ -293,20 +320,10 @@ pub fn evaluate(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
             Splits::Particle { config, splits }
         }
     };
-    let runs_per_agent = loaded.len().max(1);
-    let bar = if cfg.progress {
-        ProgressBar::new((splits.episodes() * runs_per_agent) as u64).with_style(
-            ProgressStyle::with_template(
-                "{msg:24} [{bar:32}] {pos}/{len} episodes {per_sec} eta {eta}",
-            )
-            .expect("template")
-            .progress_chars("=> "),
-        )
-    } else {
-        ProgressBar::hidden()
-    };
-    // runs[agent][split]
-    let mut runs: Vec<Vec<SplitRun>> = Vec::new();
+    let weights = loaded
+        .iter()
+        .map(|l| dataset::manifest::sha256_file(&train::checkpoint::paths(&l.dir).0))
+        .collect::<Result<Vec<_>>>()?;
     let mut agents: Vec<Box<dyn Agent>> = Vec::new();
     for l in loaded {
         agents.push(Box::new(
@@ -324,44 +341,98 @@ pub fn evaluate(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
         })),
         AgentSpec::Checkpoints(_) => {}
     }
-    for (k, agent) in agents.iter_mut().enumerate() {
-        let mut per_split = Vec::new();
-        // Probe only the first checkpoint: one embedding space per report panel.
-        let mut opts = cfg.replay.clone();
-        if k > 0 {
-            opts.probe_episodes = 0;
-        }
-        match &splits {
-            Splits::Nav { ctx, splits } => {
-                for (name, _, specs) in splits {
-                    bar.set_message(name.clone());
-                    per_split.push(replay::replay_nav(
-                        ctx,
-                        agent.as_mut(),
-                        name,
-                        specs,
-                        &opts,
-                        &bar,
-                    )?);
-                }
-            }
-            Splits::Particle { config, splits } => {
-                for (name, specs) in splits {
-                    bar.set_message(name.clone());
-                    per_split.push(replay::replay_particle(
-                        config,
-                        agent.as_mut(),
-                        name,
-                        specs,
-                        &opts,
-                        &bar,
-                    )?);
-                }
-            }
-        }
-        runs.push(per_split);
+    Ok(Prepared {
+        model,
+        agents,
+        splits,
+        weights,
+    })
+}
+
+impl Prepared {
+    pub(crate) fn model(&self) -> &str {
+        &self.model
     }
-    bar.finish_and_clear();
+
+    pub(crate) fn agents_len(&self) -> usize {
+        self.agents.len()
+    }
+
+    pub(crate) fn split_names(&self) -> Vec<&str> {
+        match &self.splits {
+            Splits::Nav { splits, .. } => splits.iter().map(|s| s.0.as_str()).collect(),
+            Splits::Particle { splits, .. } => splits.iter().map(|s| s.0.as_str()).collect(),
+        }
+    }
+
+    /// Episodes to replay, over all agents: of split `only`, or of all.
+    pub(crate) fn episodes(&self, only: Option<usize>) -> usize {
+        let per_split: Vec<usize> = match &self.splits {
+            Splits::Nav { splits, .. } => splits.iter().map(|s| s.2.len()).collect(),
+            Splits::Particle { splits, .. } => splits.iter().map(|s| s.1.len()).collect(),
+        };
+        let n = only.map_or_else(|| per_split.iter().sum(), |j| per_split[j]);
+        n * self.agents.len()
+    }
+
+    /// A fingerprint of split `j`'s episodes (for job parts).
+    pub(crate) fn specs_sha256(&self, j: usize) -> String {
+        let bytes = match &self.splits {
+            Splits::Nav { splits, .. } => serde_json::to_vec(&splits[j].2),
+            Splits::Particle { splits, .. } => serde_json::to_vec(&splits[j].1),
+        }
+        .expect("specs serialise");
+        dataset::manifest::sha256_hex(&bytes)
+    }
+
+    /// Split `j` replayed by every agent (one run per agent, in order).
+    /// Episodes are seeded per (seed, split, episode), so the runs do not
+    /// depend on which other splits this process replays.
+    pub(crate) fn replay_split(
+        &mut self,
+        j: usize,
+        cfg: &EvalConfig,
+        bar: &ProgressBar,
+    ) -> Result<Vec<SplitRun>> {
+        let mut runs = Vec::new();
+        for (k, agent) in self.agents.iter_mut().enumerate() {
+            // Probe only the first checkpoint: one embedding space per report panel.
+            let mut opts = cfg.replay.clone();
+            if k > 0 {
+                opts.probe_episodes = 0;
+            }
+            runs.push(match &self.splits {
+                Splits::Nav { ctx, splits } => {
+                    let (name, _, specs) = &splits[j];
+                    bar.set_message(name.clone());
+                    replay::replay_nav(ctx, agent.as_mut(), name, specs, &opts, bar)?
+                }
+                Splits::Particle { config, splits } => {
+                    let (name, specs) = &splits[j];
+                    bar.set_message(name.clone());
+                    replay::replay_particle(config, agent.as_mut(), name, specs, &opts, bar)?
+                }
+            });
+        }
+        Ok(runs)
+    }
+}
+
+/// The result files from every split's runs (`parts[split][agent]`).
+pub(crate) fn assemble(
+    cfg: &EvalConfig,
+    p: &Prepared,
+    parts: Vec<Vec<SplitRun>>,
+    t0: Instant,
+    out: &Path,
+) -> Result<EvalResults> {
+    let runs_per_agent = p.agents.len();
+    let splits = &p.splits;
+    let model = p.model.clone();
+    // runs[agent][split]
+    let runs: Vec<Vec<SplitRun>> = (0..runs_per_agent)
+        .map(|k| parts.iter().map(|per_agent| per_agent[k].clone()).collect())
+        .collect();
     let checkpoints: Vec<String> = match &cfg.agent {
         AgentSpec::Checkpoints(d) => d.iter().map(|p| p.display().to_string()).collect(),
         _ => Vec::new(),
@@ -429,7 +500,7 @@ pub fn evaluate(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
             }
         })
         .collect();
-    let (camera, task) = match &splits {
+    let (camera, task) = match splits {
         Splits::Nav { ctx, .. } => (Some(ctx.camera), Some(ctx.task.clone())),
         Splits::Particle { .. } => (None, None),
     };

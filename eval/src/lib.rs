@@ -39,6 +39,7 @@ pub mod quickstart;
 pub mod replay;
 pub mod report;
 pub mod results;
+pub mod split_jobs;
 pub mod summary;
 
 pub use evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};

@@ -109,7 +109,7 @@ pub fn export(from: &Path, out: &Path, evals: &[PathBuf], recipe: Option<&str>) 
         .map(|p| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0))
         .sum();
     let md = markdown(&card, &env, &loaded.meta.config, recipe);
-    crate::results::write_atomic(&tmp.join(MODEL_CARD), md.as_bytes())?;
+    dataset::manifest::write_atomic(&tmp.join(MODEL_CARD), md.as_bytes())?;
     dataset::manifest::write_json_atomic(&tmp.join(CARD_JSON), &card)?;
     checkpoint::swap_in(&tmp, out)?;
     Ok(card)

@@ -12,7 +12,7 @@ use render::sim::{Action, END, MOVE_DISTANCES};
 use serde::{Deserialize, Serialize};
 
 /// One episode's embeddings at the probe step.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct ProbeSample {
     pub split: String,
     pub episode: u64,

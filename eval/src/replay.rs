@@ -48,7 +48,7 @@ impl Default for ReplayOptions {
 }
 
 /// One split replayed by one agent.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct SplitRun {
     /// In spec order.
     pub records: Vec<EpisodeRecord>,

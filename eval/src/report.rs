@@ -6,9 +6,10 @@
 use crate::examples::{base64, map_png, FrameStrips};
 use crate::metrics::METRICS;
 use crate::plots::{self, Plot, ScatterGroup, Series};
-use crate::results::{write_atomic, EnvKind, EvalResults, SplitResult, Trajectory};
+use crate::results::{EnvKind, EvalResults, SplitResult, Trajectory};
 use anyhow::{bail, Context, Result};
 use dataset::manifest::plain_file_name;
+use dataset::manifest::write_atomic;
 use render::tasks::SceneCache;
 use serde::Serialize;
 use std::fmt::Write as _;

@@ -6,10 +6,10 @@
 use crate::metrics::{AggregateMetrics, EpisodeRecord, SplitMetrics, METRICS};
 use crate::probe::Probe;
 use anyhow::{bail, Context, Result};
+use dataset::manifest::write_atomic;
 use render::camera::{Camera, Pose};
 use render::sim::EpisodeSpec;
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::Path;
 
 pub const FORMAT_VERSION: u32 = 1;
@@ -291,18 +291,4 @@ fn csv_field(s: &str) -> String {
     } else {
         s.to_string()
     }
-}
-
-/// Writes `bytes` under a temporary name, fsyncs, then renames.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut name = path.file_name().unwrap_or_default().to_os_string();
-    name.push(".tmp");
-    let tmp = path.with_file_name(name);
-    {
-        let mut f =
-            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))
 }

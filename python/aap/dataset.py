@@ -55,8 +55,9 @@ class Dataset:
         return ids[np.sort(first)]
 
     def decode_rgb(self, blobs) -> np.ndarray:
-        """Encoded frames (a list of bytes) → (N, H, W, 3) uint8."""
-        return _core.decode_rgb(self._frames_json, [bytes(b) for b in blobs])
+        """Encoded frames (a list of bytes, or of the image structs
+        `{"bytes", "path"}` a shard stores PNG frames as) → (N, H, W, 3) uint8."""
+        return _core.decode_rgb(self._frames_json, [_frame_bytes(b) for b in blobs])
 
     def episode(self, episode_id: int) -> dict:
         """One episode's steps as numpy arrays, in step order."""
@@ -73,7 +74,7 @@ class Dataset:
             if name == "rgb":
                 out["rgb"] = self.decode_rgb(col.to_pylist())
             elif name == "depth":
-                out["depth"] = _core.decode_depth(self._frames_json, [bytes(b) for b in col.to_pylist()])
+                out["depth"] = _core.decode_depth(self._frames_json, [_frame_bytes(b) for b in col.to_pylist()])
             else:
                 out[name] = col.to_numpy(zero_copy_only=False)
         return out
@@ -87,3 +88,9 @@ class Dataset:
             n = len(e["step"])
             for s in range(0, n - length + 1, stride):
                 yield {k: v[s : s + length] for k, v in e.items()}
+
+
+def _frame_bytes(b) -> bytes:
+    """One stored frame's bytes: PNG frames are image structs from schema 3
+    on (as Hugging Face `datasets` stores images), plain bytes before."""
+    return bytes(b["bytes"] if isinstance(b, dict) else b)

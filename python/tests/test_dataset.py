@@ -55,3 +55,30 @@ def test_a_truncated_shard_is_an_error_naming_it(data, tmp_path):
         aap.Dataset(bad)
     with pytest.raises(RuntimeError, match="manifest"):
         aap.Dataset(tmp_path)
+
+
+def test_hugging_face_datasets_decodes_frames_as_images(tmp_path, run_aap, monkeypatch):
+    import datasets
+
+    monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
+    d = tmp_path / "shards"
+    run_aap("dataset", "generate", "--config", os.path.join(ROOT, "assets", "configs", "dataset.toml"),
+            "--set", "episodes=2", "--set", "episodes_per_shard=1", "--set", "max_steps=10",
+            "--set", "depth=true", "--out", d)
+    files = sorted(str(p) for p in d.glob("shard-*.parquet"))
+    hf = datasets.load_dataset("parquet", data_files=files, split="train", cache_dir=str(tmp_path / "cache"))
+    assert isinstance(hf.features["rgb"], datasets.Image)
+    assert isinstance(hf.features["depth"], datasets.Image)
+    assert hf.features["action"].dtype == "uint8"
+    ours = aap.Dataset(d)
+    t = ours.table()
+    assert hf.column_names == t.column_names and len(hf) == t.num_rows
+    # The first frame: PIL's decoding through `datasets` equals the trainer's decoder.
+    first = t.sort_by([("episode_id", "ascending"), ("step", "ascending")])
+    row = hf.sort(["episode_id", "step"])[0]
+    w, h = ours.frames["width"], ours.frames["height"]
+    assert row["rgb"].size == (w, h)
+    want = ours.decode_rgb(first.column("rgb").to_pylist()[:1])[0]
+    np.testing.assert_array_equal(np.asarray(row["rgb"].convert("RGB")), want)
+    depth = np.asarray(row["depth"])
+    assert depth.shape == (h, w) and depth.max() > 0

@@ -308,7 +308,13 @@ fn depth_round_trips() {
     );
     let r = DatasetReader::open(dir.path()).unwrap();
     let b = r.batches(&[col::DEPTH]).unwrap().next().unwrap().unwrap();
-    let d = decode_depth(&m.frames, b.column(0).as_binary::<i32>().value(2)).unwrap();
+    let d = decode_depth(
+        &m.frames,
+        crate::schema::png_values(b.column(0).as_ref())
+            .unwrap()
+            .value(2),
+    )
+    .unwrap();
     assert_eq!(d.len(), 48);
     assert_eq!((d[0], d[47]), (200, 247));
 }

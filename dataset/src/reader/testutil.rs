@@ -7,8 +7,8 @@ use crate::config::DatasetConfig;
 use crate::manifest::{sha256_file, write_json_atomic, Manifest, ShardInfo, MANIFEST};
 use crate::schema::{self, FrameEncoding, FrameSpec, StepRow};
 use arrow_array::{
-    ArrayRef, BinaryArray, BooleanArray, FixedSizeBinaryArray, Float32Array, RecordBatch,
-    StringArray, UInt16Array, UInt32Array, UInt64Array, UInt8Array,
+    ArrayRef, BooleanArray, FixedSizeBinaryArray, Float32Array, RecordBatch, StringArray,
+    UInt16Array, UInt32Array, UInt64Array, UInt8Array,
 };
 use image::ImageEncoder;
 use parquet::arrow::ArrowWriter;
@@ -152,18 +152,16 @@ pub(crate) fn to_batch(spec: &FrameSpec, rows: &[StepRow]) -> RecordBatch {
         bools(&|r| r.success),
         bools(&|r| r.collision),
         match spec.encoding {
-            FrameEncoding::Png => Arc::new(BinaryArray::from_vec(
-                rows.iter().map(|r| r.rgb.as_slice()).collect(),
-            )),
+            FrameEncoding::Png => schema::png_column(rows.iter().map(|r| r.rgb.as_slice())),
             FrameEncoding::Raw => Arc::new(
                 FixedSizeBinaryArray::try_from_iter(rows.iter().map(|r| r.rgb.as_slice())).unwrap(),
             ),
         },
     ];
     if spec.depth {
-        cols.push(Arc::new(BinaryArray::from_vec(
-            rows.iter().map(|r| r.depth.as_deref().unwrap()).collect(),
-        )));
+        cols.push(schema::png_column(
+            rows.iter().map(|r| r.depth.as_deref().unwrap()),
+        ));
     }
     RecordBatch::try_new(schema::schema(spec), cols).unwrap()
 }

@@ -503,9 +503,8 @@ impl<'a> Cols<'a> {
             reward: f32c(12)?,
             png: if rgb && enc == FrameEncoding::Png {
                 Some(
-                    c(COLS.len())
-                        .as_binary_opt()
-                        .ok_or_else(|| anyhow!("rgb is not Binary"))?,
+                    crate::schema::png_values(c(COLS.len()))
+                        .ok_or_else(|| anyhow!("rgb is not a PNG image column"))?,
                 )
             } else {
                 None
@@ -521,9 +520,8 @@ impl<'a> Cols<'a> {
             },
             depth: if cfg.decode_depth {
                 Some(
-                    c(depth_col)
-                        .as_binary_opt()
-                        .ok_or_else(|| anyhow!("depth is not Binary"))?,
+                    crate::schema::png_values(c(depth_col))
+                        .ok_or_else(|| anyhow!("depth is not a PNG image column"))?,
                 )
             } else {
                 None
