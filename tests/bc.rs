@@ -98,6 +98,10 @@ fn behaviour_cloning_learns_the_oracle_resumes_and_hands_over_to_ppo() {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert_eq!(lines.len(), 8, "one record per evaluation");
+    // TensorBoard's view of the same log: each record's scalars once.
+    let events = std::fs::read(fit.join("events.out.tfevents.aap")).unwrap();
+    let tag = b"bc/val/cross_entropy";
+    assert_eq!(events.windows(tag.len()).filter(|w| w == tag).count(), 8);
     let ce = |r: &serde_json::Value| r["val"]["cross_entropy"].as_f64().unwrap();
     assert!(
         ce(&lines[7]) < ce(&lines[0]) - 0.1,

@@ -22,9 +22,11 @@ fn run_ok(args: &[&str]) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
+/// Every file but `provenance.json` (it names the process: host, command).
 fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
         .unwrap()
+        .filter(|e| e.as_ref().unwrap().file_name() != "provenance.json")
         .map(|e| {
             let p = e.unwrap().path();
             (
@@ -124,6 +126,17 @@ fn killed_generation_resumes_to_identical_bytes_and_corruption_is_named() {
         );
     }
     assert!(run_ok(&["dataset", "validate", b.to_str().unwrap()]).contains("ok"));
+    let prov: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(b.join("provenance.json")).unwrap()).unwrap();
+    assert!(prov["command"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|a| a == "generate"));
+    assert!(
+        prov["adapter"].as_str().is_some_and(|a| !a.is_empty()),
+        "{prov}"
+    );
 
     // A corrupted shard is named by validate, and validate fails.
     let mut bytes = std::fs::read(b.join("shard-00003.parquet")).unwrap();

@@ -85,6 +85,10 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
         2,
         "one record per evaluation, none twice"
     );
+    // TensorBoard's view of the log, cut back and extended with it on resume.
+    let events = std::fs::read(b.join("events.out.tfevents.aap")).unwrap();
+    let tag = b"pretrain_encoder/val/depth/explained";
+    assert_eq!(events.windows(tag.len()).filter(|w| w == tag).count(), 2);
 
     // Other settings on the same folder are refused, naming the reason.
     let other = pretrain(&train, &val, &b, "4", "3e-4");

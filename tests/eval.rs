@@ -305,6 +305,31 @@ fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_sectio
     }
     assert!(html.contains("embclip") && html.contains("oracle"));
     assert!(rep["frames_note"].is_null(), "{rep}");
+    // Each example episode of each model as a GIF, linked from the page:
+    // the view beside the map of the path so far, frame by frame.
+    let gifs: Vec<String> = html
+        .match_indices("<a href=\"maps/")
+        .map(|(i, _)| {
+            let rest = &html[i + "<a href=\"".len()..];
+            rest[..rest.find('"').unwrap()].to_string()
+        })
+        .collect();
+    assert!(
+        gifs.len() >= 3 && gifs.iter().all(|g| g.ends_with(".gif")),
+        "{gifs:?}"
+    );
+    for g in &gifs {
+        use image::AnimationDecoder;
+        let f = std::fs::File::open(dir.path().join("report").join(g)).unwrap();
+        let frames = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(f))
+            .unwrap()
+            .into_frames()
+            .collect_frames()
+            .unwrap();
+        assert!(frames.len() > 1, "{g}: {} frames", frames.len());
+        let (w, h) = frames[0].buffer().dimensions();
+        assert!(w > h && h >= 64, "{g}: {w}x{h}: a view beside a map");
+    }
     for p in [
         "sr_vs_dm.png",
         "sr_vs_dm.svg",

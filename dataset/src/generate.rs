@@ -125,6 +125,7 @@ pub fn generate_with_student(
         .collect();
     let mut done = Vec::new();
     let mut todo = Vec::new();
+    let mut adapter = None;
     for &k in &mine {
         match complete_shard(out, k)? {
             Some(info) => done.push(info),
@@ -141,6 +142,7 @@ pub fn generate_with_student(
             gpu: Arc::new(Gpu::new()?),
             scenes,
         };
+        adapter = Some(sim.gpu.describe());
         for &k in &todo {
             let lo = k * cfg.episodes_per_shard;
             let hi = ((k + 1) * cfg.episodes_per_shard).min(specs.len());
@@ -159,6 +161,16 @@ pub fn generate_with_student(
     }
     let manifest = Manifest::new(cfg, done);
     write_json_atomic(&out.join(manifest_name(opts)), &manifest)?;
+    // Beside, not inside, the manifest: the manifest is the same bytes on
+    // every machine, this names the host, adapter, threads and command of
+    // the process that wrote the last shards.
+    if let Some(adapter) = adapter {
+        let name = manifest_name(opts).replacen("manifest", "provenance", 1);
+        write_json_atomic(
+            &out.join(name),
+            &crate::provenance::Provenance::here(Some(adapter)),
+        )?;
+    }
     Ok(manifest)
 }
 

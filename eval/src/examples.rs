@@ -1,6 +1,7 @@
 //! Qualitative examples for the report: each model's path on the same
 //! episode drawn on the scene's top-down navigation grid (the map `aap
-//! play` draws) and a strip of frames rendered along the path.
+//! play` draws), a strip of frames rendered along the path, and the
+//! episode as an animated GIF.
 
 use crate::results::Trajectory;
 use anyhow::{Context, Result};
@@ -39,14 +40,16 @@ impl FrameStrips {
         })
     }
 
-    pub fn strip(
+    /// `count` frames rendered at poses evenly spaced along the path (first
+    /// and last included), with the pose index of each.
+    pub fn frames(
         &mut self,
         scenes: &SceneCache,
         task: &TaskConfig,
         camera: &Camera,
         t: &Trajectory,
         count: usize,
-    ) -> Result<image::RgbImage> {
+    ) -> Result<(Vec<usize>, Vec<image::RgbImage>)> {
         let assets = scenes.get(&t.spec.scene, task)?;
         if !self.uploads.contains_key(&t.spec.scene) {
             let g = self.renderer.upload(&assets.scene)?;
@@ -64,27 +67,60 @@ impl FrameStrips {
                 }
             })
             .collect();
-        let views: Vec<View> = picks
-            .iter()
-            .map(|&i| View {
-                scene,
-                pose: t.poses[i],
-            })
-            .collect();
-        let frames = self.renderer.render(camera, &views, Outputs::RGB)?;
+        let (w, h) = (camera.width, camera.height);
+        let mut images = Vec::with_capacity(count);
+        // A few views per call bounds the renderer's batch memory.
+        for chunk in picks.chunks(16) {
+            let views: Vec<View> = chunk
+                .iter()
+                .map(|&i| View {
+                    scene,
+                    pose: t.poses[i],
+                })
+                .collect();
+            for f in self.renderer.render(camera, &views, Outputs::RGB)? {
+                let rgb = f.rgb.context("the renderer returned no RGB")?;
+                images.push(image::RgbImage::from_raw(w, h, rgb).context("frame size")?);
+            }
+        }
+        Ok((picks, images))
+    }
+
+    /// `count` frames along the path side by side.
+    pub fn strip(
+        &mut self,
+        scenes: &SceneCache,
+        task: &TaskConfig,
+        camera: &Camera,
+        t: &Trajectory,
+        count: usize,
+    ) -> Result<image::RgbImage> {
+        let (_, frames) = self.frames(scenes, task, camera, t, count)?;
         let (w, h) = (camera.width, camera.height);
         let gap = 2;
-        let mut strip = image::RgbImage::from_pixel(
-            count as u32 * (w + gap) - gap,
-            h,
-            image::Rgb([255, 255, 255]),
-        );
-        for (k, f) in frames.into_iter().enumerate() {
-            let rgb = f.rgb.context("the renderer returned no RGB")?;
-            let img = image::RgbImage::from_raw(w, h, rgb).context("frame size")?;
-            image::imageops::replace(&mut strip, &img, (k as u32 * (w + gap)) as i64, 0);
+        let n = frames.len() as u32;
+        let mut strip =
+            image::RgbImage::from_pixel(n * (w + gap) - gap, h, image::Rgb([255, 255, 255]));
+        for (k, img) in frames.iter().enumerate() {
+            image::imageops::replace(&mut strip, img, (k as u32 * (w + gap)) as i64, 0);
         }
         Ok(strip)
+    }
+
+    /// The episode as an animated GIF, as `aap play` writes one: the view
+    /// at `count` poses along the path beside the map of the path so far.
+    pub fn gif(
+        &mut self,
+        scenes: &SceneCache,
+        task: &TaskConfig,
+        camera: &Camera,
+        t: &Trajectory,
+        count: usize,
+    ) -> Result<Vec<u8>> {
+        let (at, frames) = self.frames(scenes, task, camera, t, count)?;
+        let assets = scenes.get(&t.spec.scene, task)?;
+        // Maps at a third of `aap play`'s size keep a report's GIFs small.
+        render::play::gif_bytes(&assets.grid, &t.spec, &t.poses, &frames, &at, 3)
     }
 }
 

@@ -390,6 +390,9 @@ pub fn report(eval_dirs: &[PathBuf], out: &Path) -> Result<ReportSummary> {
     })
 }
 
+/// Frames in an example's GIF (evenly spaced along the episode).
+const GIF_FRAMES: usize = 32;
+
 fn examples_section(
     page: &mut Page,
     results: &[(PathBuf, EvalResults)],
@@ -454,6 +457,19 @@ fn examples_section(
                         let _ = write!(page.html, "<br>{}", img(&png, "frames", "strip"));
                     }
                     Err(e) => note = Some(format!("frames not rendered: {e:#}")),
+                }
+                match s.gif(&scenes, &task, camera, t, GIF_FRAMES) {
+                    Ok(gif) => {
+                        let name = format!("{}_{}_{k}.gif", split, t.spec.id);
+                        write_atomic(&maps.join(plain_file_name(&name)?), &gif)?;
+                        // Linked, not inlined: the page stays small.
+                        let _ = write!(
+                            page.html,
+                            "<br><a href=\"maps/{0}\">the episode as a GIF</a>",
+                            esc(&name)
+                        );
+                    }
+                    Err(e) => note = Some(format!("episode GIF not written: {e:#}")),
                 }
             }
             page.html.push_str("</div>\n");

@@ -9,7 +9,7 @@ use crate::gpu::Gpu;
 use crate::nav::NavGrid;
 use crate::sim::{Action, EpisodeSpec, Motion};
 use crate::tasks::{EpisodeMetrics, TaskConfig};
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use image::{Rgb, RgbImage};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -119,40 +119,72 @@ pub fn write_gif(
     frames: &[RgbImage],
     path: &Path,
 ) -> Result<()> {
+    let at: Vec<usize> = (0..frames.len()).collect();
+    let bytes = gif_bytes(grid, spec, poses, frames, &at, 1)?;
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+/// The GIF of `write_gif` for frames seen at poses `at` (frame k at pose
+/// `at[k]`), the map drawn `shrink` times smaller; as bytes.
+pub fn gif_bytes(
+    grid: &NavGrid,
+    spec: &EpisodeSpec,
+    poses: &[Pose],
+    frames: &[RgbImage],
+    at: &[usize],
+    shrink: u32,
+) -> Result<Vec<u8>> {
     use image::codecs::gif::{GifEncoder, Repeat};
     use image::{Delay, Frame};
-    let file =
-        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 10);
-    enc.set_repeat(Repeat::Infinite)?;
-    for (t, f) in frames.iter().enumerate() {
-        let map = map_image(grid, &poses[..(t + 1).min(poses.len())], spec);
-        // Whole-pixel scaling keeps the agent's low-resolution view crisp.
-        let k = (map.height() / f.height().max(1)).max(1);
-        let (fw, fh) = (f.width() * k, f.height() * k);
-        let big = image::imageops::resize(f, fw, fh, image::imageops::FilterType::Nearest);
-        let mut canvas = image::RgbaImage::from_pixel(
-            fw + 8 + map.width(),
-            fh.max(map.height()),
-            image::Rgba([255, 255, 255, 255]),
+    if frames.len() != at.len() {
+        bail!(
+            "{} frames but {} poses to show them at",
+            frames.len(),
+            at.len()
         );
-        image::imageops::overlay(
-            &mut canvas,
-            &image::DynamicImage::ImageRgb8(big).to_rgba8(),
-            0,
-            0,
-        );
-        let m = image::DynamicImage::ImageRgb8(map).to_rgba8();
-        image::imageops::overlay(&mut canvas, &m, (fw + 8) as i64, 0);
-        enc.encode_frame(Frame::from_parts(
-            canvas,
-            0,
-            0,
-            Delay::from_numer_denom_ms(100, 1),
-        ))
-        .with_context(|| format!("writing {}", path.display()))?;
     }
-    Ok(())
+    let mut bytes = Vec::new();
+    {
+        let mut enc = GifEncoder::new_with_speed(&mut bytes, 10);
+        enc.set_repeat(Repeat::Infinite)?;
+        for (f, &t) in frames.iter().zip(at) {
+            let mut map = map_image(grid, &poses[..(t + 1).min(poses.len())], spec);
+            if shrink > 1 {
+                let (w, h) = (map.width() / shrink, map.height() / shrink);
+                map = image::imageops::resize(
+                    &map,
+                    w.max(1),
+                    h.max(1),
+                    image::imageops::FilterType::Triangle,
+                );
+            }
+            // Whole-pixel scaling keeps the agent's low-resolution view crisp.
+            let k = (map.height() / f.height().max(1)).max(1);
+            let (fw, fh) = (f.width() * k, f.height() * k);
+            let big = image::imageops::resize(f, fw, fh, image::imageops::FilterType::Nearest);
+            let mut canvas = image::RgbaImage::from_pixel(
+                fw + 8 + map.width(),
+                fh.max(map.height()),
+                image::Rgba([255, 255, 255, 255]),
+            );
+            image::imageops::overlay(
+                &mut canvas,
+                &image::DynamicImage::ImageRgb8(big).to_rgba8(),
+                0,
+                0,
+            );
+            let m = image::DynamicImage::ImageRgb8(map).to_rgba8();
+            image::imageops::overlay(&mut canvas, &m, (fw + 8) as i64, 0);
+            enc.encode_frame(Frame::from_parts(
+                canvas,
+                0,
+                0,
+                Delay::from_numer_denom_ms(100, 1),
+            ))
+            .context("encoding a GIF frame")?;
+        }
+    }
+    Ok(bytes)
 }
 
 fn map_image(grid: &NavGrid, poses: &[Pose], spec: &EpisodeSpec) -> RgbImage {

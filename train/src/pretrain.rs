@@ -318,24 +318,12 @@ fn evaluate(
     Ok((total / count.max(1) as f64, rows))
 }
 
-/// Trains (resuming from `out/checkpoint` if it exists) and writes
-/// TensorBoard's view of `metrics.jsonl`: every number of each evaluation
-/// under `pretrain/`, at its step (rewritten with the JSON lines).
+/// TensorBoard's view of `metrics.jsonl`: every number of each
+/// evaluation under `pretrain/`, at its step.
 fn write_events(out: &Path, records: &[EvalRecord]) -> Result<()> {
-    let points = records
-        .iter()
-        .map(|r| {
-            let mut scalars = Vec::new();
-            crate::tensorboard::scalars("pretrain", &serde_json::to_value(r)?, &mut scalars);
-            Ok(crate::tensorboard::Point {
-                step: r.step as u64,
-                seconds: r.wall_seconds,
-                scalars,
-            })
-        })
-        .collect::<Result<Vec<_>>>()?;
-    crate::tensorboard::EventWriter::rewrite(out, &points)?;
-    Ok(())
+    crate::tensorboard::rewrite_from_records(out, "pretrain", records, |r| {
+        (r.step as u64, r.wall_seconds)
+    })
 }
 
 /// `out/metrics.jsonl` (one line per evaluation) and `out/pretrain.json`.

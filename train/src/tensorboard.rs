@@ -123,6 +123,32 @@ fn encode(p: &Point) -> Vec<u8> {
     out
 }
 
+/// Writes `dir`'s events anew from a stage's log records (`metrics.jsonl`):
+/// every number of each record under `prefix/`, at the step and wall time
+/// `at` gives; rewritten with the log, so a resume cuts both back alike.
+pub fn rewrite_from_records<T: serde::Serialize>(
+    dir: &Path,
+    prefix: &str,
+    records: &[T],
+    at: impl Fn(&T) -> (u64, f64),
+) -> Result<()> {
+    let points = records
+        .iter()
+        .map(|r| {
+            let mut values = Vec::new();
+            scalars(prefix, &serde_json::to_value(r)?, &mut values);
+            let (step, seconds) = at(r);
+            Ok(Point {
+                step,
+                seconds,
+                scalars: values,
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    EventWriter::rewrite(dir, &points)?;
+    Ok(())
+}
+
 /// An event file being appended to.
 pub struct EventWriter {
     path: PathBuf,
@@ -138,10 +164,7 @@ impl EventWriter {
         for p in points {
             bytes.extend(encode(p));
         }
-        let tmp = path.with_extension("tmp");
-        std::fs::write(&tmp, &bytes).with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::File::open(&tmp)?.sync_all()?;
-        std::fs::rename(&tmp, &path).with_context(|| format!("renaming {}", tmp.display()))?;
+        dataset::manifest::write_atomic(&path, &bytes)?;
         let file = std::fs::OpenOptions::new()
             .append(true)
             .open(&path)

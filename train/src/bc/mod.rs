@@ -290,6 +290,9 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
     let mut records: Vec<BcRecord> = crate::jsonl::read_records(&metrics_path)?;
     records.retain(|r| r.step <= start);
     crate::jsonl::write_records(&metrics_path, &records)?;
+    crate::tensorboard::rewrite_from_records(&cfg.out, "bc", &records, |r| {
+        (r.step as u64, r.wall_seconds)
+    })?;
 
     let bar = if progress {
         indicatif::ProgressBar::new(cfg.steps as u64)
@@ -374,6 +377,9 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
             };
             records.push(rec);
             crate::jsonl::write_records(&metrics_path, &records)?;
+            crate::tensorboard::rewrite_from_records(&cfg.out, "bc", &records, |r| {
+                (r.step as u64, r.wall_seconds)
+            })?;
             checkpoint::save_stage(&ckpt, &st, |tmp| {
                 checkpoint::save(tmp, &varmap, &meta)?;
                 cfg.env.save(tmp)?;

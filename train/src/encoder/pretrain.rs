@@ -155,6 +155,34 @@ pub struct EvalRecord {
     pub wall_seconds: f64,
 }
 
+/// TensorBoard's view of `metrics.jsonl`, each target's val scores under
+/// its name (`pretrain_encoder/val/depth/explained`).
+fn write_events(out: &Path, records: &[EvalRecord]) -> Result<()> {
+    let view = records
+        .iter()
+        .map(|r| {
+            let mut val = serde_json::Map::new();
+            for sc in &r.val {
+                let name = serde_json::to_value(sc.target)?;
+                let name = name.as_str().unwrap_or("target").to_string();
+                val.insert(name, serde_json::to_value(sc)?);
+            }
+            Ok(serde_json::json!({
+                "step": r.step,
+                "train_loss": r.train_loss,
+                "wall_seconds": r.wall_seconds,
+                "val": val,
+            }))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    crate::tensorboard::rewrite_from_records(out, "pretrain_encoder", &view, |v| {
+        (
+            v["step"].as_u64().unwrap_or(0),
+            v["wall_seconds"].as_f64().unwrap_or(0.0),
+        )
+    })
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EncoderPretrainSummary {
     pub config: EncoderPretrainConfig,
@@ -548,6 +576,7 @@ pub fn pretrain_encoder(
     let mut records: Vec<EvalRecord> = crate::jsonl::read_records(&metrics_path)?;
     records.retain(|r| r.step <= start);
     crate::jsonl::write_records(&metrics_path, &records)?;
+    write_events(&cfg.out, &records)?;
 
     let bar = if progress {
         indicatif::ProgressBar::new(cfg.steps as u64)
@@ -630,6 +659,7 @@ pub fn pretrain_encoder(
             };
             records.push(rec);
             crate::jsonl::write_records(&metrics_path, &records)?;
+            write_events(&cfg.out, &records)?;
             checkpoint::save_stage(&ckpt, &st, |tmp| {
                 varmap.save(tmp.join(NET))?;
                 opt.save(&tmp.join(OPTIMIZER))
