@@ -163,8 +163,13 @@ impl DatasetConfig {
     /// `load` with `--set KEY=VALUE` overrides (`read_toml_with_sets`).
     pub fn load_with(path: &Path, sets: &[String]) -> Result<DatasetConfig> {
         let (text, what) = read_toml_with_sets(path, sets)?;
+        Self::from_toml(&text, &what)
+    }
+
+    /// Parses and checks TOML text; `what` names its source in errors.
+    pub fn from_toml(text: &str, what: &str) -> Result<DatasetConfig> {
         let cfg: DatasetConfig =
-            toml::from_str(&text).with_context(|| format!("{what}: invalid dataset config"))?;
+            toml::from_str(text).with_context(|| format!("{what}: invalid dataset config"))?;
         cfg.validate()
             .with_context(|| format!("{what}: invalid dataset config"))?;
         Ok(cfg)

@@ -119,8 +119,9 @@ impl FrameStrips {
     ) -> Result<Vec<u8>> {
         let (at, frames) = self.frames(scenes, task, camera, t, count)?;
         let assets = scenes.get(&t.spec.scene, task)?;
-        // Maps at a third of `aap play`'s size keep a report's GIFs small.
-        render::play::gif_bytes(&assets.grid, &t.spec, &t.poses, &frames, &at, 3)
+        // Maps at a third of `aap play`'s size keep a report's GIFs small,
+        // and the fastest quantiser their encoding time.
+        render::play::gif_bytes(&assets.grid, &t.spec, &t.poses, &frames, &at, 3, 30)
     }
 }
 

@@ -99,7 +99,12 @@ impl EvalResults {
             path.join(RESULTS_JSON)
         };
         let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
-        let v: serde_json::Value = serde_json::from_slice(&bytes)
+        Self::from_slice(&bytes, &file)
+    }
+
+    /// Parses and checks the bytes of a results file read from `file`.
+    pub fn from_slice(bytes: &[u8], file: &Path) -> Result<EvalResults> {
+        let v: serde_json::Value = serde_json::from_slice(bytes)
             .with_context(|| format!("{}: not JSON", file.display()))?;
         match v.get("format_version").and_then(|v| v.as_u64()) {
             Some(v) if v == FORMAT_VERSION as u64 => {}

@@ -120,12 +120,13 @@ pub fn write_gif(
     path: &Path,
 ) -> Result<()> {
     let at: Vec<usize> = (0..frames.len()).collect();
-    let bytes = gif_bytes(grid, spec, poses, frames, &at, 1)?;
+    let bytes = gif_bytes(grid, spec, poses, frames, &at, 1, 10)?;
     std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
 }
 
 /// The GIF of `write_gif` for frames seen at poses `at` (frame k at pose
-/// `at[k]`), the map drawn `shrink` times smaller; as bytes.
+/// `at[k]`), the map drawn `shrink` times smaller, colours quantised at
+/// `speed` (1 best … 30 fastest; `image`'s NeuQuant); as bytes.
 pub fn gif_bytes(
     grid: &NavGrid,
     spec: &EpisodeSpec,
@@ -133,6 +134,7 @@ pub fn gif_bytes(
     frames: &[RgbImage],
     at: &[usize],
     shrink: u32,
+    speed: i32,
 ) -> Result<Vec<u8>> {
     use image::codecs::gif::{GifEncoder, Repeat};
     use image::{Delay, Frame};
@@ -145,7 +147,7 @@ pub fn gif_bytes(
     }
     let mut bytes = Vec::new();
     {
-        let mut enc = GifEncoder::new_with_speed(&mut bytes, 10);
+        let mut enc = GifEncoder::new_with_speed(&mut bytes, speed.clamp(1, 30));
         enc.set_repeat(Repeat::Infinite)?;
         for (f, &t) in frames.iter().zip(at) {
             let mut map = map_image(grid, &poses[..(t + 1).min(poses.len())], spec);
@@ -214,7 +216,41 @@ fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
     }
 }
 
+/// The part of segment a→b inside `[0, w] × [0, h]` (Liang–Barsky), if
+/// any: a pose read from a file may lie anywhere, even at 1e30, and a
+/// segment is drawn one pixel per step (found by fuzzing the report).
+fn clip(a: (f32, f32), b: (f32, f32), w: f32, h: f32) -> Option<((f32, f32), (f32, f32))> {
+    if ![a.0, a.1, b.0, b.1].iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+    let (mut t0, mut t1) = (0.0f32, 1.0f32);
+    for (p, q) in [(-dx, a.0), (dx, w - a.0), (-dy, a.1), (dy, h - a.1)] {
+        if p == 0.0 {
+            if q < 0.0 {
+                return None;
+            }
+        } else {
+            let r = q / p;
+            if p < 0.0 {
+                t0 = t0.max(r);
+            } else {
+                t1 = t1.min(r);
+            }
+        }
+    }
+    (t0 <= t1).then(|| {
+        (
+            (a.0 + t0 * dx, a.1 + t0 * dy),
+            (a.0 + t1 * dx, a.1 + t1 * dy),
+        )
+    })
+}
+
 fn line(img: &mut RgbImage, a: (f32, f32), b: (f32, f32), c: Rgb<u8>) {
+    let Some((a, b)) = clip(a, b, img.width() as f32, img.height() as f32) else {
+        return;
+    };
     let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
     for k in 0..=n {
         let t = k as f32 / n as f32;
@@ -234,5 +270,27 @@ fn dot(img: &mut RgbImage, (x, y): (f32, f32), c: Rgb<u8>) {
                 put(img, x as i64 + dx, y as i64 + dy, c);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lines_are_clipped_to_the_image_so_far_poses_draw_in_bounded_time() {
+        let mut img = RgbImage::new(10, 10);
+        let t0 = std::time::Instant::now();
+        line(&mut img, (-1e30, 5.0), (1e30, 5.0), Rgb([255, 0, 0]));
+        line(&mut img, (f32::NAN, 0.0), (3.0, 3.0), Rgb([0, 255, 0]));
+        line(&mut img, (20.0, 20.0), (30.0, 30.0), Rgb([0, 0, 255]));
+        assert!(t0.elapsed().as_millis() < 100);
+        // The visible part of the long line is drawn, nothing else.
+        assert!((0..10).all(|x| img.get_pixel(x, 5).0 == [255, 0, 0]));
+        assert_eq!(img.pixels().filter(|p| p.0 != [0, 0, 0]).count(), 10);
+        assert_eq!(
+            clip((2.0, 2.0), (4.0, 6.0), 10.0, 10.0),
+            Some(((2.0, 2.0), (4.0, 6.0)))
+        );
     }
 }

@@ -294,3 +294,46 @@ fn outputs_select_what_is_read_back() {
         )
         .is_err());
 }
+
+/// The adapter's own limit, end to end: a scene file whose texture is one
+/// texel wider than this GPU allows is refused at upload, naming the file
+/// and the texture, and the renderer goes on rendering other scenes. (A
+/// file cannot carry such a texture past the loader, which caps an image's
+/// side below every adapter's limit, so the loaded scene is widened here.)
+#[test]
+fn a_texture_beyond_this_adapters_limit_is_refused_at_upload_naming_the_file() {
+    let mut png = Vec::new();
+    image::RgbImage::from_pixel(2, 2, image::Rgb([200, 10, 10]))
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut b = GltfBuilder::default();
+    let m = b.unlit_textured(&png);
+    let q = b.quad(wall_facing_camera(-1.0, 1.0, 0.5, 2.5, -1.0), m);
+    b.node("poster", "Poster", vec![q]);
+    let path = b.write(dir.path(), "poster");
+    let scene = load_scene(&path).unwrap();
+    let mut r = Renderer::new(gpu());
+    let max = r.gpu().limits.max_texture_dimension_2d;
+    let mut wide = scene.clone();
+    wide.textures[0].width = max + 1;
+    wide.textures[0].height = 1;
+    wide.textures[0].rgba = vec![255; (max as usize + 1) * 4];
+    let e = format!("{:#}", r.upload(&wide).err().expect("refused"));
+    assert!(
+        e.contains("poster") && e.contains("texture 0") && e.contains(&format!("{}x1", max + 1)),
+        "{e}"
+    );
+    let s = r.upload(&scene).unwrap();
+    let f = r
+        .render(
+            &Camera::with_size(16, 16),
+            &[View {
+                scene: &s,
+                pose: Pose::new(0.0, 0.0, 0.0),
+            }],
+            Outputs::RGB,
+        )
+        .unwrap();
+    assert!(f[0].rgb.as_ref().unwrap().iter().any(|&v| v > 0));
+}

@@ -9,7 +9,7 @@ mod upload;
 
 pub use frame::{Frame, Outputs};
 pub use renderer::{Renderer, View};
-pub use upload::GpuScene;
+pub use upload::{check_limits, GpuScene};
 
 use anyhow::{anyhow, Context, Result};
 

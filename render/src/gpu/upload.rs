@@ -18,7 +18,7 @@ pub struct GpuScene {
 /// Whether `scene` fits this adapter: every buffer and texture within its
 /// limits, so creation cannot fail validation (which wgpu reports by
 /// panicking). The error names the scene file and the element.
-fn check_limits(limits: &wgpu::Limits, scene: &Scene) -> anyhow::Result<()> {
+pub fn check_limits(limits: &wgpu::Limits, scene: &Scene) -> anyhow::Result<()> {
     let name = scene.path.display();
     for (what, bytes) in [
         (

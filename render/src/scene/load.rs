@@ -21,6 +21,12 @@ pub fn load_scene(path: &Path) -> Result<Scene, SceneError> {
     Loader::new(path).load(&bytes)
 }
 
+/// Loads glTF bytes as if read from `path` (its external files resolve
+/// next to it): what `load_scene` does after reading the file.
+pub fn load_scene_bytes(bytes: &[u8], path: &Path) -> Result<Scene, SceneError> {
+    Loader::new(path).load(bytes)
+}
+
 /// What one scene file may hold (checked while loading, before the
 /// memory is spent): far above any house (the shipped ones have ~10k
 /// triangles and a few small textures), far below what exhausts a machine.
@@ -82,6 +88,11 @@ impl Loader {
 
     fn load(mut self, bytes: &[u8]) -> Result<Scene, SceneError> {
         self.check_version(bytes)?;
+        // What the gltf crate takes for granted and panics on (found by
+        // fuzzing): checked on the unvalidated document first.
+        let unchecked = gltf::Gltf::from_slice_without_validation(bytes)
+            .map_err(|e| self.err("document", e.to_string()))?;
+        self.check_what_gltf_assumes(unchecked.document.as_json())?;
         let gltf =
             gltf::Gltf::from_slice(bytes).map_err(|e| self.err("document", e.to_string()))?;
         self.load_buffers(&gltf)?;
@@ -115,6 +126,43 @@ impl Loader {
             stack.extend(children);
         }
         self.finish(scene.extras())
+    }
+
+    /// gltf-json's validation indexes the accessor a POSITION attribute
+    /// names without a bounds check, and `Image::source` unwraps an
+    /// image's `mimeType` (required beside `bufferView`) and its `uri`
+    /// (required without one): each is an error here instead.
+    fn check_what_gltf_assumes(&self, root: &gltf::json::Root) -> Result<(), SceneError> {
+        for (i, image) in root.images.iter().enumerate() {
+            match (&image.buffer_view, &image.mime_type, &image.uri) {
+                (Some(_), None, _) => {
+                    return Err(self.err(
+                        format!("images[{i}]"),
+                        "has a bufferView but no mimeType (required with one)",
+                    ))
+                }
+                (None, _, None) => {
+                    return Err(
+                        self.err(format!("images[{i}]"), "has neither a uri nor a bufferView")
+                    )
+                }
+                _ => {}
+            }
+        }
+        let n = root.accessors.len();
+        for (i, mesh) in root.meshes.iter().enumerate() {
+            for (j, prim) in mesh.primitives.iter().enumerate() {
+                for (semantic, index) in &prim.attributes {
+                    if index.value() >= n {
+                        return Err(self.err(
+                            format!("meshes[{i}].primitives[{j}].attributes.{semantic:?}"),
+                            format!("names accessor {}, but the file has {n}", index.value()),
+                        ));
+                    }
+                }
+            }
+        }
+        Ok(())
     }
 
     /// glTF 1.0 files parse half-way and fail with a confusing message;
@@ -468,6 +516,22 @@ impl Loader {
             .map(|c| c.into_rgba_f32().collect());
         if positions.iter().flatten().any(|c| !c.is_finite()) {
             return Err(self.err(format!("{element} POSITION"), "contains NaN or infinity"));
+        }
+        // Every attribute has one element per vertex (found by fuzzing: a
+        // shorter NORMAL was read past its end).
+        let uv_name = format!("TEXCOORD_{uv_set}");
+        for (name, n) in [
+            ("POSITION", Some(positions.len())),
+            ("NORMAL", normals.as_ref().map(Vec::len)),
+            (uv_name.as_str(), uvs.as_ref().map(Vec::len)),
+            ("COLOR_0", colors.as_ref().map(Vec::len)),
+        ] {
+            if let Some(n) = n.filter(|&n| n != count) {
+                return Err(self.err(
+                    format!("{element} {name}"),
+                    format!("has {n} elements, but POSITION's accessor counts {count} vertices"),
+                ));
+            }
         }
 
         let texture = match tex_info {

@@ -10,7 +10,9 @@ mod load;
 pub mod procgen;
 mod uri;
 
-pub use load::{load_scene, MAX_IMAGE_SIDE, MAX_TEXTURE_BYTES, MAX_TRIANGLES, MAX_VERTICES};
+pub use load::{
+    load_scene, load_scene_bytes, MAX_IMAGE_SIDE, MAX_TEXTURE_BYTES, MAX_TRIANGLES, MAX_VERTICES,
+};
 
 use serde::Serialize;
 use std::path::PathBuf;

@@ -8,7 +8,7 @@
 
 mod spec;
 
-pub use spec::{read_specs, write_specs, DriftChange, EpisodeSpec, Goal, TaskKind};
+pub use spec::{parse_specs, read_specs, write_specs, DriftChange, EpisodeSpec, Goal, TaskKind};
 
 use crate::camera::Pose;
 use rand::Rng;

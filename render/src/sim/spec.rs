@@ -85,8 +85,13 @@ impl EpisodeSpec {
 /// Reads a JSON Lines spec file.
 pub fn read_specs(path: &Path) -> Result<Vec<EpisodeSpec>> {
     let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    parse_specs(std::io::BufReader::new(file), path)
+}
+
+/// Episode specs from JSON Lines text read from `path` (named in errors).
+pub fn parse_specs(text: impl BufRead, path: &Path) -> Result<Vec<EpisodeSpec>> {
     let mut specs = Vec::new();
-    for (n, line) in std::io::BufReader::new(file).lines().enumerate() {
+    for (n, line) in text.lines().enumerate() {
         let line = line.with_context(|| format!("{}: reading line {}", path.display(), n + 1))?;
         if line.trim().is_empty() {
             continue;

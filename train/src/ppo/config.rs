@@ -182,8 +182,13 @@ impl TrainConfig {
     /// (a bare word is taken as a string); the result is checked like a file.
     pub fn load_with(path: &Path, sets: &[String]) -> Result<TrainConfig> {
         let (text, what) = dataset::config::read_toml_with_sets(path, sets)?;
+        Self::from_toml(&text, &what)
+    }
+
+    /// Parses and checks TOML text; `what` names its source in errors.
+    pub fn from_toml(text: &str, what: &str) -> Result<TrainConfig> {
         let cfg: TrainConfig =
-            toml::from_str(&text).with_context(|| format!("{what}: invalid training config"))?;
+            toml::from_str(text).with_context(|| format!("{what}: invalid training config"))?;
         cfg.validate()
             .with_context(|| format!("{what}: invalid training config"))?;
         Ok(cfg)
