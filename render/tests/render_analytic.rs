@@ -15,6 +15,20 @@ fn render_one(path: &std::path::Path, camera: &Camera, pose: Pose) -> Frame {
         .remove(0)
 }
 
+/// A 16×16 RGB view from the origin, looking down -z.
+fn rgb_at_origin(r: &mut Renderer, s: &render::gpu::GpuScene) -> Frame {
+    r.render(
+        &Camera::with_size(16, 16),
+        &[View {
+            scene: s,
+            pose: Pose::new(0.0, 0.0, 0.0),
+        }],
+        Outputs::RGB,
+    )
+    .unwrap()
+    .remove(0)
+}
+
 #[test]
 fn depth_of_a_wall_is_its_distance_in_metres() {
     let dir = tempfile::tempdir().unwrap();
@@ -271,17 +285,7 @@ fn outputs_select_what_is_read_back() {
     let scene = load_scene(&path).unwrap();
     let mut r = Renderer::new(gpu());
     let s = r.upload(&scene).unwrap();
-    let f = r
-        .render(
-            &Camera::with_size(16, 16),
-            &[View {
-                scene: &s,
-                pose: Pose::new(0.0, 0.0, 0.0),
-            }],
-            Outputs::RGB,
-        )
-        .unwrap()
-        .remove(0);
+    let f = rgb_at_origin(&mut r, &s);
     assert!(f.rgb.is_some() && f.depth.is_none() && f.mask.is_none());
     assert!(r
         .render(
@@ -325,15 +329,6 @@ fn a_texture_beyond_this_adapters_limit_is_refused_at_upload_naming_the_file() {
         "{e}"
     );
     let s = r.upload(&scene).unwrap();
-    let f = r
-        .render(
-            &Camera::with_size(16, 16),
-            &[View {
-                scene: &s,
-                pose: Pose::new(0.0, 0.0, 0.0),
-            }],
-            Outputs::RGB,
-        )
-        .unwrap();
-    assert!(f[0].rgb.as_ref().unwrap().iter().any(|&v| v > 0));
+    let f = rgb_at_origin(&mut r, &s);
+    assert!(f.rgb.as_ref().unwrap().iter().any(|&v| v > 0));
 }
