@@ -25,8 +25,17 @@ pub fn map_png(
     std::fs::read(path).with_context(|| format!("reading {}", path.display()))
 }
 
-/// Renders `count` frames evenly spaced along the path (first and last
-/// included) and lays them out side by side.
+/// One kept episode as the report shows it: its path, the scene cache and
+/// task rules to load its scene with, and the camera it was seen through.
+pub struct Episode<'a> {
+    pub scenes: &'a SceneCache,
+    pub task: &'a TaskConfig,
+    pub camera: &'a Camera,
+    pub t: &'a Trajectory,
+}
+
+/// Renders frames along an episode's path: a strip side by side, or the
+/// episode as a GIF.
 pub struct FrameStrips {
     renderer: Renderer,
     uploads: std::collections::HashMap<String, render::gpu::GpuScene>,
@@ -44,13 +53,11 @@ impl FrameStrips {
     /// and last included), with the pose index of each.
     pub fn frames(
         &mut self,
-        scenes: &SceneCache,
-        task: &TaskConfig,
-        camera: &Camera,
-        t: &Trajectory,
+        e: &Episode,
         count: usize,
     ) -> Result<(Vec<usize>, Vec<image::RgbImage>)> {
-        let assets = scenes.get(&t.spec.scene, task)?;
+        let (t, camera) = (e.t, e.camera);
+        let assets = e.scenes.get(&t.spec.scene, e.task)?;
         if !self.uploads.contains_key(&t.spec.scene) {
             let g = self.renderer.upload(&assets.scene)?;
             self.uploads.insert(t.spec.scene.clone(), g);
@@ -87,16 +94,9 @@ impl FrameStrips {
     }
 
     /// `count` frames along the path side by side.
-    pub fn strip(
-        &mut self,
-        scenes: &SceneCache,
-        task: &TaskConfig,
-        camera: &Camera,
-        t: &Trajectory,
-        count: usize,
-    ) -> Result<image::RgbImage> {
-        let (_, frames) = self.frames(scenes, task, camera, t, count)?;
-        let (w, h) = (camera.width, camera.height);
+    pub fn strip(&mut self, e: &Episode, count: usize) -> Result<image::RgbImage> {
+        let (_, frames) = self.frames(e, count)?;
+        let (w, h) = (e.camera.width, e.camera.height);
         let gap = 2;
         let n = frames.len() as u32;
         let mut strip =
@@ -109,16 +109,9 @@ impl FrameStrips {
 
     /// The episode as an animated GIF, as `aap play` writes one: the view
     /// at `count` poses along the path beside the map of the path so far.
-    pub fn gif(
-        &mut self,
-        scenes: &SceneCache,
-        task: &TaskConfig,
-        camera: &Camera,
-        t: &Trajectory,
-        count: usize,
-    ) -> Result<Vec<u8>> {
-        let (at, frames) = self.frames(scenes, task, camera, t, count)?;
-        let assets = scenes.get(&t.spec.scene, task)?;
+    pub fn gif(&mut self, e: &Episode, count: usize) -> Result<Vec<u8>> {
+        let (at, frames) = self.frames(e, count)?;
+        let (t, assets) = (e.t, e.scenes.get(&e.t.spec.scene, e.task)?);
         // Maps at a third of `aap play`'s size keep a report's GIFs small,
         // and the fastest quantiser their encoding time.
         render::play::gif_bytes(&assets.grid, &t.spec, &t.poses, &frames, &at, 3, 30)
@@ -188,7 +181,15 @@ mod tests {
         let camera = Camera::with_size(64, 64);
         let strip = FrameStrips::new()
             .unwrap()
-            .strip(&scenes, &task, &camera, &t, 6)
+            .strip(
+                &Episode {
+                    scenes: &scenes,
+                    task: &task,
+                    camera: &camera,
+                    t: &t,
+                },
+                6,
+            )
             .unwrap();
         assert_eq!(strip.dimensions(), (6 * 64 + 5 * 2, 64));
         let lit = strip

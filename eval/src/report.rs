@@ -446,7 +446,13 @@ fn examples_section(
                 img(&png, &format!("map of {}", labels[k]), "map")
             );
             if let (Some(s), Some(camera)) = (strips.as_mut(), r.camera.as_ref()) {
-                match s.strip(&scenes, &task, camera, t, 6) {
+                let episode = crate::examples::Episode {
+                    scenes: &scenes,
+                    task: &task,
+                    camera,
+                    t,
+                };
+                match s.strip(&episode, 6) {
                     Ok(strip) => {
                         let png = plots::encode_png(&strip)?;
                         let f = maps.join(plain_file_name(&format!(
@@ -458,7 +464,7 @@ fn examples_section(
                     }
                     Err(e) => note = Some(format!("frames not rendered: {e:#}")),
                 }
-                match s.gif(&scenes, &task, camera, t, GIF_FRAMES) {
+                match s.gif(&episode, GIF_FRAMES) {
                     Ok(gif) => {
                         let name = format!("{}_{}_{k}.gif", split, t.spec.id);
                         write_atomic(&maps.join(plain_file_name(&name)?), &gif)?;
