@@ -205,8 +205,8 @@ pub(crate) struct Prepared {
     model: String,
     agents: Vec<Box<dyn Agent>>,
     splits: Splits,
-    /// The checkpoints' weights, by SHA-256 (empty for scripted agents).
-    pub(crate) weights: Vec<String>,
+    /// The checkpoint folders, in order (empty for scripted agents).
+    pub(crate) checkpoints: Vec<PathBuf>,
 }
 
 /// Runs the evaluation; `out` receives the result files.
@@ -320,10 +320,7 @@ pub(crate) fn prepare(cfg: &EvalConfig) -> Result<Prepared> {
             Splits::Particle { config, splits }
         }
     };
-    let weights = loaded
-        .iter()
-        .map(|l| dataset::manifest::sha256_file(&train::checkpoint::paths(&l.dir).0))
-        .collect::<Result<Vec<_>>>()?;
+    let checkpoints = loaded.iter().map(|l| l.dir.clone()).collect();
     let mut agents: Vec<Box<dyn Agent>> = Vec::new();
     for l in loaded {
         agents.push(Box::new(
@@ -345,7 +342,7 @@ pub(crate) fn prepare(cfg: &EvalConfig) -> Result<Prepared> {
         model,
         agents,
         splits,
-        weights,
+        checkpoints,
     })
 }
 

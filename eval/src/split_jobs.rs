@@ -46,18 +46,28 @@ pub struct SplitJob {
     pub done: bool,
 }
 
-fn key(cfg: &EvalConfig, p: &Prepared, j: usize) -> PartKey {
-    PartKey {
-        model: p.model().to_string(),
-        weights: p.weights.clone(),
-        split: p.split_names()[j].to_string(),
-        specs_sha256: p.specs_sha256(j),
-        seed: cfg.replay.seed,
-        greedy: cfg.greedy,
-        trajectories: cfg.replay.trajectories,
-        probe_step: cfg.replay.probe_step,
-        probe_episodes: cfg.replay.probe_episodes,
-    }
+/// Every split's key, in split order (the weights hashed once).
+fn keys(cfg: &EvalConfig, p: &Prepared) -> Result<Vec<PartKey>> {
+    let weights = p
+        .checkpoints
+        .iter()
+        .map(|d| dataset::manifest::sha256_file(&train::checkpoint::paths(d).0))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(p.split_names()
+        .iter()
+        .enumerate()
+        .map(|(j, name)| PartKey {
+            model: p.model().to_string(),
+            weights: weights.clone(),
+            split: name.to_string(),
+            specs_sha256: p.specs_sha256(j),
+            seed: cfg.replay.seed,
+            greedy: cfg.greedy,
+            trajectories: cfg.replay.trajectories,
+            probe_step: cfg.replay.probe_step,
+            probe_episodes: cfg.replay.probe_episodes,
+        })
+        .collect())
 }
 
 /// Split names are checked plain file names (spec file stems or particle
@@ -95,12 +105,14 @@ fn read_part(out: &Path, want: &PartKey) -> Result<Option<Vec<SplitRun>>> {
 /// Every split as a job, with whether its part is written.
 pub fn list_jobs(cfg: &EvalConfig, out: &Path) -> Result<Vec<SplitJob>> {
     let p = prepare(cfg)?;
-    (0..p.split_names().len())
-        .map(|j| {
+    keys(cfg, &p)?
+        .into_iter()
+        .enumerate()
+        .map(|(index, k)| {
             Ok(SplitJob {
-                index: j,
-                split: p.split_names()[j].to_string(),
-                done: read_part(out, &key(cfg, &p, j))?.is_some(),
+                index,
+                done: read_part(out, &k)?.is_some(),
+                split: k.split,
             })
         })
         .collect()
@@ -121,20 +133,23 @@ pub fn evaluate_shard(
         bail!("--job-index {index} is not below --num-jobs {num} (indices start at 0)");
     }
     let mut p = prepare(cfg)?;
-    let mine: Vec<usize> = (index..p.split_names().len()).step_by(num).collect();
     let mut todo = Vec::new();
-    for &j in &mine {
-        if read_part(out, &key(cfg, &p, j))?.is_none() {
-            todo.push(j);
+    for (j, k) in keys(cfg, &p)?
+        .into_iter()
+        .enumerate()
+        .skip(index)
+        .step_by(num)
+    {
+        if read_part(out, &k)?.is_none() {
+            todo.push((j, k));
         }
     }
     let dir = out.join(JOBS_DIR);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let bar = progress_bar(cfg, todo.iter().map(|&j| p.episodes(Some(j))).sum());
+    let bar = progress_bar(cfg, todo.iter().map(|(j, _)| p.episodes(Some(*j))).sum());
     let mut done = Vec::new();
-    for j in todo {
+    for (j, k) in todo {
         let runs = p.replay_split(j, cfg, &bar)?;
-        let k = key(cfg, &p, j);
         let path = part_path(out, &k.split)?;
         done.push(k.split.clone());
         dataset::manifest::write_json_atomic(&path, &Part { key: k, runs })?;
@@ -148,17 +163,18 @@ pub fn evaluate_shard(
 pub fn collect(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
     let t0 = Instant::now();
     let p = prepare(cfg)?;
+    let keys = keys(cfg, &p)?;
     let mut parts = Vec::new();
     let mut missing = Vec::new();
-    for j in 0..p.split_names().len() {
-        match read_part(out, &key(cfg, &p, j))? {
+    for (j, k) in keys.iter().enumerate() {
+        match read_part(out, k)? {
             Some(runs) if runs.len() == p.agents_len() => parts.push(runs),
             Some(_) => bail!(
                 "{}: holds {} runs, not one per agent",
-                part_path(out, p.split_names()[j])?.display(),
+                part_path(out, &k.split)?.display(),
                 p.agents_len()
             ),
-            None => missing.push(format!("{j}: {}", p.split_names()[j])),
+            None => missing.push(format!("{j}: {}", k.split)),
         }
     }
     if !missing.is_empty() {
@@ -166,7 +182,7 @@ pub fn collect(cfg: &EvalConfig, out: &Path) -> Result<EvalResults> {
             "{}: {} of {} splits have no part yet (split index: name): {}",
             out.join(JOBS_DIR).display(),
             missing.len(),
-            p.split_names().len(),
+            keys.len(),
             missing.join(", ")
         );
     }

@@ -62,9 +62,13 @@ fn read_record(out: &Path, job: &str) -> Result<Option<JobRecord>> {
     }
 }
 
+fn lock_path(out: &Path, name: &str) -> PathBuf {
+    out.join(JOBS_DIR).join(format!("{name}.lock"))
+}
+
 /// The lock file of `name` (a job, or `collect`); locked by the caller.
 fn lock_file(out: &Path, name: &str) -> Result<File> {
-    let path = out.join(JOBS_DIR).join(format!("{name}.lock"));
+    let path = lock_path(out, name);
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -82,11 +86,12 @@ fn lock(file: &File, what: &str) -> Result<()> {
         .with_context(|| format!("locking {what} (file locks unsupported here?)"))
 }
 
+/// Reads only: a job no process has started has no lock file yet.
 pub fn status(out: &Path, job: &str) -> JobStatus {
     if record_path(out, job).exists() {
         return JobStatus::Done;
     }
-    match lock_file(out, job).map(|f| f.try_lock()) {
+    match std::fs::File::open(lock_path(out, job)).map(|f| f.try_lock()) {
         Ok(Err(std::fs::TryLockError::WouldBlock)) => JobStatus::Running,
         _ => JobStatus::Pending,
     }
