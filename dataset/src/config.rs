@@ -19,6 +19,7 @@ pub struct BehaviourConfig {
     pub epsilon: f32,
     /// Probability, per step, of starting a burst of `probe_len` random actions.
     pub probe_prob: f32,
+    /// Random actions in each probing burst (default 3).
     pub probe_len: usize,
     /// Try every non-End action once (in random order) at the start of each episode.
     pub probe_all_at_start: bool,
@@ -53,7 +54,9 @@ impl Default for BehaviourConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DatasetConfig {
+    /// Seeds episode sampling and each episode's behaviour (default 0).
     pub seed: u64,
+    /// Episodes in the dataset (default 64).
     pub episodes: usize,
     /// Episodes per shard (a shard is the unit of resume and scale-out).
     pub episodes_per_shard: usize,
@@ -63,9 +66,11 @@ pub struct DatasetConfig {
     pub scenes: Vec<PathBuf>,
     /// Split name written in every row.
     pub split: String,
+    /// PointNav or ObjectNav (default PointNav).
     pub task: TaskKind,
     /// Movement drift range in metres, rotation drift range in degrees.
     pub drift_m: (f32, f32),
+    /// Rotation drift range `(lo, hi)` in degrees (default -15 to 15).
     pub drift_r: (f32, f32),
     /// Bitmask of disabled actions.
     pub disabled: u16,
@@ -73,9 +78,13 @@ pub struct DatasetConfig {
     pub max_steps: u32,
     /// Environments rendered per batch.
     pub num_envs: usize,
+    /// Camera the frames are rendered with (default 64×64).
     pub camera: Camera,
+    /// How RGB frames are stored: PNG or raw RGB8 (default PNG).
     pub encoding: FrameEncoding,
+    /// Also store depth frames, as 16-bit PNG in millimetres (default false).
     pub depth: bool,
+    /// The behaviour policy that acts in the episodes.
     pub behaviour: BehaviourConfig,
 }
 
@@ -89,9 +98,8 @@ impl Default for DatasetConfig {
             scenes: vec![PathBuf::from("assets/scenes/train")],
             split: "train".into(),
             task: TaskKind::PointNav,
-            // SPEC.md's training ranges.
-            drift_m: (-0.05, 0.05),
-            drift_r: (-15.0, 15.0),
+            drift_m: DriftDist::PAPER_TRAIN.drift_m,
+            drift_r: DriftDist::PAPER_TRAIN.drift_r,
             disabled: 0,
             max_steps: 150,
             num_envs: 8,
@@ -194,13 +202,7 @@ impl DatasetConfig {
         if self.scenes.is_empty() {
             bail!("scenes must name at least one scene file or folder");
         }
-        for (name, (lo, hi)) in [("drift_m", self.drift_m), ("drift_r", self.drift_r)] {
-            if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
-                bail!(
-                    "{name} must be a finite range [low, high] with low <= high, got [{lo}, {hi}]"
-                );
-            }
-        }
+        self.drift_dist().validate().map_err(anyhow::Error::msg)?;
         let b = &self.behaviour;
         for (name, p) in [
             ("behaviour.epsilon", b.epsilon),
@@ -231,10 +233,8 @@ impl DatasetConfig {
 
     pub fn drift_dist(&self) -> DriftDist {
         DriftDist {
-            drift_m: self.drift_m,
-            drift_r: self.drift_r,
             disabled: self.disabled,
-            random_disabled: 0.0,
+            ..DriftDist::uniform(self.drift_m, self.drift_r)
         }
     }
 

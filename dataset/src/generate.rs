@@ -29,6 +29,7 @@ use std::sync::Arc;
 pub struct GenerateOptions {
     /// This worker's slice: shards `k` with `k % num_shards == shard_index`.
     pub shard_index: usize,
+    /// Workers the shards are dealt out to, at least 1 (default 1: this one writes them all).
     pub num_shards: usize,
     /// Show progress bars (they hide themselves when not on a terminal).
     pub progress: bool,

@@ -2,7 +2,7 @@
 //! replay, one JSON Lines file per split (its stem is the split's name).
 //!
 //! Train and val use their own scenes with the training and the reference
-//! code's validation drifts; every unseen evaluation drift of SPEC.md is
+//! code's validation drifts; every unseen evaluation drift of paper §5 is
 //! its own split on the test scenes (movement-only `test_dm_*`,
 //! rotation-only `test_dr_*`), plus the two disabled-action splits and a
 //! mid-episode drift change (beyond the paper).
@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-/// SPEC.md's unseen evaluation drifts.
+/// The paper's unseen evaluation drifts (§5; docs/PROTOCOL.md §Evaluation splits).
 pub const EVAL_DRIFT_M: [f32; 6] = [-0.1, -0.05, 0.05, 0.1, 0.2, 0.4];
 pub const EVAL_DRIFT_R: [f32; 11] = [
     -135.0, -90.0, -45.0, -30.0, -15.0, 15.0, 30.0, 45.0, 90.0, 135.0, 180.0,
@@ -28,9 +28,13 @@ pub const EVAL_DRIFT_R: [f32; 11] = [
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SplitsConfig {
+    /// Task of every episode (default PointNav).
     pub task: TaskKind,
+    /// Base seed; each split samples with a seed derived from it and its position (default 0).
     pub seed: u64,
+    /// Episodes in the `train` split (default 1000).
     pub train_episodes: usize,
+    /// Episodes in each of the `val` and `val_seen` splits (default 100).
     pub val_episodes: usize,
     /// Episodes in each test split.
     pub test_episodes: usize,

@@ -1,5 +1,5 @@
 //! Linear decodability of an action's true effect from its embedding: the
-//! number behind the probe's scatter. The paper's claim (Sec. 4.1) is that
+//! number behind the probe's scatter. The paper's claim (Sec. 4.2) is that
 //! the action-impact encoder embeds what an action *does* under the current
 //! drift, not which action it is. So we fit a ridge regression from the
 //! embedding to the effect, cross-validated over episodes, and compare it

@@ -43,10 +43,13 @@ pub enum SplitSource {
 
 #[derive(Clone, Debug)]
 pub struct EvalConfig {
+    /// Who is evaluated (default: the oracle).
     pub agent: AgentSpec,
+    /// Which splits are replayed (the default names no drift, so it must be set).
     pub splits: SplitSource,
     /// First N episodes of each split (navigation default: all; particle: 100).
     pub episodes: Option<usize>,
+    /// How each split is replayed: envs, seed, trajectories and probes kept.
     pub replay: ReplayOptions,
     /// Scripted agents in navigation: the camera size (they do not look).
     pub scripted_camera: Camera,
@@ -54,6 +57,7 @@ pub struct EvalConfig {
     pub scripted_particle_task: ParticleTask,
     /// Checkpoints act by the argmax of their logits, not by sampling.
     pub greedy: bool,
+    /// Show a progress bar on the terminal (default off).
     pub progress: bool,
 }
 

@@ -14,7 +14,7 @@
 //! - [`replay`]: one split replayed exactly, per-episode RNG.
 //! - [`metrics`]: episode records → split metrics → mean ± std.
 //! - [`pooled`]: splits pooled by drift range (narrower error bars).
-//! - [`results`]: the result files.
+//! - [`results`]: what an evaluation found; [`result_files`]: its JSON, CSV and markdown files.
 //! - [`plots`]: SVG + PNG line charts and scatters (plotters, shipped font).
 //! - [`evaluate`]: `aap eval` end to end.
 //! - [`report`]: the HTML report ([`summary`]: its first screen); [`examples`]: its maps and frame strips.
@@ -38,6 +38,7 @@ pub mod probe;
 pub mod quickstart;
 pub mod replay;
 pub mod report;
+pub mod result_files;
 pub mod results;
 pub mod split_jobs;
 pub mod summary;

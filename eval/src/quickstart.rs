@@ -23,21 +23,33 @@ pub const SHIPPED: &str = "checkpoints";
 /// end-to-end test's.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct QuickstartConfig {
+    /// Episodes in the generated training dataset (default 64).
     pub train_episodes: usize,
+    /// Episodes in the generated validation dataset (default 32).
     pub val_episodes: usize,
+    /// Forward-loss pretraining steps (default 60).
     pub pretrain_steps: usize,
+    /// Steps per pretraining window (default 16).
     pub pretrain_window: usize,
+    /// PPO's total environment steps (default 8192).
     pub ppo_steps: u64,
+    /// Environments PPO steps side by side (default 16).
     pub ppo_envs: usize,
+    /// Steps per environment in each PPO rollout (default 128).
     pub ppo_rollout: usize,
+    /// Splits on which the freshly trained agent and the oracle are evaluated.
     pub eval_splits: Vec<String>,
+    /// Episodes per split in that evaluation (default 8).
     pub eval_episodes: usize,
     /// Episode step limit in training and evaluation (the paper's 500 is
     /// far beyond what an agent trained for minutes needs to show).
     pub max_steps: u32,
     /// Splits on which the shipped checkpoints and the oracle are evaluated.
     pub shipped_splits: Vec<String>,
+    /// Episodes per split in that evaluation (default 20).
     pub shipped_episodes: usize,
+    /// Seeds every stage: datasets (XORed into their configs' seeds), splits, pretraining
+    /// and PPO (default 0).
     pub seed: u64,
 }
 
@@ -97,9 +109,11 @@ impl QuickstartConfig {
 pub struct QuickstartOptions {
     /// The shipped `assets/` folder (scenes and configs).
     pub assets: PathBuf,
+    /// Output folder: one subfolder per stage, and `quickstart.json`.
     pub out: PathBuf,
     /// Redo this stage and the ones after it.
     pub from: Option<String>,
+    /// Show progress bars on the terminal.
     pub progress: bool,
 }
 

@@ -48,6 +48,10 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(data::decode_rgb, m)?)?;
     m.add_function(wrap_pyfunction!(data::decode_depth, m)?)?;
     m.add("NUM_ACTIONS", render::sim::NUM_ACTIONS)?;
+    // The paper's training drifts, the environments' defaults.
+    let train = render::tasks::sampler::DriftDist::PAPER_TRAIN;
+    m.add("TRAIN_DRIFT_M", train.drift_m)?;
+    m.add("TRAIN_DRIFT_R", train.drift_r)?;
     m.add("PARTICLE_NUM_ACTIONS", render::envs::particle::NUM_ACTIONS)?;
     m.add(
         "OBJECTNAV_CATEGORIES",

@@ -49,13 +49,11 @@ fn settings(
             )))
         }
     };
-    for (name, (lo, hi)) in [("drift_m", drift_m), ("drift_r", drift_r)] {
-        if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
-            return Err(bad(format!(
-                "{name} = ({lo}, {hi}): a finite (low, high) range"
-            )));
-        }
-    }
+    let drift = DriftDist {
+        disabled,
+        ..DriftDist::uniform(drift_m, drift_r)
+    };
+    drift.validate().map_err(bad)?;
     let rules = TaskConfig {
         max_steps,
         ..TaskConfig::default()
@@ -73,12 +71,7 @@ fn settings(
         task,
         rules,
         camera,
-        drift: DriftDist {
-            drift_m,
-            drift_r,
-            disabled,
-            random_disabled: 0.0,
-        },
+        drift,
     })
 }
 
@@ -112,7 +105,7 @@ pub struct NavEnv {
 #[pymethods]
 impl NavEnv {
     #[new]
-    #[pyo3(signature = (scenes, task="pointnav", width=64, height=64, hfov=79.0, pitch=0.0, depth=false, drift_m=(-0.05, 0.05), drift_r=(-15.0, 15.0), disabled=0, max_steps=500, seed=0))]
+    #[pyo3(signature = (scenes, task="pointnav", width=64, height=64, hfov=79.0, pitch=0.0, depth=false, drift_m=DriftDist::PAPER_TRAIN.drift_m, drift_r=DriftDist::PAPER_TRAIN.drift_r, disabled=0, max_steps=500, seed=0))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         scenes: PathBuf,
@@ -219,7 +212,7 @@ impl NavVecEnv {
     /// `specs`: a spec file (`aap dataset splits`, `aap episodes sample`)
     /// replayed once in order instead of sampling (slots go inactive after).
     #[new]
-    #[pyo3(signature = (scenes, num_envs, task="pointnav", width=64, height=64, hfov=79.0, pitch=0.0, depth=false, drift_m=(-0.05, 0.05), drift_r=(-15.0, 15.0), disabled=0, max_steps=500, seed=0, specs=None))]
+    #[pyo3(signature = (scenes, num_envs, task="pointnav", width=64, height=64, hfov=79.0, pitch=0.0, depth=false, drift_m=DriftDist::PAPER_TRAIN.drift_m, drift_r=DriftDist::PAPER_TRAIN.drift_r, disabled=0, max_steps=500, seed=0, specs=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         scenes: PathBuf,

@@ -54,11 +54,7 @@ fn compass_rule(sim: &NavSim) -> usize {
 fn main() -> anyhow::Result<()> {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/scenes/train");
     let cfg = Arc::new(TaskConfig::default());
-    let drift = DriftDist {
-        drift_m: (-0.05, 0.05),
-        drift_r: (-15.0, 15.0),
-        ..DriftDist::NONE
-    };
+    let drift = DriftDist::PAPER_TRAIN;
     let mut scenes: Vec<_> = std::fs::read_dir(&root)?
         .map(|e| e.map(|e| e.path()))
         .collect::<Result<_, _>>()?;

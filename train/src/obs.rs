@@ -6,6 +6,20 @@ use anyhow::{bail, Result};
 use candle_core::{DType, Device, Tensor};
 use render::envs::nav::NavObs;
 
+/// How the navigation Δs (Δx, Δz in metres, Δyaw in degrees) are scaled
+/// wherever a model sees them, as forward-loss targets or as odometry: Δx,
+/// Δz in decimetres (×10) and Δyaw in units of 30° (÷30), so every
+/// component matters at weight 1.
+pub const NAV_DELTA_SCALE: [f32; 3] = [10.0, 10.0, 1.0 / 30.0];
+
+/// The particle Δpos/Δvel scale: raw changes of ~0.05 barely register.
+pub const PARTICLE_DELTA_SCALE: f32 = 10.0;
+
+/// A navigation Δ as models see it (`NAV_DELTA_SCALE`).
+pub fn scaled_nav_delta(d: [f32; 3]) -> [f32; 3] {
+    [0, 1, 2].map(|k| d[k] * NAV_DELTA_SCALE[k])
+}
+
 /// A batch of observations as tensors (`input` `[B, 3, H, W]` in [0, 1]
 /// or `[B, dim]`; `goal` as `Obs::goal` documents).
 pub struct ObsTensors {
@@ -74,10 +88,9 @@ pub fn nav_obs_tensors(obs: &[&NavObs], cfg: &ModelConfig, dev: &Device) -> Resu
         }
         GoalKind::None => None,
     };
-    let scale = crate::pretrain::TARGET_SCALE;
     let odo: Vec<f32> = obs
         .iter()
-        .flat_map(|o| [0, 1, 2].map(|k| o.odometry[k] * scale[k]))
+        .flat_map(|o| scaled_nav_delta(o.odometry))
         .collect();
     Ok(ObsTensors {
         input,
@@ -127,10 +140,7 @@ pub fn state_obs_tensors(states: &[f32], cfg: &ModelConfig, dev: &Device) -> Res
 /// `Obs::odometry` for particles from the raw (Δpos, Δvel) rows `[B·4]`.
 pub fn particle_odometry_tensor(raw: &[f32], dev: &Device) -> Result<Tensor> {
     use render::envs::particle::DELTA_DIM;
-    let v: Vec<f32> = raw
-        .iter()
-        .map(|d| d * crate::ppo::envs::PARTICLE_TARGET_SCALE)
-        .collect();
+    let v: Vec<f32> = raw.iter().map(|d| d * PARTICLE_DELTA_SCALE).collect();
     Ok(Tensor::from_vec(
         v,
         (raw.len() / DELTA_DIM, DELTA_DIM),

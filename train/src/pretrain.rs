@@ -4,12 +4,12 @@
 //! by drift bucket, against two baselines that ignore the drift: the
 //! overall mean state change and the mean per action ("action semantics").
 //!
-//! Targets are scaled so every component matters at weight 1: Δx, Δz in
-//! decimetres (×10), Δyaw in units of 30° (÷30).
+//! Targets are scaled as everywhere models see Δs (`obs::NAV_DELTA_SCALE`).
 
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::models::{Aap, ModelConfig};
 use crate::nn;
+use crate::obs::{scaled_nav_delta, NAV_DELTA_SCALE};
 use crate::policy::{Obs, Policy};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
@@ -18,29 +18,37 @@ use render::sim::END;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-pub const TARGET_SCALE: [f32; 3] = [10.0, 10.0, 1.0 / 30.0];
-
 /// Adam's state, next to the model in the checkpoint folder.
 const OPTIMIZER: &str = "optimizer.safetensors";
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PretrainConfig {
+    /// Training dataset folder, read as shuffled episode windows.
     pub data: PathBuf,
     /// Held-out-drift dataset for validation.
     pub val: PathBuf,
+    /// Output folder: `metrics.jsonl`, `pretrain.json` and the resumable `checkpoint/`.
     pub out: PathBuf,
+    /// Optimizer steps to train for (at least 1).
     pub steps: usize,
+    /// Windows per batch (at least 1).
     pub batch: usize,
+    /// Steps per window (at least 2).
     pub window: usize,
+    /// Adam learning rate.
     pub lr: f64,
+    /// Gradients are scaled down to this global L2 norm before each step.
     pub grad_clip: f64,
+    /// Seeds the initial weights and the order of the training windows.
     pub seed: u64,
+    /// Steps between validations and checkpoints (at least 1); the last step always gets one.
     pub eval_every: usize,
     /// Windows batches used per validation.
     pub val_batches: usize,
     /// The model; with a pretrained CNN (`FrameEncoder::Pretrained`),
     /// `encoder` names the folder it is loaded from at the start.
     pub model: ModelConfig,
+    /// Pretrained frame encoder folder (`aap pretrain-encoder --out`); `None` (default): none.
     #[serde(default)]
     pub encoder: Option<PathBuf>,
 }
@@ -92,23 +100,9 @@ struct Batch {
 fn to_batch(w: &WindowBatch, dev: &Device) -> Result<Batch> {
     let (b, t, h, wd) = (w.batch, w.len, w.height as usize, w.width as usize);
     let rgb = w.rgb.as_ref().context("windows were read without frames")?;
-    let frames = Tensor::from_slice(rgb, (b * t, h, wd, 3), dev)?
-        .permute((0, 3, 1, 2))?
-        .to_dtype(DType::F32)?
-        .affine(1.0 / 255.0, 0.0)?
-        .contiguous()?;
+    let frames = crate::obs::frames_to_tensor(rgb, b * t, h, wd, dev)?;
     let gps: Vec<f32> = w.gps.iter().flatten().copied().collect();
-    let target = w
-        .delta
-        .iter()
-        .map(|d| {
-            [
-                d[0] * TARGET_SCALE[0],
-                d[1] * TARGET_SCALE[1],
-                d[2] * TARGET_SCALE[2],
-            ]
-        })
-        .collect();
+    let target = w.delta.iter().map(|&d| scaled_nav_delta(d)).collect();
     Ok(Batch {
         frames,
         gps: Tensor::from_vec(gps, (b * t, 2), dev)?,
@@ -227,7 +221,7 @@ fn baselines(reader: &DatasetReader, cfg: &PretrainConfig, a: usize) -> Result<B
                 continue;
             }
             for k in 0..3 {
-                let v = (d[k] * TARGET_SCALE[k]) as f64;
+                let v = (d[k] * NAV_DELTA_SCALE[k]) as f64;
                 sum[k] += v;
                 asum[act][k] += v;
             }

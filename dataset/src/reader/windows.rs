@@ -27,6 +27,7 @@ pub struct WindowConfig {
     pub len: usize,
     /// Windows per batch.
     pub batch: usize,
+    /// Seeds the shard order, the window offsets and the shuffle (default 0).
     pub seed: u64,
     /// Episodes held in memory for shuffling (bounds memory: about
     /// `shuffle_buffer` × episode length × encoded frame size).

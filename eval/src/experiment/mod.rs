@@ -72,13 +72,21 @@ pub enum Budget {
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct ExperimentConfig {
+    /// The budget `paper` sized the steps and episodes for (recorded in `config.json`).
     pub budget: Budget,
+    /// Environment families to run, each one of `FAMILIES`.
     pub families: Vec<String>,
+    /// Models to train and evaluate: `train::models::MODEL_NAMES` or `VARIANTS`.
     pub models: Vec<String>,
+    /// Training seeds; each model is trained once per seed and evaluated over all of them.
     pub seeds: Vec<u64>,
+    /// Environment steps per training run in the particle families (`paper`: 600k small, 2M full).
     pub particle_steps: u64,
+    /// Environment steps per training run in the visual family (`paper`: 50k small, 1M full).
     pub visual_steps: u64,
+    /// Evaluation episodes per particle drift (`paper`: 100 small, 200 full).
     pub particle_episodes: usize,
+    /// Evaluation episodes per visual test split (`paper`: 20 small, 100 full).
     pub visual_episodes: usize,
     /// The visual family's training config; `None`: the shipped
     /// `train_pointnav.toml` (the paper's protocol), on the shipped houses.
@@ -176,8 +184,11 @@ pub struct ExperimentLog {
 }
 
 pub struct ExperimentOptions {
+    /// The shipped `assets/` folder (scenes and configs).
     pub assets: PathBuf,
+    /// Experiment folder: one subfolder per family, `jobs/`, `config.json` and `experiment.json`.
     pub out: PathBuf,
+    /// Show progress bars on the terminal.
     pub progress: bool,
 }
 

@@ -13,7 +13,7 @@
 //! per-node allocation, and ties break by index, so fields are
 //! deterministic. (Non-negative `f32` bit patterns order like the values.)
 
-use super::grid::Geom;
+use super::geom::Geom;
 use super::NavError;
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;

@@ -10,11 +10,13 @@
 //! to a goal point or goal region, and answers PointNav/ObjectNav distance,
 //! success and reward queries and shortest-path look-ups.
 //!
-//! Submodules: `raster` (triangle → blocked cells), `grid` (the grid and its
+//! Submodules: `geom` (the grid's placement, cell ↔ world), `raster`
+//! (triangle → blocked cells), `grid` (the grid and its
 //! masks), `geodesic` (Dijkstra over a 32-direction move set, distance
 //! fields, line of sight and string pulling).
 
 mod geodesic;
+mod geom;
 mod grid;
 mod raster;
 #[cfg(test)]

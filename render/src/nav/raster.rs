@@ -7,7 +7,7 @@
 //! to a segment (a vertical triangle) still marks the cells the segment
 //! crosses, since the overlap test handles degenerate polygons.
 
-use super::grid::Geom;
+use super::geom::Geom;
 
 /// A clipped triangle has at most 3 + 2 vertices (one extra per plane).
 const MAX_POLY: usize = 8;

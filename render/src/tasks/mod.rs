@@ -34,14 +34,19 @@ pub fn category_index(name: &str) -> Option<u8> {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TaskConfig {
+    /// Steps after which an episode that has not ended is truncated (default 500).
     pub max_steps: u32,
     /// PointNav: `End` within this geodesic distance of the goal succeeds.
     pub pointnav_success_distance: f32,
     /// ObjectNav: `End` within this distance of a visible instance succeeds.
     pub objectnav_success_distance: f32,
+    /// Reward subtracted on every step (default 0.01).
     pub step_penalty: f32,
+    /// Reward added when `End` succeeds (default 10).
     pub success_reward: f32,
+    /// Actuator noise added to every move and rotation.
     pub noise: Noise,
+    /// How each scene is turned into its navigation grid.
     pub nav: NavConfig,
 }
 

@@ -14,7 +14,9 @@ use std::sync::Arc;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SamplerConfig {
+    /// Shortest start-to-goal geodesic distance accepted, metres (default 1).
     pub min_geodesic: f32,
+    /// Longest start-to-goal geodesic distance accepted, metres (default 30).
     pub max_geodesic: f32,
     /// Paths straighter than this ratio are mostly rejected.
     pub min_ratio: f32,
@@ -43,8 +45,11 @@ impl Default for SamplerConfig {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DriftDist {
+    /// Range `(lo, hi)` the movement drift `d_m` is drawn from, metres.
     pub drift_m: (f32, f32),
+    /// Range `(lo, hi)` the rotation drift `d_r` is drawn from, degrees.
     pub drift_r: (f32, f32),
+    /// Actions disabled in every episode: bit i set disables action i.
     pub disabled: u16,
     /// Share of episodes that also disable 1..=5 random actions. Not in the
     /// paper (it trains with no disabled action): it lets a drift-aware
@@ -54,6 +59,15 @@ pub struct DriftDist {
 }
 
 impl DriftDist {
+    /// The paper's training drifts (its §5, docs/PROTOCOL.md §Drifts): d_m ~
+    /// U(-0.05, 0.05) m, d_r ~ U(-15°, 15°), no action disabled.
+    pub const PAPER_TRAIN: DriftDist = DriftDist {
+        drift_m: (-0.05, 0.05),
+        drift_r: (-15.0, 15.0),
+        disabled: 0,
+        random_disabled: 0.0,
+    };
+
     pub const NONE: DriftDist = DriftDist {
         drift_m: (0.0, 0.0),
         drift_r: (0.0, 0.0),
@@ -68,6 +82,34 @@ impl DriftDist {
             disabled: 0,
             random_disabled: 0.0,
         }
+    }
+
+    /// `drift_m` and `drift_r` as given, drawn uniformly, no action disabled.
+    pub fn uniform(drift_m: (f32, f32), drift_r: (f32, f32)) -> DriftDist {
+        DriftDist {
+            drift_m,
+            drift_r,
+            ..DriftDist::NONE
+        }
+    }
+
+    /// Checks both ranges and the random share; the message starts with
+    /// the field's name, so a caller can prefix its section.
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, (lo, hi)) in [("drift_m", self.drift_m), ("drift_r", self.drift_r)] {
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                return Err(format!(
+                    "{name} must be a finite range [low, high] with low <= high, got [{lo}, {hi}]"
+                ));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.random_disabled) {
+            return Err(format!(
+                "random_disabled must be in [0, 1], got {}",
+                self.random_disabled
+            ));
+        }
+        Ok(())
     }
 
     fn draw(&self, rng: &mut impl Rng) -> (f32, f32) {

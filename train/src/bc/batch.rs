@@ -4,9 +4,9 @@
 use super::stream::Segment;
 use super::BcConfig;
 use crate::models::heads::forward_loss;
+use crate::obs::scaled_nav_delta;
 use crate::policy::{Obs, Policy, RecState, Sequence};
 use crate::ppo::loss::imitation_loss;
-use crate::pretrain::TARGET_SCALE;
 use anyhow::Result;
 use candle_core::{Device, Tensor, D};
 use render::sim::END;
@@ -48,10 +48,10 @@ pub(super) fn to_batch(
         rgb.extend_from_slice(&step.rgb);
         goal.extend(step.gps);
         drift.push(step.drift);
-        odo.extend((0..3).map(|k| prev[k] * TARGET_SCALE[k]));
+        odo.extend(scaled_nav_delta(*prev));
         actions.push(step.action as u32);
         expert.push(step.oracle as u32);
-        target.extend((0..3).map(|k| step.delta[k] * TARGET_SCALE[k]));
+        target.extend(scaled_nav_delta(step.delta));
         mask.push(if step.action as usize == END {
             0f32
         } else {

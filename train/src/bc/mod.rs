@@ -44,6 +44,7 @@ pub struct BcConfig {
     pub data: Vec<PathBuf>,
     /// Validation dataset (val houses).
     pub val: PathBuf,
+    /// Output folder: `checkpoint/`, `metrics.jsonl` and `summary.json`.
     pub out: PathBuf,
     /// A checkpoint whose weights start the run (an earlier round's clone),
     /// instead of the seed's initialisation; the frame encoder is loaded
@@ -53,6 +54,7 @@ pub struct BcConfig {
     pub init_optimizer: bool,
     /// The model (`models::MODEL_NAMES`) and its sizes.
     pub model: String,
+    /// The model's sizes and inputs (visual frames, PointNav goal).
     pub model_config: ModelConfig,
     /// The pretrained frame encoder loaded at the start (`[encoder] path`).
     pub encoder: Option<PathBuf>,
@@ -65,6 +67,7 @@ pub struct BcConfig {
     pub batch: usize,
     /// Steps per segment (the BPTT length, PPO's rollout).
     pub segment: usize,
+    /// Adam learning rate, > 0.
     pub lr: f64,
     /// Gradients are scaled to at most this global norm.
     pub grad_clip: f64,
@@ -75,6 +78,7 @@ pub struct BcConfig {
     pub value_coef: f64,
     /// γ of those returns (PPO's).
     pub gamma: f64,
+    /// Seeds the initial weights and the order and mix of the training episodes.
     pub seed: u64,
     /// Validate and checkpoint every this many steps (and at the end).
     pub eval_every: usize,

@@ -17,8 +17,8 @@ use super::{EncoderCard, FORMAT_VERSION};
 use crate::checkpoint;
 use crate::models::encoders::VisualEncoder;
 use crate::nn::{self, linear, Linear};
+use crate::obs::{scaled_nav_delta, NAV_DELTA_SCALE};
 use crate::optim::Adam;
-use crate::pretrain::TARGET_SCALE;
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Module, Tensor, D};
 use dataset::reader::{DatasetReader, WindowBatch, WindowConfig};
@@ -52,19 +52,27 @@ pub struct EncoderPretrainConfig {
     pub data: PathBuf,
     /// Validation dataset (other houses).
     pub val: PathBuf,
+    /// Output folder: the encoder, its cards, `metrics.jsonl`, `summary.json` and `checkpoint/`.
     pub out: PathBuf,
+    /// Pretext targets trained, at least one (default: depth and egomotion).
     pub targets: Vec<Target>,
+    /// Optimizer steps to train for (default 2000).
     pub steps: usize,
     /// Windows per batch.
     pub batch: usize,
     /// Consecutive steps per window (≥ 2: egomotion needs pairs).
     pub window: usize,
+    /// Adam learning rate, > 0 (default 1e-3).
     pub lr: f64,
+    /// Gradients are scaled down to this global L2 norm before each step, > 0 (default 1).
     pub grad_clip: f64,
+    /// Seeds the initial weights and the order of the windows (default 0).
     pub seed: u64,
+    /// Steps between validations and checkpoints; the last step always gets one (default 250).
     pub eval_every: usize,
     /// Batches per validation.
     pub val_batches: usize,
+    /// Output channels of the CNN's three conv layers (default 32, 64, 64).
     pub conv_channels: [usize; 3],
     /// Output size of the CNN.
     pub features: usize,
@@ -291,7 +299,7 @@ fn to_batch(w: &WindowBatch, cfg: &EncoderPretrainConfig, dev: &Device) -> Resul
         for t in 0..l - 1 {
             let i = win * l + t;
             let d = w.delta[i];
-            ego.extend((0..3).map(|k| d[k] * TARGET_SCALE[k]));
+            ego.extend(scaled_nav_delta(d));
             mask.push(if w.actions[i] as usize == END {
                 0f32
             } else {
@@ -345,7 +353,7 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
                     continue;
                 }
                 for k in 0..3 {
-                    let v = (w.delta[i][k] * TARGET_SCALE[k]) as f64;
+                    let v = (w.delta[i][k] * NAV_DELTA_SCALE[k]) as f64;
                     esum[k] += v;
                     esq[k] += v * v;
                 }

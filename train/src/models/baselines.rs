@@ -1,4 +1,5 @@
-//! Baselines and ablations that share the AAP's parts (SPEC.md):
+//! Baselines and ablations that share the AAP's parts (paper §5 and §5.1;
+//! docs/PROTOCOL.md §Baselines):
 //! `EmbClip` (state encoder → GRU → linear actor-critic) and
 //! `ActionSemantics` (the order-invariant head over learned per-action
 //! embeddings: actions as identities, with no action-impact encoder).
@@ -148,7 +149,7 @@ impl ActionSemantics {
     }
 }
 
-/// The Model-Based baseline (SPEC.md): a forward model on the belief
+/// The Model-Based baseline (paper §5, Appendix C): a forward model on the belief
 /// predicts the state change of *every* action, those predictions are
 /// embedded as the action embeddings, and a linear actor-critic reads
 /// `[b_t, embeddings]`. The forward loss trains the predictions of the

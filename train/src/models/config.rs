@@ -1,6 +1,6 @@
 //! The one config struct that fully rebuilds a model (saved next to every
-//! checkpoint as JSON). Sizes default to a CPU-friendly AAP; SPEC.md's
-//! paper sizes are noted where they differ.
+//! checkpoint as JSON). Sizes default to a CPU-friendly AAP; the paper's
+//! sizes (Appendix C; docs/PROTOCOL.md §Model) are noted where they differ.
 
 use serde::{Deserialize, Serialize};
 
@@ -60,8 +60,11 @@ pub enum FrameEncoder {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
+    /// What the agent observes besides the goal (default: 64×64 RGB frames).
     pub input: InputKind,
+    /// How the goal is given (default: PointNav GPS+compass).
     pub goal: GoalKind,
+    /// Number of discrete actions (default 16, the navigation set; 12 for particles).
     pub num_actions: usize,
     /// The `End` action, whose embedding is a learned constant (None: no such action).
     pub end_action: Option<usize>,
@@ -85,10 +88,14 @@ pub struct ModelConfig {
     pub initial_embeddings: InitialEmbeddings,
     /// Order-invariant head: layers, heads, feed-forward width (paper: 6, 16, 512; d = impact).
     pub oi_layers: usize,
+    /// Attention heads of the order-invariant head (default 8; paper: 16).
     pub oi_heads: usize,
+    /// Feed-forward width of the order-invariant head (default 256; paper: 512).
     pub oi_ff: usize,
     /// Size of the state change the forward head predicts (Δs: 3 for navigation, 4 for particles).
     pub forward_out: usize,
+    /// Hidden width of the forward head and of the Model-Based and Meta-RL Δs predictors
+    /// (default 128).
     pub forward_hidden: usize,
     /// RMA only: 1 trains the policy on the latent of the true drift, 2
     /// trains the adapter to predict that latent from recent states.
@@ -137,7 +144,8 @@ impl Default for ModelConfig {
 }
 
 impl ModelConfig {
-    /// SPEC.md's particle sizes: MLP state encoder of 64, GRUs of 64.
+    /// The particle sizes (paper Appendix F; docs/PROTOCOL.md §Particle tasks):
+    /// MLP state encoder of 64, GRUs of 64.
     pub fn particle(state_dim: usize) -> ModelConfig {
         ModelConfig {
             input: InputKind::State { dim: state_dim },

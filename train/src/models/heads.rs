@@ -1,4 +1,4 @@
-//! The `OrderInvariantHead` (Sec. 4.2) and the `ForwardHead` (Sec. 4.1).
+//! The `OrderInvariantHead` (Sec. 4.3) and the `ForwardHead` (Sec. 4.4).
 
 use super::config::ModelConfig;
 use crate::nn::TransformerEncoder;
@@ -13,7 +13,8 @@ use candle_nn::VarBuilder;
 pub struct OrderInvariantHead {
     belief_proj: Linear,
     /// Without positions the belief token could not be told from the action
-    /// tokens; one learned type vector marks it (SPEC.md calibration notes).
+    /// tokens; one learned type vector marks it (docs/PROTOCOL.md §Particle
+    /// calibration).
     belief_type: Tensor,
     encoder: TransformerEncoder,
     logit: Linear,
@@ -114,7 +115,7 @@ impl ForwardHead {
     }
 }
 
-/// The forward loss (Sec. 4.2): MSE of the taken action's predicted state
+/// The forward loss (Sec. 4.4): MSE of the taken action's predicted state
 /// change (`pred` `[B, A, k]`) against the true one (`target` `[B, k]`),
 /// averaged over rows where `mask` (`[B]`, 0 at `End`) is 1.
 pub fn forward_loss(

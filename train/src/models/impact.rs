@@ -1,4 +1,4 @@
-//! The paper's core module (Sec. 4.1): the `ActionImpactEncoder` turns the
+//! The paper's core module (Sec. 4.2): the `ActionImpactEncoder` turns the
 //! observed state change into an embedding *per action*. One GRU is shared
 //! by all actions but each action has its own memory row, and after taking
 //! a_{t-1} = a^i only row i is updated — so an action's embedding describes
@@ -8,7 +8,7 @@
 //! each row starts from a learned vector h0_i instead; the recurrent state
 //! then holds `row - h0` so that a reset (zeroing) still means "start".
 //!
-//! Sec. 4.1 is followed where the reference code (KuoHaoZeng/AAP) differs:
+//! Sec. 4.2 is followed where the reference code (KuoHaoZeng/AAP) differs:
 //! there the shared GRU steps every row each step, feeding the untaken
 //! rows a "nothing changed" input ([r_t, r_t]), and resets rows to one
 //! trainable vector shared by all actions. Either way the move rows are
@@ -113,7 +113,8 @@ impl ActionImpactEncoder {
     /// Updates memory row `prev_action[b]` of `mem` (`[B, A, H]`) with the
     /// shared GRU on `f` (`[B, F]`); rows where `valid[b]` is 0 (the first
     /// step of an episode) are left alone. Read and write go through a
-    /// one-hot blend: candle's scatter backward is wrong (STACK.md).
+    /// one-hot blend: candle's scatter backward is wrong (docs/PROTOCOL.md
+    /// §Library notes).
     pub fn update(
         &self,
         mem: &Tensor,

@@ -1,4 +1,4 @@
-//! The Meta-RL baseline (paper Sec. 5 and appendix A; Wortsman et al.
+//! The Meta-RL baseline (paper Sec. 5 and Appendix C; Wortsman et al.
 //! 2019): EmbCLIP plus an MLP after the belief that predicts the agent-state
 //! change Δs. The forward loss is the meta-objective: every `meta_every`
 //! steps of an episode, in training and at test time, an inner gradient step
@@ -108,7 +108,8 @@ impl MetaRl {
     /// at nearly every step, and the gradient of all B rows there, then
     /// masked, made an ObjectPush update 1.5× slower by 4M steps
     /// (docs/BENCHMARKS.md). The rows are scattered back with a one-hot
-    /// matmul (STACK.md: candle's scatter backward is wrong).
+    /// matmul (candle's scatter backward is wrong: docs/PROTOCOL.md §Library
+    /// notes).
     fn inner_step(&self, phi: &Tensor, buf: &Tensor, fire: &[f32]) -> Result<Option<Tensor>> {
         let fired: Vec<u32> = (0..fire.len() as u32)
             .filter(|&i| fire[i as usize] > 0.0)

@@ -1,4 +1,4 @@
-//! RMA (Kumar et al. 2021) as the paper's baseline (SPEC.md): the EmbCLIP
+//! RMA (Kumar et al. 2021) as the paper's baseline (§5, Appendix C): the EmbCLIP
 //! policy with an extra latent c of the environment's dynamics in its head.
 //! Stage 1: c = MLP(2→256→128→8) of the *true* drift (privileged; training
 //! only). Stage 2 (`rma_stage = 2`, initialised from stage 1): a 1-D conv

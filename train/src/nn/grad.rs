@@ -198,8 +198,9 @@ mod tests {
 
     #[test]
     fn detects_candle_layer_norm_dropping_gradients() -> Result<()> {
-        // The STACK note this module exists for: candle_nn::LayerNorm::forward (contiguous
-        // input, with bias) has no backward. If candle fixes it, this test tells us.
+        // The library note this module exists for (docs/PROTOCOL.md §Library notes):
+        // candle_nn::LayerNorm::forward (contiguous input, with bias) has no backward.
+        // If candle fixes it, this test tells us.
         let (vm, vb) = seeded_var_builder(0, &Device::Cpu);
         let ln = candle_nn::layer_norm(4, 1e-5, vb.pp("ln"))?;
         let x = Tensor::new(&[[1f32, 2., 3., 5.], [0., -1., 2., 1.]], &Device::Cpu)?;

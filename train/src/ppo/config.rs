@@ -1,5 +1,5 @@
 //! `train.toml`: every hyperparameter of a PPO run in one place. Defaults
-//! are SPEC.md's (the paper's AllenAct settings).
+//! are the paper's AllenAct settings (docs/PROTOCOL.md §PPO).
 
 use crate::models::{GoalKind, InputKind, ModelConfig};
 use anyhow::{bail, Context, Result};
@@ -18,21 +18,29 @@ pub struct PpoConfig {
     pub num_envs: usize,
     /// Steps per environment in one rollout (T).
     pub rollout: usize,
+    /// Passes over each rollout (paper: 4).
     pub epochs: usize,
     /// Minibatches per epoch; each holds whole environment sequences (BPTT).
     pub minibatches: usize,
+    /// Adam's initial learning rate (paper: 3e-4 visual, 1e-3 particle).
     pub lr: f64,
     /// Decay the learning rate linearly to 0 over `total_steps`.
     pub anneal_lr: bool,
+    /// Reward discount γ (paper: 0.99).
     pub gamma: f32,
+    /// λ of generalised advantage estimation (paper: 0.95).
     pub gae_lambda: f32,
     /// ε of the clipped surrogate.
     pub clip: f32,
+    /// c_v, the value loss's weight (clipped at ±`clip` around the rollout's value).
     pub value_coef: f32,
+    /// c_e, the entropy bonus's weight.
     pub entropy_coef: f32,
+    /// Gradients are rescaled to at most this global L2 norm.
     pub max_grad_norm: f64,
     /// α of `L = L_PPO + α L_forward` (models without a forward head ignore it).
     pub forward_coef: f32,
+    /// Standardise the advantages of each minibatch (CleanRL's `norm_adv`).
     pub normalize_advantages: bool,
     /// β of an auxiliary imitation term `β · CE(π(·|s), a*)` against the
     /// drift-aware expert's action a* in the states the policy visits
@@ -82,7 +90,9 @@ impl Default for PpoConfig {
 #[serde(tag = "family", rename_all = "snake_case", deny_unknown_fields)]
 pub enum EnvSection {
     Particle {
+        /// `point_nav` or `object_push`.
         task: ParticleTask,
+        /// Arena, dynamics and reward settings.
         #[serde(default)]
         config: ParticleConfig,
         /// Rotation drift per episode ~ U(lo, hi) degrees (paper: ±90).
@@ -92,14 +102,18 @@ pub enum EnvSection {
     Nav {
         /// A folder of .glb training houses.
         scenes: PathBuf,
+        /// `pointnav` or `objectnav`.
         task: TaskKind,
+        /// Success radius, step limit and reward shaping.
         #[serde(default)]
         rules: TaskConfig,
+        /// The agent's camera (64² by default).
         #[serde(default = "nav_camera")]
         camera: Camera,
         /// Drift per episode (paper: d_m ~ U(±0.05) m, d_r ~ U(±15°)).
         #[serde(default = "nav_train_drift")]
         drift: DriftDist,
+        /// How start/goal pairs are drawn in each house.
         #[serde(default)]
         sampler: SamplerConfig,
     },
@@ -118,12 +132,7 @@ fn nav_camera() -> Camera {
 }
 
 fn nav_train_drift() -> DriftDist {
-    DriftDist {
-        drift_m: (-0.05, 0.05),
-        drift_r: (-15.0, 15.0),
-        disabled: 0,
-        random_disabled: 0.0,
-    }
+    DriftDist::PAPER_TRAIN
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -131,6 +140,7 @@ fn nav_train_drift() -> DriftDist {
 pub struct TrainConfig {
     /// "aap", "embclip", ... (`models::MODEL_NAMES`).
     pub model: String,
+    /// Seeds the weights, the environments' episodes and action sampling.
     #[serde(default)]
     pub seed: u64,
     /// Environment steps to train for (all envs together).
@@ -143,7 +153,9 @@ pub struct TrainConfig {
     /// (the paper evaluates every 1M steps); `checkpoint/` stays the latest.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub keep_checkpoint_every_steps: Option<u64>,
+    /// Which environments the run trains in (`[env]`).
     pub env: EnvSection,
+    /// The PPO hyperparameters (`[ppo]`).
     #[serde(default)]
     pub ppo: PpoConfig,
     /// Model sizes. Fields left out come from the environment's default
@@ -264,10 +276,7 @@ impl TrainConfig {
                 task,
             } => {
                 config.validate()?;
-                if let (true, Some(why)) = (
-                    p.imitation_coef > 0.0,
-                    super::envs::no_particle_expert(*task),
-                ) {
+                if let (true, Some(why)) = (p.imitation_coef > 0.0, no_particle_expert(*task)) {
                     bail!(why);
                 }
                 if !(drift_deg.0.is_finite()
@@ -289,20 +298,9 @@ impl TrainConfig {
                 camera
                     .validate()
                     .map_err(|e| anyhow::anyhow!("env.camera: {e}"))?;
-                for (name, (lo, hi)) in [
-                    ("env.drift.drift_m", drift.drift_m),
-                    ("env.drift.drift_r", drift.drift_r),
-                ] {
-                    if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
-                        bail!("{name} must be finite with lo <= hi, got ({lo}, {hi})");
-                    }
-                }
-                if !(0.0..=1.0).contains(&drift.random_disabled) {
-                    bail!(
-                        "env.drift.random_disabled must be in [0, 1], got {}",
-                        drift.random_disabled
-                    );
-                }
+                drift
+                    .validate()
+                    .map_err(|e| anyhow::anyhow!("env.drift.{e}"))?;
             }
         }
         self.model_config().map(|_| ())
@@ -383,6 +381,18 @@ impl TrainConfig {
             },
         }
     }
+}
+
+/// Why particle `task` has no expert to imitate, if it has none: the
+/// scripted pusher keeps a hysteresis bit per episode that a resumed run
+/// could not restore; only PointNav's expert is memoryless.
+pub fn no_particle_expert(task: ParticleTask) -> Option<String> {
+    (task != ParticleTask::PointNav).then(|| {
+        format!(
+            "ppo.imitation_coef: particle {} has no memoryless expert to imitate; only pointnav does",
+            task.name()
+        )
+    })
 }
 
 #[cfg(test)]

@@ -17,10 +17,6 @@ use render::tasks::{SceneAssets, SceneCache, TaskConfig};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
-/// Forward-loss target scaling: the nav Δs as pretraining scales it; the
-/// particle Δpos/Δvel ×10 (SPEC.md: raw changes ~0.05 barely register).
-pub const PARTICLE_TARGET_SCALE: f32 = 10.0;
-
 /// What a finished episode scored (SPL only where it is defined).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeStats {
@@ -103,18 +99,6 @@ pub fn make_envs(
 }
 
 // ---- particle -------------------------------------------------------------
-
-/// Why particle `task` has no expert to imitate, if it has none: the
-/// scripted pusher keeps a hysteresis bit per episode that a resumed run
-/// could not restore; only PointNav's expert is memoryless.
-pub fn no_particle_expert(task: ParticleTask) -> Option<String> {
-    (task != ParticleTask::PointNav).then(|| {
-        format!(
-            "ppo.imitation_coef: particle {} has no memoryless expert to imitate; only pointnav does",
-            task.name()
-        )
-    })
-}
 
 pub struct ParticleEnvs {
     task: ParticleTask,
@@ -237,7 +221,7 @@ impl TrainEnvs for ParticleEnvs {
             self.logs[i].push(a);
             out.rewards[i] = r;
             for (j, v) in info.delta.iter().enumerate() {
-                out.targets[i * k + j] = v * PARTICLE_TARGET_SCALE;
+                out.targets[i * k + j] = v * crate::obs::PARTICLE_DELTA_SCALE;
             }
             if let Some(ep) = info.episode {
                 out.dones[i] = 1.0;
@@ -256,7 +240,7 @@ impl TrainEnvs for ParticleEnvs {
         Ok(out)
     }
     fn expert_actions(&self) -> Result<Vec<u32>> {
-        if let Some(why) = no_particle_expert(self.task) {
+        if let Some(why) = super::config::no_particle_expert(self.task) {
             bail!(why);
         }
         let d = self.task.obs_dim();
@@ -502,10 +486,8 @@ impl TrainEnvs for NavEnvs {
         for (i, s) in steps.into_iter().enumerate() {
             let s = s.ok_or_else(|| ran_dry(&self.failure))?;
             out.rewards[i] = s.reward;
-            let scale = crate::pretrain::TARGET_SCALE;
-            for (j, (d, k)) in s.info.motion.delta.iter().zip(scale).enumerate() {
-                out.targets[i * 3 + j] = d * k;
-            }
+            let d = crate::obs::scaled_nav_delta(s.info.motion.delta);
+            out.targets[i * 3..i * 3 + 3].copy_from_slice(&d);
             if actions[i] == END {
                 out.target_mask[i] = 0.0;
             }

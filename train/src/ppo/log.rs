@@ -66,7 +66,7 @@ pub struct Accum {
 
 impl Accum {
     /// One minibatch's losses; `beta` is the imitation β it was weighted by.
-    pub fn add(&mut self, mb: &super::trainer::MinibatchLoss, beta: f32, norm: f64) {
+    pub fn add(&mut self, mb: &super::loss::MinibatchLoss, beta: f32, norm: f64) {
         self.extra |= mb.extra;
         self.fwd |= mb.forward;
         if mb.imitation {

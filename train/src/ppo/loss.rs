@@ -1,6 +1,10 @@
 //! The PPO objective (Schulman et al. 2017) as CleanRL's `ppo.py` writes
-//! it: clipped surrogate, clipped value loss, entropy bonus.
+//! it: clipped surrogate, clipped value loss, entropy bonus; and one
+//! minibatch's whole loss, `L_clip + c_v L_value - c_e H + α L_forward
+//! + β L_imitation` (the paper, §4.4 "Training Strategy": L = L_PPO + α L_forward).
 
+use crate::models::heads::forward_loss;
+use crate::policy::Sequence;
 use candle_core::{Result, Tensor, D};
 use candle_nn::ops::log_softmax;
 
@@ -80,6 +84,141 @@ pub fn imitation_loss(logits: &Tensor, expert: &Tensor) -> Result<Tensor> {
     let logp_all = log_softmax(logits, D::Minus1)?;
     let onehot = crate::models::impact::one_hot(expert, logits.dim(1)?, logp_all.dtype())?;
     (&logp_all * &onehot)?.sum(1)?.neg()?.mean_all()
+}
+
+/// One minibatch's loss: `L_clip + c_v L_value - c_e H + α L_forward
+/// + β L_imitation` over the whole sequences of the envs `chunk`.
+pub struct MinibatchLoss {
+    pub total: Tensor,
+    pub ppo: PpoLoss,
+    /// Whether a forward loss was part of `total`.
+    pub forward: bool,
+    /// (name, value) of the policy, value, entropy, forward, model-specific
+    /// and imitation losses.
+    pub scalars: [(&'static str, f32); 6],
+    /// Whether a model-specific loss was part of `total`.
+    pub extra: bool,
+    /// Whether the imitation term was part of `total`.
+    pub imitation: bool,
+}
+
+#[allow(clippy::too_many_arguments)] // the update's inputs, each used once
+pub fn minibatch_loss(
+    policy: &dyn crate::policy::Policy,
+    ro: &super::rollout::Rollout,
+    adv: &[f32],
+    returns: &[f32],
+    chunk: &[usize],
+    p: &super::PpoConfig,
+    imitation: f32,
+    k: usize,
+    dev: &candle_core::Device,
+) -> anyhow::Result<MinibatchLoss> {
+    let rows = ro.rows(chunk);
+    let pick = |v: &[f32]| rows.iter().map(|&r| v[r as usize]).collect::<Vec<f32>>();
+    let rows_t = Tensor::from_slice(&rows, rows.len(), dev)?;
+    let envs_t = Tensor::from_vec(
+        chunk.iter().map(|&e| e as u32).collect::<Vec<_>>(),
+        chunk.len(),
+        dev,
+    )?;
+    let obs = ro.obs_rows(&rows_t)?;
+    let m = rows.len();
+    let actions: Vec<u32> = rows.iter().map(|&r| ro.actions[r as usize]).collect();
+    let actions_t = Tensor::from_vec(actions, (ro.t, chunk.len()), dev)?;
+    let starts_t = Tensor::from_vec(pick(&ro.starts), (ro.t, chunk.len()), dev)?;
+    let seq = Sequence {
+        obs: obs.as_obs(),
+        actions: &actions_t,
+        starts: &starts_t,
+        t: ro.t,
+        b: chunk.len(),
+    };
+    let out = policy.evaluate_sequence(&seq, &ro.init_for(&envs_t)?)?;
+    let mb_adv = if p.normalize_advantages {
+        normalize(&pick(adv))
+    } else {
+        pick(adv)
+    };
+    let flat_actions = actions_t.flatten_all()?;
+    let l = ppo_loss(
+        &PpoBatch {
+            logits: &out.logits,
+            values: &out.value,
+            actions: &flat_actions,
+            old_logp: &Tensor::from_vec(pick(&ro.logp), m, dev)?,
+            old_values: &Tensor::from_vec(pick(&ro.values), m, dev)?,
+            advantages: &Tensor::from_vec(mb_adv, m, dev)?,
+            returns: &Tensor::from_vec(pick(returns), m, dev)?,
+        },
+        p.clip,
+    )?;
+    let mut total =
+        ((&l.policy + (&l.value * p.value_coef as f64)?)? - (&l.entropy * p.entropy_coef as f64)?)?;
+    let mut fwd = None;
+    if let (Some(pred), true) = (&out.forward, p.forward_coef > 0.0) {
+        let target: Vec<f32> = rows
+            .iter()
+            .flat_map(|&r| ro.targets[r as usize * k..(r as usize + 1) * k].to_vec())
+            .collect();
+        let f = forward_loss(
+            pred,
+            &flat_actions,
+            &Tensor::from_vec(target, (m, k), dev)?,
+            &Tensor::from_vec(pick(&ro.target_mask), m, dev)?,
+        )?;
+        total = (total + (&f * p.forward_coef as f64)?)?;
+        fwd = Some(f);
+    }
+    // Imitation of the expert on the policy's own states (kickstarting).
+    let mut imit = None;
+    if imitation > 0.0 {
+        let Some(expert) = &ro.expert else {
+            anyhow::bail!("imitation is on but the rollout recorded no expert actions");
+        };
+        let expert = Tensor::from_vec(pick_u32(expert, &rows), m, dev)?;
+        let i = imitation_loss(&out.logits, &expert)?;
+        total = (total + (&i * imitation as f64)?)?;
+        imit = Some(i);
+    }
+    // A model-specific term; a model that does not train on PPO (RMA's
+    // second stage) optimises it alone.
+    let extra = out.extra_loss.clone();
+    match (&extra, policy.trains_rl()) {
+        (Some(e), true) => total = (total + e)?,
+        (Some(e), false) => total = e.clone(),
+        (None, false) => anyhow::bail!("the model trains no RL loss and gives no loss of its own"),
+        (None, true) => {}
+    }
+    let scalars = [
+        ("policy", l.policy.to_scalar::<f32>()?),
+        ("value", l.value.to_scalar::<f32>()?),
+        ("entropy", l.entropy.to_scalar::<f32>()?),
+        (
+            "forward",
+            fwd.as_ref().map_or(Ok(0.0), |f| f.to_scalar::<f32>())?,
+        ),
+        (
+            "model-specific",
+            extra.as_ref().map_or(Ok(0.0), |f| f.to_scalar::<f32>())?,
+        ),
+        (
+            "imitation",
+            imit.as_ref().map_or(Ok(0.0), |f| f.to_scalar::<f32>())?,
+        ),
+    ];
+    Ok(MinibatchLoss {
+        total,
+        ppo: l,
+        forward: fwd.is_some(),
+        extra: extra.is_some(),
+        imitation: imit.is_some(),
+        scalars,
+    })
+}
+
+fn pick_u32(v: &[u32], rows: &[u32]) -> Vec<u32> {
+    rows.iter().map(|&r| v[r as usize]).collect()
 }
 
 #[cfg(test)]
@@ -166,6 +305,92 @@ mod tests {
             for (a, b) in r.iter().zip(w) {
                 assert!((a - b).abs() < 1e-6, "{g:?}");
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod gradient_tests {
+    use super::*;
+    use crate::nn;
+    use crate::ppo::envs::make_envs;
+    use crate::ppo::gae::gae;
+    use crate::ppo::rollout::collect;
+    use crate::ppo::EnvSection;
+    use candle_core::Device;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    /// The whole PPO + forward loss of a real particle rollout reaches every
+    /// parameter of every model (candle drops gradients silently otherwise).
+    #[test]
+    fn every_parameter_of_every_model_gets_a_ppo_gradient() {
+        let dev = Device::Cpu;
+        let env = EnvSection::Particle {
+            task: render::envs::particle::ParticleTask::ObjectPush,
+            config: Default::default(),
+            drift_deg: (-90.0, 90.0),
+        };
+        let p = crate::ppo::PpoConfig {
+            num_envs: 3,
+            rollout: 6,
+            ..Default::default()
+        };
+        let cfg = crate::models::ModelConfig {
+            belief: 16,
+            impact: 16,
+            state_change: 16,
+            visual_features: 16,
+            oi_heads: 2,
+            oi_ff: 16,
+            oi_layers: 1,
+            // Meta-RL's inner step fires inside the rollouts.
+            meta_every: 3,
+            ..crate::models::ModelConfig::particle(10)
+        };
+        for name in crate::models::MODEL_NAMES {
+            let (varmap, vb) = nn::seeded_var_builder(1, &dev);
+            let policy = crate::models::build(name, vb, &cfg).unwrap();
+            let mut envs = make_envs(&env, p.num_envs, 0, None).unwrap();
+            let mut rec = policy.initial_state(3).unwrap();
+            let mut starts = vec![1.0; 3];
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            // Two rollouts, so the second starts mid-episode.
+            let mut ro = None;
+            for _ in 0..2 {
+                ro = Some(
+                    collect(
+                        policy.as_ref(),
+                        envs.as_mut(),
+                        &cfg,
+                        p.rollout,
+                        &mut rec,
+                        &mut starts,
+                        &mut rng,
+                        false,
+                        &dev,
+                    )
+                    .unwrap(),
+                );
+            }
+            let ro = ro.unwrap();
+            let (adv, ret) = gae(
+                &ro.rewards,
+                &ro.values,
+                &ro.dones,
+                &ro.last_values,
+                3,
+                0.99,
+                0.95,
+            );
+            let mb = minibatch_loss(policy.as_ref(), &ro, &adv, &ret, &[2, 0], &p, 0.0, 4, &dev)
+                .unwrap();
+            let has_forward = !["embclip", "action-semantics", "rma"].contains(&name);
+            assert_eq!(mb.forward, has_forward, "{name}");
+            let grads = mb.total.backward().unwrap();
+            let mut missing = nn::grads_all_nonzero(&grads, &varmap);
+            missing.retain(|n| policy.trainable(n));
+            assert!(missing.is_empty(), "{name}: no gradient for {missing:?}");
         }
     }
 }

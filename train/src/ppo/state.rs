@@ -4,6 +4,7 @@
 //! so a killed run always leaves one whole checkpoint.
 
 use super::envs::EnvSnapshot;
+use super::TrainConfig;
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::optim::Adam;
 use crate::policy::RecState;
@@ -28,7 +29,7 @@ pub struct TrainState {
     /// Where the next step starts episodes (`[N]`).
     pub next_start: Vec<f32>,
     /// The config the run was started with (a resume must match it).
-    pub config: super::TrainConfig,
+    pub config: TrainConfig,
 }
 
 /// Where a checkpoint folder keeps Adam's state.
@@ -101,6 +102,93 @@ pub fn keep(run: &Path, env_steps: u64) -> Result<PathBuf> {
 /// kill leaves `checkpoint.old`, which is then used).
 pub fn find(run: &Path) -> Option<PathBuf> {
     checkpoint::find_whole(&checkpoint_dir(run), STATE)
+}
+
+/// Where a run of `cfg` in `out` starts: its checkpoint when resuming
+/// (loaded into `varmap` and `opt`; only the length may differ from the
+/// config it was started with), else fresh weights, initialised from
+/// `init` and the frozen frame encoder, with `init`'s Adam moments when
+/// `init_optimizer`.
+#[allow(clippy::too_many_arguments)] // the start's inputs, each used once
+pub fn start(
+    cfg: &TrainConfig,
+    out: &Path,
+    resume: bool,
+    init: Option<&Path>,
+    init_optimizer: bool,
+    num_updates: u64,
+    varmap: &mut VarMap,
+    opt: &mut Adam,
+    dev: &Device,
+) -> Result<Option<Restored>> {
+    match (find(out), resume) {
+        (Some(dir), true) => {
+            let r = load(&dir, &cfg.model, varmap, opt, dev)?;
+            let started = &r.state.config;
+            // Only the length may differ (a larger `total_steps` extends the
+            // run), and which checkpoints are kept, which changes no update.
+            let length_only = TrainConfig {
+                total_steps: cfg.total_steps,
+                keep_checkpoint_every_steps: cfg.keep_checkpoint_every_steps,
+                ..started.clone()
+            } == *cfg;
+            if !length_only {
+                bail!(
+                    "{}: the run was started with another config; resume with the same one or use a new --out",
+                    dir.display()
+                );
+            }
+            if cfg.total_steps < started.total_steps {
+                bail!(
+                    "{}: the run was started for total_steps = {}; resume it with at least that many, or use a new --out",
+                    dir.display(),
+                    started.total_steps
+                );
+            }
+            let u = r.state.update;
+            if cfg.total_steps > started.total_steps {
+                log::info!(
+                    "extending {} from {} to {} steps: the linear learning-rate decay restarts from update {u} of {num_updates}",
+                    out.display(),
+                    started.total_steps,
+                    cfg.total_steps
+                );
+            }
+            Ok(Some(r))
+        }
+        (Some(dir), false) => bail!(
+            "{} already holds a run; pass --resume to continue it or choose a new --out",
+            dir.display()
+        ),
+        (None, _) => {
+            if let Some(init) = init {
+                let n = crate::checkpoint::load_matching(init, varmap, dev)?;
+                log::info!("initialised {n} parameters from {}", init.display());
+            }
+            // The pretrained CNN last, so it is the card's whatever --init held.
+            if let Some(e) = &cfg.encoder {
+                let n = crate::encoder::load_into(&e.path, varmap, dev)?;
+                log::info!(
+                    "loaded the {n} tensors of the frame encoder {}",
+                    e.path.display()
+                );
+            }
+            if init_optimizer {
+                let Some(init) = init else {
+                    bail!("--init-optimizer needs --init (the run whose optimiser to continue)");
+                };
+                opt.load(&optimizer_path(init)).context(
+                    "--init-optimizer: the init's Adam state must cover every trained parameter (a run of the same model); without the flag Adam starts fresh",
+                )?;
+                log::info!(
+                    "continuing Adam's moments of {} at its step {}",
+                    init.display(),
+                    opt.step
+                );
+            }
+            Ok(None)
+        }
+    }
 }
 
 pub struct Restored {

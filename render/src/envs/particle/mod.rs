@@ -7,7 +7,8 @@
 //! [`env`], the batched env in [`vec_env`], scripted oracle controllers in
 //! [`scripted`] and the throughput benchmark in [`bench`].
 //!
-//! Choices where SPEC.md and the paper are silent (all documented here once):
+//! Choices where the paper (Appendix F) and the calibration
+//! (docs/PROTOCOL.md §Particle calibration) are silent (all documented here once):
 //! - Walls: every body's centre is clamped to `[-h + size, h - size]` (the
 //!   whole disc stays in the arena `[-h, h]²`) and the velocity component
 //!   pointing into the wall is zeroed (inelastic, no bounce). MPE itself has
@@ -74,7 +75,7 @@ pub const TRAIN_DRIFT_DEG: (f32, f32) = (-90.0, 90.0);
 /// The paper's unseen evaluation drifts.
 pub const EVAL_DRIFTS_DEG: [f32; 7] = [120.0, -120.0, 135.0, -135.0, 150.0, -150.0, 180.0];
 
-/// Applies the rotation drift as SPEC.md / the paper write it:
+/// Applies the rotation drift as the paper writes it (Appendix F, Eq. 1):
 /// `a_env = [[cos d, sin d], [-sin d, cos d]] a`. With x right and y up a
 /// positive `d` turns the acceleration clockwise (`(1, 0)` at 90° → `(0, -1)`).
 #[inline]
@@ -128,6 +129,7 @@ impl ParticleTask {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ParticleConfig {
+    /// Integration time step of one env step (MPE `world.dt`; default 0.1).
     pub dt: f32,
     /// Fraction of velocity lost per step (MPE `world.damping`).
     pub damping: f32,
@@ -135,19 +137,30 @@ pub struct ParticleConfig {
     pub accel_sensitivity: f32,
     /// The arena is `[-arena_half, arena_half]²`.
     pub arena_half: f32,
+    /// Success: agent→goal (PointNav) or ball→target (ObjectPush) within this (default 0.1).
     pub success_radius: f32,
+    /// Steps after which an episode that has not succeeded is truncated (default 100).
     pub max_steps: u32,
+    /// Agent disc radius (MPE `size`; default 0.05).
     pub agent_size: f32,
+    /// Agent mass: the force is divided by it (default 1).
     pub agent_mass: f32,
+    /// Ball disc radius, ObjectPush only (default 0.05).
     pub ball_size: f32,
+    /// Ball mass, ObjectPush only (default 1).
     pub ball_mass: f32,
+    /// Scale of MPE's softplus contact force on agent and ball (default 100; 0: no contact).
     pub contact_force: f32,
+    /// Length scale `k` of the softplus contact, smaller is stiffer (MPE's; default 1e-3).
     pub contact_margin: f32,
+    /// Reward added on the step that succeeds (default 10).
     pub success_bonus: f32,
     /// Agent and target starts are drawn in `[-start_extent, start_extent]²`.
     pub start_extent: f32,
     /// Ball starts are drawn in `[-ball_extent, ball_extent]²`.
     pub ball_extent: f32,
+    /// Least start distance agent–goal and ball–target, and least gap between the agent's
+    /// and the ball's discs (default 0.2).
     pub min_start_separation: f32,
     /// ObjectPush only: reward per metre the agent closes on the ball, a
     /// potential-based shaping term (Ng et al. 1999: it leaves the optimal
@@ -293,8 +306,9 @@ pub struct EpisodeSummary {
 pub struct ParticleInfo {
     /// The agent's true state change over this step, `[Δpos(2), Δvel(2)]`,
     /// raw (world frame = the point mass's own frame: it has no heading).
-    /// This is the forward-loss target; SPEC's prototype found scaling it
-    /// ×10 helped — that scaling is the trainer's business, not done here.
+    /// This is the forward-loss target; the calibration prototype found scaling
+    /// it ×10 helped (docs/PROTOCOL.md §Particle calibration) — that scaling is
+    /// the trainer's business, not done here.
     pub delta: [f32; DELTA_DIM],
     pub success: bool,
     /// Steps taken in this episode, this one included.

@@ -44,7 +44,9 @@ pub const MAX_TRIANGLES: usize = 5000;
 /// How many rooms a house may have (inclusive range, at most 4).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct HouseConfig {
+    /// Fewest rooms a house gets, at least 1 (default 1).
     pub min_rooms: usize,
+    /// Most rooms a house gets, at least `min_rooms` and at most 4 (default 4).
     pub max_rooms: usize,
 }
 

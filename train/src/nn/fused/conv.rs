@@ -205,7 +205,8 @@ impl CustomOp3 for ConvGrad {
 /// as im2col + one matmul. Returns `[N, O, OH, OW]` as a strided view of an NHWC
 /// buffer (the next call reads it without a copy). `input_grad: false` skips dx
 /// (the image). Measured: candle's conv backward (a naive transposed convolution,
-/// computed for the image too) dominated the visual update (STACK.md).
+/// computed for the image too) dominated the visual update (docs/PROTOCOL.md
+/// §Library notes).
 pub fn conv2d_relu(
     x: &Tensor,
     w: &Tensor,

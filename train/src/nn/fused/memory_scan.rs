@@ -1,5 +1,5 @@
 //! The action-impact memory over a whole rollout as one op: per step, the
-//! shared GRU updates only the row of the action taken before (Sec. 4.1).
+//! shared GRU updates only the row of the action taken before (Sec. 4.2).
 //!
 //! Why (measured, docs/BENCHMARKS.md): the step loop was ~20 small graph
 //! nodes per step (one-hot read, GRU step, one-hot write), each with
