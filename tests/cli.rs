@@ -2,24 +2,8 @@
 
 mod common;
 
-use common::{aap, s};
+use common::{fails, ok_stdout as ok, s};
 use std::path::Path;
-
-fn ok(args: &[&str]) -> String {
-    let out = aap(args);
-    assert!(
-        out.status.success(),
-        "aap {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
-
-fn fails(args: &[&str]) -> String {
-    let out = aap(args);
-    assert!(!out.status.success(), "aap {args:?} should fail");
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
 
 const TARGETS: [&str; 12] = render::tasks::OBJECTNAV_CATEGORIES;
 
@@ -358,7 +342,7 @@ fn every_floating_point_argument_must_be_finite() {
             "--beta",
         ),
     ] {
-        let e = common::fails(&args);
+        let e = fails(&args);
         assert!(
             e.contains(flag) && e.contains("not a finite number"),
             "{args:?}: {e}"

@@ -2,25 +2,12 @@
 //! rerun gives exactly the bytes of an uninterrupted run; corruption is
 //! reported by name; splits cover the protocol.
 
+mod common;
+
+use common::{command as aap, ok_stdout as run_ok};
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
-
-fn aap() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_aap"));
-    c.env("RUST_LOG", "warn").env_remove("RUST_BACKTRACE");
-    c
-}
-
-fn run_ok(args: &[&str]) -> String {
-    let out = aap().args(args).output().unwrap();
-    assert!(
-        out.status.success(),
-        "aap {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
 
 /// Every file but `provenance.json` (it names the process: host, command).
 fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {

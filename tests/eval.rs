@@ -4,26 +4,10 @@
 
 mod common;
 
-use common::{aap, s};
+use common::{aap, fails, ok_json as ok, s};
 use std::path::{Path, PathBuf};
 use train::envcfg::EnvConfig;
 use train::models::ModelConfig;
-
-fn ok(args: &[&str]) -> serde_json::Value {
-    let out = aap(args);
-    assert!(
-        out.status.success(),
-        "aap {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("a JSON summary on stdout")
-}
-
-fn fails(args: &[&str]) -> String {
-    let out = aap(args);
-    assert!(!out.status.success(), "aap {args:?} should fail");
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
 
 /// Split files with 12 episodes per test split.
 fn splits(dir: &Path) -> PathBuf {

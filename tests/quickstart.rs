@@ -2,15 +2,9 @@
 //! PPO → eval → the shipped checkpoints' eval → report; a rerun skips
 //! finished stages; `--from` redoes a stage and the ones after it.
 
-use std::process::Command;
+mod common;
 
-fn aap(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_aap"))
-        .env("RUST_LOG", "warn")
-        .args(args)
-        .output()
-        .unwrap()
-}
+use common::aap;
 
 fn stages(dir: &std::path::Path) -> Vec<String> {
     let s: serde_json::Value =

@@ -2,15 +2,12 @@
 //! `--resume` ends with exactly the weights and metrics of an uninterrupted
 //! run (particle and visual envs); bad configs are refused by field.
 
-use std::path::Path;
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+mod common;
 
-fn aap() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_aap"));
-    c.env("RUST_LOG", "warn").env_remove("RUST_BACKTRACE");
-    c
-}
+use common::{assert_ok, command as aap};
+use std::path::Path;
+use std::process::Stdio;
+use std::time::{Duration, Instant};
 
 fn train(cfg: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
     aap()
@@ -24,10 +21,6 @@ fn train(cfg: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
         .args(extra)
         .output()
         .unwrap()
-}
-
-fn ok(o: std::process::Output) {
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 /// metrics.jsonl without the wall-clock fields.
@@ -50,7 +43,7 @@ fn kill_and_resume_matches(cfg_text: &str, updates: usize) {
     let cfg = dir.path().join("train.toml");
     std::fs::write(&cfg, cfg_text).unwrap();
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
-    ok(train(&cfg, &a, &[]));
+    assert_ok(&train(&cfg, &a, &[]));
     assert_eq!(metrics(&a).len(), updates);
 
     // Kill a second run once it has written its first checkpoint.
@@ -89,7 +82,7 @@ fn kill_and_resume_matches(cfg_text: &str, updates: usize) {
     let refused = train(&cfg, &b, &[]);
     assert!(!refused.status.success());
     assert!(String::from_utf8_lossy(&refused.stderr).contains("--resume"));
-    ok(train(&cfg, &b, &["--resume"]));
+    assert_ok(&train(&cfg, &b, &["--resume"]));
 
     assert_eq!(metrics(&a), metrics(&b), "metrics differ after resume");
     for f in [
@@ -150,7 +143,7 @@ fn imitation_of_the_expert_is_learned_and_its_weight_decays() {
     )
     .unwrap();
     let run = dir.path().join("run");
-    ok(train(&cfg, &run, &[]));
+    assert_ok(&train(&cfg, &run, &[]));
     let m = metrics(&run);
     assert_eq!(m.len(), 24);
     let f = |i: usize, k: &str| m[i][k].as_f64().unwrap();
@@ -186,7 +179,7 @@ fn a_finished_run_extends_with_more_steps() {
     )
     .unwrap();
     let run = dir.path().join("run");
-    ok(train(&cfg, &run, &[]));
+    assert_ok(&train(&cfg, &run, &[]));
     let first = metrics(&run);
     assert_eq!(first.len(), 6);
     let refused = train(&cfg, &run, &["--resume", "--steps", "192"]);
@@ -205,7 +198,7 @@ fn a_finished_run_extends_with_more_steps() {
         text.push_str("{\"update\":7,\"env_st");
         std::fs::write(run.join(f), text).unwrap();
     }
-    ok(train(&cfg, &run, &["--resume", "--steps", "768"]));
+    assert_ok(&train(&cfg, &run, &["--resume", "--steps", "768"]));
     let extended = metrics(&run);
     let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
     assert_eq!(csv.lines().count(), 13, "a header and one row per update");
@@ -256,7 +249,7 @@ fn checkpoints_are_kept_at_the_steps_asked_for() {
     )
     .unwrap();
     let run = dir.path().join("run");
-    ok(train(&cfg, &run, &[]));
+    assert_ok(&train(&cfg, &run, &[]));
     let kept = |run: &Path| -> Vec<(String, u64)> {
         let mut v: Vec<(String, u64)> = std::fs::read_dir(run.join("checkpoints"))
             .unwrap()
@@ -289,7 +282,7 @@ fn checkpoints_are_kept_at_the_steps_asked_for() {
     );
 
     // Extending the run may change the interval: 448 passes 400.
-    ok(train(
+    assert_ok(&train(
         &cfg,
         &run,
         &[
@@ -308,7 +301,7 @@ fn checkpoints_are_kept_at_the_steps_asked_for() {
         .arg(dir.path().join("eval"))
         .output()
         .unwrap();
-    ok(o);
+    assert_ok(&o);
 }
 
 /// Adam's step count saved in a run's checkpoint.
@@ -334,17 +327,17 @@ fn a_fine_tune_continues_its_inits_optimiser_when_asked() {
     )
     .unwrap();
     let a = dir.path().join("a");
-    ok(train(&cfg, &a, &[]));
+    assert_ok(&train(&cfg, &a, &[]));
     let init = a.join("checkpoint");
     let init = init.to_str().unwrap();
     let steps = optimizer_step(&a);
     assert!(steps > 0.0);
 
     let kept = dir.path().join("kept");
-    ok(train(&cfg, &kept, &["--init", init, "--init-optimizer"]));
+    assert_ok(&train(&cfg, &kept, &["--init", init, "--init-optimizer"]));
     assert_eq!(optimizer_step(&kept), 2.0 * steps, "the step count went on");
     let fresh = dir.path().join("fresh");
-    ok(train(&cfg, &fresh, &["--init", init]));
+    assert_ok(&train(&cfg, &fresh, &["--init", init]));
     assert_eq!(
         optimizer_step(&fresh),
         steps,

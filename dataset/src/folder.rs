@@ -3,9 +3,10 @@
 //! the old ones under a manifest that names only the new config.
 
 use crate::config::DatasetConfig;
-use crate::manifest::{read_manifest_file, write_json_atomic, MANIFEST};
+use crate::manifest::{read_manifest_file, MANIFEST};
 use crate::schema::SCHEMA_VERSION;
 use anyhow::{bail, Context, Result};
+use render::atomic::write_json_atomic;
 use std::path::{Path, PathBuf};
 
 /// The config a folder's shards are generated from, written before the

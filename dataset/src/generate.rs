@@ -10,12 +10,11 @@
 
 use crate::behaviour::{Behaviour, Student};
 use crate::config::DatasetConfig;
-use crate::manifest::{
-    read_manifest_file, sha256_file, write_json_atomic, Manifest, ShardInfo, MANIFEST,
-};
+use crate::manifest::{read_manifest_file, sha256_file, Manifest, ShardInfo, MANIFEST};
 use crate::schema::{FrameEncoding, StepRow};
 use crate::writer::{shard_name, ShardWriter};
 use anyhow::{bail, Context, Result};
+use render::atomic::write_json_atomic;
 use render::envs::nav::{NavObs, VecNavEnv};
 use render::gpu::Gpu;
 use render::sim::{EpisodeSpec, TaskKind, END};

@@ -6,7 +6,7 @@ use crate::schema::{FrameSpec, READABLE_VERSIONS, SCHEMA_VERSION};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use std::io::{Read, Write};
+use std::io::Read;
 use std::path::Path;
 
 pub const MANIFEST: &str = "manifest.json";
@@ -97,38 +97,6 @@ pub fn plain_file_name(name: &str) -> Result<&str> {
         bail!("{name:?} is not a plain file name");
     }
     Ok(name)
-}
-
-/// Writes JSON atomically (see [`write_atomic`]), pretty, with a final newline.
-pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> Result<()> {
-    let mut bytes = serde_json::to_vec_pretty(value)?;
-    bytes.push(b'\n');
-    write_atomic(path, &bytes)
-}
-
-/// Writes a file atomically: a temporary name beside it, fsync, rename.
-/// The temporary name is unique to the process and call, so writers in
-/// several processes (a job array on one folder) never share one; readers
-/// see the old file or the new one, never a part.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let n = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let mut name = path.file_name().unwrap_or_default().to_os_string();
-    name.push(format!(".{}-{n}.tmp", std::process::id()));
-    let tmp = path.with_file_name(name);
-    let written = (|| -> Result<()> {
-        let mut f =
-            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes)
-            .with_context(|| format!("writing {}", tmp.display()))?;
-        f.sync_all()
-            .with_context(|| format!("syncing {}", tmp.display()))?;
-        std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))
-    })();
-    if written.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    written
 }
 
 /// Lower-case hex SHA-256 of `bytes`.

@@ -268,7 +268,7 @@ pub fn write_splits(scenes: &Path, out: &Path, cfg: &SplitsConfig) -> Result<Spl
         config: cfg.clone(),
         splits,
     };
-    crate::manifest::write_json_atomic(&out.join("splits.json"), &summary)?;
+    render::atomic::write_json_atomic(&out.join("splits.json"), &summary)?;
     Ok(summary)
 }
 

@@ -136,7 +136,7 @@ impl PolicyAgent {
             policy,
             config,
             state,
-            device: Device::Cpu,
+            device: train::device::current(),
             greedy: false,
         })
     }

@@ -7,7 +7,6 @@ use crate::probe::{self, ProbeSample};
 use crate::replay::{self, NavContext, ReplayOptions, SplitRun};
 use crate::results::{EnvKind, EvalResults, SplitResult, FORMAT_VERSION, SOFT_SPL_NOTE};
 use anyhow::{bail, Context, Result};
-use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use render::camera::Camera;
 use render::envs::particle::{ParticleConfig, ParticleSpec, ParticleTask};
@@ -116,7 +115,7 @@ fn env_of(dir: &Path, cfg: &ModelConfig) -> Result<EnvConfig> {
 }
 
 fn load(dir: &Path) -> Result<Loaded> {
-    let l = train::checkpoint::load_policy(dir, &Device::Cpu)?;
+    let l = train::checkpoint::load_policy(dir, &train::device::current())?;
     let env = env_of(dir, &l.meta.config)?;
     Ok(Loaded {
         dir: dir.to_path_buf(),
@@ -542,6 +541,6 @@ pub(crate) fn assemble(
         crate::results::EnvKind::Nav => dataset::provenance::Provenance::with_gpu(),
         crate::results::EnvKind::Particle => dataset::provenance::Provenance::here(None),
     };
-    dataset::manifest::write_json_atomic(&out.join(crate::results::PROVENANCE_JSON), &provenance)?;
+    render::atomic::write_json_atomic(&out.join(crate::results::PROVENANCE_JSON), &provenance)?;
     Ok(results)
 }

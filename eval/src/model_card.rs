@@ -93,25 +93,21 @@ pub fn export(from: &Path, out: &Path, evals: &[PathBuf], recipe: Option<&str>) 
         bytes: 0,
         rows,
     };
-    let tmp = out.with_extension("tmp");
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)
-            .with_context(|| format!("removing the leftover {}", tmp.display()))?;
-    }
-    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    let (w_out, j_out) = checkpoint::paths(&tmp);
-    for (a, b) in [(&weights, &w_out), (&json, &j_out)] {
-        std::fs::copy(a, b).with_context(|| format!("copying {}", a.display()))?;
-    }
-    env.save(&tmp)?;
-    card.bytes = [w_out, j_out, tmp.join(ENV_FILE)]
-        .iter()
-        .map(|p| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0))
-        .sum();
-    let md = markdown(&card, &env, &loaded.meta.config, recipe);
-    dataset::manifest::write_atomic(&tmp.join(MODEL_CARD), md.as_bytes())?;
-    dataset::manifest::write_json_atomic(&tmp.join(CARD_JSON), &card)?;
-    checkpoint::swap_in(&tmp, out)?;
+    render::atomic::write_dir_atomic(out, |tmp| {
+        let (w_out, j_out) = checkpoint::paths(tmp);
+        for (a, b) in [(&weights, &w_out), (&json, &j_out)] {
+            std::fs::copy(a, b).with_context(|| format!("copying {}", a.display()))?;
+        }
+        env.save(tmp)?;
+        card.bytes = [w_out, j_out, tmp.join(ENV_FILE)]
+            .iter()
+            .map(|p| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0))
+            .sum();
+        let md = markdown(&card, &env, &loaded.meta.config, recipe);
+        render::atomic::write_atomic(&tmp.join(MODEL_CARD), md.as_bytes())?;
+        render::atomic::write_json_atomic(&tmp.join(CARD_JSON), &card)?;
+        Ok(())
+    })?;
     Ok(card)
 }
 

@@ -184,7 +184,7 @@ pub fn quickstart(cfg: &QuickstartConfig, opts: &QuickstartOptions) -> Result<Qu
         summary
             .done
             .push((stage.to_string(), t0.elapsed().as_secs_f64()));
-        dataset::manifest::write_json_atomic(&summary_path(out), &summary)?;
+        render::atomic::write_json_atomic(&summary_path(out), &summary)?;
     }
     if summary.report.is_none() {
         summary.report = Some(out.join("report/report.html"));

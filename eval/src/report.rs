@@ -9,7 +9,7 @@ use crate::plots::{self, Plot, ScatterGroup, Series};
 use crate::results::{EnvKind, EvalResults, SplitResult, Trajectory};
 use anyhow::{bail, Context, Result};
 use dataset::manifest::plain_file_name;
-use dataset::manifest::write_atomic;
+use render::atomic::write_atomic;
 use render::tasks::SceneCache;
 use serde::Serialize;
 use std::fmt::Write as _;

@@ -6,14 +6,14 @@ use crate::metrics::METRICS;
 use crate::pooled::{pooled, pooled_markdown};
 use crate::results::{EvalResults, RESULTS_CSV, RESULTS_JSON, RESULTS_MD};
 use anyhow::{Context, Result};
-use dataset::manifest::write_atomic;
+use render::atomic::write_atomic;
 use std::path::Path;
 
 impl EvalResults {
     /// Writes the three result files into `dir`.
     pub fn write(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        dataset::manifest::write_json_atomic(&dir.join(RESULTS_JSON), self)?;
+        render::atomic::write_json_atomic(&dir.join(RESULTS_JSON), self)?;
         write_atomic(&dir.join(RESULTS_CSV), self.csv().as_bytes())?;
         write_atomic(&dir.join(RESULTS_MD), self.markdown().as_bytes())
     }

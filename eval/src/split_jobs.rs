@@ -152,7 +152,7 @@ pub fn evaluate_shard(
         let runs = p.replay_split(j, cfg, &bar)?;
         let path = part_path(out, &k.split)?;
         done.push(k.split.clone());
-        dataset::manifest::write_json_atomic(&path, &Part { key: k, runs })?;
+        render::atomic::write_json_atomic(&path, &Part { key: k, runs })?;
     }
     bar.finish_and_clear();
     Ok(done)

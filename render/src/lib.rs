@@ -3,6 +3,7 @@
 //! metric depth and instance masks, the navigation grid, the drifted
 //! actions, the PointNav/ObjectNav tasks and the environments built on them.
 
+pub mod atomic;
 pub mod bench;
 pub mod camera;
 pub mod envs;

@@ -8,14 +8,26 @@ use std::process::{Command, Output};
 /// The repository root (assets, configs).
 pub const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 
+/// The `aap` binary as a command, quiet (warnings only), for tests that
+/// spawn, time or kill it.
+pub fn command() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_aap"));
+    c.env("RUST_LOG", "warn").env_remove("RUST_BACKTRACE");
+    c
+}
+
 /// Runs `aap ARGS` quietly (warnings only) and returns what it did.
 pub fn aap(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_aap"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .env_remove("RUST_BACKTRACE")
-        .output()
-        .expect("running aap")
+    command().args(args).output().expect("running aap")
+}
+
+/// Asserts a finished `aap` succeeded; the failure message carries its stderr.
+pub fn assert_ok(out: &Output) {
+    assert!(
+        out.status.success(),
+        "aap failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 /// `aap` that must succeed; the failure message carries its stderr.
@@ -27,6 +39,16 @@ pub fn ok(args: &[&str]) -> Output {
         String::from_utf8_lossy(&out.stderr)
     );
     out
+}
+
+/// `ok`'s stdout as text.
+pub fn ok_stdout(args: &[&str]) -> String {
+    String::from_utf8(ok(args).stdout).expect("UTF-8 on stdout")
+}
+
+/// `ok`'s stdout as the JSON summary commands print.
+pub fn ok_json(args: &[&str]) -> serde_json::Value {
+    serde_json::from_slice(&ok(args).stdout).expect("a JSON summary on stdout")
 }
 
 /// `aap` that must fail; returns its stderr.

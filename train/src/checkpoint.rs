@@ -27,37 +27,15 @@ pub fn paths(dir: &Path) -> (PathBuf, PathBuf) {
 pub fn save(dir: &Path, varmap: &VarMap, meta: &CheckpointMeta) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let (weights, json) = paths(dir);
-    let tmp_w = weights.with_extension("safetensors.tmp");
-    varmap
-        .save(&tmp_w)
-        .with_context(|| format!("writing {}", tmp_w.display()))?;
-    std::fs::File::open(&tmp_w)?.sync_all()?;
-    let tmp_j = json.with_extension("json.tmp");
-    std::fs::write(&tmp_j, serde_json::to_vec_pretty(meta)?)?;
-    std::fs::File::open(&tmp_j)?.sync_all()?;
-    std::fs::rename(&tmp_w, &weights)?;
-    std::fs::rename(&tmp_j, &json)?;
-    Ok(())
+    render::atomic::write_atomic_with(&weights, |tmp| {
+        varmap
+            .save(tmp)
+            .with_context(|| format!("writing {}", tmp.display()))
+    })?;
+    render::atomic::write_atomic(&json, &serde_json::to_vec_pretty(meta)?)
 }
 
-/// Replaces the folder `dir` with the finished folder `tmp` by renames: a
-/// kill at any point leaves `dir` or `dir.old` whole (see `find_whole`).
-pub fn swap_in(tmp: &Path, dir: &Path) -> Result<()> {
-    let old = dir.with_extension("old");
-    if dir.exists() {
-        if old.exists() {
-            std::fs::remove_dir_all(&old)?;
-        }
-        std::fs::rename(dir, &old).with_context(|| format!("renaming {}", dir.display()))?;
-    }
-    std::fs::rename(tmp, dir).with_context(|| format!("renaming {}", tmp.display()))?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old)?;
-    }
-    Ok(())
-}
-
-/// `dir`, or the `dir.old` a cut-short `swap_in` left, whichever holds the
+/// `dir`, or the `dir.old` a cut-short folder swap left, whichever holds the
 /// file `marker` (written last into a folder before it is swapped in).
 pub fn find_whole(dir: &Path, marker: &str) -> Option<PathBuf> {
     [dir.to_path_buf(), dir.with_extension("old")]
@@ -140,20 +118,16 @@ pub fn resume_stage<S: StageState>(
 
 /// Writes an offline stage's checkpoint: `fill` writes the files into a
 /// fresh temp folder, `state` goes in last, and the folder replaces `ckpt`
-/// by renames (`swap_in`).
+/// by renames (`render::atomic::write_dir_atomic`).
 pub fn save_stage<S: Serialize>(
     ckpt: &Path,
     state: &S,
     fill: impl FnOnce(&Path) -> Result<()>,
 ) -> Result<()> {
-    let tmp = ckpt.with_extension("tmp");
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)?;
-    }
-    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    fill(&tmp)?;
-    dataset::manifest::write_json_atomic(&tmp.join(STAGE_STATE), state)?;
-    swap_in(&tmp, ckpt)
+    render::atomic::write_dir_atomic(ckpt, |tmp| {
+        fill(tmp)?;
+        render::atomic::write_json_atomic(&tmp.join(STAGE_STATE), state)
+    })
 }
 
 /// Reads the metadata and refuses a checkpoint of another model or format.

@@ -24,7 +24,7 @@ pub enum EnvConfig {
 
 impl EnvConfig {
     pub fn save(&self, checkpoint: &Path) -> Result<()> {
-        dataset::manifest::write_json_atomic(&checkpoint.join(ENV_FILE), self)
+        render::atomic::write_json_atomic(&checkpoint.join(ENV_FILE), self)
     }
 
     /// `None` if the checkpoint has no `env.json` (e.g. a pretraining run).

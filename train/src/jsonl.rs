@@ -35,11 +35,7 @@ pub fn write_records<T: Serialize>(path: &Path, records: &[T]) -> Result<()> {
         text += &serde_json::to_string(r)?;
         text.push('\n');
     }
-    let tmp = path.with_extension("jsonl.tmp");
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::File::open(&tmp)?.sync_all()?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))?;
-    Ok(())
+    render::atomic::write_atomic(path, text.as_bytes())
 }
 
 #[cfg(test)]

@@ -93,11 +93,10 @@ impl Adam {
             "step".into(),
             Tensor::new(&[self.step as f32], &candle_core::Device::Cpu)?,
         );
-        let tmp = path.with_extension("safetensors.tmp");
-        candle_core::safetensors::save(&map, &tmp)
-            .with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::File::open(&tmp)?.sync_all()?;
-        std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))
+        render::atomic::write_atomic_with(path, |tmp| {
+            candle_core::safetensors::save(&map, tmp)
+                .with_context(|| format!("writing {}", tmp.display()))
+        })
     }
 
     /// Moments and step count from `save`'s file: this run's own (a resume)
@@ -122,7 +121,8 @@ impl Adam {
                         var.dims()
                     );
                 }
-                Ok(t.clone())
+                // Moments live where their parameter does (any device).
+                Ok(t.to_device(var.device())?)
             };
             self.m[i] = get(format!("m.{name}"))?;
             self.v[i] = get(format!("v.{name}"))?;

@@ -325,7 +325,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
     if cfg.steps == 0 || cfg.batch == 0 || cfg.window < 2 || cfg.eval_every == 0 {
         bail!("pretrain needs steps >= 1, batch >= 1, window >= 2 and eval_every >= 1");
     }
-    let dev = Device::Cpu;
+    let dev = crate::device::current();
     let train = DatasetReader::open(&cfg.data)?;
     let val = DatasetReader::open(&cfg.val)?;
     for (name, r) in [("--data", &train), ("--val", &val)] {
@@ -485,7 +485,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
         last,
         provenance: Some(dataset::provenance::Provenance::here(None)),
     };
-    dataset::manifest::write_json_atomic(&cfg.out.join("pretrain.json"), &summary)?;
+    render::atomic::write_json_atomic(&cfg.out.join("pretrain.json"), &summary)?;
     Ok(summary)
 }
 

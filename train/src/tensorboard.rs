@@ -164,7 +164,7 @@ impl EventWriter {
         for p in points {
             bytes.extend(encode(p));
         }
-        dataset::manifest::write_atomic(&path, &bytes)?;
+        render::atomic::write_atomic(&path, &bytes)?;
         let file = std::fs::OpenOptions::new()
             .append(true)
             .open(&path)

@@ -264,7 +264,7 @@ fn flipped_bytes_are_named() {
 fn row_count_and_schema_must_match_the_manifest() {
     let (dir, mut m) = dataset(FrameEncoding::Png);
     m.shards[1].rows += 1;
-    manifest::write_json_atomic(&dir.path().join(manifest::MANIFEST), &m).unwrap();
+    render::atomic::write_json_atomic(&dir.path().join(manifest::MANIFEST), &m).unwrap();
     let e = err_text(drain(
         &DatasetReader::open(dir.path()).unwrap(),
         &[col::STEP],
@@ -276,7 +276,7 @@ fn row_count_and_schema_must_match_the_manifest() {
 
     m.shards[1].rows -= 1;
     m.frames.width += 1;
-    manifest::write_json_atomic(&dir.path().join(manifest::MANIFEST), &m).unwrap();
+    render::atomic::write_json_atomic(&dir.path().join(manifest::MANIFEST), &m).unwrap();
     let e = err_text(drain(
         &DatasetReader::open(dir.path()).unwrap(),
         &[col::STEP],

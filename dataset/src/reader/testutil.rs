@@ -4,7 +4,7 @@
 //! (episode, step, x, y) so a test can check it got the right frame.
 
 use crate::config::DatasetConfig;
-use crate::manifest::{sha256_file, write_json_atomic, Manifest, ShardInfo, MANIFEST};
+use crate::manifest::{sha256_file, Manifest, ShardInfo, MANIFEST};
 use crate::schema::{self, FrameEncoding, FrameSpec, StepRow};
 use arrow_array::{
     ArrayRef, BooleanArray, FixedSizeBinaryArray, Float32Array, RecordBatch, StringArray,
@@ -14,6 +14,7 @@ use image::ImageEncoder;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::WriterProperties;
+use render::atomic::write_json_atomic;
 use std::path::Path;
 use std::sync::Arc;
 

@@ -163,7 +163,7 @@ fn truncated_and_missing_shards_are_named() {
 fn manifest_totals_are_checked() {
     let (dir, mut m) = dataset(FrameEncoding::Png, false);
     m.total_rows += 1;
-    crate::manifest::write_json_atomic(&dir.path().join(crate::manifest::MANIFEST), &m).unwrap();
+    render::atomic::write_json_atomic(&dir.path().join(crate::manifest::MANIFEST), &m).unwrap();
     let r = validate(dir.path()).unwrap();
     assert!(!r.ok());
     assert!(problems(&r).contains("total_rows"), "{}", problems(&r));

@@ -137,7 +137,7 @@ pub(super) fn run_once(
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_secs()),
     };
-    dataset::manifest::write_json_atomic(&record_path(&o.out, &job.name), &r)?;
+    render::atomic::write_json_atomic(&record_path(&o.out, &job.name), &r)?;
     eprintln!("experiment: {} done in {:.0} s", r.job, r.wall_seconds);
     Ok(Some(r))
 }
@@ -335,7 +335,7 @@ pub(super) fn adopt_old_log(out: &Path) -> Result<()> {
                 std::fs::create_dir_all(dir)
                     .with_context(|| format!("creating {}", dir.display()))?;
             }
-            dataset::manifest::write_json_atomic(&file, r)?;
+            render::atomic::write_json_atomic(&file, r)?;
         }
     }
     Ok(())
@@ -423,6 +423,6 @@ pub fn collect(out: &Path) -> Result<ExperimentLog> {
         }
     }
     let log = ExperimentLog { jobs, reports };
-    dataset::manifest::write_json_atomic(&out.join(LOG_JSON), &log)?;
+    render::atomic::write_json_atomic(&out.join(LOG_JSON), &log)?;
     Ok(log)
 }

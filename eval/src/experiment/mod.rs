@@ -172,7 +172,7 @@ fn check_visual_recipe(cfg: &ExperimentConfig, out: &Path) -> Result<()> {
     }
     let dir = out.join("visual");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    dataset::manifest::write_json_atomic(&file, &now)
+    render::atomic::write_json_atomic(&file, &now)
 }
 
 /// What `experiment.json` holds: every finished job's record, and the
@@ -228,7 +228,7 @@ fn prepare(cfg: &ExperimentConfig, o: &ExperimentOptions) -> Result<Vec<Job>> {
         check_visual_recipe(cfg, &o.out)?;
     }
     std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
-    dataset::manifest::write_json_atomic(&o.out.join("config.json"), cfg)?;
+    render::atomic::write_json_atomic(&o.out.join("config.json"), cfg)?;
     jobs::adopt_old_log(&o.out)?;
     Ok(jobs)
 }

@@ -110,26 +110,22 @@ pub fn parse_specs(text: impl BufRead, path: &Path) -> Result<Vec<EpisodeSpec>> 
     Ok(specs)
 }
 
-/// Writes a spec file atomically (temporary name, fsync, rename), so a
-/// killed run never leaves a partial file under the final name.
+/// Writes a spec file atomically (`atomic`), so a killed run never leaves
+/// a partial file under the final name.
 pub fn write_specs(path: &Path, specs: &[EpisodeSpec]) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let tmp = path.with_extension("jsonl.tmp");
-    {
+    crate::atomic::write_atomic_with(path, |tmp| {
         let mut f = std::io::BufWriter::new(
-            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?,
+            std::fs::File::create(tmp).with_context(|| format!("creating {}", tmp.display()))?,
         );
         for s in specs {
             serde_json::to_writer(&mut f, s)?;
             f.write_all(b"\n")?;
         }
-        f.flush()?;
-        f.get_ref().sync_all()?;
-    }
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+        Ok(f.flush()?)
+    })
 }
 
 #[cfg(test)]

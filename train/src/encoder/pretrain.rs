@@ -528,7 +528,7 @@ pub fn pretrain_encoder(
     progress: bool,
 ) -> Result<EncoderPretrainSummary> {
     cfg.validate()?;
-    let dev = Device::Cpu;
+    let dev = crate::device::current();
     let train = DatasetReader::open(&cfg.data)?;
     let val = DatasetReader::open(&cfg.val)?;
     let frames = train.frames();
@@ -688,7 +688,7 @@ pub fn pretrain_encoder(
         card,
         provenance: Some(dataset::provenance::Provenance::here(None)),
     };
-    dataset::manifest::write_json_atomic(&cfg.out.join("summary.json"), &summary)?;
+    render::atomic::write_json_atomic(&cfg.out.join("summary.json"), &summary)?;
     Ok(summary)
 }
 
@@ -711,23 +711,18 @@ fn save_encoder(
         })
         .collect();
     let weights = out.join(super::WEIGHTS);
-    let tmp = weights.with_extension("safetensors.tmp");
-    candle_core::safetensors::save(&cnn, &tmp)?;
-    std::fs::File::open(&tmp)?.sync_all()?;
-    std::fs::rename(&tmp, &weights)?;
+    render::atomic::write_atomic_with(&weights, |tmp| {
+        Ok(candle_core::safetensors::save(&cnn, tmp)?)
+    })?;
     let md = model_card(
         card,
         records,
         command,
         cnn.values().map(|t| t.elem_count()).sum(),
     );
-    let p = out.join(super::MODEL_CARD);
-    let tmp = p.with_extension("md.tmp");
-    std::fs::write(&tmp, md)?;
-    std::fs::File::open(&tmp)?.sync_all()?;
-    std::fs::rename(&tmp, &p)?;
+    render::atomic::write_atomic(&out.join(super::MODEL_CARD), md.as_bytes())?;
     // The card last: its presence says the encoder is whole.
-    dataset::manifest::write_json_atomic(&out.join(super::CARD), card)
+    render::atomic::write_json_atomic(&out.join(super::CARD), card)
 }
 
 fn model_card(card: &EncoderCard, records: &[EvalRecord], command: &str, params: usize) -> String {

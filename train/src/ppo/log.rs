@@ -190,15 +190,13 @@ impl MetricsFiles {
         let csv = if kept.is_empty() {
             csv::Writer::from_path(&cp)?
         } else {
-            let tmp = cp.with_extension("csv.tmp");
-            let mut w = csv::Writer::from_path(&tmp)?;
-            for l in &kept {
-                w.serialize(l)?;
-            }
-            w.flush()?;
-            drop(w);
-            std::fs::File::open(&tmp)?.sync_all()?;
-            std::fs::rename(&tmp, &cp).with_context(|| format!("renaming {}", tmp.display()))?;
+            render::atomic::write_atomic_with(&cp, |tmp| {
+                let mut w = csv::Writer::from_path(tmp)?;
+                for l in &kept {
+                    w.serialize(l)?;
+                }
+                Ok(w.flush()?)
+            })?;
             csv::WriterBuilder::new()
                 .has_headers(false)
                 .from_writer(append(&cp)?)

@@ -102,6 +102,18 @@ pub struct MinibatchLoss {
     pub imitation: bool,
 }
 
+impl MinibatchLoss {
+    /// Each loss by name, then the gradient norm `norm` (what the
+    /// non-finite guard checks).
+    pub fn named_values(&self, norm: f64) -> Vec<(String, f64)> {
+        let mut v: Vec<(String, f64)> = (self.scalars.iter())
+            .map(|(n, x)| (format!("{n} loss"), *x as f64))
+            .collect();
+        v.push(("gradient norm".into(), norm));
+        v
+    }
+}
+
 #[allow(clippy::too_many_arguments)] // the update's inputs, each used once
 pub fn minibatch_loss(
     policy: &dyn crate::policy::Policy,

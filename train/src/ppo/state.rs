@@ -51,21 +51,18 @@ pub fn save(
     rec: &RecState,
     state: &TrainState,
 ) -> Result<()> {
-    let tmp = run.join("checkpoint.tmp");
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)?;
-    }
-    checkpoint::save(&tmp, varmap, meta)?;
-    env.save(&tmp)?;
-    opt.save(&tmp.join(OPTIMIZER))?;
-    let tensors: std::collections::HashMap<String, candle_core::Tensor> = rec
-        .tensors()
-        .into_iter()
-        .map(|(k, v)| (k.to_string(), v))
-        .collect();
-    candle_core::safetensors::save(&tensors, tmp.join(RECURRENT))?;
-    dataset::manifest::write_json_atomic(&tmp.join(STATE), state)?;
-    checkpoint::swap_in(&tmp, &checkpoint_dir(run))
+    render::atomic::write_dir_atomic(&checkpoint_dir(run), |tmp| {
+        checkpoint::save(tmp, varmap, meta)?;
+        env.save(tmp)?;
+        opt.save(&tmp.join(OPTIMIZER))?;
+        let tensors: std::collections::HashMap<String, candle_core::Tensor> = rec
+            .tensors()
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
+        candle_core::safetensors::save(&tensors, tmp.join(RECURRENT))?;
+        render::atomic::write_json_atomic(&tmp.join(STATE), state)
+    })
 }
 
 /// Where `keep` puts the copy made at `env_steps`.
@@ -79,22 +76,19 @@ pub fn kept_dir(run: &Path, env_steps: u64) -> PathBuf {
 /// the final name.
 pub fn keep(run: &Path, env_steps: u64) -> Result<PathBuf> {
     let dest = kept_dir(run, env_steps);
-    let tmp = dest.with_extension("tmp");
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)?;
-    }
-    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let src = checkpoint_dir(run);
-    for entry in std::fs::read_dir(&src).with_context(|| format!("reading {}", src.display()))? {
-        let entry = entry?;
-        std::fs::copy(entry.path(), tmp.join(entry.file_name()))
-            .with_context(|| format!("copying {}", entry.path().display()))?;
-    }
-    // A run resumed from before an earlier copy passes the same step again.
-    if dest.exists() {
-        std::fs::remove_dir_all(&dest)?;
-    }
-    std::fs::rename(&tmp, &dest)?;
+    // A run resumed from before an earlier copy passes the same step again:
+    // the folder swap replaces that copy.
+    render::atomic::write_dir_atomic(&dest, |tmp| {
+        for entry in
+            std::fs::read_dir(&src).with_context(|| format!("reading {}", src.display()))?
+        {
+            let entry = entry?;
+            std::fs::copy(entry.path(), tmp.join(entry.file_name()))
+                .with_context(|| format!("copying {}", entry.path().display()))?;
+        }
+        Ok(())
+    })?;
     Ok(dest)
 }
 

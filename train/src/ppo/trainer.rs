@@ -13,7 +13,6 @@ use super::TrainConfig;
 use crate::checkpoint::{CheckpointMeta, FORMAT_VERSION};
 use crate::{models, nn, optim::Adam};
 use anyhow::{bail, Context, Result};
-use candle_core::Device;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -51,7 +50,7 @@ pub struct TrainSummary {
 
 pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     cfg.validate()?;
-    let dev = Device::Cpu;
+    let dev = crate::device::current();
     let p = &cfg.ppo;
     let model_cfg = cfg.model_config()?;
     let per_update = (p.num_envs * p.rollout) as u64;
@@ -154,13 +153,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         )?;
         env_steps += per_update;
         let rollout_seconds = t0.elapsed().as_secs_f64();
-        for ep in &ro.finished {
-            recent.push_back(*ep);
-            if recent.len() > WINDOW {
-                recent.pop_front();
-            }
-        }
-        episodes += ro.finished.len() as u64;
+        episodes += push_window(&mut recent, &ro.finished);
 
         // 2. Advantages.
         let (adv, returns) = gae(
@@ -194,26 +187,15 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 )?;
                 let mut grads = mb.total.backward()?;
                 let norm = nn::clip_grad_norm(&mut grads, &vars, p.max_grad_norm)?;
-                let names: Vec<String> = mb
-                    .scalars
-                    .iter()
-                    .map(|(n, _)| format!("{n} loss"))
-                    .collect();
-                let mut values: Vec<(&str, f64)> = (names.iter())
-                    .zip(&mb.scalars)
-                    .map(|(n, (_, v))| (n.as_str(), *v as f64))
-                    .collect();
-                values.push(("gradient norm", norm));
-                let take =
-                    guard.check(
-                        &format!("update {}", update + 1),
-                        &values,
-                        || match state::find(&opts.out) {
-                            Some(d) => format!("the last good checkpoint is {}", d.display()),
-                            None => "no checkpoint had been written yet".to_string(),
-                        },
-                    )?;
-                if !take {
+                // A non-finite loss or gradient skips the step (and names it).
+                let values = mb.named_values(norm);
+                let values: Vec<(&str, f64)> =
+                    values.iter().map(|(n, v)| (n.as_str(), *v)).collect();
+                let last_good = || match state::find(&opts.out) {
+                    Some(d) => format!("the last good checkpoint is {}", d.display()),
+                    None => "no checkpoint had been written yet".to_string(),
+                };
+                if !guard.check(&format!("update {}", update + 1), &values, last_good)? {
                     continue;
                 }
                 opt.step(&grads)?;
@@ -284,8 +266,19 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             _ => dataset::provenance::Provenance::here(None),
         }),
     };
-    dataset::manifest::write_json_atomic(&opts.out.join("train.json"), &summary)?;
+    render::atomic::write_json_atomic(&opts.out.join("train.json"), &summary)?;
     Ok(summary)
+}
+
+/// Appends `finished` to the window of recent episodes; returns how many.
+fn push_window(recent: &mut VecDeque<EpisodeStats>, finished: &[EpisodeStats]) -> u64 {
+    for ep in finished {
+        recent.push_back(*ep);
+        if recent.len() > WINDOW {
+            recent.pop_front();
+        }
+    }
+    finished.len() as u64
 }
 
 /// Whether the update that brought the run to `env_steps` passed a multiple
