@@ -8,6 +8,8 @@ use train::ppo::TrainConfig;
 
 #[derive(Args)]
 pub struct BcArgs {
+    #[command(flatten)]
+    pub compute: crate::compute::ComputeArgs,
     /// The training config whose model, sizes, frame encoder, environment
     /// and seed the clone takes (the one `aap train --init` continues with).
     #[arg(long)]
@@ -56,6 +58,7 @@ pub struct BcArgs {
 }
 
 pub fn run(a: BcArgs) -> Result<()> {
+    a.compute.apply()?;
     let mut t = TrainConfig::load_with(&a.config, &a.sets)?;
     if let Some(m) = a.model {
         t.model = m;

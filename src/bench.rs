@@ -30,6 +30,8 @@ pub enum BenchCmd {
     /// Evaluation env steps/s: an untrained model (default ModelConfig)
     /// against the oracle, same episodes.
     Eval {
+        #[command(flatten)]
+        compute: crate::compute::ComputeArgs,
         /// Default: the first shipped training scene.
         #[arg(long)]
         scene: Option<PathBuf>,
@@ -48,6 +50,8 @@ pub enum BenchCmd {
     /// Adam): visual AAP at 64², T=32, B=16 and particle AAP, T=128, B=16,
     /// against a baseline model measured in the same run.
     Train {
+        #[command(flatten)]
+        compute: crate::compute::ComputeArgs,
         /// Models to measure besides the baseline.
         #[arg(long, value_delimiter = ',', default_value = "aap")]
         models: Vec<String>,
@@ -139,7 +143,9 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             episodes,
             resolution,
             json,
+            compute,
         } => {
+            compute.apply()?;
             let path = crate::scene_or_default(scene)?;
             let r = eval::bench::bench_eval(&path, &model, envs, episodes, resolution, resolution)?;
             if json {
@@ -164,7 +170,9 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             case,
             seconds,
             json,
+            compute,
         } => {
+            compute.apply()?;
             let r = train::bench::bench_train(&models, &baseline, seconds, case.as_deref())?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);

@@ -16,6 +16,8 @@ pub enum ScriptedAgent {
 
 #[derive(Args)]
 pub struct EvalArgs {
+    #[command(flatten)]
+    pub compute: crate::compute::ComputeArgs,
     /// A checkpoint folder (model.json + model.safetensors); repeat for
     /// several seeds of one model (mean ± std across them).
     #[arg(long, required_unless_present = "agent")]
@@ -111,6 +113,7 @@ fn checkpoint_env_steps(ckpt: &std::path::Path) -> Result<u64> {
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
+    args.compute.apply()?;
     let tensorboard = match &args.tensorboard {
         None => None,
         Some(run) => {

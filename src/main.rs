@@ -3,6 +3,7 @@
 
 mod bc_cmd;
 mod bench;
+mod compute;
 mod dataset_cmd;
 mod episodes;
 mod eval_cmd;
@@ -162,6 +163,7 @@ fn main() -> Result<()> {
     .format_timestamp(None)
     .init();
     let cli = Cli::parse();
+    compute::kernels_from_env()?;
     match cli.command {
         None => quickstart_cmd::run(quickstart_cmd::QuickstartArgs::default()),
         Some(Command::Quickstart(args)) => quickstart_cmd::run(args),

@@ -9,6 +9,8 @@ use train::pretrain::{pretrain, PretrainConfig};
 
 #[derive(Args)]
 pub struct PretrainArgs {
+    #[command(flatten)]
+    pub compute: crate::compute::ComputeArgs,
     /// Training dataset folder (from `aap dataset generate`).
     #[arg(long)]
     pub data: PathBuf,
@@ -42,6 +44,7 @@ pub struct PretrainArgs {
 }
 
 pub fn run(a: PretrainArgs) -> Result<()> {
+    a.compute.apply()?;
     if a.model != "aap" {
         bail!(
             "--model {:?}: only \"aap\" has an action-impact encoder to pretrain in this build",
@@ -108,6 +111,8 @@ pub fn run(a: PretrainArgs) -> Result<()> {
 
 #[derive(Args)]
 pub struct PretrainEncoderArgs {
+    #[command(flatten)]
+    pub compute: crate::compute::ComputeArgs,
     /// Training dataset folder, stored with depth (`aap dataset generate` with `depth = true`).
     #[arg(long)]
     pub data: PathBuf,
@@ -142,6 +147,7 @@ pub struct PretrainEncoderArgs {
 }
 
 pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
+    a.compute.apply()?;
     let cfg = EncoderPretrainConfig {
         data: a.data,
         val: a.val,

@@ -7,6 +7,8 @@ use train::ppo::{train, TrainConfig, TrainOptions};
 
 #[derive(Args)]
 pub struct TrainArgs {
+    #[command(flatten)]
+    pub compute: crate::compute::ComputeArgs,
     /// A training config (see assets/configs/train_*.toml).
     #[arg(long)]
     pub config: PathBuf,
@@ -39,6 +41,7 @@ pub struct TrainArgs {
 }
 
 pub fn run(a: TrainArgs) -> Result<()> {
+    a.compute.apply()?;
     let mut cfg = TrainConfig::load_with(&a.config, &a.sets)?;
     if let Some(s) = a.steps {
         cfg.total_steps = s;

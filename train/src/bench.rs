@@ -14,7 +14,7 @@ use crate::optim::Adam;
 use crate::policy::{Obs, Sequence};
 use crate::ppo::loss::{ppo_loss, PpoBatch};
 use anyhow::Result;
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 use std::time::Instant;
@@ -79,7 +79,7 @@ struct Data {
 }
 
 fn data(cfg: &ModelConfig, t: usize, b: usize) -> Result<Data> {
-    let dev = Device::Cpu;
+    let dev = crate::device::current();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let n = t * b;
     let mut uniform = |len: usize, lo: f32, hi: f32| -> Vec<f32> {
@@ -145,45 +145,15 @@ pub fn time_updates(
     seconds: f64,
 ) -> Result<(usize, f64)> {
     let d = data(cfg, t, b)?;
-    let (varmap, vb) = seeded_var_builder(0, &Device::Cpu);
+    let (varmap, vb) = seeded_var_builder(0, &crate::device::current());
     let policy = models::build(model, vb, cfg)?;
     let mut opt = Adam::new_filtered(&varmap, 2.5e-4, |n| models::trains(policy.as_ref(), cfg, n))?;
     let vars = opt.vars();
     // What a rollout keeps: a frozen CNN's features, computed once.
     let input = policy.preprocess(&d.input)?;
-    let flat_actions = d.actions.flatten_all()?;
     let init = policy.initial_state(b)?;
     let mut update = || -> Result<()> {
-        let seq = Sequence {
-            obs: Obs {
-                input: &input,
-                goal: d.goal.as_ref(),
-                drift: Some(&d.drift),
-                odometry: Some(&d.odometry),
-            },
-            actions: &d.actions,
-            starts: &d.starts,
-            t,
-            b,
-        };
-        let out = policy.evaluate_sequence(&seq, &init)?;
-        let l = ppo_loss(
-            &PpoBatch {
-                logits: &out.logits,
-                values: &out.value,
-                actions: &flat_actions,
-                old_logp: &d.old_logp,
-                old_values: &d.old_values,
-                advantages: &d.advantages,
-                returns: &d.returns,
-            },
-            0.2,
-        )?;
-        let mut total = ((&l.policy + (&l.value * 0.5)?)? - (&l.entropy * 0.01)?)?;
-        if let Some(pred) = &out.forward {
-            let f = models::heads::forward_loss(pred, &flat_actions, &d.targets, &d.target_mask)?;
-            total = (total + f)?;
-        }
+        let total = update_loss(policy.as_ref(), &d, &input, &init, t, b)?;
         let mut grads = total.backward()?;
         clip_grad_norm(&mut grads, &vars, 0.5)?;
         opt.step(&grads)?;
@@ -197,6 +167,50 @@ pub fn time_updates(
         n += 1;
     }
     Ok((n, t0.elapsed().as_secs_f64() / n as f64))
+}
+
+/// The whole PPO + forward loss of one update on `d` (`input` as the
+/// rollout keeps it, after `preprocess`).
+fn update_loss(
+    policy: &dyn crate::policy::Policy,
+    d: &Data,
+    input: &Tensor,
+    init: &crate::policy::RecState,
+    t: usize,
+    b: usize,
+) -> Result<Tensor> {
+    let flat_actions = d.actions.flatten_all()?;
+    let seq = Sequence {
+        obs: Obs {
+            input,
+            goal: d.goal.as_ref(),
+            drift: Some(&d.drift),
+            odometry: Some(&d.odometry),
+        },
+        actions: &d.actions,
+        starts: &d.starts,
+        t,
+        b,
+    };
+    let out = policy.evaluate_sequence(&seq, init)?;
+    let l = ppo_loss(
+        &PpoBatch {
+            logits: &out.logits,
+            values: &out.value,
+            actions: &flat_actions,
+            old_logp: &d.old_logp,
+            old_values: &d.old_values,
+            advantages: &d.advantages,
+            returns: &d.returns,
+        },
+        0.2,
+    )?;
+    let mut total = ((&l.policy + (&l.value * 0.5)?)? - (&l.entropy * 0.01)?)?;
+    if let Some(pred) = &out.forward {
+        let f = models::heads::forward_loss(pred, &flat_actions, &d.targets, &d.target_mask)?;
+        total = (total + f)?;
+    }
+    Ok(total)
 }
 
 /// Every case (whose name contains `only`, when given) for each of
@@ -241,6 +255,54 @@ pub fn bench_train(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// What a GPU runs (the composed side of `nn::ops`) gives every model
+    /// the loss and the gradients the fused CPU kernels give.
+    #[test]
+    fn every_model_has_the_same_loss_and_gradients_on_both_kernel_paths() -> Result<()> {
+        use crate::nn::ops::{with_kernels, Kernels};
+        for cfg in [ModelConfig::tiny(36, 36), ModelConfig::particle(6)] {
+            let (t, b) = (3, 2);
+            let d = data(&cfg, t, b)?;
+            for m in models::MODEL_NAMES {
+                let (varmap, vb) = seeded_var_builder(0, &candle_core::Device::Cpu);
+                let policy = models::build(m, vb, &cfg)?;
+                let init = policy.initial_state(b)?;
+                let run = |k| {
+                    with_kernels(k, || -> Result<_> {
+                        let input = policy.preprocess(&d.input)?;
+                        let loss = update_loss(policy.as_ref(), &d, &input, &init, t, b)?;
+                        Ok((loss.to_scalar::<f32>()?, loss.backward()?))
+                    })
+                };
+                let (lf, gf) = run(Kernels::Fused)?;
+                let (lc, gc) = run(Kernels::Composed)?;
+                assert!(
+                    (lf - lc).abs() <= 1e-4 * lf.abs().max(1.0),
+                    "{m}: loss {lf} vs {lc}"
+                );
+                for (name, v) in crate::nn::sorted_vars(&varmap) {
+                    match (gf.get(&v), gc.get(&v)) {
+                        (Some(a), Some(c)) => {
+                            let e = (a - c)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+                            let scale = a.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+                            assert!(
+                                e <= 1e-3 * scale.max(1e-3),
+                                "{m} {name}: gradients differ by {e} (max {scale})"
+                            );
+                        }
+                        (None, None) => {}
+                        (a, c) => panic!(
+                            "{m} {name}: a gradient on one path only ({} / {})",
+                            a.is_some(),
+                            c.is_some()
+                        ),
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
 
     #[test]
     fn every_model_runs_a_timed_update() -> Result<()> {

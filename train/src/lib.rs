@@ -7,6 +7,7 @@
 pub mod bc;
 pub mod bench;
 pub mod checkpoint;
+pub mod device;
 pub mod encoder;
 pub mod envcfg;
 pub mod jsonl;

@@ -226,7 +226,7 @@ type State = checkpoint::StageProgress<BcConfig>;
 /// `env.json`), `out/metrics.jsonl` and `out/summary.json`.
 pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
     cfg.validate()?;
-    let dev = Device::Cpu;
+    let dev = crate::device::current();
     let train = cfg
         .data
         .iter()
@@ -408,6 +408,6 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
         checkpoint: ckpt,
         provenance: Some(dataset::provenance::Provenance::here(None)),
     };
-    dataset::manifest::write_json_atomic(&cfg.out.join("summary.json"), &summary)?;
+    render::atomic::write_json_atomic(&cfg.out.join("summary.json"), &summary)?;
     Ok(summary)
 }

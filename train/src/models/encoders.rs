@@ -87,7 +87,7 @@ impl VisualEncoder {
             // (nn::fused::conv2d_relu): candle's conv backward was the measured
             // bottleneck of the visual update.
             let bias = c.bias().expect("conv layers have a bias");
-            x = crate::nn::fused::conv2d_relu(&x, c.weight(), bias, stride, i > 0)?;
+            x = crate::nn::ops::conv2d_relu(&x, c.weight(), bias, stride, i > 0)?;
         }
         if !self.convs.is_empty() {
             x = x.flatten_from(1)?;
@@ -225,7 +225,7 @@ impl StateEncoder {
         let dev = r.device();
         let row = Tensor::zeros((t_len, b), DType::U32, dev)?;
         let every = Tensor::ones((t_len, b), DType::F32, dev)?;
-        crate::nn::fused::memory_scan(
+        crate::nn::ops::memory_scan(
             &xp,
             &init.unsqueeze(1)?,
             self.gru.weight_hh(),

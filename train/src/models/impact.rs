@@ -170,7 +170,7 @@ impl ActionImpactEncoder {
             Some(h0) => Some(h0.squeeze(0)?),
             None => None,
         };
-        crate::nn::fused::memory_scan(
+        crate::nn::ops::memory_scan(
             f_proj,
             init,
             self.gru.weight_hh(),

@@ -73,7 +73,7 @@ impl Module for MultiHeadSelfAttention {
         }
         // One fused op from the in-projection to the context (nn::fused: the
         // composed version was ~10 big ops and a measured hot spot).
-        let ctx = super::fused::self_attention(&self.in_proj.forward(x)?, self.heads)?;
+        let ctx = super::ops::self_attention(&self.in_proj.forward(x)?, self.heads)?;
         self.out_proj.forward(&ctx)
     }
 }
@@ -143,7 +143,7 @@ impl Module for TransformerEncoderLayer {
     /// composed layer's gradient bookkeeping was a third of an AAP update).
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let ff = self.linear1.weight().dim(0)?;
-        super::fused::encoder_layer(
+        super::ops::encoder_layer(
             x,
             &self.flat_params()?,
             self.self_attn.heads,

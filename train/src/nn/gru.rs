@@ -71,7 +71,7 @@ impl GruCell {
         }
         let lead: usize = dims[..dims.len() - 1].iter().product();
         let y = x.reshape((lead, in_dim))?.matmul(&self.weight_ih.t()?)?;
-        let y = super::fused::add_bias(&y, &self.bias_ih)?;
+        let y = super::ops::add_bias(&y, &self.bias_ih)?;
         let mut out = dims;
         *out.last_mut().unwrap() = 3 * self.hidden_size;
         y.reshape(out)
@@ -80,25 +80,30 @@ impl GruCell {
     /// One step from a projected input `x_proj` `[B, 3h]` and hidden state `h` `[B, h]`;
     /// returns the new hidden state `[B, h]`.
     pub fn step(&self, x_proj: &Tensor, h: &Tensor) -> Result<Tensor> {
-        let hs = self.hidden_size;
-        let gh = super::fused::add_bias(&h.matmul(&self.weight_hh.t()?)?, &self.bias_hh)?;
-        // r and z share one add + sigmoid over the first 2h columns.
-        let rz = candle_nn::ops::sigmoid(
-            &(x_proj.narrow(D::Minus1, 0, 2 * hs)? + gh.narrow(D::Minus1, 0, 2 * hs)?)?,
-        )?;
-        let r = rz.narrow(D::Minus1, 0, hs)?;
-        let z = rz.narrow(D::Minus1, hs, hs)?;
-        let n = (x_proj.narrow(D::Minus1, 2 * hs, hs)?
-            + (r * gh.narrow(D::Minus1, 2 * hs, hs)?)?)?
-        .tanh()?;
-        // (1 - z) n + z h  ==  n + z (h - n): one op fewer.
-        &n + (z * (h - &n)?)?
+        cell(x_proj, h, &self.weight_hh, &self.bias_hh)
     }
 
     /// Convenience: `step(project_input(x), h)` for `x` `[B, in]`.
     pub fn forward(&self, x: &Tensor, h: &Tensor) -> Result<Tensor> {
         self.step(&self.project_input(x)?, h)
     }
+}
+
+/// The GRU cell's step from a projected input `x_proj` `[B, 3h]`, hidden
+/// state `h` `[B, h]` and hidden weights `w_hh` `[3h, h]`, `b_hh` `[3h]`.
+pub(crate) fn cell(x_proj: &Tensor, h: &Tensor, w_hh: &Tensor, b_hh: &Tensor) -> Result<Tensor> {
+    let hs = h.dim(D::Minus1)?;
+    let gh = super::ops::add_bias(&h.matmul(&w_hh.t()?)?, b_hh)?;
+    // r and z share one add + sigmoid over the first 2h columns.
+    let rz = candle_nn::ops::sigmoid(
+        &(x_proj.narrow(D::Minus1, 0, 2 * hs)? + gh.narrow(D::Minus1, 0, 2 * hs)?)?,
+    )?;
+    let r = rz.narrow(D::Minus1, 0, hs)?;
+    let z = rz.narrow(D::Minus1, hs, hs)?;
+    let n = (x_proj.narrow(D::Minus1, 2 * hs, hs)? + (r * gh.narrow(D::Minus1, 2 * hs, hs)?)?)?
+        .tanh()?;
+    // (1 - z) n + z h  ==  n + z (h - n): one op fewer.
+    &n + (z * (h - &n)?)?
 }
 
 #[cfg(test)]

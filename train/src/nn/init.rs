@@ -246,7 +246,7 @@ impl Linear {
         let (out_dim, _) = self.weight.dims2()?;
         let lead: usize = dims[..dims.len() - 1].iter().product();
         let y = x.reshape((lead, in_dim))?.matmul(&self.weight.t()?)?;
-        let y = super::fused::add_bias_relu(&y, b)?;
+        let y = super::ops::add_bias_relu(&y, b)?;
         let mut out_dims = dims;
         *out_dims.last_mut().unwrap() = out_dim;
         y.reshape(out_dims)
@@ -263,7 +263,7 @@ impl Module for Linear {
         let mut y = x2.matmul(&self.weight.t()?)?;
         if let Some(b) = &self.bias {
             // Fused: broadcast_add's backward was a measured hot spot (nn::fused).
-            y = super::fused::add_bias(&y, b)?;
+            y = super::ops::add_bias(&y, b)?;
         }
         let mut out_dims = dims;
         *out_dims.last_mut().unwrap() = out_dim;

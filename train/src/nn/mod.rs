@@ -6,8 +6,10 @@
 //! - [`MultiHeadSelfAttention`], [`TransformerEncoderLayer`], [`TransformerEncoder`]:
 //!   PyTorch layout and names, post-norm, no mask, no positional encoding.
 //! - [`GruCell`]: PyTorch `GRUCell` layout, with the input projection split out.
-//! - [`fused`]: layer norm, softmax and bias add as single ops with hand-written
-//!   backward passes (the transformer head's per-op overhead, measured).
+//! - [`ops`]: the kernel boundary. Layer norm, softmax, bias adds, attention, the
+//!   encoder layer, the convolution and the memory scan run as fused CPU kernels with
+//!   hand-written backward passes (`fused`, private: the per-op overhead, measured)
+//!   on the CPU, and as composed candle ops on any other device or when asked.
 //! - [`Linear`]: PyTorch default init, rank-N input via one 2-D matmul.
 //! - [`seeded_var_builder`] / [`seed_varmap`]: reproducible initial weights from our own
 //!   ChaCha RNG (candle's init uses its own, unseedable one).
@@ -18,11 +20,12 @@
 //! is used; all shapes are batch-first.
 
 pub mod attention;
-pub mod fused;
+mod fused;
 pub mod grad;
 pub mod gru;
 pub mod init;
 pub mod norm;
+pub mod ops;
 pub mod reseed;
 
 pub use attention::{MultiHeadSelfAttention, TransformerEncoder, TransformerEncoderLayer};

@@ -38,7 +38,7 @@ impl Module for LayerNorm {
         // One fused op with a hand-written backward: the composed version below was
         // ~30 ops per call forward + backward and a measured hot spot of the
         // transformer head (nn::fused). `forward_composed` stays as the reference.
-        super::fused::layer_norm(x, &self.weight, &self.bias, self.eps)
+        super::ops::layer_norm(x, &self.weight, &self.bias, self.eps)
     }
 }
 

@@ -75,7 +75,7 @@ pub use norm::{layer_norm, softmax_last_dim};
 pub(crate) mod test_util {
     use candle_core::{DType, Device, Result, Tensor, D};
 
-    pub(super) fn rand(seed: u64, shape: &[usize], dtype: DType) -> Result<Tensor> {
+    pub(crate) fn rand(seed: u64, shape: &[usize], dtype: DType) -> Result<Tensor> {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let n: usize = shape.iter().product();
