@@ -2,7 +2,7 @@
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
-use eval::experiment::{
+use pipeline::experiment::{
     collect, list, run, run_selected, Budget, ExperimentConfig, ExperimentOptions, Phase, Selection,
 };
 use std::path::PathBuf;

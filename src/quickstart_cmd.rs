@@ -2,7 +2,7 @@
 
 use anyhow::Result;
 use clap::{Args, ValueEnum};
-use eval::quickstart::{quickstart, QuickstartConfig, QuickstartOptions};
+use pipeline::quickstart::{quickstart, QuickstartConfig, QuickstartOptions};
 use std::path::PathBuf;
 
 #[derive(Clone, Copy, Debug, Default, ValueEnum)]

@@ -58,7 +58,7 @@ const CURVES: [Curve; 12] = [
 ];
 
 pub fn read_log(run: &Path) -> Result<Vec<UpdateLog>> {
-    let p = run.join("metrics.jsonl");
+    let p = train::run_dir::RunDir::new(run).metrics();
     let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
     text.lines()
         .enumerate()

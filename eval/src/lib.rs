@@ -6,9 +6,10 @@
 //! folder per model into a self-contained HTML report with plots, top-down
 //! trajectory maps, frame strips and the action-embedding probe.
 //!
-//! Depends on `train` (models, checkpoints, observation tensors), `dataset`
-//! (atomic writes) and `render` (environments, oracle, renderer). Only the
-//! `aap` CLI depends on it.
+//! Depends on `train` (models, checkpoints, observation tensors, run
+//! folders), `dataset` (shards, splits) and `render` (environments, oracle,
+//! renderer, atomic writes). `pipeline` (the whole loop) and the `aap` CLI
+//! depend on it.
 //!
 //! - [`agents`]: who acts (policy through the `Policy` trait, oracle, random).
 //! - [`replay`]: one split replayed exactly, per-episode RNG.
@@ -29,13 +30,11 @@ pub mod curves;
 pub mod decode;
 pub mod evaluate;
 pub mod examples;
-pub mod experiment;
 pub mod metrics;
 pub mod model_card;
 pub mod plots;
 pub mod pooled;
 pub mod probe;
-pub mod quickstart;
 pub mod replay;
 pub mod report;
 pub mod result_files;

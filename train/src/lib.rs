@@ -18,4 +18,5 @@ pub mod optim;
 pub mod policy;
 pub mod ppo;
 pub mod pretrain;
+pub mod run_dir;
 pub mod tensorboard;

@@ -11,6 +11,7 @@ use crate::models::{Aap, ModelConfig};
 use crate::nn;
 use crate::obs::{scaled_nav_delta, NAV_DELTA_SCALE};
 use crate::policy::{Obs, Policy};
+use crate::run_dir::{RunDir, Stage};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use dataset::reader::{DatasetReader, WindowBatch, WindowConfig};
@@ -341,7 +342,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
         }
     }
     std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
-    let ckpt = cfg.out.join("checkpoint");
+    let ckpt = RunDir::new(&cfg.out).checkpoint();
     let (mut varmap, vb) = nn::seeded_var_builder(cfg.seed, &dev);
     let model = Aap::new(vb, &cfg.model)?;
     let mut opt =
@@ -411,7 +412,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
         }
     }
     let mut recent = Vec::new();
-    let metrics_path = cfg.out.join("metrics.jsonl");
+    let metrics_path = RunDir::new(&cfg.out).metrics();
     let mut records: Vec<EvalRecord> = crate::jsonl::read_records(&metrics_path)?;
     records.retain(|r| r.step <= start);
     crate::jsonl::write_records(&metrics_path, &records)?;
@@ -485,7 +486,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
         last,
         provenance: Some(dataset::provenance::Provenance::here(None)),
     };
-    render::atomic::write_json_atomic(&cfg.out.join("pretrain.json"), &summary)?;
+    render::atomic::write_json_atomic(&RunDir::new(&cfg.out).summary(Stage::Pretrain), &summary)?;
     Ok(summary)
 }
 
@@ -503,5 +504,5 @@ type State = checkpoint::StageProgress<PretrainConfig>;
 
 /// The folder of a run's checkpoint.
 pub fn checkpoint_dir(run: &Path) -> PathBuf {
-    run.join("checkpoint")
+    RunDir::new(run).checkpoint()
 }

@@ -23,6 +23,7 @@ use crate::envcfg::EnvConfig;
 use crate::models::{self, GoalKind, InputKind, ModelConfig};
 use crate::optim::Adam;
 use crate::policy::{Policy, RecState};
+use crate::run_dir::{RunDir, Stage};
 use anyhow::{bail, Context, Result};
 use batch::{advance, loss, to_batch};
 use candle_core::{Device, Tensor};
@@ -253,7 +254,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
     let mut opt = Adam::new_filtered(&varmap, cfg.lr, |n| {
         models::trains(policy.as_ref(), &cfg.model_config, n)
     })?;
-    let ckpt = cfg.out.join("checkpoint");
+    let ckpt = RunDir::new(&cfg.out).checkpoint();
     let (start, skipped, wall0, saved_state) =
         match checkpoint::resume_stage::<State>(&ckpt, cfg, cfg.steps, "behaviour-cloning")? {
             Some((dir, st)) => {
@@ -290,7 +291,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
             }
         };
     let vars = opt.vars();
-    let metrics_path = cfg.out.join("metrics.jsonl");
+    let metrics_path = RunDir::new(&cfg.out).metrics();
     let mut records: Vec<BcRecord> = crate::jsonl::read_records(&metrics_path)?;
     records.retain(|r| r.step <= start);
     crate::jsonl::write_records(&metrics_path, &records)?;
@@ -408,6 +409,6 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
         checkpoint: ckpt,
         provenance: Some(dataset::provenance::Provenance::here(None)),
     };
-    render::atomic::write_json_atomic(&cfg.out.join("summary.json"), &summary)?;
+    render::atomic::write_json_atomic(&RunDir::new(&cfg.out).summary(Stage::Offline), &summary)?;
     Ok(summary)
 }

@@ -19,6 +19,7 @@ use crate::models::encoders::VisualEncoder;
 use crate::nn::{self, linear, Linear};
 use crate::obs::{scaled_nav_delta, NAV_DELTA_SCALE};
 use crate::optim::Adam;
+use crate::run_dir::{RunDir, Stage};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Module, Tensor, D};
 use dataset::reader::{DatasetReader, WindowBatch, WindowConfig};
@@ -563,7 +564,7 @@ pub fn pretrain_encoder(
     let (mut varmap, vb) = nn::seeded_var_builder(cfg.seed, &dev);
     let net = PretextNet::new(vb, cfg, &card)?;
     let mut opt = Adam::new(&varmap, cfg.lr)?;
-    let ckpt = cfg.out.join("checkpoint");
+    let ckpt = RunDir::new(&cfg.out).checkpoint();
     let (start, base, wall0) =
         match checkpoint::resume_stage::<State>(&ckpt, cfg, cfg.steps, "pretraining")? {
             Some((dir, st)) => {
@@ -580,7 +581,7 @@ pub fn pretrain_encoder(
     let vars = opt.vars();
     let mut guard = nn::SkipNonFinite::default();
     // Records past the checkpoint (a kill after logging) are dropped.
-    let metrics_path = cfg.out.join("metrics.jsonl");
+    let metrics_path = RunDir::new(&cfg.out).metrics();
     let mut records: Vec<EvalRecord> = crate::jsonl::read_records(&metrics_path)?;
     records.retain(|r| r.step <= start);
     crate::jsonl::write_records(&metrics_path, &records)?;
@@ -688,7 +689,7 @@ pub fn pretrain_encoder(
         card,
         provenance: Some(dataset::provenance::Provenance::here(None)),
     };
-    render::atomic::write_json_atomic(&cfg.out.join("summary.json"), &summary)?;
+    render::atomic::write_json_atomic(&RunDir::new(&cfg.out).summary(Stage::Offline), &summary)?;
     Ok(summary)
 }
 

@@ -170,7 +170,7 @@ struct WindowLine {
 
 impl MetricsFiles {
     pub fn open(out: &Path, keep_until: u64) -> Result<MetricsFiles> {
-        let jp = out.join("metrics.jsonl");
+        let jp = crate::run_dir::RunDir::new(out).metrics();
         let wp = out.join("window.jsonl");
         // Read tolerantly (a torn last line from a kill is dropped), cut back
         // to the checkpoint, rewritten atomically, then appended to.
@@ -186,7 +186,7 @@ impl MetricsFiles {
         }
         crate::jsonl::write_records(&jp, &kept)?;
         crate::jsonl::write_records(&wp, &kept_w)?;
-        let cp = out.join("metrics.csv");
+        let cp = crate::run_dir::RunDir::new(out).metrics_csv();
         let csv = if kept.is_empty() {
             csv::Writer::from_path(&cp)?
         } else {

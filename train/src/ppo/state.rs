@@ -8,6 +8,7 @@ use super::TrainConfig;
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::optim::Adam;
 use crate::policy::RecState;
+use crate::run_dir::RunDir;
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use candle_nn::VarMap;
@@ -38,7 +39,7 @@ pub fn optimizer_path(checkpoint: &Path) -> PathBuf {
 }
 
 pub fn checkpoint_dir(run: &Path) -> PathBuf {
-    run.join("checkpoint")
+    RunDir::new(run).checkpoint()
 }
 
 /// Writes everything into `run/checkpoint.tmp`, then swaps it in.
@@ -67,8 +68,7 @@ pub fn save(
 
 /// Where `keep` puts the copy made at `env_steps`.
 pub fn kept_dir(run: &Path, env_steps: u64) -> PathBuf {
-    run.join("checkpoints")
-        .join(format!("step_{env_steps:010}"))
+    RunDir::new(run).kept(env_steps)
 }
 
 /// Copies `run`'s checkpoint to `checkpoints/step_<env_steps>/`, through a

@@ -11,6 +11,7 @@ use super::rollout::collect;
 use super::state::{self, TrainState};
 use super::TrainConfig;
 use crate::checkpoint::{CheckpointMeta, FORMAT_VERSION};
+use crate::run_dir::{RunDir, Stage};
 use crate::{models, nn, optim::Adam};
 use anyhow::{bail, Context, Result};
 use rand::seq::SliceRandom;
@@ -266,7 +267,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             _ => dataset::provenance::Provenance::here(None),
         }),
     };
-    render::atomic::write_json_atomic(&opts.out.join("train.json"), &summary)?;
+    render::atomic::write_json_atomic(&RunDir::new(&opts.out).summary(Stage::Ppo), &summary)?;
     Ok(summary)
 }
 

@@ -6,12 +6,13 @@
 
 use super::plan::{Job, JobKind};
 use super::{resolve, ExperimentConfig, ExperimentLog, ExperimentOptions, VARIANTS};
-use crate::evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
 use anyhow::{bail, Context, Result};
+use eval::evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
 use serde::{Deserialize, Serialize};
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+use train::run_dir::RunDir;
 
 /// One finished job.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -260,9 +261,7 @@ fn execute(
                     cfg.seeds
                         .iter()
                         .map(|s| {
-                            fam.join("runs")
-                                .join(format!("{agent}_s{s}"))
-                                .join("checkpoint")
+                            RunDir::new(fam.join("runs").join(format!("{agent}_s{s}"))).checkpoint()
                         })
                         .collect(),
                 )
@@ -416,10 +415,10 @@ pub fn collect(out: &Path) -> Result<ExperimentLog> {
             .chain(&["oracle"])
             .filter(|m| jobs.iter().any(|r| r.job == format!("{family}/eval/{m}")))
             .map(|m| fam.join("eval").join(m))
-            .filter(|d| d.join(crate::results::RESULTS_JSON).exists())
+            .filter(|d| d.join(eval::results::RESULTS_JSON).exists())
             .collect();
         if !evaluated.is_empty() {
-            reports.push(crate::report::report(&evaluated, &fam.join("report"))?.html);
+            reports.push(eval::report::report(&evaluated, &fam.join("report"))?.html);
         }
     }
     let log = ExperimentLog { jobs, reports };

@@ -5,6 +5,7 @@ use super::{resolve, ExperimentConfig, FAMILIES, VARIANTS};
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
+use train::run_dir::RunDir;
 
 /// The phases in the order they run: a job depends only on jobs of
 /// earlier phases, so a cluster can run each phase as one job array.
@@ -108,7 +109,7 @@ pub fn plan(cfg: &ExperimentConfig, out: &Path) -> Result<Vec<Job>> {
                     family: family.clone(),
                 },
             });
-            (name, fam.join("pretrain").join("checkpoint"))
+            (name, RunDir::new(fam.join("pretrain")).checkpoint())
         });
         let mut trained = Vec::new();
         for model in &cfg.models {
@@ -138,7 +139,7 @@ pub fn plan(cfg: &ExperimentConfig, out: &Path) -> Result<Vec<Job>> {
                         seed,
                         "rma",
                         steps.div_ceil(2),
-                        Some(s1.join("checkpoint")),
+                        Some(RunDir::new(s1).checkpoint()),
                         2,
                         vec![stage1],
                     ));

@@ -12,6 +12,7 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+use train::run_dir::RunDir;
 
 pub const STAGES: [&str; 6] = ["dataset", "pretrain", "train", "eval", "shipped", "report"];
 
@@ -281,7 +282,7 @@ fn train_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
         &t,
         &train::ppo::TrainOptions {
             out: run,
-            init: (!resume).then(|| o.out.join("pretrain/checkpoint")),
+            init: (!resume).then(|| RunDir::new(o.out.join("pretrain")).checkpoint()),
             init_optimizer: false,
             resume,
             progress: o.progress,
@@ -291,7 +292,7 @@ fn train_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
 }
 
 fn eval_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
-    use crate::evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
+    use eval::evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
     let splits = o.out.join("splits");
     write_splits(cfg, o, &splits, cfg.eval_episodes)?;
     let source = SplitSource::Nav {
@@ -302,7 +303,7 @@ fn eval_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
     for (name, agent) in [
         (
             "aap_demo",
-            AgentSpec::Checkpoints(vec![o.out.join("train/checkpoint")]),
+            AgentSpec::Checkpoints(vec![RunDir::new(o.out.join("train")).checkpoint()]),
         ),
         ("oracle_demo", AgentSpec::Oracle),
     ] {
@@ -347,7 +348,7 @@ pub fn shipped_checkpoints(assets: &Path) -> Result<Vec<(String, PathBuf)>> {
         let p = e
             .with_context(|| format!("listing {}", dir.display()))?
             .path();
-        if p.join(crate::model_card::CARD_JSON).is_file() {
+        if p.join(eval::model_card::CARD_JSON).is_file() {
             let name = p
                 .file_name()
                 .unwrap_or_default()
@@ -363,7 +364,7 @@ pub fn shipped_checkpoints(assets: &Path) -> Result<Vec<(String, PathBuf)>> {
 /// The shipped checkpoints and the oracle on `shipped_splits`; each agent's
 /// folder is written whole, so a rerun redoes only the missing ones.
 fn shipped_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
-    use crate::evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
+    use eval::evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
     let root = o.out.join("shipped");
     let splits = root.join("splits");
     write_splits(cfg, o, &splits, cfg.shipped_episodes)?;
@@ -378,7 +379,7 @@ fn shipped_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
     agents.push(("oracle".into(), AgentSpec::Oracle));
     for (name, agent) in agents {
         let dir = root.join("eval").join(&name);
-        if dir.join(crate::results::RESULTS_JSON).is_file() {
+        if dir.join(eval::results::RESULTS_JSON).is_file() {
             continue;
         }
         evaluate(
@@ -407,6 +408,6 @@ fn report_stage(o: &QuickstartOptions) -> Result<PathBuf> {
     }
     let e = o.out.join("eval");
     dirs.extend([e.join("aap_demo"), e.join("oracle_demo")]);
-    let s = crate::report::report(&dirs, &o.out.join("report"))?;
+    let s = eval::report::report(&dirs, &o.out.join("report"))?;
     Ok(s.html)
 }
