@@ -1,6 +1,6 @@
 //! A look around a scene: the agent turns on the spot in every room and
-//! the RGB, depth and mask views are written as PNGs plus one contact sheet.
-//! It is what `cargo run --release` shows until the full training loop lands.
+//! the RGB, depth and mask views are written as PNGs plus one contact sheet
+//! (`aap tour`): a quick look at a scene and at what the renderer gives.
 
 use crate::camera::{Camera, Pose};
 use crate::gpu::{Frame, Gpu, Outputs, Renderer, View};

@@ -1,6 +1,6 @@
-//! Neural-network building blocks on candle 0.11 (CPU) that every model in `train`
-//! shares, written so that gradients actually flow (see docs/PROTOCOL.md §Library notes,
-//! "candle 0.11 on the CPU").
+//! Neural-network building blocks on candle 0.11 that every model in `train` shares,
+//! on any device, written so that gradients actually flow (see docs/PROTOCOL.md
+//! §Library notes, "candle 0.11 on the CPU").
 //!
 //! - [`LayerNorm`]: composed from differentiable ops (candle's fused one has no backward).
 //! - [`MultiHeadSelfAttention`], [`TransformerEncoderLayer`], [`TransformerEncoder`]:
