@@ -353,3 +353,38 @@ fn every_floating_point_argument_must_be_finite() {
         "a refused command wrote its output"
     );
 }
+
+/// `--device` names what it cannot open and how to build for it;
+/// `AAP_KERNELS` runs the composed kernels (a GPU's path) on the CPU.
+#[test]
+fn devices_and_kernels_are_chosen_from_the_command_line() {
+    let bench = ["bench", "train", "--case", "particle", "--seconds", "0"];
+    for (device, feature) in [("cuda", "cuda"), ("metal:0", "metal")] {
+        let built = match feature {
+            "cuda" => candle_core::utils::cuda_is_available(),
+            _ => candle_core::utils::metal_is_available(),
+        };
+        if !built {
+            let e = fails(&[&bench[..], &["--device", device]].concat());
+            assert!(e.contains(&format!("--features {feature}")), "{e}");
+        }
+    }
+    let e = fails(&[&bench[..], &["--device", "tpu"]].concat());
+    assert!(e.contains("expected cpu, cuda"), "{e}");
+    for kernels in ["fused", "composed"] {
+        let out = common::command()
+            .args(bench)
+            .args(["--device", "cpu", "--json"])
+            .env("AAP_KERNELS", kernels)
+            .output()
+            .unwrap();
+        common::assert_ok(&out);
+    }
+    let out = common::command()
+        .args(bench)
+        .env("AAP_KERNELS", "gpu")
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && e.contains("AAP_KERNELS"), "{e}");
+}
