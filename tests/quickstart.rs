@@ -51,10 +51,16 @@ fn tiny_quickstart_runs_every_stage_and_resumes() {
         assert!(out.join(f).exists(), "{f} missing");
     }
     let results = std::fs::read(out.join("eval/aap_demo/results.json")).unwrap();
-    // Every shipped checkpoint is evaluated beside the oracle, and reported.
+    // Every shipped visual checkpoint is evaluated beside the oracle, and
+    // reported; the particle ones are not (no houses to walk in).
     let shipped: Vec<String> = std::fs::read_dir("assets/checkpoints")
         .unwrap()
-        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .map(|e| e.unwrap().path())
+        .filter(|p| {
+            let env = std::fs::read_to_string(p.join("env.json")).unwrap();
+            env.contains("\"family\": \"nav\"")
+        })
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
         .collect();
     assert!(shipped.len() >= 2, "{shipped:?}");
     for name in shipped.iter().map(String::as_str).chain(["oracle"]) {

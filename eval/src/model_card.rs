@@ -133,7 +133,7 @@ fn rows_for(eval: &Path, ckpt: &Path) -> Result<Vec<CardRow>> {
             Ok(CardRow {
                 results: portable(eval),
                 split: s.name.clone(),
-                drift: drift_of(s, m.episodes)?,
+                drift: drift_of(s, m.episodes, r.env == crate::results::EnvKind::Particle)?,
                 episodes: m.episodes,
                 sr: m.sr,
                 spl: m.spl,
@@ -171,9 +171,11 @@ pub fn drift_words(drift_m: (f32, f32), drift_r: (f32, f32), disabled: u16) -> S
 
 /// A split's drifts: the shared value, else the range of its first
 /// `episodes` specs (read from the spec file it names).
-fn drift_of(s: &crate::results::SplitResult, episodes: usize) -> Result<String> {
+fn drift_of(s: &crate::results::SplitResult, episodes: usize, particle: bool) -> Result<String> {
     let (m, r) = match (s.drift_m, s.drift_r) {
         (Some(m), Some(r)) => ((m, m), (r, r)),
+        // A particle split has a rotation drift only, and no spec file.
+        (_, Some(r)) if particle => return Ok(format!("d_r {r:+.0}°")),
         _ => {
             let specs = render::sim::read_specs(Path::new(&s.source)).with_context(|| {
                 format!("split {}: reading its specs for the drift range", s.name)
@@ -255,7 +257,12 @@ fn markdown(
             s += &format!("- environment: the particle {task:?} task\n");
         }
     }
-    s += "\nUse it: `aap eval --checkpoint <this folder> --splits <splits> --split <name>` (any split made by `aap dataset splits`).\n";
+    let particle = matches!(env, EnvConfig::Particle { .. });
+    s += if particle {
+        "\nUse it: `aap eval --checkpoint <this folder> --episodes 100` (the paper's unseen drifts ±120°, ±135°, ±150°, 180°; `--particle-drifts` names others).\n"
+    } else {
+        "\nUse it: `aap eval --checkpoint <this folder> --splits <splits> --split <name>` (any split made by `aap dataset splits`).\n"
+    };
     if let Some(r) = recipe {
         s += "\n## How it was made\n\n";
         s += r.trim_end();
@@ -284,7 +291,11 @@ fn markdown(
             .join(", ");
         s += "\n";
     }
-    s += "\n## Limits\n\nTrained and evaluated on procedural houses rendered at the camera above; it has never seen a real image.\n";
+    s += if particle {
+        "\n## Limits\n\nA point agent in an empty 2-D arena (the paper's modified particle environment): it knows nothing of images or houses.\n"
+    } else {
+        "\n## Limits\n\nTrained and evaluated on procedural houses rendered at the camera above; it has never seen a real image.\n"
+    };
     s
 }
 

@@ -12,6 +12,7 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+use train::envcfg::EnvConfig;
 use train::run_dir::RunDir;
 
 pub const STAGES: [&str; 6] = ["dataset", "pretrain", "train", "eval", "shipped", "report"];
@@ -372,10 +373,14 @@ fn shipped_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
         dir: splits,
         names: cfg.shipped_splits.clone(),
     };
-    let mut agents: Vec<(String, AgentSpec)> = shipped_checkpoints(&o.assets)?
-        .into_iter()
-        .map(|(n, p)| (n, AgentSpec::Checkpoints(vec![p])))
-        .collect();
+    // The visual ones: the particle checkpoints have no houses to walk in
+    // (their cards name their own evaluation).
+    let mut agents = Vec::new();
+    for (n, p) in shipped_checkpoints(&o.assets)? {
+        if matches!(EnvConfig::load(&p)?, Some(EnvConfig::Nav { .. })) {
+            agents.push((n, AgentSpec::Checkpoints(vec![p])));
+        }
+    }
     agents.push(("oracle".into(), AgentSpec::Oracle));
     for (name, agent) in agents {
         let dir = root.join("eval").join(&name);
