@@ -12,7 +12,7 @@
 //!   n = tanh(W_in x + b_in + r ⊙ (W_hn h + b_hn))
 //!   h' = (1 - z) ⊙ n + z ⊙ h
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::init::pytorch_linear_init;
@@ -80,30 +80,13 @@ impl GruCell {
     /// One step from a projected input `x_proj` `[B, 3h]` and hidden state `h` `[B, h]`;
     /// returns the new hidden state `[B, h]`.
     pub fn step(&self, x_proj: &Tensor, h: &Tensor) -> Result<Tensor> {
-        cell(x_proj, h, &self.weight_hh, &self.bias_hh)
+        super::ops::gru_cell(x_proj, h, &self.weight_hh, &self.bias_hh)
     }
 
     /// Convenience: `step(project_input(x), h)` for `x` `[B, in]`.
     pub fn forward(&self, x: &Tensor, h: &Tensor) -> Result<Tensor> {
         self.step(&self.project_input(x)?, h)
     }
-}
-
-/// The GRU cell's step from a projected input `x_proj` `[B, 3h]`, hidden
-/// state `h` `[B, h]` and hidden weights `w_hh` `[3h, h]`, `b_hh` `[3h]`.
-pub(crate) fn cell(x_proj: &Tensor, h: &Tensor, w_hh: &Tensor, b_hh: &Tensor) -> Result<Tensor> {
-    let hs = h.dim(D::Minus1)?;
-    let gh = super::ops::add_bias(&h.matmul(&w_hh.t()?)?, b_hh)?;
-    // r and z share one add + sigmoid over the first 2h columns.
-    let rz = candle_nn::ops::sigmoid(
-        &(x_proj.narrow(D::Minus1, 0, 2 * hs)? + gh.narrow(D::Minus1, 0, 2 * hs)?)?,
-    )?;
-    let r = rz.narrow(D::Minus1, 0, hs)?;
-    let z = rz.narrow(D::Minus1, hs, hs)?;
-    let n = (x_proj.narrow(D::Minus1, 2 * hs, hs)? + (r * gh.narrow(D::Minus1, 2 * hs, hs)?)?)?
-        .tanh()?;
-    // (1 - z) n + z h  ==  n + z (h - n): one op fewer.
-    &n + (z * (h - &n)?)?
 }
 
 #[cfg(test)]

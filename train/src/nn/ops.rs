@@ -198,6 +198,24 @@ pub fn encoder_layer(
     layer_norm(&(x + ff_out)?, &g2, &be2, eps)
 }
 
+/// One GRU cell step (PyTorch's `GRUCell`, composed of candle ops and
+/// `add_bias`) from a projected input `x_proj` `[B, 3h]`, hidden
+/// state `h` `[B, h]` and hidden weights `w_hh` `[3h, h]`, `b_hh` `[3h]`.
+pub fn gru_cell(x_proj: &Tensor, h: &Tensor, w_hh: &Tensor, b_hh: &Tensor) -> Result<Tensor> {
+    let hs = h.dim(D::Minus1)?;
+    let gh = add_bias(&h.matmul(&w_hh.t()?)?, b_hh)?;
+    // r and z share one add + sigmoid over the first 2h columns.
+    let rz = candle_nn::ops::sigmoid(
+        &(x_proj.narrow(D::Minus1, 0, 2 * hs)? + gh.narrow(D::Minus1, 0, 2 * hs)?)?,
+    )?;
+    let r = rz.narrow(D::Minus1, 0, hs)?;
+    let z = rz.narrow(D::Minus1, hs, hs)?;
+    let n = (x_proj.narrow(D::Minus1, 2 * hs, hs)? + (r * gh.narrow(D::Minus1, 2 * hs, hs)?)?)?
+        .tanh()?;
+    // (1 - z) n + z h  ==  n + z (h - n): one op fewer.
+    &n + (z * (h - &n)?)?
+}
+
 /// The memory after every step, `[T·B, A, H]`: from the projected GRU
 /// input `x` `[T·B, 3H]`, the start memory `m0` `[B, A, H]`, the GRU's
 /// hidden weights `w_hh` `[3H, H]` and `b_hh` `[3H]`, the learned start rows
@@ -240,7 +258,7 @@ pub fn memory_scan(
             .to_dtype(dtype)?
             .unsqueeze(2)?; // [B, A, 1]
         let row = rows.broadcast_mul(&pick)?.sum(1)?;
-        let new_row = super::gru::cell(&x.narrow(0, t * b, b)?, &row, w_hh, b_hh)?;
+        let new_row = gru_cell(&x.narrow(0, t * b, b)?, &row, w_hh, b_hh)?;
         let write = pick.broadcast_mul(&per_row(valid, t)?)?;
         let rows = (rows.broadcast_mul(&write.affine(-1.0, 1.0)?)?
             + new_row.unsqueeze(1)?.broadcast_mul(&write)?)?;
