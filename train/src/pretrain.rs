@@ -501,8 +501,3 @@ impl checkpoint::StepBudget for PretrainConfig {
 
 /// `checkpoint/state.json`: where a run is and the settings it runs with.
 type State = checkpoint::StageProgress<PretrainConfig>;
-
-/// The folder of a run's checkpoint.
-pub fn checkpoint_dir(run: &Path) -> PathBuf {
-    RunDir::new(run).checkpoint()
-}

@@ -1,12 +1,12 @@
-//! Layer normalisation over the last dimension, with a backward (a fused op,
-//! `nn::fused::layer_norm`; `forward_composed` is the same from candle ops).
+//! Layer normalisation over the last dimension, with a backward (`nn::ops::layer_norm`:
+//! a fused kernel on the CPU, mean/sub/sqr/sqrt/div/mul/add elsewhere).
 //!
-//! candle_nn::LayerNorm::forward (contiguous input with bias) and ops::layer_norm use a
-//! fused kernel without backward: the gradient silently vanishes. This version composes
-//! mean/sub/sqr/sqrt/div/mul/add, all of which differentiate, and matches PyTorch's
-//! `nn.LayerNorm(d)` (biased variance, eps inside the sqrt, weight 1 / bias 0 init).
+//! candle_nn::LayerNorm::forward (contiguous input with bias) and candle_nn's
+//! ops::layer_norm use a fused kernel without backward: the gradient silently vanishes.
+//! This one matches PyTorch's `nn.LayerNorm(d)` (biased variance, eps inside the sqrt,
+//! weight 1 / bias 0 init).
 
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 /// PyTorch's default `nn.LayerNorm` epsilon.
@@ -35,9 +35,9 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        // One fused op with a hand-written backward: the composed version below was
-        // ~30 ops per call forward + backward and a measured hot spot of the
-        // transformer head (nn::fused). `forward_composed` stays as the reference.
+        // On the CPU one fused op with a hand-written backward: the composed version
+        // was ~30 ops per call forward + backward and a measured hot spot of the
+        // transformer head (nn::fused).
         super::ops::layer_norm(x, &self.weight, &self.bias, self.eps)
     }
 }
@@ -54,18 +54,6 @@ impl LayerNorm {
     pub fn eps(&self) -> f64 {
         self.eps
     }
-
-    /// The same function composed from candle ops (the reference for tests).
-    pub fn forward_composed(&self, x: &Tensor) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let xc = x.broadcast_sub(&mean)?;
-        // Biased variance (divide by d), as PyTorch does.
-        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        let denom = var.affine(1.0, self.eps)?.sqrt()?;
-        xc.broadcast_div(&denom)?
-            .broadcast_mul(&self.weight)?
-            .broadcast_add(&self.bias)
-    }
 }
 
 #[cfg(test)]
@@ -73,6 +61,7 @@ mod tests {
     use super::*;
     use crate::nn::grad::{grads_all_nonzero, max_fd_error};
     use crate::nn::init::{seeded_var_builder_with_dtype, sorted_vars};
+    use candle_core::D;
     use candle_core::{DType, Device, Var};
 
     #[test]

@@ -38,10 +38,6 @@ pub fn optimizer_path(checkpoint: &Path) -> PathBuf {
     checkpoint.join(OPTIMIZER)
 }
 
-pub fn checkpoint_dir(run: &Path) -> PathBuf {
-    RunDir::new(run).checkpoint()
-}
-
 /// Writes everything into `run/checkpoint.tmp`, then swaps it in.
 pub fn save(
     run: &Path,
@@ -52,7 +48,7 @@ pub fn save(
     rec: &RecState,
     state: &TrainState,
 ) -> Result<()> {
-    render::atomic::write_dir_atomic(&checkpoint_dir(run), |tmp| {
+    render::atomic::write_dir_atomic(&RunDir::new(run).checkpoint(), |tmp| {
         checkpoint::save(tmp, varmap, meta)?;
         env.save(tmp)?;
         opt.save(&tmp.join(OPTIMIZER))?;
@@ -66,17 +62,12 @@ pub fn save(
     })
 }
 
-/// Where `keep` puts the copy made at `env_steps`.
-pub fn kept_dir(run: &Path, env_steps: u64) -> PathBuf {
-    RunDir::new(run).kept(env_steps)
-}
-
 /// Copies `run`'s checkpoint to `checkpoints/step_<env_steps>/`, through a
 /// `.tmp` folder and a rename, so a kill never leaves a partial copy under
 /// the final name.
 pub fn keep(run: &Path, env_steps: u64) -> Result<PathBuf> {
-    let dest = kept_dir(run, env_steps);
-    let src = checkpoint_dir(run);
+    let dest = RunDir::new(run).kept(env_steps);
+    let src = RunDir::new(run).checkpoint();
     // A run resumed from before an earlier copy passes the same step again:
     // the folder swap replaces that copy.
     render::atomic::write_dir_atomic(&dest, |tmp| {
@@ -95,7 +86,7 @@ pub fn keep(run: &Path, env_steps: u64) -> Result<PathBuf> {
 /// The whole checkpoint of `run`, if it has one (a swap cut short by a
 /// kill leaves `checkpoint.old`, which is then used).
 pub fn find(run: &Path) -> Option<PathBuf> {
-    checkpoint::find_whole(&checkpoint_dir(run), STATE)
+    checkpoint::find_whole(&RunDir::new(run).checkpoint(), STATE)
 }
 
 /// Where a run of `cfg` in `out` starts: its checkpoint when resuming

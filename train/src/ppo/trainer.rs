@@ -112,7 +112,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     // A kill between a checkpoint and its kept copy: make the copy now.
     if first_update > 0
         && passes_keep(cfg.keep_checkpoint_every_steps, env_steps, per_update)
-        && !state::kept_dir(&opts.out, env_steps).exists()
+        && !RunDir::new(&opts.out).kept(env_steps).exists()
     {
         state::keep(&opts.out, env_steps)?;
     }
@@ -261,7 +261,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         env_steps,
         wall_seconds: started.elapsed().as_secs_f64(),
         final_log: last,
-        checkpoint: state::checkpoint_dir(&opts.out),
+        checkpoint: RunDir::new(&opts.out).checkpoint(),
         provenance: Some(match cfg.env {
             super::EnvSection::Nav { .. } => dataset::provenance::Provenance::with_gpu(),
             _ => dataset::provenance::Provenance::here(None),

@@ -347,24 +347,12 @@ pub fn self_attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::fused::test_util::{max_diff, rand};
+    use crate::nn::fused::test_util::{composed, max_diff, rand};
     use crate::nn::grad::max_fd_error;
-    use candle_core::{DType, Var, D};
+    use candle_core::{DType, Var};
 
     fn composed_attention(qkv: &Tensor, h: usize) -> Result<Tensor> {
-        let (b, n, d3) = qkv.dims3()?;
-        let (d, dh) = (d3 / 3, d3 / 3 / h);
-        let qkv = qkv
-            .reshape((b, n, 3, h, dh))?
-            .permute((2, 0, 3, 1, 4))?
-            .contiguous()?;
-        let q = qkv.get(0)?.affine(1.0 / (dh as f64).sqrt(), 0.0)?;
-        let k_t = qkv.get(1)?.t()?.contiguous()?;
-        let attn = candle_nn::ops::softmax(&q.matmul(&k_t)?, D::Minus1)?;
-        attn.matmul(&qkv.get(2)?)?
-            .transpose(1, 2)?
-            .contiguous()?
-            .reshape((b, n, d))
+        composed(|| crate::nn::ops::self_attention(qkv, h))
     }
 
     #[test]

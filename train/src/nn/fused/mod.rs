@@ -73,7 +73,7 @@ pub use norm::{layer_norm, softmax_last_dim};
 
 #[cfg(test)]
 pub(crate) mod test_util {
-    use candle_core::{DType, Device, Result, Tensor, D};
+    use candle_core::{DType, Device, Result, Tensor};
 
     pub(crate) fn rand(seed: u64, shape: &[usize], dtype: DType) -> Result<Tensor> {
         use rand::{Rng, SeedableRng};
@@ -92,24 +92,16 @@ pub(crate) mod test_util {
             .to_scalar::<f64>()
     }
 
-    pub(super) fn composed_layer_norm(
-        x: &Tensor,
-        w: &Tensor,
-        b: &Tensor,
-        eps: f64,
-    ) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let xc = x.broadcast_sub(&mean)?;
-        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        xc.broadcast_div(&var.affine(1.0, eps)?.sqrt()?)?
-            .broadcast_mul(w)?
-            .broadcast_add(b)
+    /// `f` on the boundary's composed path (`nn::ops`): the candle-op
+    /// reference every fused kernel is checked against.
+    pub(crate) fn composed<R>(f: impl FnOnce() -> R) -> R {
+        crate::nn::ops::with_kernels(crate::nn::ops::Kernels::Composed, f)
     }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::test_util::{composed_layer_norm, max_diff, rand};
+    use super::test_util::{composed, max_diff, rand};
     use super::*;
     use candle_core::{DType, D};
 
@@ -118,7 +110,7 @@ mod tests {
         let x = rand(14, &[4, 6], DType::F32)?.t()?; // [6, 4], strided
         let w = rand(15, &[4], DType::F32)?;
         let b = rand(16, &[4], DType::F32)?;
-        let want = composed_layer_norm(&x, &w, &b, 1e-5)?;
+        let want = composed(|| crate::nn::ops::layer_norm(&x, &w, &b, 1e-5))?;
         assert!(max_diff(&layer_norm(&x, &w, &b, 1e-5)?, &want)? < 1e-5);
         let sm = candle_nn::ops::softmax(&x, D::Minus1)?;
         assert!(max_diff(&softmax_last_dim(&x)?, &sm)? < 1e-6);

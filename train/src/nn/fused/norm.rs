@@ -289,8 +289,7 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::fused::test_util::composed_layer_norm;
-    use crate::nn::fused::test_util::{max_diff, rand};
+    use crate::nn::fused::test_util::{composed, max_diff, rand};
     use crate::nn::grad::max_fd_error;
     use candle_core::{DType, Var, D};
 
@@ -301,7 +300,7 @@ mod tests {
         let b = Var::from_tensor(&rand(2, &[8], DType::F32)?)?;
         let c = rand(3, &[3, 5, 8], DType::F32)?;
         let fused = layer_norm(&x, &w, &b, 1e-5)?;
-        let composed = composed_layer_norm(&x, &w, &b, 1e-5)?;
+        let composed = composed(|| crate::nn::ops::layer_norm(&x, &w, &b, 1e-5))?;
         assert!(max_diff(&fused, &composed)? < 1e-5);
         let gf = (fused * &c)?.sum_all()?.backward()?;
         let gc = (composed * &c)?.sum_all()?.backward()?;
