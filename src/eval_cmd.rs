@@ -61,6 +61,10 @@ pub struct EvalArgs {
     pub width: u32,
     #[arg(long, default_value_t = 64)]
     pub height: u32,
+    /// Scripted agents: degrees the camera looks down (default: the splits'
+    /// task's, ObjectNav 30, PointNav 0).
+    #[arg(long)]
+    pub pitch: Option<f32>,
     /// Scripted agents: particle task.
     #[arg(long, default_value = "point-nav")]
     pub particle_task: ParticleTaskArg,
@@ -157,6 +161,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             probe_episodes: args.probe_episodes,
         },
         scripted_camera: render::Camera::with_size(args.width, args.height),
+        scripted_pitch: args.pitch,
         scripted_particle_task: match args.particle_task {
             ParticleTaskArg::PointNav => ParticleTask::PointNav,
             ParticleTaskArg::ObjectPush => ParticleTask::ObjectPush,

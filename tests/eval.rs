@@ -699,3 +699,44 @@ fn eval_job_array_over_splits_collects_the_bytes_of_one_process() {
         "{err}"
     );
 }
+
+/// ObjectNav splits: the scripted oracle's camera looks down as the task's
+/// does (30°), and there it succeeds in every episode; a level camera
+/// (`--pitch 0`) does not see objects on the floor within reach.
+#[test]
+fn objectnav_oracle_eval_looks_down_by_default_and_succeeds() {
+    let dir = tempfile::tempdir().unwrap();
+    let sp = dir.path().join("splits");
+    #[rustfmt::skip]
+    let o = aap(&["dataset", "splits", "--task", "objectnav", "--out", &s(&sp),
+        "--train-episodes", "1", "--val-episodes", "1", "--test-episodes", "12"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let splits = ["test_dr_+90", "test_disabled_left", "test_dm_+0.4"];
+    let run = |out: &str, splits: &[&str], extra: &[&str]| {
+        let out = s(&dir.path().join(out));
+        let mut a = vec![
+            "eval",
+            "--agent",
+            "oracle",
+            "--splits",
+            sp.to_str().unwrap(),
+        ];
+        for split in splits {
+            a.extend(["--split", split]);
+        }
+        a.extend(extra);
+        a.extend(["--out", &out]);
+        ok(&a)
+    };
+    let down = run("down", &splits, &[]);
+    for split in splits {
+        assert_eq!(sr(&down, split), 1.0, "{split}: {}", down["splits"][split]);
+    }
+    // Failures run to the step limit, so a few episodes of one split.
+    let level = run("level", &splits[..1], &["--pitch", "0", "--episodes", "6"]);
+    assert!(
+        sr(&level, splits[0]) < 1.0,
+        "a level camera: {}",
+        level["splits"][splits[0]]
+    );
+}

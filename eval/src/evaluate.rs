@@ -10,7 +10,7 @@ use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use render::camera::Camera;
 use render::envs::particle::{ParticleConfig, ParticleSpec, ParticleTask};
-use render::sim::{read_specs, EpisodeSpec};
+use render::sim::{read_specs, EpisodeSpec, TaskKind};
 use render::tasks::TaskConfig;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -50,8 +50,12 @@ pub struct EvalConfig {
     pub episodes: Option<usize>,
     /// How each split is replayed: envs, seed, trajectories and probes kept.
     pub replay: ReplayOptions,
-    /// Scripted agents in navigation: the camera size (they do not look).
+    /// Scripted agents in navigation: the camera (they do not look, but
+    /// ObjectNav success needs the target in its frame).
     pub scripted_camera: Camera,
+    /// Scripted agents: how far that camera looks down; None takes the
+    /// splits' task default (`Camera::default_pitch`: ObjectNav 30°).
+    pub scripted_pitch: Option<f32>,
     /// Scripted agents in the particle env: the task.
     pub scripted_particle_task: ParticleTask,
     /// Checkpoints act by the argmax of their logits, not by sampling.
@@ -68,6 +72,7 @@ impl Default for EvalConfig {
             episodes: None,
             replay: ReplayOptions::default(),
             scripted_camera: Camera::with_size(64, 64),
+            scripted_pitch: None,
             scripted_particle_task: ParticleTask::PointNav,
             greedy: false,
             progress: false,
@@ -294,12 +299,28 @@ pub(crate) fn prepare(cfg: &EvalConfig) -> Result<Prepared> {
             loaded[0].dir.display()
         ),
         (SplitSource::Nav { dir, names }, env) => {
+            let splits = nav_splits(dir, names, cfg.episodes)?;
             let (task, camera) = match env {
                 Some(EnvConfig::Nav { task, camera }) => (task.clone(), *camera),
-                _ => (TaskConfig::default(), cfg.scripted_camera),
+                _ => {
+                    let kind = splits
+                        .iter()
+                        .find_map(|(_, _, specs)| specs.first().map(|s| s.task))
+                        .unwrap_or(TaskKind::PointNav);
+                    let pitch = cfg
+                        .scripted_pitch
+                        .unwrap_or_else(|| Camera::default_pitch(kind));
+                    (
+                        TaskConfig::default(),
+                        Camera {
+                            pitch,
+                            ..cfg.scripted_camera
+                        },
+                    )
+                }
             };
             Splits::Nav {
-                splits: nav_splits(dir, names, cfg.episodes)?,
+                splits,
                 ctx: NavContext::new(task, camera)?,
             }
         }

@@ -61,7 +61,7 @@ def _nav_info(raw: str) -> dict:
 def _nav_kwargs(task, width, height, hfov, pitch, depth, drift_m, drift_r, disabled, max_steps):
     if pitch is None:
         # ObjectNav looks down to see objects on the floor within 1 m.
-        pitch = 30.0 if task == "objectnav" else 0.0
+        pitch = _core.OBJECTNAV_PITCH if task == "objectnav" else _core.POINTNAV_PITCH
     return dict(
         task=task,
         width=int(width),

@@ -52,6 +52,13 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let train = render::tasks::sampler::DriftDist::PAPER_TRAIN;
     m.add("TRAIN_DRIFT_M", train.drift_m)?;
     m.add("TRAIN_DRIFT_R", train.drift_r)?;
+    // Degrees the camera looks down unless told otherwise, per task.
+    for (name, task) in [
+        ("POINTNAV_PITCH", render::sim::TaskKind::PointNav),
+        ("OBJECTNAV_PITCH", render::sim::TaskKind::ObjectNav),
+    ] {
+        m.add(name, render::camera::Camera::default_pitch(task))?;
+    }
     m.add("PARTICLE_NUM_ACTIONS", render::envs::particle::NUM_ACTIONS)?;
     m.add(
         "OBJECTNAV_CATEGORIES",

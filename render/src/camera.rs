@@ -60,6 +60,17 @@ impl Default for Camera {
 }
 
 impl Camera {
+    /// Degrees a task's camera looks down unless told otherwise: ObjectNav
+    /// 30 (AI2-THOR's ObjectNav horizon; a level camera 1.5 m up sees the
+    /// floor only from 1.8 m on, so objects on it within reach are out of
+    /// view), PointNav 0.
+    pub fn default_pitch(task: crate::sim::TaskKind) -> f32 {
+        match task {
+            crate::sim::TaskKind::ObjectNav => 30.0,
+            crate::sim::TaskKind::PointNav => 0.0,
+        }
+    }
+
     pub fn with_size(width: u32, height: u32) -> Self {
         Camera {
             width,

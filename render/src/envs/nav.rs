@@ -79,7 +79,7 @@ impl Eyes {
             .zip(frames)
             .map(|(s, f)| {
                 if let Some(m) = &f.mask {
-                    s.observe_mask(m);
+                    s.observe_mask(m, &self.camera);
                 }
                 NavObs {
                     rgb: f.rgb.unwrap_or_default(),

@@ -13,6 +13,10 @@ use std::sync::{Arc, Mutex};
 /// Fields kept per scene; a field over a house is ~0.5 MB.
 const FIELD_CACHE: usize = 64;
 
+/// How many points of an instance's box the sight test looks at (bit k of
+/// a sight mask: point k of `sample_points`).
+pub const SAMPLE_POINTS: usize = 10;
+
 #[derive(Clone, PartialEq, Eq, Hash)]
 enum FieldKey {
     Point(u32, u32),
@@ -31,6 +35,9 @@ pub struct SceneAssets {
     floor_y: f32,
     eye_height: f32,
     fields: Mutex<HashMap<FieldKey, Arc<DistanceField>>>,
+    /// (cell, instance id) → (sample points tested, those the eye above
+    /// the cell sees), bit k for `sample_points(..)[k]`.
+    sight: Mutex<HashMap<(usize, u32), (u16, u16)>>,
 }
 
 impl SceneAssets {
@@ -52,6 +59,7 @@ impl SceneAssets {
             floor_y,
             eye_height: cfg.nav.max_height,
             fields: Mutex::new(HashMap::new()),
+            sight: Mutex::new(HashMap::new()),
         })
     }
 
@@ -69,11 +77,7 @@ impl SceneAssets {
     /// Horizontal distance from (x, z) to the nearest instance of `category`.
     pub fn distance_to_category(&self, category: &str, x: f32, z: f32) -> f32 {
         self.instances_of(category)
-            .map(|i| {
-                let dx = (i.aabb.min[0] - x).max(x - i.aabb.max[0]).max(0.0);
-                let dz = (i.aabb.min[2] - z).max(z - i.aabb.max[2]).max(0.0);
-                (dx * dx + dz * dz).sqrt()
-            })
+            .map(|i| instance_distance(i, x, z))
             .fold(f32::INFINITY, f32::min)
     }
 
@@ -99,18 +103,37 @@ impl SceneAssets {
         cells
     }
 
+    /// Whether the eye above `cell` sees the centre or the top of `inst`.
     fn in_sight(&self, cell: usize, inst: &crate::scene::Instance) -> bool {
+        self.sight(cell, inst, 0b11) != 0
+    }
+
+    /// Which of the points `wanted` (bit k: `sample_points(inst)[k]`) the eye
+    /// above `cell` sees past the rest of the scene, whatever way it faces.
+    /// Line-of-sight tests are brute force, so each is done once and kept.
+    pub fn sight(&self, cell: usize, inst: &crate::scene::Instance, wanted: u16) -> u16 {
+        let (known, seen) = self
+            .sight
+            .lock()
+            .unwrap()
+            .get(&(cell, inst.id))
+            .copied()
+            .unwrap_or((0, 0));
+        let missing = wanted & !known;
+        if missing == 0 {
+            return seen & wanted;
+        }
         let (x, z) = self.grid.cell_center(cell);
         let eye = glam::Vec3::new(x, self.floor_y + self.eye_height, z);
-        let (lo, hi) = (
-            glam::Vec3::from(inst.aabb.min),
-            glam::Vec3::from(inst.aabb.max),
-        );
-        let centre = (lo + hi) * 0.5;
-        let top = glam::Vec3::new(centre.x, hi.y, centre.z);
-        [centre, top]
-            .iter()
-            .any(|&p| !self.occluded(eye, p, inst.id))
+        let points = sample_points(inst);
+        let seen = (0..SAMPLE_POINTS)
+            .filter(|&k| missing & 1 << k != 0 && !self.occluded(eye, points[k], inst.id))
+            .fold(seen, |m, k| m | 1 << k);
+        self.sight
+            .lock()
+            .unwrap()
+            .insert((cell, inst.id), (known | missing, seen));
+        seen & wanted
     }
 
     /// Whether a triangle of another instance crosses the segment a→b
@@ -186,6 +209,34 @@ impl SceneAssets {
         cache.insert(key, field.clone());
         Ok(field)
     }
+}
+
+/// Horizontal distance from (x, z) to an instance's box.
+pub fn instance_distance(inst: &crate::scene::Instance, x: f32, z: f32) -> f32 {
+    let dx = (inst.aabb.min[0] - x).max(x - inst.aabb.max[0]).max(0.0);
+    let dz = (inst.aabb.min[2] - z).max(z - inst.aabb.max[2]).max(0.0);
+    (dx * dx + dz * dz).sqrt()
+}
+
+/// Points of an instance's box a camera may see it by: the centre, the
+/// centre of the top, and the eight corners pulled halfway to the centre.
+pub fn sample_points(inst: &crate::scene::Instance) -> [glam::Vec3; SAMPLE_POINTS] {
+    let (lo, hi) = (
+        glam::Vec3::from(inst.aabb.min),
+        glam::Vec3::from(inst.aabb.max),
+    );
+    let c = (lo + hi) * 0.5;
+    let mut points = [c; SAMPLE_POINTS];
+    points[1] = glam::Vec3::new(c.x, hi.y, c.z);
+    for k in 0..8 {
+        let corner = glam::Vec3::new(
+            if k & 1 == 0 { lo.x } else { hi.x },
+            if k & 2 == 0 { lo.y } else { hi.y },
+            if k & 4 == 0 { lo.z } else { hi.z },
+        );
+        points[2 + k] = (c + corner) * 0.5;
+    }
+    points
 }
 
 /// Scenes loaded once and shared by every environment of a run.

@@ -5,7 +5,7 @@
 
 use super::metrics::{soft_spl, spl, EpisodeMetrics};
 use super::{category_index, SceneAssets, TaskConfig};
-use crate::camera::Pose;
+use crate::camera::{Camera, Pose};
 use crate::nav::DistanceField;
 use crate::sim::{apply_action, Drift, EpisodeSpec, Goal, Motion, TaskKind, END, NUM_ACTIONS};
 use anyhow::{bail, Result};
@@ -37,6 +37,8 @@ pub struct NavSim {
     target: Option<u8>,
     /// Whether an instance of the target category was in the last frame.
     target_visible: bool,
+    /// The camera that rendered it (ObjectNav: the oracle plans views with it).
+    camera: Option<Camera>,
     steps: u32,
     path_length: f32,
     start_distance: f32,
@@ -95,6 +97,7 @@ impl NavSim {
             field,
             target,
             target_visible: false,
+            camera: None,
             steps: 0,
             path_length: 0.0,
             start_distance: distance,
@@ -163,8 +166,15 @@ impl NavSim {
         self.odometry
     }
 
-    /// Records what the agent sees now (needed for ObjectNav success).
-    pub fn observe_mask(&mut self, mask: &[u32]) {
+    /// The camera of the last observed frame (None before the first).
+    pub fn camera(&self) -> Option<&Camera> {
+        self.camera.as_ref()
+    }
+
+    /// Records what the agent sees now through `camera` (needed for
+    /// ObjectNav success).
+    pub fn observe_mask(&mut self, mask: &[u32], camera: &Camera) {
+        self.camera = Some(*camera);
         if let Some(t) = self.target {
             let it = &self.assets.instance_target;
             self.target_visible = mask

@@ -3,9 +3,10 @@
 //! the simulator and evaluator are right (it should succeed ~always) and is
 //! the expert of the dataset's behaviour policy.
 
+use super::assets::{instance_distance, sample_points, SAMPLE_POINTS};
 use super::NavSim;
 use crate::camera::Pose;
-use crate::sim::{Action, Goal, END, NUM_ACTIONS};
+use crate::sim::{Action, Goal, END};
 
 /// Where `action` takes `pose` under the drift, without noise.
 fn predict(sim: &NavSim, pose: Pose, action: usize) -> Pose {
@@ -46,6 +47,14 @@ impl rand::RngCore for NoDraws {
         unreachable!("noiseless predictions draw no random numbers")
     }
 }
+
+/// ObjectNav: within this geodesic distance of the goal cells (those within
+/// reach of an instance and in sight of it) the oracle stops descending the
+/// field and plans a view instead.
+const GOAL_REGION: f32 = 0.05;
+
+/// Poses the ObjectNav view search may visit before it gives up.
+const VIEW_SEARCH_STATES: usize = 20_000;
 
 /// Metres a step must gain to be worth it: breaks ties towards shorter
 /// sequences (a sequence that starts with a no-op must not win).
@@ -110,49 +119,17 @@ fn decide(sim: &NavSim) -> (usize, Option<([f32; END], f32)>) {
         Goal::Point { .. } if here <= 0.9 * sim.config().pointnav_success_distance => {
             return (END, None)
         }
-        Goal::Object { category }
-            if sim.assets.distance_to_category(category, pose.x, pose.z)
-                <= 0.95 * sim.config().objectnav_success_distance =>
-        {
-            if sim.target_visible() {
+        Goal::Object { category } => {
+            let reach = sim.config().objectnav_success_distance;
+            let near = sim.assets.distance_to_category(category, pose.x, pose.z);
+            // `End` leaves the pose as it is, so it succeeds exactly when both hold now.
+            if sim.target_visible() && near <= reach {
                 return (END, None);
             }
-            // In reach but not in view: turn towards the nearest instance.
-            let target = sim
-                .assets
-                .instances_of(category)
-                .map(|i| {
-                    (
-                        (i.aabb.min[0] + i.aabb.max[0]) * 0.5,
-                        (i.aabb.min[2] + i.aabb.max[2]) * 0.5,
-                    )
-                })
-                .min_by(|a, b| {
-                    let d = |p: &(f32, f32)| (p.0 - pose.x).powi(2) + (p.1 - pose.z).powi(2);
-                    d(a).total_cmp(&d(b))
-                });
-            if let Some((tx, tz)) = target {
-                let want = (tx - pose.x).atan2(-(tz - pose.z)).to_degrees();
-                let err = |a| crate::sim::angle_diff(predict(sim, pose, a).yaw, want).abs();
-                let turn = (0..NUM_ACTIONS)
-                    .filter(|&a| !is_move(a) && a != END)
-                    .min_by(|&a, &b| err(a).total_cmp(&err(b)))
-                    .unwrap_or(3);
-                if err(turn) + 1.0 < crate::sim::angle_diff(pose.yaw, want).abs() {
-                    return (turn, None);
+            if here <= GOAL_REGION || near <= reach {
+                if let Some(a) = find_view(sim, category, pose) {
+                    return (a, None);
                 }
-                // Facing it and still not in view: step closer if a move
-                // gets closer, else look around.
-                let near = |a| {
-                    let p = predict(sim, pose, a);
-                    sim.assets.distance_to_category(category, p.x, p.z)
-                };
-                let here_obj = near(3);
-                let step = (0..3)
-                    .filter(|&m| near(m) < here_obj - 0.02)
-                    .min_by(|&a, &b| near(a).total_cmp(&near(b)))
-                    .unwrap_or(4);
-                return (step, None);
             }
         }
         _ => {}
@@ -181,6 +158,81 @@ fn decide(sim: &NavSim) -> (usize, Option<([f32; END], f32)>) {
     (detour(sim, pose, here).unwrap_or(best.2), None)
 }
 
+/// ObjectNav: the first action of the shortest action sequence (a rotation
+/// never followed by another) from `pose` to a pose within 95% of reach of
+/// an instance of `category` that the camera would see there
+/// (`predicted_in_view`), searched breadth-first; None if no such pose is
+/// found within `VIEW_SEARCH_STATES` poses.
+fn find_view(sim: &NavSim, category: &str, pose: Pose) -> Option<usize> {
+    use std::collections::{HashSet, VecDeque};
+    let reach = 0.95 * sim.config().objectnav_success_distance;
+    let mut seen = HashSet::from([pose_key(&pose)]);
+    let mut queue = VecDeque::from([(pose, usize::MAX, false)]);
+    while let Some((p, first, after_rotation)) = queue.pop_front() {
+        for a in 0..END {
+            if after_rotation && !is_move(a) {
+                continue;
+            }
+            let q = predict(sim, p, a);
+            if !seen.insert(pose_key(&q)) {
+                continue;
+            }
+            if seen.len() > VIEW_SEARCH_STATES {
+                return None;
+            }
+            let f = if first == usize::MAX { a } else { first };
+            if predicted_in_view(sim, category, &q, reach) {
+                return Some(f);
+            }
+            queue.push_back((q, f, !is_move(a)));
+        }
+    }
+    None
+}
+
+/// Whether an instance of `category` within `reach` of `pose` would be in
+/// the frame from there: one of its sample points the eye sees past the
+/// scene (`SceneAssets::sight`) projects at least a pixel inside the image.
+/// A prediction for planning; success is judged on the rendered mask.
+fn predicted_in_view(sim: &NavSim, category: &str, pose: &Pose, reach: f32) -> bool {
+    let Some(cell) = sim.assets.grid.cell_of(pose.x, pose.z) else {
+        return false;
+    };
+    let all = (1u16 << SAMPLE_POINTS) - 1;
+    sim.assets
+        .instances_of(category)
+        .filter(|i| instance_distance(i, pose.x, pose.z) <= reach)
+        .any(|inst| {
+            let seen = sim.assets.sight(cell, inst, all);
+            let Some(camera) = sim.camera() else {
+                // Nothing rendered yet: no heading to plan with.
+                return seen != 0;
+            };
+            let to_clip = camera.projection() * camera.view(pose);
+            let (mx, my) = (
+                1.0 - 2.0 / camera.width as f32,
+                1.0 - 2.0 / camera.height as f32,
+            );
+            sample_points(inst)
+                .iter()
+                .enumerate()
+                .filter(|(k, _)| seen & 1 << k != 0)
+                .any(|(_, p)| {
+                    let c = to_clip * p.extend(1.0);
+                    c.w > camera.near && (c.x / c.w).abs() <= mx && (c.y / c.w).abs() <= my
+                })
+        })
+}
+
+/// Poses within 2 cm and 2° are one state of a search.
+fn pose_key(p: &Pose) -> (i32, i32, i32) {
+    (
+        (p.x / 0.02).round() as i32,
+        (p.z / 0.02).round() as i32,
+        (p.yaw / 2.0).round() as i32,
+    )
+}
+
 /// First action of the shortest action sequence from `pose` to a pose at
 /// least 5 cm closer to the goal (or within success range), if one exists
 /// within a bounded search.
@@ -188,14 +240,7 @@ fn detour(sim: &NavSim, pose: Pose, here: f32) -> Option<usize> {
     use std::collections::{HashSet, VecDeque};
     let field = sim.field();
     let target = here - 0.05;
-    let key = |p: &Pose| {
-        (
-            (p.x / 0.02).round() as i32,
-            (p.z / 0.02).round() as i32,
-            (p.yaw / 2.0).round() as i32,
-        )
-    };
-    let mut seen = HashSet::from([key(&pose)]);
+    let mut seen = HashSet::from([pose_key(&pose)]);
     let mut queue = VecDeque::from([(pose, usize::MAX)]);
     while let Some((p, first)) = queue.pop_front() {
         if seen.len() > 20_000 {
@@ -203,7 +248,7 @@ fn detour(sim: &NavSim, pose: Pose, here: f32) -> Option<usize> {
         }
         for a in 0..END {
             let q = predict(sim, p, a);
-            if !seen.insert(key(&q)) {
+            if !seen.insert(pose_key(&q)) {
                 continue;
             }
             let f = if first == usize::MAX { a } else { first };
