@@ -313,3 +313,50 @@ fn a_dagger_round_records_the_students_states_with_the_oracles_labels() {
     );
     assert!(String::from_utf8_lossy(&e.stderr).contains("--init-optimizer needs --init"));
 }
+
+/// ObjectNav: the clone is fed the rows' target category (the dataset
+/// reader's `target`), learns the ObjectNav oracle, and a dataset of the
+/// other task is refused naming its manifest's field.
+#[test]
+fn objectnav_behaviour_cloning_learns_the_oracle_and_refuses_the_other_task() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let objectnav = |seed| {
+        dataset_toml(seed, 0.3)
+            .replace("max_steps = 24", "max_steps = 24\ntask = \"objectnav\"")
+            .replace("height = 40\n", "height = 40\npitch = 30.0\n")
+    };
+    let train = common::dataset(d, "train", &objectnav(1));
+    let cfg = d.join("train.toml");
+    let toml = common::tiny_visual_train_config(3, "")
+        .replace("task = \"pointnav\"", "task = \"objectnav\"")
+        .replace("height = 40\n", "height = 40\npitch = 30.0\n");
+    std::fs::write(&cfg, toml).unwrap();
+    let fit = d.join("fit");
+    let out = bc(&cfg, &train, &train, &fit, "40", "3e-3");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(fit.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let ce = |r: &serde_json::Value| r["val"]["cross_entropy"].as_f64().unwrap();
+    assert!(
+        ce(&lines[7]) < ce(&lines[0]) - 0.1,
+        "cross-entropy {} → {}",
+        ce(&lines[0]),
+        ce(&lines[7])
+    );
+    let pointnav = dataset(d, "pointnav", 2, 0.3);
+    let o = bc(&cfg, &pointnav, &train, &d.join("mixed"), "5", "1e-3");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("config.task"), "{e}");
+    assert!(
+        !d.join("mixed").exists(),
+        "a refused clone wrote its folder"
+    );
+}

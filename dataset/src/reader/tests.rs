@@ -101,6 +101,7 @@ fn check_windows(enc: FrameEncoding) {
             let (id, s) = (wb.episode_id[w], wb.start[w]);
             per_episode.entry(id).or_default().push(s);
             assert_eq!(wb.drift_r[w], -(id as f32));
+            assert_eq!(wb.target[w], (id % 3 == 1).then_some(id as u8 + 2));
             for t in 0..cfg.len {
                 let i = w * cfg.len + t;
                 let step = s + t as u32;

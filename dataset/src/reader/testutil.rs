@@ -84,7 +84,8 @@ pub(crate) fn episode(spec: &FrameSpec, id: u64, len: u32) -> Vec<StepRow> {
                 next_pose: [t as f32 + 1.0, 0.0, 0.0],
                 delta: [id as f32, t as f32, 0.5],
                 gps_compass: [t as f32 * 0.1, id as f32],
-                target: None,
+                // Null in some episodes (PointNav rows), a category in others.
+                target: (id % 3 == 1).then_some(id as u8 + 2),
                 reward: -0.01,
                 done: t + 1 == len,
                 success: t + 1 == len && id.is_multiple_of(2),

@@ -15,7 +15,7 @@ use crate::schema::{col, FrameEncoding, FrameSpec};
 use anyhow::{anyhow, bail, Context, Result};
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, UInt32Type, UInt64Type, UInt8Type};
-use arrow_array::RecordBatch;
+use arrow_array::{Array, RecordBatch};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -65,6 +65,8 @@ pub struct WindowBatch {
     pub start: Vec<u32>,
     pub drift_m: Vec<f32>,
     pub drift_r: Vec<f32>,
+    /// Per window: the ObjectNav target category (None in PointNav).
+    pub target: Vec<Option<u8>>,
     /// Per step.
     pub actions: Vec<u8>,
     /// Per step: the drift-aware oracle's action at that state.
@@ -89,6 +91,7 @@ struct Episode {
     shard: usize,
     first_row: u64,
     drift: [f32; 2],
+    target: Option<u8>,
     actions: Vec<u8>,
     oracle_actions: Vec<u8>,
     delta: Vec<[f32; 3]>,
@@ -135,7 +138,7 @@ pub struct Windows {
     failed: bool,
 }
 
-const COLS: [&str; 13] = [
+const COLS: [&str; 14] = [
     col::EPISODE,
     col::STEP,
     col::ACTION,
@@ -149,6 +152,7 @@ const COLS: [&str; 13] = [
     col::DRIFT_M,
     col::DRIFT_R,
     col::REWARD,
+    col::TARGET,
 ];
 
 impl Windows {
@@ -256,6 +260,7 @@ impl Windows {
                     shard: l.shard,
                     first_row: shard_row,
                     drift: [typed.drift_m.value(r), typed.drift_r.value(r)],
+                    target: typed.target.is_valid(r).then(|| typed.target.value(r)),
                     actions: Vec::new(),
                     oracle_actions: Vec::new(),
                     delta: Vec::new(),
@@ -315,6 +320,7 @@ impl Windows {
             start: vec![],
             drift_m: vec![],
             drift_r: vec![],
+            target: vec![],
             actions: vec![],
             oracle_actions: vec![],
             delta: vec![],
@@ -342,6 +348,7 @@ impl Windows {
             wb.start.push(s as u32);
             wb.drift_m.push(ep.drift[0]);
             wb.drift_r.push(ep.drift[1]);
+            wb.target.push(ep.target);
             wb.actions.extend_from_slice(&ep.actions[r.clone()]);
             wb.oracle_actions
                 .extend_from_slice(&ep.oracle_actions[r.clone()]);
@@ -463,6 +470,7 @@ struct Cols<'a> {
     drift_m: &'a arrow_array::PrimitiveArray<Float32Type>,
     drift_r: &'a arrow_array::PrimitiveArray<Float32Type>,
     reward: &'a arrow_array::PrimitiveArray<Float32Type>,
+    target: &'a arrow_array::PrimitiveArray<UInt8Type>,
     png: Option<&'a arrow_array::BinaryArray>,
     raw: Option<&'a arrow_array::FixedSizeBinaryArray>,
     depth: Option<&'a arrow_array::BinaryArray>,
@@ -502,6 +510,9 @@ impl<'a> Cols<'a> {
             drift_m: f32c(10)?,
             drift_r: f32c(11)?,
             reward: f32c(12)?,
+            target: c(13)
+                .as_primitive_opt()
+                .ok_or_else(|| anyhow!("target is not UInt8"))?,
             png: if rgb && enc == FrameEncoding::Png {
                 Some(
                     crate::schema::png_values(c(COLS.len()))

@@ -132,8 +132,8 @@ impl BcConfig {
         if !matches!(self.model_config.input, InputKind::Visual { .. }) {
             bail!("aap bc trains visual models (datasets hold frames); this model reads state vectors");
         }
-        if !matches!(self.model_config.goal, GoalKind::PointNav) {
-            bail!("aap bc reads PointNav datasets (it feeds GPS+compass, not an ObjectNav target)");
+        if matches!(self.model_config.goal, GoalKind::None) {
+            bail!("aap bc feeds the goal of the dataset's task (GPS+compass or an ObjectNav target); this model takes none");
         }
         Ok(())
     }
@@ -191,6 +191,7 @@ fn evaluate(
             policy,
             &slots.segment(&mut stream, cfg.segment)?,
             frame,
+            cfg.model_config.goal,
             dev,
         )?;
         let (_, c, v, a) = loss(policy, &batch, &state, cfg)?;
@@ -237,7 +238,18 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
     let InputKind::Visual { width, height } = cfg.model_config.input else {
         unreachable!("validated");
     };
+    let task = match cfg.model_config.goal {
+        GoalKind::ObjectNav { .. } => render::sim::TaskKind::ObjectNav,
+        _ => render::sim::TaskKind::PointNav,
+    };
     for r in train.iter().chain([&val]) {
+        let theirs = r.manifest().config.task;
+        if theirs != task {
+            bail!(
+                "{}: manifest.json config.task is {theirs:?} but the training config's model plays {task:?} (its env.task)",
+                r.dir().display()
+            );
+        }
         let f = r.frames();
         if (f.width as usize, f.height as usize) != (width, height) {
             bail!(
@@ -332,6 +344,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
             policy.as_ref(),
             &slots.segment(&mut stream, cfg.segment)?,
             frame,
+            cfg.model_config.goal,
             &dev,
         )?;
         let (total, ..) = loss(policy.as_ref(), &batch, &state, cfg)?;

@@ -12,6 +12,8 @@ use std::collections::VecDeque;
 pub(super) struct Step {
     pub rgb: Vec<u8>,
     pub gps: [f32; 2],
+    /// The ObjectNav target category (None in PointNav).
+    pub target: Option<u8>,
     pub action: u8,
     pub oracle: u8,
     pub delta: [f32; 3],
@@ -75,6 +77,7 @@ impl<'a> EpisodeStream<'a> {
             Step {
                 rgb,
                 gps: w.gps[0],
+                target: w.target[0],
                 action: w.actions[0],
                 oracle: w.oracle_actions[0],
                 delta: w.delta[0],
