@@ -68,6 +68,30 @@ fn bc_with(
     aap(&args)
 }
 
+/// 40 clone steps validated on their own training data: it runs, and the
+/// cross-entropy falls by more than 0.1 nats. Returns the metrics records.
+fn fit_learns(cfg: &Path, train: &Path, fit: &Path) -> Vec<serde_json::Value> {
+    let out = bc(cfg, train, train, fit, "40", "3e-3");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(fit.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let ce = |r: &serde_json::Value| r["val"]["cross_entropy"].as_f64().unwrap();
+    assert!(
+        ce(&lines[7]) < ce(&lines[0]) - 0.1,
+        "cross-entropy {} → {}",
+        ce(&lines[0]),
+        ce(&lines[7])
+    );
+    lines
+}
+
 fn inspect(dir: &Path) -> serde_json::Value {
     serde_json::from_slice(&ok(&["dataset", "inspect", &s(dir), "--json"]).stdout).unwrap()
 }
@@ -86,29 +110,13 @@ fn behaviour_cloning_learns_the_oracle_resumes_and_hands_over_to_ppo() {
     // It learns: validated on its own training data, the cross-entropy falls.
     let cfg = train_config(d);
     let fit = d.join("fit");
-    let out = bc(&cfg, &train, &train, &fit, "40", "3e-3");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(fit.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines = fit_learns(&cfg, &train, &fit);
     assert_eq!(lines.len(), 8, "one record per evaluation");
     // TensorBoard's view of the same log: each record's scalars once.
     let events = std::fs::read(fit.join("events.out.tfevents.aap")).unwrap();
     let tag = b"bc/val/cross_entropy";
     assert_eq!(events.windows(tag.len()).filter(|w| w == tag).count(), 8);
     let ce = |r: &serde_json::Value| r["val"]["cross_entropy"].as_f64().unwrap();
-    assert!(
-        ce(&lines[7]) < ce(&lines[0]) - 0.1,
-        "cross-entropy {} → {}",
-        ce(&lines[0]),
-        ce(&lines[7])
-    );
     let vmse = |r: &serde_json::Value| r["val"]["value_mse"].as_f64().unwrap();
     assert!(
         vmse(&lines[7]) < vmse(&lines[0]),
@@ -333,24 +341,7 @@ fn objectnav_behaviour_cloning_learns_the_oracle_and_refuses_the_other_task() {
         .replace("height = 40\n", "height = 40\npitch = 30.0\n");
     std::fs::write(&cfg, toml).unwrap();
     let fit = d.join("fit");
-    let out = bc(&cfg, &train, &train, &fit, "40", "3e-3");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(fit.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    let ce = |r: &serde_json::Value| r["val"]["cross_entropy"].as_f64().unwrap();
-    assert!(
-        ce(&lines[7]) < ce(&lines[0]) - 0.1,
-        "cross-entropy {} → {}",
-        ce(&lines[0]),
-        ce(&lines[7])
-    );
+    fit_learns(&cfg, &train, &fit);
     let pointnav = dataset(d, "pointnav", 2, 0.3);
     let o = bc(&cfg, &pointnav, &train, &d.join("mixed"), "5", "1e-3");
     let e = String::from_utf8_lossy(&o.stderr);

@@ -75,17 +75,11 @@ pub fn nav_obs_tensors(obs: &[&NavObs], cfg: &ModelConfig, dev: &Device) -> Resu
             let g: Vec<f32> = obs.iter().flat_map(|o| o.gps_compass).collect();
             Some(Tensor::from_vec(g, (obs.len(), 2), dev)?)
         }
-        GoalKind::ObjectNav { categories } => {
-            let mut g = Vec::with_capacity(obs.len());
-            for o in obs {
-                let t = o.target.map_or(0, u32::from);
-                if t as usize >= categories {
-                    bail!("target category {t} but the model knows {categories}");
-                }
-                g.push(t);
-            }
-            Some(Tensor::from_vec(g, obs.len(), dev)?)
-        }
+        GoalKind::ObjectNav { categories } => Some(category_tensor(
+            obs.iter().map(|o| o.target),
+            categories,
+            dev,
+        )?),
         GoalKind::None => None,
     };
     let odo: Vec<f32> = obs
@@ -98,6 +92,26 @@ pub fn nav_obs_tensors(obs: &[&NavObs], cfg: &ModelConfig, dev: &Device) -> Resu
         drift: None,
         odometry: Some(Tensor::from_vec(odo, (obs.len(), 3), dev)?),
     })
+}
+
+/// ObjectNav targets as the model's goal: `[N]` u32 category indices (a
+/// missing target, as in an inactive slot, reads as 0), refusing any
+/// index the model does not know.
+pub fn category_tensor(
+    targets: impl ExactSizeIterator<Item = Option<u8>>,
+    categories: usize,
+    dev: &Device,
+) -> Result<Tensor> {
+    let n = targets.len();
+    let mut g = Vec::with_capacity(n);
+    for t in targets {
+        let t = t.map_or(0, u32::from);
+        if t as usize >= categories {
+            bail!("target category {t} but the model knows {categories}");
+        }
+        g.push(t);
+    }
+    Ok(Tensor::from_vec(g, n, dev)?)
 }
 
 /// `nav_obs_tensors` over environment slots, an inactive slot (`None`)

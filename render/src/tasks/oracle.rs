@@ -199,27 +199,27 @@ fn predicted_in_view(sim: &NavSim, category: &str, pose: &Pose, reach: f32) -> b
         return false;
     };
     let all = (1u16 << SAMPLE_POINTS) - 1;
+    // The projection and the frame's one-pixel margin, once per pose.
+    let frame = sim.camera().map(|c| {
+        let margin = (1.0 - 2.0 / c.width as f32, 1.0 - 2.0 / c.height as f32);
+        (c.projection() * c.view(pose), margin, c.near)
+    });
     sim.assets
         .instances_of(category)
         .filter(|i| instance_distance(i, pose.x, pose.z) <= reach)
         .any(|inst| {
             let seen = sim.assets.sight(cell, inst, all);
-            let Some(camera) = sim.camera() else {
+            let Some((to_clip, (mx, my), near)) = frame else {
                 // Nothing rendered yet: no heading to plan with.
                 return seen != 0;
             };
-            let to_clip = camera.projection() * camera.view(pose);
-            let (mx, my) = (
-                1.0 - 2.0 / camera.width as f32,
-                1.0 - 2.0 / camera.height as f32,
-            );
             sample_points(inst)
                 .iter()
                 .enumerate()
                 .filter(|(k, _)| seen & 1 << k != 0)
                 .any(|(_, p)| {
                     let c = to_clip * p.extend(1.0);
-                    c.w > camera.near && (c.x / c.w).abs() <= mx && (c.y / c.w).abs() <= my
+                    c.w > near && (c.x / c.w).abs() <= mx && (c.y / c.w).abs() <= my
                 })
         })
 }

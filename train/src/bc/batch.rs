@@ -8,7 +8,7 @@ use crate::models::GoalKind;
 use crate::obs::scaled_nav_delta;
 use crate::policy::{Obs, Policy, RecState, Sequence};
 use crate::ppo::loss::imitation_loss;
-use anyhow::{bail, Result};
+use anyhow::Result;
 use candle_core::{Device, Tensor, D};
 use render::sim::END;
 
@@ -42,14 +42,13 @@ pub(super) fn to_batch(
 ) -> Result<Batch> {
     let (b, l) = (seg.b, seg.l);
     let mut rgb = Vec::with_capacity(l * b * w * h * 3);
-    let (mut gps, mut category, mut drift, mut odo) = (vec![], vec![], vec![], vec![]);
+    let (mut gps, mut drift, mut odo) = (vec![], vec![], vec![]);
     let (mut actions, mut expert, mut target, mut mask) = (vec![], vec![], vec![], vec![]);
     let mut returns = Vec::with_capacity(l * b);
     for (step, prev) in seg.steps.iter().zip(&seg.odometry) {
         returns.push(step.ret);
         rgb.extend_from_slice(&step.rgb);
         gps.extend(step.gps);
-        category.push(step.target.map_or(0, u32::from));
         drift.push(step.drift);
         odo.extend(scaled_nav_delta(*prev));
         actions.push(step.action as u32);
@@ -62,24 +61,13 @@ pub(super) fn to_batch(
         });
     }
     let frames = crate::obs::frames_to_tensor(&rgb, l * b, h, w, dev)?;
+    // behaviour_clone checked that every dataset plays the model's task.
     let goal = match goal_kind {
-        GoalKind::PointNav => {
-            if let Some(t) = seg.steps.iter().find_map(|s| s.target) {
-                bail!("a PointNav model was given a step with ObjectNav target {t} (an ObjectNav dataset?)");
-            }
-            Tensor::from_vec(gps, (l * b, 2), dev)?
-        }
+        GoalKind::PointNav => Tensor::from_vec(gps, (l * b, 2), dev)?,
         GoalKind::ObjectNav { categories } => {
-            let targets = seg.steps.iter().map(|s| s.target);
-            if let Some(bad) = targets
-                .clone()
-                .find(|t| t.is_none_or(|t| t as usize >= categories))
-            {
-                bail!("an ObjectNav model of {categories} categories was given a step with target {bad:?} (a PointNav dataset?)");
-            }
-            Tensor::from_vec(category, l * b, dev)?
+            crate::obs::category_tensor(seg.steps.iter().map(|s| s.target), categories, dev)?
         }
-        GoalKind::None => bail!("aap bc feeds a goal; this model takes none"),
+        GoalKind::None => unreachable!("validated: aap bc models take a goal"),
     };
     Ok(Batch {
         input: policy.preprocess(&frames)?,
