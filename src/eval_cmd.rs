@@ -10,6 +10,9 @@ use std::path::PathBuf;
 pub enum ScriptedAgent {
     /// The drift-aware scripted oracle.
     Oracle,
+    /// ObjectNav's exploring teacher: searches what it has not seen yet,
+    /// then goes to the target it saw (PointNav: the oracle).
+    Explorer,
     /// Uniformly random actions.
     Random,
 }
@@ -136,6 +139,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     };
     let agent = match args.agent {
         Some(ScriptedAgent::Oracle) => AgentSpec::Oracle,
+        Some(ScriptedAgent::Explorer) => AgentSpec::Explorer,
         Some(ScriptedAgent::Random) => AgentSpec::Random,
         None => AgentSpec::Checkpoints(args.checkpoint),
     };

@@ -1,7 +1,8 @@
-//! Who acts in a generated episode: the drift-aware oracle, ε-random
+//! Who acts in a generated episode: the drift-aware teacher
+//! (`behaviour.teacher`: the oracle or, for ObjectNav, the explorer), ε-random
 //! actions, probing bursts, and — for DAgger rounds — a student policy whose
 //! own states are then recorded. Whoever acts, every row's label
-//! (`oracle_action`) is the oracle's action at the recorded state.
+//! (`oracle_action`) is the teacher's action at the recorded state.
 
 use crate::config::{BehaviourConfig, DatasetConfig};
 use anyhow::{bail, Result};
@@ -9,7 +10,6 @@ use rand::distr::Distribution;
 use rand::{Rng, SeedableRng};
 use render::envs::nav::NavObs;
 use render::sim::END;
-use render::tasks::oracle::oracle_action;
 use render::tasks::NavSim;
 use std::collections::VecDeque;
 
@@ -62,9 +62,9 @@ impl Behaviour {
         sim: &NavSim,
         student: Option<&[f32]>,
     ) -> Result<(usize, usize)> {
-        // The oracle is a pure function of the state: asking it every step
-        // leaves the behaviour's random stream (and old datasets' actions) as they were.
-        let oracle = oracle_action(sim);
+        // The teacher is a pure function of the episode so far: asking it every
+        // step leaves the behaviour's random stream (and old datasets' actions) as they were.
+        let oracle = b.teacher.action(sim);
         Ok((self.choose(b, oracle, student)?, oracle))
     }
 

@@ -4,6 +4,7 @@
 use crate::schema::{FrameEncoding, FrameSpec};
 use anyhow::{bail, Context, Result};
 use render::sim::TaskKind;
+use render::tasks::oracle::Teacher;
 use render::tasks::sampler::DriftDist;
 use render::Camera;
 use serde::{Deserialize, Serialize};
@@ -15,6 +16,12 @@ use std::path::{Path, PathBuf};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BehaviourConfig {
+    /// Who acts and labels every row's `oracle_action`: `"oracle"` (the
+    /// privileged shortest-path oracle, the default) or `"explorer"`
+    /// (ObjectNav: the exploring teacher, which acts only on what has been
+    /// in view; PointNav: the oracle).
+    #[serde(skip_serializing_if = "is_oracle")]
+    pub teacher: Teacher,
     /// Probability of a random (non-End) action instead of the expert's.
     pub epsilon: f32,
     /// Probability, per step, of starting a burst of `probe_len` random actions.
@@ -37,9 +44,16 @@ pub struct BehaviourConfig {
     pub beta: f32,
 }
 
+/// Manifests of oracle-labelled datasets keep the bytes they had before
+/// teachers could be chosen.
+fn is_oracle(t: &Teacher) -> bool {
+    *t == Teacher::Oracle
+}
+
 impl Default for BehaviourConfig {
     fn default() -> Self {
         BehaviourConfig {
+            teacher: Teacher::Oracle,
             epsilon: 0.15,
             probe_prob: 0.03,
             probe_len: 3,

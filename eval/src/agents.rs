@@ -9,6 +9,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use render::envs::nav::NavObs;
 use render::envs::particle::{scripted, ParticleConfig, ParticleTask};
+use render::tasks::oracle::Teacher;
 use render::tasks::NavSim;
 use train::models::ModelConfig;
 use train::policy::{Policy, RecState};
@@ -222,16 +223,30 @@ impl Agent for PolicyAgent {
     }
 }
 
-/// The drift-aware scripted oracle (navigation: `oracle_action`; particle:
-/// the scripted PointNav / ObjectPush controllers).
+/// The drift-aware scripted oracle (navigation: `oracle_action`, or the
+/// exploring teacher; particle: the scripted PointNav / ObjectPush controllers).
 #[derive(Default)]
 pub struct OracleAgent {
+    teacher: Teacher,
     pushers: Vec<scripted::ScriptedPusher>,
+}
+
+impl OracleAgent {
+    /// The scripted agent that acts as `teacher` in navigation.
+    pub fn new(teacher: Teacher) -> OracleAgent {
+        OracleAgent {
+            teacher,
+            pushers: Vec::new(),
+        }
+    }
 }
 
 impl Agent for OracleAgent {
     fn name(&self) -> &str {
-        "oracle"
+        match self.teacher {
+            Teacher::Oracle => "oracle",
+            Teacher::Explorer => "explorer",
+        }
     }
 
     fn begin_episode(&mut self, env: usize) -> Result<()> {
@@ -250,7 +265,7 @@ impl Agent for OracleAgent {
             }
             *a = match view {
                 View::Nav { sims, .. } => match sims[i] {
-                    Some(sim) => render::tasks::oracle::oracle_action(sim),
+                    Some(sim) => self.teacher.action(sim),
                     None => 0,
                 },
                 View::Particle {

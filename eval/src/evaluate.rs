@@ -11,6 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use render::camera::Camera;
 use render::envs::particle::{ParticleConfig, ParticleSpec, ParticleTask};
 use render::sim::{read_specs, EpisodeSpec, TaskKind};
+use render::tasks::oracle::Teacher;
 use render::tasks::TaskConfig;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -24,6 +25,9 @@ pub enum AgentSpec {
     Checkpoints(Vec<PathBuf>),
     /// The drift-aware scripted oracle.
     Oracle,
+    /// ObjectNav's exploring teacher (`render::tasks::oracle::explorer_action`;
+    /// PointNav: the oracle).
+    Explorer,
     /// Uniformly random actions.
     Random,
 }
@@ -274,6 +278,7 @@ pub(crate) fn prepare(cfg: &EvalConfig) -> Result<Prepared> {
     }
     let model = match (&cfg.agent, loaded.first()) {
         (AgentSpec::Oracle, _) => "oracle".to_string(),
+        (AgentSpec::Explorer, _) => "explorer".to_string(),
         (AgentSpec::Random, _) => "random".to_string(),
         (_, Some(l)) => l.model.clone(),
         (_, None) => unreachable!("checked above"),
@@ -354,6 +359,7 @@ pub(crate) fn prepare(cfg: &EvalConfig) -> Result<Prepared> {
     }
     match &cfg.agent {
         AgentSpec::Oracle => agents.push(Box::new(OracleAgent::default())),
+        AgentSpec::Explorer => agents.push(Box::new(OracleAgent::new(Teacher::Explorer))),
         AgentSpec::Random => agents.push(Box::new(RandomAgent {
             num_actions: match &splits {
                 Splits::Nav { .. } => render::sim::NUM_ACTIONS,

@@ -564,3 +564,139 @@ fn oracle_action_sets_grow_with_tolerance_and_hold_the_oracles_action() {
     assert!(singletons * 10 >= states * 9, "{singletons}/{states}");
     assert!(sizes[3] > sizes[0], "a 10 cm tolerance adds no action");
 }
+
+fn objectnav_env() -> NavEnv {
+    let cam = Camera {
+        pitch: Camera::default_pitch(TaskKind::ObjectNav),
+        ..Camera::with_size(64, 64)
+    };
+    NavEnv::new(
+        Arc::new(Gpu::new().unwrap()),
+        TaskConfig::default(),
+        cam,
+        false,
+    )
+    .unwrap()
+}
+
+/// The exploring teacher acts only on what has been in view: the same start,
+/// drift and noise with another target category gives the same actions
+/// until one of the two episodes has seen its target.
+#[test]
+fn objectnav_explorer_ignores_the_target_until_it_has_seen_it() {
+    use render::tasks::oracle::explorer_action;
+    let name = "train/house_1_000.glb";
+    let a = assets(name);
+    let mut categories: Vec<String> = a
+        .scene
+        .instances
+        .iter()
+        .map(|i| i.category.clone())
+        .collect();
+    categories.sort();
+    categories.dedup();
+    let specs = sample_objectnav(
+        &a,
+        &scene(name),
+        4,
+        5,
+        &SamplerConfig::default(),
+        &DriftDist::fixed(0.0, 30.0),
+        0,
+    )
+    .unwrap();
+    let mut env = objectnav_env();
+    let mut compared = 0;
+    for spec in specs {
+        let Goal::Object { category } = &spec.goal else {
+            unreachable!()
+        };
+        let Some(other) = categories.iter().find(|c| {
+            *c != category
+                && render::tasks::category_index(c).is_some()
+                && !a.goal_cells(c).is_empty()
+        }) else {
+            continue;
+        };
+        let twin = EpisodeSpec {
+            goal: Goal::Object {
+                category: other.clone(),
+            },
+            ..spec.clone()
+        };
+        let run = |env: &mut NavEnv, spec: &EpisodeSpec| {
+            env.reset(spec).unwrap();
+            let mut acts = Vec::new();
+            loop {
+                let sim = env.sim().unwrap();
+                if !sim.exploration().seen_targets().is_empty() || acts.len() >= 150 {
+                    return acts;
+                }
+                let act = explorer_action(sim);
+                acts.push(act);
+                if env.step(act).unwrap().done() {
+                    return acts;
+                }
+            }
+        };
+        let (x, y) = (run(&mut env, &spec), run(&mut env, &twin));
+        let n = x.len().min(y.len());
+        assert_eq!(
+            x[..n],
+            y[..n],
+            "episode {}: {category} against {other}",
+            spec.id
+        );
+        compared += n;
+    }
+    assert!(compared >= 20, "only {compared} steps compared");
+}
+
+/// Runs one episode with a teacher; (success, steps).
+fn run_teacher(env: &mut NavEnv, spec: &EpisodeSpec, teacher: fn(&NavSim) -> usize) -> (bool, u32) {
+    env.reset(spec).unwrap();
+    loop {
+        let s = env.step(teacher(env.sim().unwrap())).unwrap();
+        if let Some(m) = s.info.episode {
+            return (m.success, m.episode_length);
+        }
+    }
+}
+
+/// It still finds the target: it searches the house, then plans a view as
+/// the oracle does, under unseen drift and with a rotation direction disabled.
+#[test]
+fn objectnav_explorer_searches_and_succeeds_under_unseen_drift() {
+    use render::sim::COUNTER_CLOCKWISE_ROTATIONS;
+    use render::tasks::oracle::explorer_action;
+    let mut env = objectnav_env();
+    let (mut wins, mut episodes, mut steps, mut oracle_steps) = (0, 0, 0, 0);
+    for name in ["train/house_1_000.glb", "train/house_1_005.glb"] {
+        let a = assets(name);
+        for drift in [
+            DriftDist::fixed(0.0, 90.0),
+            DriftDist::fixed(0.4, 0.0),
+            DriftDist {
+                disabled: COUNTER_CLOCKWISE_ROTATIONS,
+                ..DriftDist::fixed(0.0, 0.0)
+            },
+        ] {
+            let specs =
+                sample_objectnav(&a, &scene(name), 4, 3, &SamplerConfig::default(), &drift, 0)
+                    .unwrap();
+            for spec in specs {
+                let (won, n) = run_teacher(&mut env, &spec, explorer_action);
+                (wins, episodes, steps) = (wins + won as u32, episodes + 1, steps + n);
+                oracle_steps += run_teacher(&mut env, &spec, oracle_action).1;
+            }
+        }
+    }
+    assert!(
+        wins * 10 >= episodes * 9,
+        "the explorer succeeded in {wins} of {episodes}"
+    );
+    assert!(
+        steps > oracle_steps,
+        "a search takes longer than the oracle's straight walk ({steps} vs {oracle_steps} steps)"
+    );
+}

@@ -165,6 +165,57 @@ pub(super) fn field(
     seeds: &[(f32, usize)],
     goal: Option<(f32, f32)>,
 ) -> DistanceField {
+    let (dist, parent, _) = dijkstra(g, masks, seeds, f32::INFINITY, |_| false);
+    DistanceField {
+        geom: *g,
+        nav: Arc::clone(nav),
+        dist,
+        parent,
+        goal,
+    }
+}
+
+/// As `field`, but cells farther than `limit` from the seeds are left
+/// unreachable (`f32::INFINITY`): enough for a walker that stays within
+/// `limit`, for a fraction of the work on a large grid.
+pub(super) fn field_within(
+    g: &Geom,
+    nav: &Arc<Vec<bool>>,
+    masks: &[u32],
+    seeds: &[(f32, usize)],
+    limit: f32,
+) -> DistanceField {
+    let (dist, parent, _) = dijkstra(g, masks, seeds, limit, |_| false);
+    DistanceField {
+        geom: *g,
+        nav: Arc::clone(nav),
+        dist,
+        parent,
+        goal: None,
+    }
+}
+
+/// The first cell, in order of geodesic distance from the seeds (ties: the
+/// lower index), for which `wanted` holds, and its distance.
+pub(super) fn nearest(
+    g: &Geom,
+    masks: &[u32],
+    seeds: &[(f32, usize)],
+    wanted: impl Fn(usize) -> bool,
+) -> Option<(usize, f32)> {
+    let (dist, _, found) = dijkstra(g, masks, seeds, f32::INFINITY, wanted);
+    found.map(|k| (k, dist[k]))
+}
+
+/// Dijkstra from the seeds, settling cells up to `limit`; stops early at
+/// the first settled cell for which `stop` holds (returned).
+fn dijkstra(
+    g: &Geom,
+    masks: &[u32],
+    seeds: &[(f32, usize)],
+    limit: f32,
+    stop: impl Fn(usize) -> bool,
+) -> (Vec<f32>, Vec<u32>, Option<usize>) {
     let mv = moves();
     let step: Vec<isize> = mv
         .iter()
@@ -192,6 +243,9 @@ pub(super) fn field(
         if d > dist[k] {
             continue; // stale entry
         }
+        if stop(k) {
+            return (dist, parent, Some(k));
+        }
         let mut bits = masks[k];
         while bits != 0 {
             let m = bits.trailing_zeros() as usize;
@@ -199,20 +253,14 @@ pub(super) fn field(
             // The mask guarantees the target is on the grid and navigable.
             let t = (k as isize + step[m]) as usize;
             let nd = d + cost[m];
-            if nd < dist[t] {
+            if nd < dist[t] && nd <= limit {
                 dist[t] = nd;
                 parent[t] = k as u32;
                 heap.push(key(nd, t));
             }
         }
     }
-    DistanceField {
-        geom: *g,
-        nav: Arc::clone(nav),
-        dist,
-        parent,
-        goal,
-    }
+    (dist, parent, None)
 }
 
 const NO_PARENT: u32 = u32::MAX;

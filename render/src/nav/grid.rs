@@ -178,13 +178,37 @@ impl NavGrid {
 
     /// Geodesic distances to the point (x, z), which must be navigable.
     pub fn geodesic_to_point(&self, x: f32, z: f32) -> Result<DistanceField, NavError> {
+        let seeds = self.point_seeds(x, z)?;
+        Ok(geodesic::field(
+            &self.geom,
+            &self.nav,
+            &self.moves,
+            &seeds,
+            Some((x, z)),
+        ))
+    }
+
+    /// The navigable cell nearest to the point (x, z) by geodesic distance
+    /// (ties: the lower index) for which `wanted` holds, and that distance;
+    /// None if no reachable cell qualifies. Searches only as far as needed.
+    pub fn nearest_cell(
+        &self,
+        x: f32,
+        z: f32,
+        wanted: impl Fn(usize) -> bool,
+    ) -> Result<Option<(usize, f32)>, NavError> {
+        let seeds = self.point_seeds(x, z)?;
+        Ok(geodesic::nearest(&self.geom, &self.moves, &seeds, wanted))
+    }
+
+    /// Dijkstra's seeds for a point: every cell within move range that sees
+    /// it, at its exact distance. Seeding only the point's own cell would
+    /// offset the whole field by up to a cell diagonal (the hop to that one centre).
+    fn point_seeds(&self, x: f32, z: f32) -> Result<Vec<(f32, usize)>, NavError> {
         let k = match self.geom.cell_of(x, z) {
             Some(k) if self.nav[k] => k,
             _ => return Err(NavError::NotNavigable { x, z }),
         };
-        // Seed every cell within move range that sees the goal with its exact
-        // distance: seeding only the goal's own cell would offset the whole
-        // field by up to a cell diagonal (the hop to that one centre).
         let g = &self.geom;
         let (i, j) = (k % g.width, k / g.width);
         let mut seeds = Vec::with_capacity(49);
@@ -197,19 +221,23 @@ impl NavGrid {
                 }
             }
         }
-        Ok(geodesic::field(
-            g,
-            &self.nav,
-            &self.moves,
-            &seeds,
-            Some((x, z)),
-        ))
+        Ok(seeds)
     }
 
     /// Geodesic distances to the nearest of `sources` (flat indices; those
     /// not navigable are skipped). Errs with `NotNavigable` at the first
     /// source's centre (NaN for an empty list) when none is navigable.
     pub fn geodesic_to_cells(&self, sources: &[usize]) -> Result<DistanceField, NavError> {
+        self.geodesic_to_cells_within(sources, f32::INFINITY)
+    }
+
+    /// As `geodesic_to_cells`, but cells farther than `limit` metres from
+    /// the sources are left unreachable (a field for a walker that stays near).
+    pub fn geodesic_to_cells_within(
+        &self,
+        sources: &[usize],
+        limit: f32,
+    ) -> Result<DistanceField, NavError> {
         let seeds: Vec<(f32, usize)> = sources
             .iter()
             .filter(|&&k| self.is_navigable_cell(k))
@@ -222,12 +250,12 @@ impl NavGrid {
             };
             return Err(NavError::NotNavigable { x, z });
         }
-        Ok(geodesic::field(
+        Ok(geodesic::field_within(
             &self.geom,
             &self.nav,
             &self.moves,
             &seeds,
-            None,
+            limit,
         ))
     }
 

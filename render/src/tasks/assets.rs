@@ -85,8 +85,19 @@ impl SceneAssets {
     /// and in sight (no other geometry on the line from the eye to the
     /// object's centre or top): a cell behind a wall is not a goal.
     pub fn goal_cells(&self, category: &str) -> Vec<usize> {
-        let mut cells: Vec<usize> = self
-            .instances_of(category)
+        self.goal_cells_among(self.instances_of(category))
+    }
+
+    /// The goal cells of the instances with these mask ids (as `goal_cells`).
+    pub fn goal_cells_of(&self, ids: &[u32]) -> Vec<usize> {
+        self.goal_cells_among(self.scene.instances.iter().filter(|i| ids.contains(&i.id)))
+    }
+
+    fn goal_cells_among<'a>(
+        &'a self,
+        instances: impl Iterator<Item = &'a crate::scene::Instance>,
+    ) -> Vec<usize> {
+        let mut cells: Vec<usize> = instances
             .flat_map(|i| {
                 self.grid
                     .cells_within(

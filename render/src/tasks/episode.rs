@@ -3,6 +3,7 @@
 //! Rendering is not done here: the environment renders after `step` and
 //! tells the episode what the agent saw (`observe_mask`).
 
+use super::explore::Exploration;
 use super::metrics::{soft_spl, spl, EpisodeMetrics};
 use super::{category_index, SceneAssets, TaskConfig};
 use crate::camera::{Camera, Pose};
@@ -11,7 +12,7 @@ use crate::sim::{apply_action, Drift, EpisodeSpec, Goal, Motion, TaskKind, END, 
 use anyhow::{bail, Result};
 use rand::SeedableRng;
 use serde::Serialize;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, MutexGuard};
 
 /// What a step tells besides the observation.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -39,6 +40,9 @@ pub struct NavSim {
     target_visible: bool,
     /// The camera that rendered it (ObjectNav: the oracle plans views with it).
     camera: Option<Camera>,
+    /// ObjectNav: what has been in view so far (the exploring teacher's
+    /// memory; behind a lock because teachers only read the episode).
+    exploration: Mutex<Exploration>,
     steps: u32,
     path_length: f32,
     start_distance: f32,
@@ -98,6 +102,7 @@ impl NavSim {
             target,
             target_visible: false,
             camera: None,
+            exploration: Mutex::default(),
             steps: 0,
             path_length: 0.0,
             start_distance: distance,
@@ -177,10 +182,26 @@ impl NavSim {
         self.camera = Some(*camera);
         if let Some(t) = self.target {
             let it = &self.assets.instance_target;
-            self.target_visible = mask
-                .iter()
-                .any(|&id| it.get(id as usize).copied().flatten() == Some(t));
+            let is_target = |id: &u32| it.get(*id as usize).copied().flatten() == Some(t);
+            self.target_visible = mask.iter().any(is_target);
+            let shown = self.target_visible.then(|| {
+                let mut ids: Vec<u32> = mask.iter().copied().filter(is_target).collect();
+                ids.sort_unstable();
+                ids.dedup();
+                ids
+            });
+            self.exploration
+                .get_mut()
+                .expect("the exploration lock is never held across a panic")
+                .observe(self.pose, camera, shown.into_iter().flatten());
         }
+    }
+
+    /// ObjectNav: the record of what this episode's frames showed.
+    pub fn exploration(&self) -> MutexGuard<'_, Exploration> {
+        self.exploration
+            .lock()
+            .expect("the exploration lock is never held across a panic")
     }
 
     fn succeeded_at_end(&self) -> bool {

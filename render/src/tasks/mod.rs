@@ -7,6 +7,7 @@
 
 mod assets;
 mod episode;
+pub mod explore;
 pub mod metrics;
 pub mod oracle;
 pub mod sampler;

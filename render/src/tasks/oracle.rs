@@ -4,9 +4,12 @@
 //! the expert of the dataset's behaviour policy.
 
 use super::assets::{instance_distance, sample_points, SAMPLE_POINTS};
+use super::explore::Guide;
 use super::NavSim;
 use crate::camera::Pose;
+use crate::nav::DistanceField;
 use crate::sim::{Action, Goal, END};
+use serde::{Deserialize, Serialize};
 
 /// Where `action` takes `pose` under the drift, without noise.
 fn predict(sim: &NavSim, pose: Pose, action: usize) -> Pose {
@@ -65,7 +68,14 @@ const STEP_COST: f32 = 0.01;
 /// positions matter, so a rotation is never followed by another rotation and
 /// never ends a sequence (neither can bring the agent closer): this keeps
 /// the search at a few hundred predictions.
-fn closest(sim: &NavSim, pose: Pose, depth: usize, steps: usize, after_rotation: bool) -> f32 {
+fn closest(
+    sim: &NavSim,
+    field: &DistanceField,
+    pose: Pose,
+    depth: usize,
+    steps: usize,
+    after_rotation: bool,
+) -> f32 {
     if depth == 0 {
         return f32::INFINITY;
     }
@@ -73,8 +83,8 @@ fn closest(sim: &NavSim, pose: Pose, depth: usize, steps: usize, after_rotation:
         .filter(|&a| is_move(a) || (!after_rotation && depth > 1))
         .map(|a| {
             let p = predict(sim, pose, a);
-            let d = sim.field().at(p.x, p.z) + STEP_COST * steps as f32;
-            d.min(closest(sim, p, depth - 1, steps + 1, !is_move(a)))
+            let d = field.at(p.x, p.z) + STEP_COST * steps as f32;
+            d.min(closest(sim, field, p, depth - 1, steps + 1, !is_move(a)))
         })
         .fold(f32::INFINITY, f32::min)
 }
@@ -86,6 +96,63 @@ fn is_move(a: usize) -> bool {
 /// The oracle's next action for the episode `sim` is running.
 pub fn oracle_action(sim: &NavSim) -> usize {
     decide(sim).0
+}
+
+/// Who labels the states a student learns from (datasets' `oracle_action`,
+/// PPO's imitation term, DAgger) and who acts as the scripted agent.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Teacher {
+    /// The privileged oracle (`oracle_action`): the shortest way to the goal.
+    #[default]
+    Oracle,
+    /// ObjectNav: the exploring teacher (`explorer_action`), which acts
+    /// only on what has been in view. PointNav goals are known from the
+    /// GPS, so there it is the oracle.
+    Explorer,
+}
+
+impl Teacher {
+    /// The teacher's next action for the episode `sim` is running.
+    pub fn action(self, sim: &NavSim) -> usize {
+        match self {
+            Teacher::Oracle => oracle_action(sim),
+            Teacher::Explorer => explorer_action(sim),
+        }
+    }
+}
+
+impl std::str::FromStr for Teacher {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Teacher, String> {
+        match s {
+            "oracle" => Ok(Teacher::Oracle),
+            "explorer" => Ok(Teacher::Explorer),
+            _ => Err(format!("unknown teacher {s:?} (oracle, explorer)")),
+        }
+    }
+}
+
+/// ObjectNav's exploring teacher: until an instance of the target has shown
+/// in a frame it walks, drift-aware, to the nearest cell not yet in view
+/// (`explore::Guide::Frontier`); once one has, it goes to a view of the
+/// instances seen and ends as the oracle does. Its actions depend only on
+/// what the agent's frames showed, so a student that remembers them can
+/// follow it; the oracle instead walks straight to a target it never saw.
+/// PointNav: the oracle.
+pub fn explorer_action(sim: &NavSim) -> usize {
+    let Goal::Object { category } = &sim.spec.goal else {
+        return oracle_action(sim);
+    };
+    let guide = sim.exploration().guide(&sim.assets, sim.pose);
+    match guide {
+        Guide::Seen(field) => {
+            let here = field.at(sim.pose.x, sim.pose.z);
+            object_endgame(sim, category, here).unwrap_or_else(|| descend(sim, &field).0)
+        }
+        Guide::Frontier(field) => descend(sim, &field).0,
+        Guide::Exhausted => oracle_action(sim),
+    }
 }
 
 /// The oracle's action and, as a bitmask over action indices, every other
@@ -113,27 +180,42 @@ pub fn oracle_action_set(sim: &NavSim, tolerance: f32) -> u32 {
 /// the closest approach of its plan, those reaches and the distance now.
 fn decide(sim: &NavSim) -> (usize, Option<([f32; END], f32)>) {
     let field = sim.field();
-    let pose = sim.pose;
-    let here = field.at(pose.x, pose.z);
+    let here = field.at(sim.pose.x, sim.pose.z);
     match &sim.spec.goal {
         Goal::Point { .. } if here <= 0.9 * sim.config().pointnav_success_distance => {
             return (END, None)
         }
         Goal::Object { category } => {
-            let reach = sim.config().objectnav_success_distance;
-            let near = sim.assets.distance_to_category(category, pose.x, pose.z);
-            // `End` leaves the pose as it is, so it succeeds exactly when both hold now.
-            if sim.target_visible() && near <= reach {
-                return (END, None);
-            }
-            if here <= GOAL_REGION || near <= reach {
-                if let Some(a) = find_view(sim, category, pose) {
-                    return (a, None);
-                }
+            if let Some(a) = object_endgame(sim, category, here) {
+                return (a, None);
             }
         }
         _ => {}
     }
+    descend(sim, field)
+}
+
+/// ObjectNav's last steps, `here` being the distance to the goal cells:
+/// `End` when it would succeed now, else the first action of the plan to a
+/// view once near (None: not near yet, or no view found).
+fn object_endgame(sim: &NavSim, category: &str, here: f32) -> Option<usize> {
+    let pose = sim.pose;
+    let reach = sim.config().objectnav_success_distance;
+    let near = sim.assets.distance_to_category(category, pose.x, pose.z);
+    // `End` leaves the pose as it is, so it succeeds exactly when both hold now.
+    if sim.target_visible() && near <= reach {
+        return Some(END);
+    }
+    if here <= GOAL_REGION || near <= reach {
+        return find_view(sim, category, pose);
+    }
+    None
+}
+
+/// The first non-`End` action that descends `field` (see `decide`'s result).
+fn descend(sim: &NavSim, field: &DistanceField) -> (usize, Option<([f32; END], f32)>) {
+    let pose = sim.pose;
+    let here = field.at(pose.x, pose.z);
     // The first action of the sequence that gets closest within a short
     // horizon (three steps near the goal, where drifted moves overshoot).
     let depth = if here < 1.0 { 3 } else { 2 };
@@ -142,7 +224,7 @@ fn decide(sim: &NavSim) -> (usize, Option<([f32; END], f32)>) {
     for (first, slot) in reaches.iter_mut().enumerate() {
         let p1 = predict(sim, pose, first);
         let now = field.at(p1.x, p1.z);
-        let reach = (now + STEP_COST).min(closest(sim, p1, depth - 1, 2, !is_move(first)));
+        let reach = (now + STEP_COST).min(closest(sim, field, p1, depth - 1, 2, !is_move(first)));
         *slot = reach;
         if (reach, now) < (best.0 - 1e-4, best.1) || (reach < best.0 + 1e-4 && now < best.1 - 1e-4)
         {
@@ -155,7 +237,7 @@ fn decide(sim: &NavSim) -> (usize, Option<([f32; END], f32)>) {
     // Stuck in a pocket of the drifted action lattice (e.g. every move
     // overshoots): search breadth-first for the shortest detour that ends
     // clearly closer.
-    (detour(sim, pose, here).unwrap_or(best.2), None)
+    (detour(sim, field, pose, here).unwrap_or(best.2), None)
 }
 
 /// ObjectNav: the first action of the shortest action sequence (a rotation
@@ -236,9 +318,8 @@ fn pose_key(p: &Pose) -> (i32, i32, i32) {
 /// First action of the shortest action sequence from `pose` to a pose at
 /// least 5 cm closer to the goal (or within success range), if one exists
 /// within a bounded search.
-fn detour(sim: &NavSim, pose: Pose, here: f32) -> Option<usize> {
+fn detour(sim: &NavSim, field: &DistanceField, pose: Pose, here: f32) -> Option<usize> {
     use std::collections::{HashSet, VecDeque};
-    let field = sim.field();
     let target = here - 0.05;
     let mut seen = HashSet::from([pose_key(&pose)]);
     let mut queue = VecDeque::from([(pose, usize::MAX)]);

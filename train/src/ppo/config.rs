@@ -6,6 +6,7 @@ use anyhow::{bail, Context, Result};
 use render::camera::Camera;
 use render::envs::particle::{ParticleConfig, ParticleTask};
 use render::sim::TaskKind;
+use render::tasks::oracle::Teacher;
 use render::tasks::sampler::{DriftDist, SamplerConfig};
 use render::tasks::TaskConfig;
 use serde::{Deserialize, Serialize};
@@ -49,6 +50,9 @@ pub struct PpoConfig {
     pub imitation_coef: f32,
     /// β decays linearly to 0 over this many env steps (0: constant β).
     pub imitation_steps: u64,
+    /// Navigation: whose action a* is, `"oracle"` (privileged, the default)
+    /// or `"explorer"` (ObjectNav: acts only on what has been in view).
+    pub teacher: Teacher,
 }
 
 impl PpoConfig {
@@ -81,6 +85,7 @@ impl Default for PpoConfig {
             normalize_advantages: true,
             imitation_coef: 0.0,
             imitation_steps: 0,
+            teacher: Teacher::Oracle,
         }
     }
 }

@@ -12,6 +12,7 @@ use rand::{Rng, SeedableRng};
 use render::envs::nav::{NavObs, VecNavEnv};
 use render::envs::particle::{ParticleEnv, ParticleSpec, ParticleTask};
 use render::sim::{EpisodeSpec, TaskKind, END};
+use render::tasks::oracle::Teacher;
 use render::tasks::sampler::{sample_episodes, DriftDist, SamplerConfig};
 use render::tasks::{SceneAssets, SceneCache, TaskConfig};
 use serde::{Deserialize, Serialize};
@@ -60,8 +61,9 @@ pub trait TrainEnvs {
     fn step(&mut self, actions: &[usize]) -> Result<EnvStep>;
     fn snapshot(&self) -> EnvSnapshot;
     /// The drift-aware expert's action in every env now (the teacher of
-    /// `PpoConfig::imitation_coef`); an error where the task has none.
-    fn expert_actions(&self) -> Result<Vec<u32>>;
+    /// `PpoConfig::imitation_coef`; particle tasks have one expert, whatever
+    /// `teacher` says); an error where the task has none.
+    fn expert_actions(&self, teacher: Teacher) -> Result<Vec<u32>>;
 }
 
 /// Builds the run's envs, fresh (`None`) or from a snapshot.
@@ -239,7 +241,7 @@ impl TrainEnvs for ParticleEnvs {
         }
         Ok(out)
     }
-    fn expert_actions(&self) -> Result<Vec<u32>> {
+    fn expert_actions(&self, _: Teacher) -> Result<Vec<u32>> {
         if let Some(why) = super::config::no_particle_expert(self.task) {
             bail!(why);
         }
@@ -509,12 +511,12 @@ impl TrainEnvs for NavEnvs {
         }
         Ok(out)
     }
-    fn expert_actions(&self) -> Result<Vec<u32>> {
+    fn expert_actions(&self, teacher: Teacher) -> Result<Vec<u32>> {
         self.env
             .sims()
             .map(|s| {
                 let s = s.ok_or_else(|| ran_dry(&self.failure))?;
-                Ok(render::tasks::oracle::oracle_action(s) as u32)
+                Ok(teacher.action(s) as u32)
             })
             .collect()
     }

@@ -379,7 +379,7 @@ mod gradient_tests {
                         &mut rec,
                         &mut starts,
                         &mut rng,
-                        false,
+                        None,
                         &dev,
                     )
                     .unwrap(),

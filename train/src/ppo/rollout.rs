@@ -9,6 +9,7 @@ use crate::policy::{Policy, RecState};
 use anyhow::Result;
 use candle_core::{Device, Tensor, D};
 use rand::Rng;
+use render::tasks::oracle::Teacher;
 
 pub struct Rollout {
     pub t: usize,
@@ -76,7 +77,7 @@ pub fn collect(
     state: &mut RecState,
     next_start: &mut Vec<f32>,
     rng: &mut impl Rng,
-    expert: bool,
+    expert: Option<Teacher>,
     dev: &Device,
 ) -> Result<Rollout> {
     let n = envs.num_envs();
@@ -99,7 +100,7 @@ pub fn collect(
         dones: Vec::with_capacity(t_len * n),
         targets: Vec::with_capacity(t_len * n * envs.target_dim()),
         target_mask: Vec::with_capacity(t_len * n),
-        expert: expert.then(|| Vec::with_capacity(t_len * n)),
+        expert: expert.map(|_| Vec::with_capacity(t_len * n)),
         init,
         last_values: Vec::new(),
         finished: Vec::new(),
@@ -114,8 +115,8 @@ pub fn collect(
         let (actions, logp) = sample_actions(&out.logits.detach(), rng)?;
         policy.record_actions(state, &Tensor::from_slice(&actions, n, dev)?)?;
         let acts: Vec<usize> = actions.iter().map(|&a| a as usize).collect();
-        if let Some(e) = &mut r.expert {
-            e.extend(envs.expert_actions()?);
+        if let (Some(e), Some(teacher)) = (&mut r.expert, expert) {
+            e.extend(envs.expert_actions(teacher)?);
         }
         let step = envs.step(&acts)?;
         r.values.extend(out.value.detach().to_vec1::<f32>()?);

@@ -149,7 +149,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             &mut rec,
             &mut next_start,
             &mut rng,
-            imitation > 0.0,
+            (imitation > 0.0).then_some(p.teacher),
             &dev,
         )?;
         env_steps += per_update;
