@@ -122,7 +122,8 @@ pub struct PretrainEncoderArgs {
     /// Output folder: encoder.safetensors, encoder.json, MODEL_CARD.md, summary.json.
     #[arg(long)]
     pub out: PathBuf,
-    /// Pretext targets, comma-separated: depth, egomotion.
+    /// Pretext targets, comma-separated: depth, egomotion, semantic (the last needs
+    /// a dataset generated with `semantic = true`).
     #[arg(long, value_delimiter = ',', default_value = "depth,egomotion")]
     pub targets: Vec<Target>,
     #[arg(long, default_value_t = 2000)]

@@ -191,3 +191,133 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
         .unwrap();
     assert!((0.0..=1.0).contains(&sr), "{summary}");
 }
+
+/// Semantic frames as a user makes them: ObjectNav shards with
+/// `semantic = true` validate, read back as classes that agree with the
+/// simulator's success rule (an episode won by `End` shows its target in
+/// the frame it ended on), and train the encoder's `semantic` target; a
+/// dataset without them is refused, naming the folder.
+#[test]
+fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
+    use dataset::reader::{DatasetReader, WindowConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let objectnav = |seed: u64, semantic: bool| {
+        format!(
+            "seed = {seed}\nepisodes = 4\nepisodes_per_shard = 2\nmax_steps = 60\n\
+             task = \"objectnav\"\nscenes = [\"{ROOT}/assets/scenes/val\"]\n\
+             semantic = {semantic}\n[camera]\nwidth = 40\nheight = 40\npitch = 30.0\n\
+             [behaviour]\nepsilon = 0.0\nprobe_prob = 0.0\nprobe_all_at_start = false\n"
+        )
+    };
+    let train = common::dataset(d, "train", &objectnav(1, true));
+    let val = common::dataset(d, "val", &objectnav(2, true));
+    let report = common::ok_json(&["dataset", "validate", &s(&train), "--json"]);
+    assert_eq!(report["errors"], serde_json::json!([]), "{report}");
+    let shards = report["shards"].as_array().unwrap();
+    assert!(
+        shards.len() == 2 && shards.iter().all(|sh| sh["ok"] == true),
+        "{report}"
+    );
+
+    let reader = DatasetReader::open(&train).unwrap();
+    let cfg = WindowConfig {
+        len: 1,
+        batch: 1,
+        decode_semantic: true,
+        ..Default::default()
+    };
+    let (mut ended_in_view, mut frames_with_targets) = (0, 0);
+    for w in reader.windows(&cfg).unwrap() {
+        let w = w.unwrap();
+        let classes = w.semantic.unwrap();
+        assert!(classes.iter().all(|&c| c <= 12), "classes above 12");
+        let wanted = w.target[0].unwrap() + 1;
+        frames_with_targets += classes.contains(&wanted) as usize;
+        if w.done[0] && w.actions[0] as usize == render::sim::END && w.reward[0] > 1.0 {
+            assert!(
+                classes.contains(&wanted),
+                "a won episode ended without its target in view"
+            );
+            ended_in_view += 1;
+        }
+    }
+    assert!(ended_in_view >= 2, "only {ended_in_view} episodes won");
+    assert!(frames_with_targets > ended_in_view);
+
+    let out = d.join("enc");
+    let run = aap(&[
+        "pretrain-encoder",
+        "--data",
+        &s(&train),
+        "--val",
+        &s(&val),
+        "--out",
+        &s(&out),
+        "--steps",
+        "2",
+        "--eval-every",
+        "2",
+        "--batch",
+        "2",
+        "--window",
+        "2",
+        "--val-batches",
+        "2",
+        "--features",
+        "16",
+        "--targets",
+        "depth,semantic",
+    ]);
+    assert!(!run.status.success(), "depth was asked for but not stored");
+    assert!(String::from_utf8_lossy(&run.stderr).contains("depth"));
+    ok(&[
+        "pretrain-encoder",
+        "--data",
+        &s(&train),
+        "--val",
+        &s(&val),
+        "--out",
+        &s(&out),
+        "--steps",
+        "2",
+        "--eval-every",
+        "2",
+        "--batch",
+        "2",
+        "--window",
+        "2",
+        "--val-batches",
+        "2",
+        "--features",
+        "16",
+        "--targets",
+        "semantic",
+    ]);
+    let card = common::json(&out.join("encoder.json"));
+    let scores = card["val_scores"].as_array().unwrap();
+    assert_eq!(scores.len(), 1);
+    assert_eq!(scores[0]["target"], "semantic");
+    assert!(scores[0]["baseline_mse"].as_f64().unwrap() > 0.0, "{card}");
+    assert!(scores[0]["mse"].as_f64().unwrap().is_finite(), "{card}");
+
+    // Shards without semantic frames: refused, naming the folder.
+    let plain = common::dataset(d, "plain", &objectnav(3, false));
+    let refused = common::fails(&[
+        "pretrain-encoder",
+        "--data",
+        &s(&plain),
+        "--val",
+        &s(&val),
+        "--out",
+        &s(&d.join("enc_plain")),
+        "--steps",
+        "2",
+        "--targets",
+        "semantic",
+    ]);
+    assert!(
+        refused.contains("plain") && refused.contains("semantic = true"),
+        "{refused}"
+    );
+}

@@ -98,6 +98,10 @@ pub struct DatasetConfig {
     pub encoding: FrameEncoding,
     /// Also store depth frames, as 16-bit PNG in millimetres (default false).
     pub depth: bool,
+    /// Also store semantic frames (`semantic`, 8-bit PNG: per pixel 1 + the
+    /// ObjectNav category index of the object there, 0 for anything else;
+    /// default false), the encoder's `semantic` pretraining target.
+    pub semantic: bool,
     /// The behaviour policy that acts in the episodes.
     pub behaviour: BehaviourConfig,
 }
@@ -120,6 +124,7 @@ impl Default for DatasetConfig {
             camera: Camera::with_size(64, 64),
             encoding: FrameEncoding::Png,
             depth: false,
+            semantic: false,
             behaviour: BehaviourConfig::default(),
         }
     }
@@ -242,6 +247,7 @@ impl DatasetConfig {
             height: self.camera.height,
             encoding: self.encoding,
             depth: self.depth,
+            semantic: self.semantic,
         }
     }
 

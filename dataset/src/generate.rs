@@ -208,6 +208,7 @@ struct RawStep {
     row: StepRow,
     rgb: Vec<u8>,
     depth: Option<Vec<f32>>,
+    semantic: Option<Vec<u8>>,
 }
 
 /// What running episodes needs, shared by every shard of a run.
@@ -278,6 +279,9 @@ fn encode(steps: Vec<RawStep>, frames: &crate::schema::FrameSpec) -> Result<Vec<
                     .collect();
                 row.depth = Some(png_depth(w, h, mm)?);
             }
+            if let Some(c) = s.semantic {
+                row.semantic = Some(png_semantic(w, h, c)?);
+            }
             Ok(row)
         })
         .collect()
@@ -285,6 +289,13 @@ fn encode(steps: Vec<RawStep>, frames: &crate::schema::FrameSpec) -> Result<Vec<
 
 fn png_rgb(w: u32, h: u32, rgb: Vec<u8>) -> Result<Vec<u8>> {
     let img = image::RgbImage::from_raw(w, h, rgb).context("frame size")?;
+    let mut out = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)?;
+    Ok(out)
+}
+
+fn png_semantic(w: u32, h: u32, classes: Vec<u8>) -> Result<Vec<u8>> {
+    let img = image::GrayImage::from_raw(w, h, classes).context("semantic frame size")?;
     let mut out = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)?;
     Ok(out)
@@ -317,7 +328,8 @@ fn run_episodes(
         cfg.depth,
         specs,
         sim.scenes.clone(),
-    )?;
+    )?
+    .with_semantic(cfg.semantic);
     let mut obs: Vec<Option<NavObs>> = env.reset()?;
     let mut behaviour: HashMap<u64, Behaviour> = HashMap::new();
     let mut episodes: HashMap<u64, Vec<RawStep>> = HashMap::new();
@@ -394,12 +406,14 @@ fn run_episodes(
                 collision: step.info.motion.collided,
                 rgb: Vec::new(),
                 depth: None,
+                semantic: None,
             };
             let done = step.done();
             episodes.entry(spec.id).or_default().push(RawStep {
                 row,
                 rgb: seen.rgb,
                 depth: seen.depth,
+                semantic: seen.semantic,
             });
             obs[k] = Some(step.obs);
             bars.frames.inc(1);

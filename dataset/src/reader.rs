@@ -421,6 +421,29 @@ pub fn decode_rgb(frames: &FrameSpec, bytes: &[u8]) -> Result<Vec<u8>> {
     Ok(out)
 }
 
+/// Decodes a semantic frame: an 8-bit grayscale PNG of the frame size,
+/// per pixel 1 + an ObjectNav category index, 0 elsewhere.
+pub fn decode_semantic(frames: &FrameSpec, bytes: &[u8]) -> Result<Vec<u8>> {
+    let (w, h) = (frames.width, frames.height);
+    let dec = image::codecs::png::PngDecoder::new(std::io::Cursor::new(bytes))
+        .context("semantic frame is not a PNG")?;
+    let (gw, gh) = dec.dimensions();
+    if (gw, gh) != (w, h) || dec.color_type() != image::ColorType::L8 {
+        bail!(
+            "semantic PNG is {gw}x{gh} {:?}, expected {w}x{h} L8",
+            dec.color_type()
+        );
+    }
+    let mut buf = vec![0u8; w as usize * h as usize];
+    dec.read_image(&mut buf)
+        .context("semantic PNG does not decode")?;
+    let classes = render::tasks::OBJECTNAV_CATEGORIES.len() as u8;
+    if let Some(c) = buf.iter().find(|&&c| c > classes) {
+        bail!("semantic class {c} is above the {classes} ObjectNav categories");
+    }
+    Ok(buf)
+}
+
 /// Decodes a depth frame: a 16-bit grayscale PNG of the frame size, in millimetres.
 pub fn decode_depth(frames: &FrameSpec, bytes: &[u8]) -> Result<Vec<u16>> {
     let (w, h) = (frames.width, frames.height);

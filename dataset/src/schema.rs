@@ -73,6 +73,11 @@ pub struct FrameSpec {
     pub encoding: FrameEncoding,
     /// Also store depth as 16-bit PNG in millimetres.
     pub depth: bool,
+    /// Also store semantic frames as 8-bit PNG (1 + ObjectNav category
+    /// index, 0 elsewhere). Absent from older specs; unset, a shard's
+    /// bytes are what they were before the column existed.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub semantic: bool,
 }
 
 /// Column names, in schema order.
@@ -106,6 +111,7 @@ pub mod col {
     pub const COLLISION: &str = "collision";
     pub const RGB: &str = "rgb";
     pub const DEPTH: &str = "depth";
+    pub const SEMANTIC: &str = "semantic";
 }
 
 /// The arrow schema of a shard with these frames; metadata carries the
@@ -164,6 +170,9 @@ pub fn schema_of_version(frames: &FrameSpec, version: u32) -> Arc<Schema> {
     if frames.depth {
         fields.push(png(col::DEPTH));
     }
+    if frames.semantic {
+        fields.push(png(col::SEMANTIC));
+    }
     let mut metadata = HashMap::from([
         ("aap.schema_version".to_string(), version.to_string()),
         (
@@ -190,7 +199,7 @@ fn huggingface_features(fields: &[Field], frames: &FrameSpec) -> Option<String> 
     let mut features = serde_json::Map::new();
     for field in fields {
         let feature = match (field.name().as_str(), field.data_type()) {
-            (col::RGB | col::DEPTH, _) => serde_json::json!({"_type": "Image"}),
+            (col::RGB | col::DEPTH | col::SEMANTIC, _) => serde_json::json!({"_type": "Image"}),
             (_, t) => serde_json::json!({"dtype": value_dtype(t), "_type": "Value"}),
         };
         features.insert(field.name().clone(), feature);
@@ -243,6 +252,8 @@ pub struct StepRow {
     pub rgb: Vec<u8>,
     /// 16-bit PNG, millimetres.
     pub depth: Option<Vec<u8>>,
+    /// 8-bit PNG of semantic classes.
+    pub semantic: Option<Vec<u8>>,
 }
 
 #[cfg(test)]
@@ -255,6 +266,7 @@ mod tests {
             height: 8,
             encoding,
             depth,
+            semantic: false,
         }
     }
 

@@ -8,7 +8,9 @@
 //! the first. `inspect` summarises a dataset from its non-frame columns only.
 
 use crate::manifest::{read_manifest, sha256_file, ShardInfo};
-use crate::reader::{check_schema, decode_depth, decode_rgb_into, open_builder, DatasetReader};
+use crate::reader::{
+    check_schema, decode_depth, decode_rgb_into, decode_semantic, open_builder, DatasetReader,
+};
 use crate::schema::{col, FrameSpec};
 use anyhow::{anyhow, Context, Result};
 use arrow_array::cast::AsArray;
@@ -241,6 +243,9 @@ fn check_content(
     if frames.depth {
         names.push(col::DEPTH);
     }
+    if frames.semantic {
+        names.push(col::SEMANTIC);
+    }
     let idx: Vec<usize> = names
         .iter()
         .map(|n| builder.schema().index_of(n))
@@ -331,6 +336,15 @@ fn check_batch(
     } else {
         None
     };
+    // Projected columns come in schema order: ..., rgb, depth, semantic.
+    let semantic = if frames.semantic {
+        Some(
+            crate::schema::png_values(b.column(4 + frames.depth as usize).as_ref())
+                .ok_or_else(|| anyhow!("semantic is not a PNG image column"))?,
+        )
+    } else {
+        None
+    };
     for r in 0..b.num_rows() {
         let row = Some(rep.rows);
         let (id, s) = (ep.value(r), step.value(r));
@@ -371,6 +385,11 @@ fn check_batch(
         if let Some(d) = depth {
             if let Err(e) = decode_depth(frames, d.value(r)) {
                 rep.issue(row, format!("episode {id} step {s}: depth: {e:#}"));
+            }
+        }
+        if let Some(c) = semantic {
+            if let Err(e) = decode_semantic(frames, c.value(r)) {
+                rep.issue(row, format!("episode {id} step {s}: semantic: {e:#}"));
             }
         }
         rep.rows += 1;

@@ -191,5 +191,13 @@ fn to_batch(schema: &SchemaRef, frames: &FrameSpec, rows: &[StepRow]) -> Result<
             .context("a row has no depth frame but the dataset stores depth")?;
         cols.push(crate::schema::png_column(depth.into_iter()));
     }
+    if frames.semantic {
+        let semantic = rows
+            .iter()
+            .map(|r| r.semantic.as_deref())
+            .collect::<Option<Vec<&[u8]>>>()
+            .context("a row has no semantic frame but the dataset stores them")?;
+        cols.push(crate::schema::png_column(semantic.into_iter()));
+    }
     Ok(RecordBatch::try_new(schema.clone(), cols)?)
 }

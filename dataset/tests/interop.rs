@@ -158,6 +158,7 @@ fn pyarrow_and_duckdb_read_the_shards() {
         shuffle_buffer: 2,
         decode_rgb: true,
         decode_depth: false,
+        decode_semantic: false,
     };
     let n: usize = reader
         .windows(&cfg)

@@ -148,6 +148,7 @@ impl Policy {
                         .map_err(|_| bad("obs[\"rgb\"] is not contiguous"))?
                         .to_vec(),
                     depth: None,
+                    semantic: None,
                     gps_compass: [gps[0], gps[1]],
                     target,
                     odometry: [odo[0], odo[1], odo[2]],

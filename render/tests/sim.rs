@@ -700,3 +700,47 @@ fn objectnav_explorer_searches_and_succeeds_under_unseen_drift() {
         "a search takes longer than the oracle's straight walk ({steps} vs {oracle_steps} steps)"
     );
 }
+
+/// The semantic sensor shows what the success rule sees: the target's class
+/// is in the frame exactly when the episode says the target is visible.
+#[test]
+fn semantic_frames_hold_the_target_exactly_when_it_is_visible() {
+    let name = "train/house_1_005.glb";
+    let a = assets(name);
+    let specs = sample_objectnav(
+        &a,
+        &scene(name),
+        3,
+        4,
+        &SamplerConfig::default(),
+        &DriftDist::fixed(0.0, 0.0),
+        0,
+    )
+    .unwrap();
+    let mut env = objectnav_env().with_semantic(true);
+    let (mut visible, mut frames) = (0, 0);
+    for spec in specs {
+        let mut obs = env.reset(&spec).unwrap();
+        loop {
+            let sim = env.sim().unwrap();
+            let wanted = sim.target().unwrap() + 1;
+            let classes = obs
+                .semantic
+                .as_ref()
+                .expect("semantic frames were asked for");
+            assert_eq!(classes.len(), 64 * 64);
+            assert_eq!(classes.contains(&wanted), sim.target_visible());
+            assert!(classes.iter().all(|&c| c <= 12));
+            (visible, frames) = (visible + sim.target_visible() as u32, frames + 1);
+            let s = env.step(oracle_action(sim)).unwrap();
+            if s.done() {
+                break;
+            }
+            obs = s.obs;
+        }
+    }
+    assert!(
+        visible > 0 && visible < frames,
+        "{visible} of {frames} frames show the target"
+    );
+}

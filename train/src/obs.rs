@@ -124,6 +124,7 @@ pub fn nav_slot_tensors(
     let blank = NavObs {
         rgb: Vec::new(),
         depth: None,
+        semantic: None,
         gps_compass: [0.0; 2],
         target: None,
         odometry: [0.0; 3],

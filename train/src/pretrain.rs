@@ -211,6 +211,7 @@ fn baselines(reader: &DatasetReader, cfg: &PretrainConfig, a: usize) -> Result<B
         shuffle_buffer: 64,
         decode_rgb: false,
         decode_depth: false,
+        decode_semantic: false,
     };
     let (mut sum, mut n) = ([0f64; 3], 0usize);
     let (mut asum, mut an) = (vec![[0f64; 3]; a], vec![0usize; a]);
@@ -259,6 +260,7 @@ fn evaluate(
         shuffle_buffer: 64,
         decode_rgb: true,
         decode_depth: false,
+        decode_semantic: false,
     };
     let mut acc: std::collections::BTreeMap<String, (usize, f64, f64, f64)> = Default::default();
     let (mut total, mut count) = (0f64, 0usize);
@@ -397,6 +399,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
             shuffle_buffer: 64,
             decode_rgb: true,
             decode_depth: false,
+            decode_semantic: false,
         })
     };
     let mut pass = 0u64;

@@ -85,6 +85,7 @@ fn check_windows(enc: FrameEncoding) {
         shuffle_buffer: 2,
         decode_rgb: true,
         decode_depth: false,
+        decode_semantic: false,
     };
     let spec = m.frames;
     let fb = (spec.width * spec.height * 3) as usize;
@@ -157,6 +158,7 @@ fn windows_decode_depth_in_metres() {
         shuffle_buffer: 2,
         decode_rgb: true,
         decode_depth: true,
+        decode_semantic: false,
     };
     let px = (m.frames.width * m.frames.height) as usize;
     let mut seen = 0;
@@ -193,6 +195,7 @@ fn windows_are_deterministic_per_seed() {
         shuffle_buffer: 3,
         decode_rgb: false,
         decode_depth: false,
+        decode_semantic: false,
     };
     let a = all_windows(&r, &cfg(1));
     assert_eq!(a, all_windows(&r, &cfg(1)));
@@ -318,4 +321,39 @@ fn depth_round_trips() {
     .unwrap();
     assert_eq!(d.len(), 48);
     assert_eq!((d[0], d[47]), (200, 247));
+}
+
+#[test]
+fn semantic_frames_decode_and_bad_ones_are_refused() {
+    let spec = FrameSpec {
+        semantic: true,
+        ..testutil::config(FrameEncoding::Png, false).frame_spec()
+    };
+    let png = |w: u32, h: u32, v: u8| {
+        let mut out = Vec::new();
+        image::GrayImage::from_pixel(w, h, image::Luma([v]))
+            .write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+            .unwrap();
+        out
+    };
+    let (w, h) = (spec.width, spec.height);
+    assert_eq!(
+        crate::reader::decode_semantic(&spec, &png(w, h, 12)).unwrap(),
+        vec![12u8; (w * h) as usize]
+    );
+    for (bytes, why) in [
+        (png(w, h, 13), "above the 12"),
+        (png(w + 1, h, 1), "expected"),
+        (
+            testutil::png_rgb(&spec, &vec![0u8; (w * h * 3) as usize]),
+            "L8",
+        ),
+        (b"not a png".to_vec(), "not a PNG"),
+    ] {
+        let e = format!(
+            "{:#}",
+            crate::reader::decode_semantic(&spec, &bytes).unwrap_err()
+        );
+        assert!(e.contains(why), "{e}");
+    }
 }

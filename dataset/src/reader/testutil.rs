@@ -95,6 +95,7 @@ pub(crate) fn episode(spec: &FrameSpec, id: u64, len: u32) -> Vec<StepRow> {
                     FrameEncoding::Raw => px,
                 },
                 depth: spec.depth.then(|| png_depth(spec, t)),
+                semantic: None,
             }
         })
         .collect()

@@ -10,7 +10,7 @@
 //! of a pass may hold fewer than `batch` windows. One iterator is one pass;
 //! use a new seed per epoch. Same dataset + same config = same batches.
 
-use super::{decode_depth, decode_rgb_into, Batches, DatasetReader, Located};
+use super::{decode_depth, decode_rgb_into, decode_semantic, Batches, DatasetReader, Located};
 use crate::schema::{col, FrameEncoding, FrameSpec};
 use anyhow::{anyhow, bail, Context, Result};
 use arrow_array::cast::AsArray;
@@ -36,6 +36,9 @@ pub struct WindowConfig {
     pub decode_rgb: bool,
     /// Decode depth into `WindowBatch::depth` (the dataset must store depth).
     pub decode_depth: bool,
+    /// Decode semantic frames into `WindowBatch::semantic` (the dataset
+    /// must store them).
+    pub decode_semantic: bool,
 }
 
 impl Default for WindowConfig {
@@ -47,6 +50,7 @@ impl Default for WindowConfig {
             shuffle_buffer: 64,
             decode_rgb: true,
             decode_depth: false,
+            decode_semantic: false,
         }
     }
 }
@@ -83,6 +87,9 @@ pub struct WindowBatch {
     /// Metric depth in metres, `batch * len * height * width`, laid out as
     /// `rgb` (0 where the ray hit nothing); `None` unless `decode_depth`.
     pub depth: Option<Vec<f32>>,
+    /// Semantic classes (1 + ObjectNav category, 0 elsewhere), laid out as
+    /// `depth`; `None` unless `decode_semantic`.
+    pub semantic: Option<Vec<u8>>,
 }
 
 /// A buffered episode, frames still encoded (decoded only when windowed).
@@ -104,6 +111,9 @@ struct Episode {
     /// Encoded depth frames, indexed by `depth_off` like `frames`.
     depth: Vec<u8>,
     depth_off: Vec<usize>,
+    /// Encoded semantic frames, likewise.
+    semantic: Vec<u8>,
+    semantic_off: Vec<usize>,
     /// Window starts not yet drawn, in order.
     starts: std::vec::IntoIter<u32>,
 }
@@ -119,6 +129,8 @@ struct Job {
     off: Vec<usize>,
     depth: Vec<u8>,
     depth_off: Vec<usize>,
+    semantic: Vec<u8>,
+    semantic_off: Vec<usize>,
     file: String,
     first_row: u64,
     id: u64,
@@ -175,6 +187,15 @@ impl Windows {
                 );
             }
             cols.push(col::DEPTH);
+        }
+        if cfg.decode_semantic {
+            if !reader.frames().semantic {
+                bail!(
+                    "{}: semantic frames were asked for but the dataset stores none (generate it with semantic = true)",
+                    reader.dir().display()
+                );
+            }
+            cols.push(col::SEMANTIC);
         }
         Ok(Windows {
             cfg: cfg.clone(),
@@ -271,6 +292,8 @@ impl Windows {
                     off: vec![0],
                     depth: Vec::new(),
                     depth_off: vec![0],
+                    semantic: Vec::new(),
+                    semantic_off: vec![0],
                     starts: Vec::new().into_iter(),
                 });
             }
@@ -289,6 +312,10 @@ impl Windows {
             if let Some(d) = typed.depth.map(|a| a.value(r)) {
                 ep.depth.extend_from_slice(d);
                 ep.depth_off.push(ep.depth.len());
+            }
+            if let Some(d) = typed.semantic.map(|a| a.value(r)) {
+                ep.semantic.extend_from_slice(d);
+                ep.semantic_off.push(ep.semantic.len());
             }
             *row += 1;
         }
@@ -329,6 +356,7 @@ impl Windows {
             done: vec![],
             rgb: None,
             depth: None,
+            semantic: None,
         };
         // Encoded frames of each picked window, decoded below in parallel.
         let mut jobs: Vec<Job> = Vec::new();
@@ -357,7 +385,7 @@ impl Windows {
             wb.reward.extend_from_slice(&ep.reward[r.clone()]);
             wb.done.extend_from_slice(&ep.done[r]);
             wb.batch += 1;
-            if self.cfg.decode_rgb || self.cfg.decode_depth {
+            if self.cfg.decode_rgb || self.cfg.decode_depth || self.cfg.decode_semantic {
                 // Copied out: the episode may leave the pool before decoding.
                 let cut = |bytes: &[u8], off: &[usize]| -> (Vec<u8>, Vec<usize>) {
                     if off.len() <= s + len {
@@ -371,11 +399,14 @@ impl Windows {
                 };
                 let (bytes, off) = cut(&ep.frames, &ep.off);
                 let (depth, depth_off) = cut(&ep.depth, &ep.depth_off);
+                let (semantic, semantic_off) = cut(&ep.semantic, &ep.semantic_off);
                 jobs.push(Job {
                     bytes,
                     off,
                     depth,
                     depth_off,
+                    semantic,
+                    semantic_off,
                     file: self.src.shard_file(ep.shard).to_string(),
                     first_row: ep.first_row + s as u64,
                     id: ep.id,
@@ -436,6 +467,30 @@ impl Windows {
                 })?;
             wb.depth = Some(depth);
         }
+        if self.cfg.decode_semantic && wb.batch > 0 {
+            let frames = self.frames;
+            let px = frames.width as usize * frames.height as usize;
+            let mut semantic = vec![0u8; wb.batch * len * px];
+            semantic
+                .par_chunks_mut(len * px)
+                .zip(jobs.par_iter())
+                .try_for_each(|(out, j)| -> Result<()> {
+                    for (t, o) in out.chunks_exact_mut(px).enumerate() {
+                        let bytes = &j.semantic[j.semantic_off[t]..j.semantic_off[t + 1]];
+                        o.copy_from_slice(&decode_semantic(&frames, bytes).with_context(|| {
+                            format!(
+                                "{} row {} (episode {} step {}): column semantic",
+                                j.file,
+                                j.first_row + t as u64,
+                                j.id,
+                                j.start + t
+                            )
+                        })?);
+                    }
+                    Ok(())
+                })?;
+            wb.semantic = Some(semantic);
+        }
         Ok((wb.batch > 0).then_some(wb))
     }
 }
@@ -474,13 +529,15 @@ struct Cols<'a> {
     png: Option<&'a arrow_array::BinaryArray>,
     raw: Option<&'a arrow_array::FixedSizeBinaryArray>,
     depth: Option<&'a arrow_array::BinaryArray>,
+    semantic: Option<&'a arrow_array::BinaryArray>,
 }
 
 impl<'a> Cols<'a> {
     fn new(b: &'a RecordBatch, cfg: &WindowConfig, enc: FrameEncoding) -> Result<Cols<'a>> {
         let rgb = cfg.decode_rgb;
-        // The rgb column follows the fixed ones; depth comes last.
+        // The rgb column follows the fixed ones, then depth, then semantic.
         let depth_col = COLS.len() + usize::from(rgb);
+        let semantic_col = depth_col + usize::from(cfg.decode_depth);
         let c = |i: usize| b.column(i).as_ref();
         let f32c = |i: usize| {
             c(i).as_primitive_opt::<Float32Type>()
@@ -534,6 +591,14 @@ impl<'a> Cols<'a> {
                 Some(
                     crate::schema::png_values(c(depth_col))
                         .ok_or_else(|| anyhow!("depth is not a PNG image column"))?,
+                )
+            } else {
+                None
+            },
+            semantic: if cfg.decode_semantic {
+                Some(
+                    crate::schema::png_values(c(semantic_col))
+                        .ok_or_else(|| anyhow!("semantic is not a PNG image column"))?,
                 )
             } else {
                 None

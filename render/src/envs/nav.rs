@@ -18,6 +18,10 @@ pub struct NavObs {
     pub rgb: Vec<u8>,
     /// Metres along the optical axis, if the environment renders depth.
     pub depth: Option<Vec<f32>>,
+    /// Per pixel, 1 + the ObjectNav category index of the instance seen
+    /// there, 0 for anything else (`semantic_classes`); `None` unless the
+    /// environment was built `with_semantic`.
+    pub semantic: Option<Vec<u8>>,
     /// PointNav GPS+compass (ρ metres, φ radians, positive to the right).
     pub gps_compass: [f32; 2],
     /// ObjectNav target category index.
@@ -31,6 +35,7 @@ struct Eyes {
     renderer: Renderer,
     camera: Camera,
     depth: bool,
+    semantic: bool,
     uploads: HashMap<String, GpuScene>,
 }
 
@@ -43,6 +48,7 @@ impl Eyes {
             renderer: Renderer::new(gpu),
             camera,
             depth,
+            semantic: false,
             uploads: HashMap::new(),
         })
     }
@@ -60,7 +66,7 @@ impl Eyes {
         for s in sims.iter() {
             self.upload(s)?;
         }
-        let mask = sims.iter().any(|s| s.spec.task == TaskKind::ObjectNav);
+        let mask = self.semantic || sims.iter().any(|s| s.spec.task == TaskKind::ObjectNav);
         let outputs = Outputs {
             rgb: true,
             depth: self.depth,
@@ -81,9 +87,14 @@ impl Eyes {
                 if let Some(m) = &f.mask {
                     s.observe_mask(m, &self.camera);
                 }
+                let semantic = match (&f.mask, self.semantic) {
+                    (Some(m), true) => Some(semantic_classes(m, &s.assets.instance_target)),
+                    _ => None,
+                };
                 NavObs {
                     rgb: f.rgb.unwrap_or_default(),
                     depth: f.depth,
+                    semantic,
                     gps_compass: s.gps_compass(),
                     target: s.target(),
                     odometry: s.odometry(),
@@ -138,6 +149,12 @@ impl VecNavEnv {
             sims: (0..num_envs).map(|_| None).collect(),
             specs: Box::new(specs.into_iter()),
         })
+    }
+
+    /// Also put the semantic frame (`NavObs::semantic`) into the observations.
+    pub fn with_semantic(mut self, on: bool) -> Self {
+        self.eyes.semantic = on;
+        self
     }
 
     pub fn num_envs(&self) -> usize {
@@ -254,6 +271,7 @@ impl VecNavEnv {
                     obs: NavObs {
                         rgb: Vec::new(),
                         depth: None,
+                        semantic: None,
                         gps_compass: [0.0; 2],
                         target: None,
                         odometry: [0.0; 3],
@@ -267,6 +285,20 @@ impl VecNavEnv {
             })
             .collect())
     }
+}
+
+/// The semantic frame of an instance mask: per pixel 1 + the ObjectNav
+/// category index of the instance there (`instance_target`: mask id →
+/// category), 0 for the background and every other instance.
+pub fn semantic_classes(mask: &[u32], instance_target: &[Option<u8>]) -> Vec<u8> {
+    mask.iter()
+        .map(
+            |&id| match instance_target.get(id as usize).copied().flatten() {
+                Some(c) => c + 1,
+                None => 0,
+            },
+        )
+        .collect()
 }
 
 /// One visual environment behind the Gymnasium-shaped `Env` trait.
@@ -297,6 +329,12 @@ impl NavEnv {
             scenes,
             sim: None,
         })
+    }
+
+    /// Also put the semantic frame (`NavObs::semantic`) into the observations.
+    pub fn with_semantic(mut self, on: bool) -> Self {
+        self.eyes.semantic = on;
+        self
     }
 
     pub fn sim(&self) -> Option<&NavSim> {

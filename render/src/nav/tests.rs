@@ -394,6 +394,45 @@ fn fields_are_deterministic() {
     assert_eq!(a.path_from(1.0, 1.0), b.path_from(1.0, 1.0));
 }
 
+/// The exploring teacher's shortcuts agree with full fields: the nearest
+/// cell found by the early-stopping search is the full field's argmin, and
+/// a bounded field equals the full one out to its limit and is unreachable
+/// beyond.
+#[test]
+fn nearest_cells_and_bounded_fields_agree_with_full_fields() {
+    let g = grid(&l_corridor());
+    let (x, z) = (1.0, 1.0);
+    let full = g.geodesic_to_point(x, z).unwrap();
+    // "Wanted": cells far along the corridor, beyond 3 m.
+    let far = |k: usize| full.cell_distance(k) > 3.0 && g.is_navigable_cell(k);
+    let (cell, d) = g.nearest_cell(x, z, far).unwrap().unwrap();
+    let best = (0..g.dims().0 * g.dims().1)
+        .filter(|&k| far(k))
+        .map(|k| (full.cell_distance(k), k))
+        .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+        .unwrap();
+    assert_eq!((d.to_bits(), cell), (best.0.to_bits(), best.1));
+    assert!(g.nearest_cell(x, z, |_| false).unwrap().is_none());
+
+    let whole = g.geodesic_to_cells(&[cell]).unwrap();
+    let near = g.geodesic_to_cells_within(&[cell], 2.0).unwrap();
+    let (mut inside, mut outside) = (0, 0);
+    for k in 0..g.dims().0 * g.dims().1 {
+        let w = whole.cell_distance(k);
+        if w <= 2.0 {
+            assert_eq!(near.cell_distance(k).to_bits(), w.to_bits(), "cell {k}");
+            inside += 1;
+        } else {
+            assert_eq!(near.cell_distance(k), f32::INFINITY, "cell {k}");
+            outside += w.is_finite() as usize;
+        }
+    }
+    assert!(
+        inside > 100 && outside > 100,
+        "{inside} cells inside, {outside} outside"
+    );
+}
+
 /// Rooms of a procedural house as (min, max) x-z rectangles.
 fn rooms_of(scene: &Scene) -> Vec<((f32, f32), (f32, f32))> {
     let rooms = scene.extras.as_ref().unwrap()["rooms"].as_array().unwrap();

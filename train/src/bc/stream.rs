@@ -61,6 +61,7 @@ impl<'a> EpisodeStream<'a> {
             shuffle_buffer: 1,
             decode_rgb: true,
             decode_depth: false,
+            decode_semantic: false,
         })
     }
 

@@ -5,6 +5,7 @@
 //! CLIP ResNet-50; no such weights can be fetched here, so the project
 //! pretrains its own on targets the renderer gives for free.
 
+mod grids;
 pub mod pretrain;
 
 use crate::models::{FrameEncoder, InputKind, ModelConfig};

@@ -7,12 +7,16 @@
 //!   each cell of a G×G grid over the frame, from r_t alone;
 //! - `egomotion`: the scaled agent-frame Δs = (Δx ×10, Δz ×10, Δyaw ÷ 30°)
 //!   between consecutive frames, from [r_t, r_{t+1}] without the action
-//!   (visual odometry: what the action-impact encoder reads off r).
+//!   (visual odometry: what the action-impact encoder reads off r);
+//! - `semantic`: which of the 12 ObjectNav categories show in each quarter
+//!   of the frame (`SEMANTIC_GRID`), from r_t alone (what the object is and
+//!   roughly where: the paper's CLIP features know objects, depth does not).
 //!
 //! Each target's loss is its MSE divided by the MSE of predicting its
 //! training mean, so 1 means "learned nothing" whatever the units, and the
 //! loss is their sum. Validation reports the same ratio per target.
 
+pub use super::grids::{depth_grid, semantic_grid, CATEGORIES, SEMANTIC_GRID};
 use super::{EncoderCard, FORMAT_VERSION};
 use crate::checkpoint;
 use crate::models::encoders::VisualEncoder;
@@ -33,6 +37,7 @@ use std::path::{Path, PathBuf};
 pub enum Target {
     Depth,
     Egomotion,
+    Semantic,
 }
 
 impl std::str::FromStr for Target {
@@ -41,7 +46,10 @@ impl std::str::FromStr for Target {
         match s {
             "depth" => Ok(Target::Depth),
             "egomotion" => Ok(Target::Egomotion),
-            o => Err(format!("unknown target {o:?}; known: depth, egomotion")),
+            "semantic" => Ok(Target::Semantic),
+            o => Err(format!(
+                "unknown target {o:?}; known: depth, egomotion, semantic"
+            )),
         }
     }
 }
@@ -49,7 +57,8 @@ impl std::str::FromStr for Target {
 /// Every setting of a run; a resume must match it (but `steps` may grow).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EncoderPretrainConfig {
-    /// Training dataset (stored with depth when `depth` is a target).
+    /// Training dataset (stored with depth when `depth` is a target, with
+    /// semantic frames when `semantic` is).
     pub data: PathBuf,
     /// Validation dataset (other houses).
     pub val: PathBuf,
@@ -109,7 +118,7 @@ impl Default for EncoderPretrainConfig {
 impl EncoderPretrainConfig {
     pub fn validate(&self) -> Result<()> {
         if self.targets.is_empty() {
-            bail!("--targets must name at least one of depth, egomotion");
+            bail!("--targets must name at least one of depth, egomotion, semantic");
         }
         for (name, v) in [
             ("steps", self.steps),
@@ -209,6 +218,7 @@ struct PretextNet {
     cnn: VisualEncoder,
     depth: Option<Linear>,
     egomotion: Option<(Linear, Linear)>,
+    semantic: Option<Linear>,
 }
 
 impl PretextNet {
@@ -223,6 +233,12 @@ impl PretextNet {
             depth: if cfg.has(Target::Depth) {
                 let g = cfg.depth_grid;
                 Some(linear(f, g * g, vb.pp("depth_head"))?)
+            } else {
+                None
+            },
+            semantic: if cfg.has(Target::Semantic) {
+                let g = SEMANTIC_GRID;
+                Some(linear(f, CATEGORIES * g * g, vb.pp("semantic_head"))?)
             } else {
                 None
             },
@@ -247,36 +263,11 @@ struct Batch {
     l: usize,
     /// `[B·L, G²]` ln-depth per cell.
     depth: Option<Tensor>,
+    /// `[B·L, 12·4]` category presence per quarter of the frame.
+    semantic: Option<Tensor>,
     /// `[B·(L−1), 3]` scaled Δs of each pair, and its mask (0 at `End`).
     egomotion: Tensor,
     egomotion_mask: Tensor,
-}
-
-/// ln of the mean clamped depth of each cell of a G×G grid, per frame.
-pub fn depth_grid(depth: &[f32], w: usize, h: usize, g: usize) -> Vec<f32> {
-    let frames = depth.len() / (w * h);
-    let mut out = Vec::with_capacity(frames * g * g);
-    for f in 0..frames {
-        let d = &depth[f * w * h..(f + 1) * w * h];
-        for gy in 0..g {
-            let (y0, y1) = (gy * h / g, ((gy + 1) * h / g).max(gy * h / g + 1));
-            for gx in 0..g {
-                let (x0, x1) = (gx * w / g, ((gx + 1) * w / g).max(gx * w / g + 1));
-                let (mut sum, mut n) = (0f32, 0f32);
-                for y in y0..y1.min(h) {
-                    for x in x0..x1.min(w) {
-                        let v = d[y * w + x];
-                        // 0 is a ray that hit nothing: as far as the clamp goes.
-                        let v = if v <= 0.0 { 10.0 } else { v.clamp(0.1, 10.0) };
-                        sum += v;
-                        n += 1.0;
-                    }
-                }
-                out.push((sum / n.max(1.0)).ln());
-            }
-        }
-    }
-    out
 }
 
 fn to_batch(w: &WindowBatch, cfg: &EncoderPretrainConfig, dev: &Device) -> Result<Batch> {
@@ -293,6 +284,18 @@ fn to_batch(w: &WindowBatch, cfg: &EncoderPretrainConfig, dev: &Device) -> Resul
             )?)
         }
         (None, true) => bail!("windows were read without depth"),
+        _ => None,
+    };
+    let semantic = match (&w.semantic, cfg.has(Target::Semantic)) {
+        (Some(c), true) => {
+            let g = SEMANTIC_GRID;
+            Some(Tensor::from_vec(
+                semantic_grid(c, wd, h, g),
+                (b * l, CATEGORIES * g * g),
+                dev,
+            )?)
+        }
+        (None, true) => bail!("windows were read without semantic frames"),
         _ => None,
     };
     let (mut ego, mut mask) = (Vec::new(), Vec::new());
@@ -314,6 +317,7 @@ fn to_batch(w: &WindowBatch, cfg: &EncoderPretrainConfig, dev: &Device) -> Resul
         b,
         l,
         depth,
+        semantic,
         egomotion: Tensor::from_vec(ego, (pairs, 3), dev)?,
         egomotion_mask: Tensor::from_vec(mask, pairs, dev)?,
     })
@@ -325,9 +329,18 @@ struct Baselines {
     /// Per grid cell, `[G²]`.
     depth: Option<Vec<f32>>,
     egomotion: [f32; 3],
+    /// Per grid cell and category, `[12·G²]`.
+    #[serde(default)]
+    semantic: Option<Vec<f32>>,
     /// MSE of predicting those means on the training data.
     depth_mse: f64,
     egomotion_mse: f64,
+    #[serde(default = "one")]
+    semantic_mse: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Baselines> {
@@ -335,6 +348,8 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
     let g2 = cfg.depth_grid * cfg.depth_grid;
     let (mut dsum, mut dsq, mut dn) = (vec![0f64; g2], vec![0f64; g2], 0f64);
     let (mut esum, mut esq, mut en) = ([0f64; 3], [0f64; 3], 0f64);
+    let s2 = CATEGORIES * SEMANTIC_GRID * SEMANTIC_GRID;
+    let (mut ssum, mut ssq, mut sn) = (vec![0f64; s2], vec![0f64; s2], 0f64);
     for w in train.windows(&wcfg)?.take(64) {
         let w = w?;
         if let (Some(d), true) = (&w.depth, cfg.has(Target::Depth)) {
@@ -345,6 +360,16 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
                     dsq[k] += (*v as f64).powi(2);
                 }
                 dn += 1.0;
+            }
+        }
+        if let (Some(c), true) = (&w.semantic, cfg.has(Target::Semantic)) {
+            let grid = semantic_grid(c, w.width as usize, w.height as usize, SEMANTIC_GRID);
+            for frame in grid.chunks_exact(s2) {
+                for (k, v) in frame.iter().enumerate() {
+                    ssum[k] += *v as f64;
+                    ssq[k] += (*v as f64).powi(2);
+                }
+                sn += 1.0;
             }
         }
         for win in 0..w.batch {
@@ -362,7 +387,10 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
             }
         }
     }
-    if cfg.has(Target::Depth) && dn == 0.0 || cfg.has(Target::Egomotion) && en == 0.0 {
+    if cfg.has(Target::Depth) && dn == 0.0
+        || cfg.has(Target::Egomotion) && en == 0.0
+        || cfg.has(Target::Semantic) && sn == 0.0
+    {
         bail!(
             "{}: no training windows of {} steps",
             cfg.data.display(),
@@ -383,8 +411,12 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
             .has(Target::Depth)
             .then(|| dsum.iter().map(|s| (s / dn) as f32).collect()),
         egomotion: esum.map(|s| (s / en.max(1.0)) as f32),
+        semantic: cfg
+            .has(Target::Semantic)
+            .then(|| ssum.iter().map(|s| (s / sn) as f32).collect()),
         depth_mse: if dn > 0.0 { var(&dsum, &dsq, dn) } else { 1.0 },
         egomotion_mse: if en > 0.0 { var(&esum, &esq, en) } else { 1.0 },
+        semantic_mse: if sn > 0.0 { var(&ssum, &ssq, sn) } else { 1.0 },
     })
 }
 
@@ -396,6 +428,7 @@ fn window_config(cfg: &EncoderPretrainConfig, seed: u64, rgb: bool) -> WindowCon
         shuffle_buffer: 64,
         decode_rgb: rgb,
         decode_depth: cfg.has(Target::Depth),
+        decode_semantic: cfg.has(Target::Semantic),
     }
 }
 
@@ -406,6 +439,10 @@ fn losses(net: &PretextNet, batch: &Batch) -> Result<Vec<(Target, Tensor)>> {
     if let (Some(head), Some(target)) = (&net.depth, &batch.depth) {
         let pred = head.forward(&r)?;
         out.push((Target::Depth, (pred - target)?.sqr()?.mean_all()?));
+    }
+    if let (Some(head), Some(target)) = (&net.semantic, &batch.semantic) {
+        let pred = head.forward(&r)?;
+        out.push((Target::Semantic, (pred - target)?.sqr()?.mean_all()?));
     }
     if let Some((h0, h1)) = &net.egomotion {
         let (b, l) = (batch.b, batch.l);
@@ -426,6 +463,7 @@ fn baseline_of(base: &Baselines, t: Target) -> f64 {
     match t {
         Target::Depth => base.depth_mse,
         Target::Egomotion => base.egomotion_mse,
+        Target::Semantic => base.semantic_mse,
     }
 }
 
@@ -473,17 +511,19 @@ fn evaluate(
 /// The MSE of predicting the training mean on this (validation) batch.
 fn baseline_mse_on(batch: &Batch, base: &Baselines, t: Target) -> Result<f64> {
     let dev = batch.frames.device();
+    let per_cell = |target: Option<&Tensor>, mean: Option<&Vec<f32>>| -> Result<f64> {
+        let target = target.context("grid target batch")?;
+        let mean = mean.context("grid target baseline")?;
+        let m = Tensor::from_slice(mean, (1, mean.len()), dev)?;
+        Ok(target
+            .broadcast_sub(&m)?
+            .sqr()?
+            .mean_all()?
+            .to_scalar::<f32>()? as f64)
+    };
     Ok(match t {
-        Target::Depth => {
-            let target = batch.depth.as_ref().context("depth batch")?;
-            let mean = base.depth.as_ref().context("depth baseline")?;
-            let m = Tensor::from_slice(mean, (1, mean.len()), dev)?;
-            target
-                .broadcast_sub(&m)?
-                .sqr()?
-                .mean_all()?
-                .to_scalar::<f32>()? as f64
-        }
+        Target::Depth => per_cell(batch.depth.as_ref(), base.depth.as_ref())?,
+        Target::Semantic => per_cell(batch.semantic.as_ref(), base.semantic.as_ref())?,
         Target::Egomotion => {
             let m = Tensor::from_slice(&base.egomotion, (1, 3), dev)?;
             let se = batch.egomotion.broadcast_sub(&m)?.sqr()?.mean(1)?;

@@ -1,0 +1,97 @@
+//! Per-frame grid targets of the encoder's pretraining: what a frame holds,
+//! cell by cell of a G×G grid over it.
+
+/// Semantic classes besides "nothing": the ObjectNav categories.
+pub const CATEGORIES: usize = render::tasks::OBJECTNAV_CATEGORIES.len();
+
+/// Pixel bounds of grid cell `k` of `g` along an axis of `n` pixels (never empty).
+fn span(k: usize, g: usize, n: usize) -> std::ops::Range<usize> {
+    let (a, b) = (k * n / g, ((k + 1) * n / g).max(k * n / g + 1));
+    a..b.min(n)
+}
+
+/// ln of the mean clamped depth of each cell of a G×G grid, per frame.
+pub fn depth_grid(depth: &[f32], w: usize, h: usize, g: usize) -> Vec<f32> {
+    let frames = depth.len() / (w * h);
+    let mut out = Vec::with_capacity(frames * g * g);
+    for f in 0..frames {
+        let d = &depth[f * w * h..(f + 1) * w * h];
+        for gy in 0..g {
+            for gx in 0..g {
+                let (mut sum, mut n) = (0f32, 0f32);
+                for y in span(gy, g, h) {
+                    for x in span(gx, g, w) {
+                        let v = d[y * w + x];
+                        // 0 is a ray that hit nothing: as far as the clamp goes.
+                        let v = if v <= 0.0 { 10.0 } else { v.clamp(0.1, 10.0) };
+                        sum += v;
+                        n += 1.0;
+                    }
+                }
+                out.push((sum / n.max(1.0)).ln());
+            }
+        }
+    }
+    out
+}
+
+/// G of the semantic target's G×G grid. Coarse on purpose: at 8×8 the
+/// share of a cell covered by a category is so rarely non-zero that the
+/// MSE of predicting its mean was 2e-4, and pretraining with that term
+/// normalised by it drove the whole CNN to the mean (every target at 0%
+/// explained, docs/RESULTS.md); presence in a quarter of the frame is
+/// common enough to learn.
+pub const SEMANTIC_GRID: usize = 2;
+
+/// Per frame, category-major: 1 where a category (semantic class 1 +
+/// category; 0 is nothing) covers a pixel of a grid cell, else 0,
+/// `frames × CATEGORIES × G²`.
+pub fn semantic_grid(classes: &[u8], w: usize, h: usize, g: usize) -> Vec<f32> {
+    let frames = classes.len() / (w * h);
+    let mut out = vec![0f32; frames * CATEGORIES * g * g];
+    for f in 0..frames {
+        let c = &classes[f * w * h..(f + 1) * w * h];
+        let o = &mut out[f * CATEGORIES * g * g..(f + 1) * CATEGORIES * g * g];
+        for gy in 0..g {
+            for gx in 0..g {
+                for y in span(gy, g, h) {
+                    for x in span(gx, g, w) {
+                        if let Some(k) = (c[y * w + x] as usize).checked_sub(1) {
+                            o[k.min(CATEGORIES - 1) * g * g + gy * g + gx] = 1.0;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn semantic_presence_marks_each_category_in_its_cells() {
+        // 4×4 frame, 2×2 grid: category 0 (class 1) in part of the top-left
+        // cell, category 11 (class 12) all over the bottom-right, nothing else.
+        let mut c = vec![0u8; 16];
+        c[0] = 1;
+        c[1] = 1;
+        for (y, x) in [(2, 2), (2, 3), (3, 2), (3, 3)] {
+            c[y * 4 + x] = 12;
+        }
+        let s = semantic_grid(&c, 4, 4, 2);
+        assert_eq!(s.len(), CATEGORIES * 4);
+        assert_eq!(s[0], 1.0);
+        assert_eq!(s[11 * 4 + 3], 1.0);
+        assert_eq!(s.iter().sum::<f32>(), 2.0);
+    }
+
+    #[test]
+    fn depth_cells_average_clamped_depth_in_logs() {
+        let d = [1.0f32, 1.0, 0.0, 100.0];
+        let g = depth_grid(&d, 2, 2, 1);
+        assert!((g[0] - (23.0f32 / 4.0).ln()).abs() < 1e-6);
+    }
+}
