@@ -32,7 +32,7 @@ def _default_scenes(split: str = "train") -> str:
     return os.path.join(assets(), "scenes", split)
 
 
-def _nav_space(task: str, width: int, height: int, depth: bool) -> spaces.Dict:
+def _nav_space(task: str, width: int, height: int, depth: bool, semantic: bool) -> spaces.Dict:
     d = {
         "rgb": spaces.Box(0, 255, (height, width, 3), np.uint8),
         # PointNav GPS+compass: (distance m, angle rad, positive to the right).
@@ -42,6 +42,9 @@ def _nav_space(task: str, width: int, height: int, depth: bool) -> spaces.Dict:
     }
     if depth:
         d["depth"] = spaces.Box(0.0, np.inf, (height, width, 1), np.float32)
+    if semantic:
+        # Per pixel 1 + the ObjectNav category index of the object there, 0 elsewhere.
+        d["semantic"] = spaces.Box(0, len(_core.OBJECTNAV_CATEGORIES), (height, width), np.uint8)
     if task == "objectnav":
         d["target"] = spaces.Discrete(len(_core.OBJECTNAV_CATEGORIES))
     return spaces.Dict(d)
@@ -58,7 +61,7 @@ def _nav_info(raw: str) -> dict:
     return info
 
 
-def _nav_kwargs(task, width, height, hfov, pitch, depth, drift_m, drift_r, disabled, max_steps):
+def _nav_kwargs(task, width, height, hfov, pitch, depth, semantic, drift_m, drift_r, disabled, max_steps):
     if pitch is None:
         # ObjectNav looks down to see objects on the floor within 1 m.
         pitch = _core.OBJECTNAV_PITCH if task == "objectnav" else _core.POINTNAV_PITCH
@@ -69,6 +72,7 @@ def _nav_kwargs(task, width, height, hfov, pitch, depth, drift_m, drift_r, disab
         hfov=float(hfov),
         pitch=float(pitch),
         depth=bool(depth),
+        semantic=bool(semantic),
         drift_m=(float(drift_m[0]), float(drift_m[1])),
         drift_r=(float(drift_r[0]), float(drift_r[1])),
         disabled=int(disabled),
@@ -104,14 +108,15 @@ class NavEnv(gym.Env):
         disabled: int = 0,
         max_steps: int = 500,
         render_mode: str | None = None,
+        semantic: bool = False,
     ):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r}: only 'rgb_array'")
         self.render_mode = render_mode
         self.scenes = os.fspath(scenes) if scenes is not None else _default_scenes()
-        self._kw = _nav_kwargs(task, width, height, hfov, pitch, depth, drift_m, drift_r, disabled, max_steps)
+        self._kw = _nav_kwargs(task, width, height, hfov, pitch, depth, semantic, drift_m, drift_r, disabled, max_steps)
         self._core = _core.NavEnv(self.scenes, seed=0, **self._kw)
-        self.observation_space = _nav_space(task, int(width), int(height), bool(depth))
+        self.observation_space = _nav_space(task, int(width), int(height), bool(depth), bool(semantic))
         self.action_space = spaces.Discrete(_core.NUM_ACTIONS)
         self._last = None
         self._seeded = False
@@ -239,13 +244,14 @@ class NavVectorEnv(VectorEnv):
         max_steps: int = 500,
         specs: str | os.PathLike | None = None,
         seed: int = 0,
+        semantic: bool = False,
     ):
         self.num_envs = int(num_envs)
         self.scenes = os.fspath(scenes) if scenes is not None else _default_scenes()
         self._specs = None if specs is None else os.fspath(specs)
-        self._kw = _nav_kwargs(task, width, height, hfov, pitch, depth, drift_m, drift_r, disabled, max_steps)
+        self._kw = _nav_kwargs(task, width, height, hfov, pitch, depth, semantic, drift_m, drift_r, disabled, max_steps)
         self._core = self._make(seed)
-        self.single_observation_space = _nav_space(task, int(width), int(height), bool(depth))
+        self.single_observation_space = _nav_space(task, int(width), int(height), bool(depth), bool(semantic))
         self.single_action_space = spaces.Discrete(_core.NUM_ACTIONS)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)

@@ -105,7 +105,7 @@ pub struct NavEnv {
 #[pymethods]
 impl NavEnv {
     #[new]
-    #[pyo3(signature = (scenes, task="pointnav", width=64, height=64, hfov=79.0, pitch=0.0, depth=false, drift_m=DriftDist::PAPER_TRAIN.drift_m, drift_r=DriftDist::PAPER_TRAIN.drift_r, disabled=0, max_steps=500, seed=0))]
+    #[pyo3(signature = (scenes, task="pointnav", width=64, height=64, hfov=79.0, pitch=0.0, depth=false, drift_m=DriftDist::PAPER_TRAIN.drift_m, drift_r=DriftDist::PAPER_TRAIN.drift_r, disabled=0, max_steps=500, seed=0, semantic=false))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         scenes: PathBuf,
@@ -120,14 +120,16 @@ impl NavEnv {
         disabled: u16,
         max_steps: u32,
         seed: u64,
+        semantic: bool,
     ) -> PyResult<Self> {
         let s = settings(
             task, width, height, hfov, pitch, drift_m, drift_r, disabled, max_steps,
         )?;
         let stream = stream(&scenes, &s, seed)?;
         let gpu = Arc::new(Gpu::new().map_err(err)?);
-        let env =
-            RustNavEnv::with_scenes(gpu, s.rules, s.camera, depth, stream.cache()).map_err(err)?;
+        let env = RustNavEnv::with_scenes(gpu, s.rules, s.camera, depth, stream.cache())
+            .map_err(err)?
+            .with_semantic(semantic);
         Ok(NavEnv {
             env,
             stream,
@@ -204,6 +206,7 @@ pub struct NavVecEnv {
     env: std::sync::Mutex<VecNavEnv>,
     camera: Camera,
     depth: bool,
+    semantic: bool,
     objectnav: bool,
 }
 
@@ -212,7 +215,7 @@ impl NavVecEnv {
     /// `specs`: a spec file (`aap dataset splits`, `aap episodes sample`)
     /// replayed once in order instead of sampling (slots go inactive after).
     #[new]
-    #[pyo3(signature = (scenes, num_envs, task="pointnav", width=64, height=64, hfov=79.0, pitch=0.0, depth=false, drift_m=DriftDist::PAPER_TRAIN.drift_m, drift_r=DriftDist::PAPER_TRAIN.drift_r, disabled=0, max_steps=500, seed=0, specs=None))]
+    #[pyo3(signature = (scenes, num_envs, task="pointnav", width=64, height=64, hfov=79.0, pitch=0.0, depth=false, drift_m=DriftDist::PAPER_TRAIN.drift_m, drift_r=DriftDist::PAPER_TRAIN.drift_r, disabled=0, max_steps=500, seed=0, specs=None, semantic=false))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         scenes: PathBuf,
@@ -229,6 +232,7 @@ impl NavVecEnv {
         max_steps: u32,
         seed: u64,
         specs: Option<PathBuf>,
+        semantic: bool,
     ) -> PyResult<Self> {
         let s = settings(
             task, width, height, hfov, pitch, drift_m, drift_r, disabled, max_steps,
@@ -245,11 +249,13 @@ impl NavVecEnv {
                 VecNavEnv::with_scenes(gpu, num_envs, s.rules, s.camera, depth, st, cache)
             }
         }
-        .map_err(err)?;
+        .map_err(err)?
+        .with_semantic(semantic);
         Ok(NavVecEnv {
             env: std::sync::Mutex::new(env),
             camera: s.camera,
             depth,
+            semantic,
             objectnav: s.task == TaskKind::ObjectNav,
         })
     }
@@ -261,7 +267,7 @@ impl NavVecEnv {
             .map_err(|_| bad("a previous call panicked"))?;
         let obs = py.allow_threads(|| env.reset()).map_err(err)?;
         let (h, w) = (self.camera.height as usize, self.camera.width as usize);
-        nav_batch(py, &obs, h, w, self.depth, self.objectnav)
+        nav_batch(py, &obs, h, w, self.depth, self.semantic, self.objectnav)
     }
 
     /// `(obs, rewards, terminated, truncated, infos)`; `infos` holds arrays
@@ -315,7 +321,7 @@ impl NavVecEnv {
             obs.push(Some(s.obs));
         }
         let (h, w) = (self.camera.height as usize, self.camera.width as usize);
-        let o = nav_batch(py, &obs, h, w, self.depth, self.objectnav)?;
+        let o = nav_batch(py, &obs, h, w, self.depth, self.semantic, self.objectnav)?;
         let info = PyDict::new(py);
         info.set_item(
             "delta",

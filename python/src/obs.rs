@@ -6,7 +6,8 @@ use pyo3::types::PyDict;
 use render::envs::nav::NavObs;
 
 /// `{"rgb": (H, W, 3) uint8, "gps_compass": (2,), "odometry": (3,),
-/// ["depth": (H, W, 1) float32], ["target": int]}`; the frame moves into
+/// ["depth": (H, W, 1) float32], ["semantic": (H, W) uint8, 1 + ObjectNav
+/// category, 0 elsewhere], ["target": int]}`; the frame moves into
 /// numpy without a copy.
 pub fn nav_obs<'py>(
     py: Python<'py>,
@@ -26,6 +27,9 @@ pub fn nav_obs<'py>(
     if let Some(depth) = o.depth {
         d.set_item("depth", depth.into_pyarray(py).reshape([h, w, 1])?)?;
     }
+    if let Some(c) = o.semantic {
+        d.set_item("semantic", c.into_pyarray(py).reshape([h, w])?)?;
+    }
     if let Some(t) = o.target {
         d.set_item("target", t as i64)?;
     }
@@ -40,6 +44,7 @@ pub fn nav_batch<'py>(
     h: usize,
     w: usize,
     depth: bool,
+    semantic: bool,
     objectnav: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let n = obs.len();
@@ -49,6 +54,11 @@ pub fn nav_batch<'py>(
     let mut odo = vec![0f32; n * 3];
     let mut dep = if depth {
         vec![0f32; n * h * w]
+    } else {
+        Vec::new()
+    };
+    let mut sem = if semantic {
+        vec![0u8; n * h * w]
     } else {
         Vec::new()
     };
@@ -63,6 +73,9 @@ pub fn nav_batch<'py>(
         if let (true, Some(d)) = (depth, &o.depth) {
             dep[i * h * w..(i + 1) * h * w].copy_from_slice(d);
         }
+        if let (true, Some(c)) = (semantic, &o.semantic) {
+            sem[i * h * w..(i + 1) * h * w].copy_from_slice(c);
+        }
         target[i] = o.target.map_or(0, |t| t as i64);
     }
     let d = PyDict::new(py);
@@ -71,6 +84,9 @@ pub fn nav_batch<'py>(
     d.set_item("odometry", odo.into_pyarray(py).reshape([n, 3])?)?;
     if depth {
         d.set_item("depth", dep.into_pyarray(py).reshape([n, h, w, 1])?)?;
+    }
+    if semantic {
+        d.set_item("semantic", sem.into_pyarray(py).reshape([n, h, w])?)?;
     }
     if objectnav {
         d.set_item("target", target.into_pyarray(py))?;

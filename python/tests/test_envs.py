@@ -160,3 +160,25 @@ def test_bad_arguments_name_the_field():
         env.reset(options={"spec": {"scene": 3}})
     with pytest.raises(RuntimeError, match="no .glb"):
         aap.NavEnv(scenes=ROOT)
+
+
+def test_semantic_frames_show_the_objectnav_target_as_success_sees_it():
+    env = aap.NavEnv(scenes=VAL, task="objectnav", semantic=True, max_steps=60)
+    venv = aap.NavVectorEnv(num_envs=2, scenes=VAL, task="objectnav", semantic=True, max_steps=60)
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=3)
+    vobs, _ = venv.reset()
+    assert env.observation_space.contains(obs) and venv.observation_space.contains(vobs)
+    assert obs["semantic"].shape == (64, 64) and obs["semantic"].dtype == np.uint8
+    assert vobs["semantic"].shape == (2, 64, 64)
+    # Random actions: objects come into view (the Rust tests check the
+    # target's class against the success rule), no class beyond the 12.
+    rng, objects = np.random.default_rng(0), 0
+    for _ in range(60):
+        obs, _, term, trunc, _ = env.step(int(rng.integers(0, 15)))
+        assert obs["semantic"].max() <= len(aap.OBJECTNAV_CATEGORIES)
+        objects += int((obs["semantic"] > 0).any())
+        if term or trunc:
+            obs, _ = env.reset()
+    assert objects > 0
+    assert "semantic" not in aap.NavEnv(scenes=VAL, task="objectnav").reset(seed=3)[0]

@@ -92,6 +92,7 @@ mod tests {
     fn depth_cells_average_clamped_depth_in_logs() {
         let d = [1.0f32, 1.0, 0.0, 100.0];
         let g = depth_grid(&d, 2, 2, 1);
-        assert!((g[0] - (23.0f32 / 4.0).ln()).abs() < 1e-6);
+        // 0 (no hit) and 100 m both read as 10 m: the mean of 1, 1, 10, 10.
+        assert!((g[0] - (22.0f32 / 4.0).ln()).abs() < 1e-6);
     }
 }
