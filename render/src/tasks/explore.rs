@@ -70,14 +70,6 @@ impl Exploration {
         &self.seen_targets
     }
 
-    /// Share of the navigable cells seen so far.
-    pub fn coverage(&mut self, assets: &SceneAssets) -> f32 {
-        self.catch_up(assets);
-        let nav = assets.grid.navigable_cells();
-        let seen = nav.iter().filter(|&&k| self.explored[k as usize]).count();
-        seen as f32 / nav.len().max(1) as f32
-    }
-
     /// Where to go from `pose`, given everything observed so far.
     pub fn guide(&mut self, assets: &SceneAssets, pose: Pose) -> Guide {
         if !self.seen_targets.is_empty() {

@@ -122,17 +122,6 @@ impl Teacher {
     }
 }
 
-impl std::str::FromStr for Teacher {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Teacher, String> {
-        match s {
-            "oracle" => Ok(Teacher::Oracle),
-            "explorer" => Ok(Teacher::Explorer),
-            _ => Err(format!("unknown teacher {s:?} (oracle, explorer)")),
-        }
-    }
-}
-
 /// ObjectNav's exploring teacher: until an instance of the target has shown
 /// in a frame it walks, drift-aware, to the nearest cell not yet in view
 /// (`explore::Guide::Frontier`); once one has, it goes to a view of the
