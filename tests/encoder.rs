@@ -246,54 +246,35 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
     assert!(frames_with_targets > ended_in_view);
 
     let out = d.join("enc");
-    let run = aap(&[
-        "pretrain-encoder",
-        "--data",
-        &s(&train),
-        "--val",
-        &s(&val),
-        "--out",
-        &s(&out),
-        "--steps",
-        "2",
-        "--eval-every",
-        "2",
-        "--batch",
-        "2",
-        "--window",
-        "2",
-        "--val-batches",
-        "2",
-        "--features",
-        "16",
-        "--targets",
-        "depth,semantic",
-    ]);
+    let pretrain = |targets: &str| {
+        aap(&[
+            "pretrain-encoder",
+            "--data",
+            &s(&train),
+            "--val",
+            &s(&val),
+            "--out",
+            &s(&out),
+            "--steps",
+            "2",
+            "--eval-every",
+            "2",
+            "--batch",
+            "2",
+            "--window",
+            "2",
+            "--val-batches",
+            "2",
+            "--features",
+            "16",
+            "--targets",
+            targets,
+        ])
+    };
+    let run = pretrain("depth,semantic");
     assert!(!run.status.success(), "depth was asked for but not stored");
     assert!(String::from_utf8_lossy(&run.stderr).contains("depth"));
-    ok(&[
-        "pretrain-encoder",
-        "--data",
-        &s(&train),
-        "--val",
-        &s(&val),
-        "--out",
-        &s(&out),
-        "--steps",
-        "2",
-        "--eval-every",
-        "2",
-        "--batch",
-        "2",
-        "--window",
-        "2",
-        "--val-batches",
-        "2",
-        "--features",
-        "16",
-        "--targets",
-        "semantic",
-    ]);
+    common::assert_ok(&pretrain("semantic"));
     let card = common::json(&out.join("encoder.json"));
     let scores = card["val_scores"].as_array().unwrap();
     assert_eq!(scores.len(), 1);

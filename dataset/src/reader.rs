@@ -421,22 +421,34 @@ pub fn decode_rgb(frames: &FrameSpec, bytes: &[u8]) -> Result<Vec<u8>> {
     Ok(out)
 }
 
-/// Decodes a semantic frame: an 8-bit grayscale PNG of the frame size,
-/// per pixel 1 + an ObjectNav category index, 0 elsewhere.
-pub fn decode_semantic(frames: &FrameSpec, bytes: &[u8]) -> Result<Vec<u8>> {
+/// The samples of a grayscale PNG frame of the frame size in `color`
+/// (bytes as `image` hands them over); errors name the column `what`.
+fn decode_gray(
+    frames: &FrameSpec,
+    bytes: &[u8],
+    what: &str,
+    color: image::ColorType,
+) -> Result<Vec<u8>> {
     let (w, h) = (frames.width, frames.height);
     let dec = image::codecs::png::PngDecoder::new(std::io::Cursor::new(bytes))
-        .context("semantic frame is not a PNG")?;
+        .with_context(|| format!("{what} is not a PNG"))?;
     let (gw, gh) = dec.dimensions();
-    if (gw, gh) != (w, h) || dec.color_type() != image::ColorType::L8 {
+    if (gw, gh) != (w, h) || dec.color_type() != color {
         bail!(
-            "semantic PNG is {gw}x{gh} {:?}, expected {w}x{h} L8",
+            "{what} PNG is {gw}x{gh} {:?}, expected {w}x{h} {color:?}",
             dec.color_type()
         );
     }
-    let mut buf = vec![0u8; w as usize * h as usize];
+    let mut buf = vec![0u8; (w * h) as usize * color.bytes_per_pixel() as usize];
     dec.read_image(&mut buf)
-        .context("semantic PNG does not decode")?;
+        .with_context(|| format!("{what} PNG does not decode"))?;
+    Ok(buf)
+}
+
+/// Decodes a semantic frame: an 8-bit grayscale PNG of the frame size,
+/// per pixel 1 + an ObjectNav category index, 0 elsewhere.
+pub fn decode_semantic(frames: &FrameSpec, bytes: &[u8]) -> Result<Vec<u8>> {
+    let buf = decode_gray(frames, bytes, "semantic", image::ColorType::L8)?;
     let classes = render::tasks::OBJECTNAV_CATEGORIES.len() as u8;
     if let Some(c) = buf.iter().find(|&&c| c > classes) {
         bail!("semantic class {c} is above the {classes} ObjectNav categories");
@@ -446,19 +458,7 @@ pub fn decode_semantic(frames: &FrameSpec, bytes: &[u8]) -> Result<Vec<u8>> {
 
 /// Decodes a depth frame: a 16-bit grayscale PNG of the frame size, in millimetres.
 pub fn decode_depth(frames: &FrameSpec, bytes: &[u8]) -> Result<Vec<u16>> {
-    let (w, h) = (frames.width, frames.height);
-    let dec = image::codecs::png::PngDecoder::new(std::io::Cursor::new(bytes))
-        .context("depth is not a PNG")?;
-    let (gw, gh) = dec.dimensions();
-    if (gw, gh) != (w, h) || dec.color_type() != image::ColorType::L16 {
-        bail!(
-            "depth PNG is {gw}x{gh} {:?}, expected {w}x{h} L16",
-            dec.color_type()
-        );
-    }
-    let mut buf = vec![0u8; w as usize * h as usize * 2];
-    dec.read_image(&mut buf)
-        .context("depth PNG does not decode")?;
+    let buf = decode_gray(frames, bytes, "depth", image::ColorType::L16)?;
     // `image` hands 16-bit samples over in native byte order.
     Ok(buf
         .chunks_exact(2)

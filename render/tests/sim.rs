@@ -409,12 +409,7 @@ fn objectnav_success_needs_visibility_and_distance() {
 #[test]
 fn objectnav_oracle_finds_a_view_under_unseen_drift() {
     use render::sim::COUNTER_CLOCKWISE_ROTATIONS;
-    let cam = Camera {
-        pitch: Camera::default_pitch(TaskKind::ObjectNav),
-        ..Camera::with_size(64, 64)
-    };
-    let gpu = Arc::new(Gpu::new().unwrap());
-    let mut env = NavEnv::new(gpu, TaskConfig::default(), cam, false).unwrap();
+    let mut env = objectnav_env();
     for name in ["train/house_1_000.glb", "train/house_1_005.glb"] {
         let a = assets(name);
         for drift in [
