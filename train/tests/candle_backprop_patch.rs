@@ -1,0 +1,186 @@
+//! The patched backward pass of candle-core (vendor/candle-core/PATCH.md):
+//! each op whose gradient now goes through `GradStore::accumulate` (the first
+//! contribution stored as it is, later ones added) is checked against central
+//! finite differences in f64. Every case uses its input twice, through two
+//! separate nodes, so both branches of `accumulate` run: the first
+//! contribution (nothing stored yet) and the sum.
+//!
+//! Not here: `scatter` and `scatter_add`, whose upstream backward passes give
+//! each other's gradient to `init` (PATCH.md lists it for upstream; the
+//! project uses neither). `max_pool2d` is checked at the scale upstream's
+//! backward has (a quarter of the true gradient for 2×2 windows, also listed).
+
+use candle_core::{DType, Device, Result, Tensor, Var, D};
+
+/// Deterministic inputs away from the kinks of abs/relu/max and from zero.
+fn input(n: usize, positive: bool) -> Vec<f64> {
+    (0..n)
+        .map(|i| {
+            let v = 0.35 + 0.137 * ((i * 7 + 3) % 11) as f64 + 0.011 * i as f64;
+            if positive || i % 3 != 1 {
+                v
+            } else {
+                -v
+            }
+        })
+        .collect()
+}
+
+/// loss(x) = Σ w ⊙ f(x) + ½ Σ f(x), with f run twice (two graph nodes).
+fn loss(x: &Tensor, f: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Tensor> {
+    let a = f(x)?;
+    let n = a.elem_count();
+    let w: Vec<f64> = (0..n).map(|i| 0.5 + 0.25 * (i % 5) as f64).collect();
+    let w = Tensor::from_vec(w, a.shape(), x.device())?;
+    (a.mul(&w)?.sum_all()? + (f(x)?.sum_all()? * 0.5)?)?.to_dtype(DType::F64)
+}
+
+/// The backward pass against `scale` × central differences, element by element.
+fn check(
+    dims: &[usize],
+    positive: bool,
+    tol: f64,
+    scale: f64,
+    f: impl Fn(&Tensor) -> Result<Tensor>,
+) {
+    let n = dims.iter().product();
+    let x = Var::from_vec(input(n, positive), dims, &Device::Cpu).unwrap();
+    let grads = loss(x.as_tensor(), &f).unwrap().backward().unwrap();
+    let g = grads.get(x.as_tensor()).expect("no gradient");
+    assert_eq!(g.dims(), dims, "gradient shape");
+    let analytic = g.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+    let base = input(n, positive);
+    let eps = if tol > 1e-5 { 1e-3 } else { 1e-6 };
+    let at = |p: Vec<f64>| {
+        let t = Tensor::from_vec(p, dims, &Device::Cpu).unwrap();
+        loss(&t, &f).unwrap().to_scalar::<f64>().unwrap()
+    };
+    for i in 0..n {
+        let (mut p, mut m) = (base.clone(), base.clone());
+        p[i] += eps;
+        m[i] -= eps;
+        let num = scale * (at(p) - at(m)) / (2.0 * eps);
+        let err = (analytic[i] - num).abs() / (1.0 + num.abs());
+        assert!(err < tol, "element {i}: backward {} vs {num}", analytic[i]);
+    }
+}
+
+/// The first `k` elements of a flat input as `shape`, then the next `m` as `shape2`:
+/// ops with two differentiable inputs take both from the one variable.
+fn split(x: &Tensor, s1: &[usize], s2: &[usize]) -> Result<(Tensor, Tensor)> {
+    let (k, m) = (s1.iter().product(), s2.iter().product());
+    let flat = x.flatten_all()?;
+    Ok((
+        flat.narrow(0, 0, k)?.reshape(s1)?,
+        flat.narrow(0, k, m)?.reshape(s2)?,
+    ))
+}
+
+macro_rules! cases {
+    ($($name:ident: $dims:expr, $positive:expr, $f:expr;)*) => {$(
+        #[test]
+        fn $name() {
+            check(&$dims, $positive, 1e-6, 1.0, $f);
+        }
+    )*};
+}
+
+cases! {
+    add: [2, 3], false, |x| x + x.sin()?;
+    add_to_itself: [2, 3], false, |x| x + x;
+    sub: [2, 3], false, |x| x.sqr()? - x;
+    mul: [2, 3], false, |x| x * x.cos()?;
+    div: [2, 3], false, |x| x.sin()? / (x.sqr()? + 2.0)?;
+    maximum: [2, 3], false, |x| x.maximum(&x.neg()?.affine(0.5, 0.1)?);
+    minimum: [2, 3], false, |x| x.minimum(&x.neg()?.affine(0.5, 0.1)?);
+    where_cond: [2, 3], false, |x| x.ge(0.0)?.where_cond(&x.sqr()?, &x.neg()?);
+    conv1d: [12], false, |x| {
+        let (a, k) = split(x, &[1, 2, 3], &[1, 2, 3])?;
+        a.conv1d(&k, 1, 1, 1, 1)
+    };
+    conv2d: [26], false, |x| {
+        let (a, k) = split(x, &[1, 2, 3, 3], &[1, 2, 2, 2])?;
+        a.conv2d(&k, 0, 1, 1, 1)
+    };
+    conv_transpose2d: [13], false, |x| {
+        let (a, k) = split(x, &[1, 1, 3, 3], &[1, 1, 2, 2])?;
+        a.conv_transpose2d(&k, 0, 0, 1, 1)
+    };
+    avg_pool2d: [1, 1, 4, 4], false, |x| x.avg_pool2d(2);
+    index_add: [9], false, |x| {
+        let (init, src) = split(x, &[3, 2], &[3, 1])?;
+        let ids = Tensor::new(&[1u32], x.device())?;
+        init.index_add(&ids, &src, 1)
+    };
+    matmul: [3, 4], false, |x| x.matmul(&x.t()?);
+    cat: [2, 3], false, |x| Tensor::cat(&[x, &x.sqr()?], 1);
+    broadcast: [1, 3], false, |x| x.broadcast_as((2, 3))?.sqr();
+    sum_keepdim: [2, 3], false, |x| x.sqr()?.sum_keepdim(1);
+    max_keepdim: [2, 3], false, |x| x.max_keepdim(1);
+    min_keepdim: [2, 3], false, |x| x.min_keepdim(0);
+    copy: [2, 3], false, |x| x.copy()?.sqr();
+    affine: [2, 3], false, |x| x.affine(1.5, -0.5);
+    log: [2, 3], true, |x| x.log();
+    sin: [2, 3], false, |x| x.sin();
+    cos: [2, 3], false, |x| x.cos();
+    tanh: [2, 3], false, |x| x.tanh();
+    abs: [2, 3], false, |x| x.abs();
+    exp: [2, 3], false, |x| x.exp();
+    neg: [2, 3], false, |x| x.neg()?.sqr();
+    recip: [2, 3], true, |x| x.recip();
+    sqr: [2, 3], false, |x| x.sqr();
+    sqrt: [2, 3], true, |x| x.sqrt();
+    narrow: [2, 4], false, |x| x.narrow(1, 1, 2)?.sqr();
+    reshape: [2, 3], false, |x| x.reshape((3, 2))?.sqr();
+    gelu: [2, 3], false, |x| x.gelu();
+    erf: [2, 3], false, |x| x.erf();
+    gelu_erf: [2, 3], false, |x| x.gelu_erf();
+    relu: [2, 3], false, |x| x.relu();
+    silu: [2, 3], false, |x| x.silu();
+    elu: [2, 3], false, |x| x.elu(0.7);
+    powf: [2, 3], true, |x| x.powf(1.7);
+    transpose: [2, 3], false, |x| x.t()?.sqr();
+    permute: [2, 3, 2], false, |x| x.permute((2, 0, 1))?.sqr();
+    custom_op1_sigmoid: [2, 3], false, |x| candle_nn::ops::sigmoid(x);
+    custom_op2_add_bias: [9], false, |x| {
+        let (a, b) = split(x, &[2, 3], &[3])?;
+        train::nn::ops::add_bias(&a, &b)
+    };
+    custom_op3_layer_norm: [14], false, |x| {
+        let (a, wb) = split(x, &[2, 4], &[6])?;
+        let (w, b) = (wb.narrow(0, 0, 3)?, wb.narrow(0, 3, 3)?);
+        let a = a.narrow(1, 0, 3)?.contiguous()?;
+        train::nn::ops::layer_norm(&a, &w, &b, 1e-5)?.sqr()
+    };
+}
+
+/// The bf16/f32 round trip loses precision, so its differences are coarser.
+#[test]
+fn to_dtype() {
+    check(&[2, 3], false, 1e-4, 1.0, |x| {
+        x.to_dtype(DType::F32)?.sqr()?.to_dtype(DType::F64)
+    });
+}
+
+/// Upstream's max-pool backward multiplies the upsampled gradient by the
+/// share of maxima in the window instead of dividing by their count.
+#[test]
+fn max_pool2d_keeps_upstreams_scale() {
+    check(&[1, 1, 4, 4], false, 1e-6, 0.25, |x| x.max_pool2d(2));
+}
+
+/// A gradient that arrives as a strided view (transpose, narrow, broadcast) is
+/// stored contiguous, as the zeroed sum was: downstream ops see the layout they saw.
+#[test]
+fn first_contributions_are_stored_contiguous() -> Result<()> {
+    let x = Var::from_vec(input(6, false), (2, 3), &Device::Cpu)?;
+    for y in [
+        x.as_tensor().t()?.sqr()?.sum_all()?,
+        x.as_tensor().narrow(1, 0, 2)?.sum_all()?,
+        x.as_tensor().sum_keepdim(D::Minus1)?.sum_all()?,
+    ] {
+        let grads = y.backward()?;
+        assert!(grads.get(x.as_tensor()).unwrap().is_contiguous());
+    }
+    Ok(())
+}
