@@ -141,7 +141,7 @@ cases! {
     powf: [2, 3], true, |x| x.powf(1.7);
     transpose: [2, 3], false, |x| x.t()?.sqr();
     permute: [2, 3, 2], false, |x| x.permute((2, 0, 1))?.sqr();
-    custom_op1_sigmoid: [2, 3], false, |x| candle_nn::ops::sigmoid(x);
+    custom_op1_sigmoid: [2, 3], false, candle_nn::ops::sigmoid;
     custom_op2_add_bias: [9], false, |x| {
         let (a, b) = split(x, &[2, 3], &[3])?;
         train::nn::ops::add_bias(&a, &b)
