@@ -2,8 +2,8 @@
 # The training update side by side with PyTorch on this machine, alternated:
 #   bench/torch/side_by_side.sh AAP_BIN PYTHON OUT.jsonl [ROUNDS]
 # Each round runs, at 1 thread and then at 2, the PyTorch mirror
-# (bench_torch_aap.py: AAP and EmbCLIP, learned and frozen CNN) and
-# `aap bench train --case visual` (the same four rows); one JSON line per run.
+# (bench_torch_aap.py: AAP and EmbCLIP, visual with a learned and a frozen CNN,
+# and particle) and `aap bench train` (the same six rows); one JSON line per run.
 # `summarize.py OUT.jsonl` prints the medians and the ratios.
 set -e
 BIN=$1; PY=$2; OUT=$3; ROUNDS=${4:-3}
@@ -11,13 +11,12 @@ HERE=$(cd "$(dirname "$0")" && pwd)
 for r in $(seq "$ROUNDS"); do
   for th in 1 2; do
     for m in aap embclip; do
-      for fr in "" --frozen; do
-        "$PY" "$HERE/bench_torch_aap.py" --model $m --threads $th --secs 4 $fr |
+      for case in "" --frozen "--case particle"; do
+        "$PY" "$HERE/bench_torch_aap.py" --model $m --threads $th --secs 4 $case |
           sed "s/^/{\"who\":\"torch\",\"round\":$r,\"row\":/;s/\$/}/" >> "$OUT"
       done
     done
-    CANDLE_NUM_THREADS=$th RAYON_NUM_THREADS=$th "$BIN" bench train --case visual \
-      --models aap --seconds 4 --json |
+    CANDLE_NUM_THREADS=$th RAYON_NUM_THREADS=$th "$BIN" bench train --models aap --seconds 4 --json |
       "$PY" -c "import json,sys; print(json.dumps(json.load(sys.stdin)))" |
       sed "s/^/{\"who\":\"candle\",\"round\":$r,\"threads\":$th,\"row\":/;s/\$/}/" >> "$OUT"
   done

@@ -6,7 +6,8 @@ for line in open(sys.argv[1]):
     j = json.loads(line)
     if j["who"] == "torch":
         r = j["row"]
-        case = "visual-64x64-frozen" if r.get("frozen") else "visual-64x64"
+        case = ("particle" if r.get("case") == "particle"
+                else "visual-64x64-frozen" if r.get("frozen") else "visual-64x64")
         runs[(case, r["model"], r["threads"], "torch")].append(r["samples_per_second"])
     else:
         for r in j["row"]["rows"]:
