@@ -50,6 +50,7 @@ fn check(
     assert_eq!(g.dims(), dims, "gradient shape");
     let analytic = g.flatten_all().unwrap().to_vec1::<f64>().unwrap();
     let base = input(n, positive);
+    // A coarse tolerance is for inputs rounded to f32: steps above the rounding.
     let eps = if tol > 1e-5 { 1e-3 } else { 1e-6 };
     let at = |p: Vec<f64>| {
         let t = Tensor::from_vec(p, dims, &Device::Cpu).unwrap();
@@ -65,8 +66,8 @@ fn check(
     }
 }
 
-/// The first `k` elements of a flat input as `shape`, then the next `m` as `shape2`:
-/// ops with two differentiable inputs take both from the one variable.
+/// A flat input's first elements as shape `s1` and the next as `s2`: ops
+/// with two differentiable inputs take both from the one variable.
 fn split(x: &Tensor, s1: &[usize], s2: &[usize]) -> Result<(Tensor, Tensor)> {
     let (k, m) = (s1.iter().product(), s2.iter().product());
     let flat = x.flatten_all()?;
@@ -154,7 +155,7 @@ cases! {
     };
 }
 
-/// The bf16/f32 round trip loses precision, so its differences are coarser.
+/// The f32 round trip loses precision: coarser differences and tolerance.
 #[test]
 fn to_dtype() {
     check(&[2, 3], false, 1e-4, 1.0, |x| {
