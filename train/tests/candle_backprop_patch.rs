@@ -44,12 +44,12 @@ fn check(
     f: impl Fn(&Tensor) -> Result<Tensor>,
 ) {
     let n = dims.iter().product();
-    let x = Var::from_vec(input(n, positive), dims, &Device::Cpu).unwrap();
+    let base = input(n, positive);
+    let x = Var::from_vec(base.clone(), dims, &Device::Cpu).unwrap();
     let grads = loss(x.as_tensor(), &f).unwrap().backward().unwrap();
     let g = grads.get(x.as_tensor()).expect("no gradient");
     assert_eq!(g.dims(), dims, "gradient shape");
     let analytic = g.flatten_all().unwrap().to_vec1::<f64>().unwrap();
-    let base = input(n, positive);
     // A coarse tolerance is for inputs rounded to f32: steps above the rounding.
     let eps = if tol > 1e-5 { 1e-3 } else { 1e-6 };
     let at = |p: Vec<f64>| {
