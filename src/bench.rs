@@ -63,6 +63,10 @@ pub enum BenchCmd {
         /// Seconds measured per row (after one warm-up update).
         #[arg(value_parser = crate::finite_f64, long, default_value_t = 3.0)]
         seconds: f64,
+        /// Split each update's envs into this many shards, each replayed and
+        /// differentiated on its own thread (`ppo.shards` of a training config).
+        #[arg(long, default_value_t = 1)]
+        shards: usize,
         #[arg(long)]
         json: bool,
     },
@@ -169,17 +173,22 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             baseline,
             case,
             seconds,
+            shards,
             json,
             compute,
         } => {
             compute.apply()?;
-            let r = train::bench::bench_train(&models, &baseline, seconds, case.as_deref())?;
+            if shards == 0 {
+                anyhow::bail!("--shards must be at least 1");
+            }
+            let r =
+                train::bench::bench_train(&models, &baseline, seconds, case.as_deref(), shards)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!(
-                    "training update, {} threads, baseline {}",
-                    r.threads, r.baseline
+                    "training update, {} threads, {} shard(s), baseline {}",
+                    r.threads, r.shards, r.baseline
                 );
                 println!(
                     "  {:<20} {:<17} {:>4} {:>3} {:>7} {:>8} {:>10} {:>8}",

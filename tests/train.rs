@@ -106,9 +106,48 @@ fn killed_particle_run_resumes_to_identical_weights_and_metrics() {
     kill_and_resume_matches(
         "model = \"aap\"\nseed = 3\ntotal_steps = 768\ncheckpoint_every = 1\n\
          [env]\nfamily = \"particle\"\ntask = \"object_push\"\n\
-         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 2\nminibatches = 2\nlr = 1e-3\n\
+         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 2\nminibatches = 2\nlr = 1e-3\nshards = 2\n\
          [model_config]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\n",
         12,
+    );
+}
+
+/// `ppo.shards` replays the shards of a minibatch on rayon's threads; the
+/// shard count, not the thread count, decides the result, and it is not the
+/// unsharded run's (float sums in another order).
+#[test]
+fn a_sharded_run_gives_the_same_bits_on_one_thread_and_on_two() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "model = \"aap\"\nseed = 2\ntotal_steps = 192\n\
+         [env]\nfamily = \"particle\"\ntask = \"object_push\"\n\
+         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 2\nlr = 1e-3\n\
+         [model_config]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\n",
+    )
+    .unwrap();
+    let run = |threads: &str, shards: &str| {
+        let out = dir.path().join(format!("t{threads}_s{shards}"));
+        let o = aap()
+            .args(["train", "--config", cfg.to_str().unwrap(), "--out"])
+            .arg(&out)
+            .args(["--set", &format!("ppo.shards={shards}")])
+            .env("RAYON_NUM_THREADS", threads)
+            .env("CANDLE_NUM_THREADS", threads)
+            .output()
+            .unwrap();
+        assert_ok(&o);
+        let weights = std::fs::read(out.join("checkpoint/model.safetensors")).unwrap();
+        (metrics(&out), weights)
+    };
+    let (one, two) = (run("1", "2"), run("2", "2"));
+    assert_eq!(one.0, two.0, "metrics differ between 1 and 2 threads");
+    assert!(one.1 == two.1, "weights differ between 1 and 2 threads");
+    let unsharded = run("2", "1");
+    assert!(
+        unsharded.1 != two.1,
+        "the shards changed nothing: was the config read?"
     );
 }
 
@@ -375,6 +414,7 @@ fn bad_training_configs_are_refused_by_field() {
         ("model = \"nope\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n", "model \"nope\""),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nnum_envs = 6\nminibatches = 4\n", "ppo.minibatches"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nlr = -1.0\n", "ppo.lr"),
+        ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nshards = 0\n", "ppo.shards"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[model_config]\nbeleif = 3\n", "model_config.beleif"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nnum_env = 3\n", "num_env"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nimitation_coef = -1.0\n", "ppo.imitation_coef"),

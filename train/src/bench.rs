@@ -37,6 +37,8 @@ pub struct TrainBenchRow {
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainBenchReport {
     pub threads: usize,
+    /// Shards per update (`ppo::shards`; 1: unsharded).
+    pub shards: usize,
     pub baseline: String,
     pub rows: Vec<TrainBenchRow>,
 }
@@ -135,14 +137,16 @@ fn data(cfg: &ModelConfig, t: usize, b: usize) -> Result<Data> {
     })
 }
 
-/// Runs updates of `model` for about `seconds` after one warm-up update;
-/// returns (updates, seconds per update).
+/// Runs updates of `model` for about `seconds` after one warm-up update,
+/// its `b` envs split into `shards` (`ppo::shards`; 1: the unsharded
+/// update); returns (updates, seconds per update).
 pub fn time_updates(
     model: &str,
     cfg: &ModelConfig,
     t: usize,
     b: usize,
     seconds: f64,
+    shards: usize,
 ) -> Result<(usize, f64)> {
     let d = data(cfg, t, b)?;
     let (varmap, vb) = seeded_var_builder(0, &crate::device::current());
@@ -153,8 +157,7 @@ pub fn time_updates(
     let input = policy.preprocess(&d.input)?;
     let init = policy.initial_state(b)?;
     let mut update = || -> Result<()> {
-        let total = update_loss(policy.as_ref(), &d, &input, &init, t, b)?;
-        let mut grads = total.backward()?;
+        let mut grads = update_gradients(policy.as_ref(), &d, &input, &init, t, b, shards, &vars)?;
         clip_grad_norm(&mut grads, &vars, 0.5)?;
         opt.step(&grads)?;
         Ok(())
@@ -169,6 +172,81 @@ pub fn time_updates(
     Ok((n, t0.elapsed().as_secs_f64() / n as f64))
 }
 
+/// The gradients of one update on `d` with its `b` envs in `shards`
+/// shards, as the trainer's `ppo::loss::minibatch_gradients`.
+#[allow(clippy::too_many_arguments)] // one update's inputs
+fn update_gradients(
+    policy: &dyn crate::policy::Policy,
+    d: &Data,
+    input: &Tensor,
+    init: &crate::policy::RecState,
+    t: usize,
+    b: usize,
+    shards: usize,
+    vars: &[candle_core::Var],
+) -> Result<candle_core::backprop::GradStore> {
+    if shards <= 1 {
+        return Ok(update_loss(policy, d, input, init, t, b)?.backward()?);
+    }
+    let all: Vec<usize> = (0..b).collect();
+    let parts = crate::ppo::shards::split(&all, shards, t, b);
+    let rows = crate::ppo::shards::rows(&parts);
+    let dev = input.device();
+    let rows_t = Tensor::from_slice(&rows, rows.len(), dev)?;
+    let (_, grads) = crate::ppo::shards::backward(
+        &parts,
+        vars,
+        |s| {
+            let r = Tensor::from_slice(&s.rows, s.rows.len(), dev)?;
+            let e = Tensor::from_vec(
+                s.envs.iter().map(|&e| e as u32).collect(),
+                s.envs.len(),
+                dev,
+            )?;
+            let by_step = |x: &Tensor| {
+                x.flatten_all()?
+                    .index_select(&r, 0)?
+                    .reshape((t, s.envs.len()))
+            };
+            let (input, drift, odometry) = (
+                input.index_select(&r, 0)?,
+                d.drift.index_select(&r, 0)?,
+                d.odometry.index_select(&r, 0)?,
+            );
+            let goal = d.goal.as_ref().map(|g| g.index_select(&r, 0)).transpose()?;
+            let (actions, starts) = (by_step(&d.actions)?, by_step(&d.starts)?);
+            let seq = Sequence {
+                obs: Obs {
+                    input: &input,
+                    goal: goal.as_ref(),
+                    drift: Some(&drift),
+                    odometry: Some(&odometry),
+                },
+                actions: &actions,
+                starts: &starts,
+                t,
+                b: s.envs.len(),
+            };
+            Ok(policy.evaluate_sequence(&seq, &init.index_select(&e)?)?)
+        },
+        |out| {
+            let pick = |x: &Tensor| x.index_select(&rows_t, 0);
+            let total = loss_of(
+                out,
+                &pick(&d.actions.flatten_all()?)?,
+                &pick(&d.old_logp)?,
+                &pick(&d.old_values)?,
+                &pick(&d.advantages)?,
+                &pick(&d.returns)?,
+                &pick(&d.targets)?,
+                &pick(&d.target_mask)?,
+            )?;
+            Ok((total, ()))
+        },
+    )?;
+    Ok(grads)
+}
+
 /// The whole PPO + forward loss of one update on `d` (`input` as the
 /// rollout keeps it, after `preprocess`).
 fn update_loss(
@@ -179,7 +257,6 @@ fn update_loss(
     t: usize,
     b: usize,
 ) -> Result<Tensor> {
-    let flat_actions = d.actions.flatten_all()?;
     let seq = Sequence {
         obs: Obs {
             input,
@@ -193,21 +270,45 @@ fn update_loss(
         b,
     };
     let out = policy.evaluate_sequence(&seq, init)?;
+    loss_of(
+        &out,
+        &d.actions.flatten_all()?,
+        &d.old_logp,
+        &d.old_values,
+        &d.advantages,
+        &d.returns,
+        &d.targets,
+        &d.target_mask,
+    )
+}
+
+/// The PPO loss (+ the forward loss) of `out` against per-row constants.
+#[allow(clippy::too_many_arguments)] // the loss's inputs
+fn loss_of(
+    out: &crate::policy::SequenceOutput,
+    actions: &Tensor,
+    old_logp: &Tensor,
+    old_values: &Tensor,
+    advantages: &Tensor,
+    returns: &Tensor,
+    targets: &Tensor,
+    target_mask: &Tensor,
+) -> Result<Tensor> {
     let l = ppo_loss(
         &PpoBatch {
             logits: &out.logits,
             values: &out.value,
-            actions: &flat_actions,
-            old_logp: &d.old_logp,
-            old_values: &d.old_values,
-            advantages: &d.advantages,
-            returns: &d.returns,
+            actions,
+            old_logp,
+            old_values,
+            advantages,
+            returns,
         },
         0.2,
     )?;
     let mut total = ((&l.policy + (&l.value * 0.5)?)? - (&l.entropy * 0.01)?)?;
     if let Some(pred) = &out.forward {
-        let f = models::heads::forward_loss(pred, &flat_actions, &d.targets, &d.target_mask)?;
+        let f = models::heads::forward_loss(pred, actions, targets, target_mask)?;
         total = (total + f)?;
     }
     Ok(total)
@@ -220,6 +321,7 @@ pub fn bench_train(
     baseline: &str,
     seconds: f64,
     only: Option<&str>,
+    shards: usize,
 ) -> Result<TrainBenchReport> {
     let mut rows = Vec::new();
     for (case, cfg, t, b) in cases() {
@@ -230,7 +332,7 @@ pub fn bench_train(
         names.extend(models_.iter().filter(|m| *m != baseline).cloned());
         let mut base = None;
         for m in names {
-            let (updates, spu) = time_updates(&m, &cfg, t, b, seconds)?;
+            let (updates, spu) = time_updates(&m, &cfg, t, b, seconds, shards)?;
             let sps = (t * b) as f64 / spu;
             let base_sps = *base.get_or_insert(sps);
             rows.push(TrainBenchRow {
@@ -247,6 +349,7 @@ pub fn bench_train(
     }
     Ok(TrainBenchReport {
         threads: candle_core::utils::get_num_threads(),
+        shards,
         baseline: baseline.to_string(),
         rows,
     })
@@ -307,10 +410,10 @@ mod tests {
     #[test]
     fn every_model_runs_a_timed_update() -> Result<()> {
         for m in models::MODEL_NAMES {
-            let (n, spu) = time_updates(m, &ModelConfig::tiny(36, 36), 3, 2, 0.0)?;
+            let (n, spu) = time_updates(m, &ModelConfig::tiny(36, 36), 3, 2, 0.0, 2)?;
             assert_eq!(n, 2);
             assert!(spu > 0.0 && spu.is_finite());
-            let (n, _) = time_updates(m, &ModelConfig::particle(6), 3, 2, 0.0)?;
+            let (n, _) = time_updates(m, &ModelConfig::particle(6), 3, 2, 0.0, 1)?;
             assert_eq!(n, 2);
         }
         Ok(())

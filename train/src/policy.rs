@@ -62,6 +62,18 @@ impl RecState {
 
     /// The same state with every tensor cut from the autograd graph (the
     /// start of a rollout is a constant for the update).
+    /// The state of the envs `envs` (`[k]` u32 indices), in that order.
+    pub fn index_select(&self, envs: &Tensor) -> Result<RecState> {
+        Ok(RecState {
+            belief: self.belief.index_select(envs, 0)?,
+            memory: self.memory.index_select(envs, 0)?,
+            prev_feature: self.prev_feature.index_select(envs, 0)?,
+            prev_goal: self.prev_goal.index_select(envs, 0)?,
+            prev_action: self.prev_action.index_select(envs, 0)?,
+            valid: self.valid.index_select(envs, 0)?,
+        })
+    }
+
     pub fn detach(&self) -> RecState {
         RecState {
             belief: self.belief.detach(),
@@ -135,7 +147,9 @@ pub struct PolicyOutput {
     pub forward: Option<Tensor>,
 }
 
-pub trait Policy {
+/// `Send + Sync`: the update replays shards of a minibatch on several
+/// threads at once (`ppo::shards`).
+pub trait Policy: Send + Sync {
     fn initial_state(&self, batch: usize) -> Result<RecState>;
     /// The env's inputs (`[B, 3, H, W]` frames or state vectors) → what
     /// `step` and `evaluate_sequence` take as `Obs::input`: the same, or,

@@ -53,6 +53,14 @@ pub struct PpoConfig {
     /// Navigation: whose action a* is, `"oracle"` (privileged, the default)
     /// or `"explorer"` (ObjectNav: acts only on what has been in view).
     pub teacher: Teacher,
+    /// Each minibatch's envs are split into this many shards, each replayed
+    /// and differentiated on its own rayon task (`ppo::shards`), the loss
+    /// computed once over all of them: the same gradient up to the order of
+    /// float sums, about that many cores busy instead of one op at a time.
+    /// A setting rather than the thread count, so a seed gives the same run
+    /// on any machine; 1 (the default, and what a config without it means)
+    /// is the unsharded update.
+    pub shards: usize,
 }
 
 impl PpoConfig {
@@ -86,6 +94,7 @@ impl Default for PpoConfig {
             imitation_coef: 0.0,
             imitation_steps: 0,
             teacher: Teacher::Oracle,
+            shards: 1,
         }
     }
 }
@@ -226,6 +235,7 @@ impl TrainConfig {
             ("ppo.rollout", p.rollout),
             ("ppo.epochs", p.epochs),
             ("ppo.minibatches", p.minibatches),
+            ("ppo.shards", p.shards),
         ] {
             if v == 0 {
                 bail!("{name} must be at least 1");

@@ -114,6 +114,36 @@ impl MinibatchLoss {
     }
 }
 
+/// The model's outputs over the whole sequences of the envs `envs`
+/// (rows `ro.rows(envs)`, time-major).
+pub fn replay(
+    policy: &dyn crate::policy::Policy,
+    ro: &super::rollout::Rollout,
+    envs: &[usize],
+    dev: &candle_core::Device,
+) -> anyhow::Result<crate::policy::SequenceOutput> {
+    let rows = ro.rows(envs);
+    let rows_t = Tensor::from_slice(&rows, rows.len(), dev)?;
+    let envs_t = Tensor::from_vec(
+        envs.iter().map(|&e| e as u32).collect::<Vec<_>>(),
+        envs.len(),
+        dev,
+    )?;
+    let obs = ro.obs_rows(&rows_t)?;
+    let actions: Vec<u32> = rows.iter().map(|&r| ro.actions[r as usize]).collect();
+    let actions_t = Tensor::from_vec(actions, (ro.t, envs.len()), dev)?;
+    let starts: Vec<f32> = rows.iter().map(|&r| ro.starts[r as usize]).collect();
+    let starts_t = Tensor::from_vec(starts, (ro.t, envs.len()), dev)?;
+    let seq = Sequence {
+        obs: obs.as_obs(),
+        actions: &actions_t,
+        starts: &starts_t,
+        t: ro.t,
+        b: envs.len(),
+    };
+    Ok(policy.evaluate_sequence(&seq, &ro.init_for(&envs_t)?)?)
+}
+
 #[allow(clippy::too_many_arguments)] // the update's inputs, each used once
 pub fn minibatch_loss(
     policy: &dyn crate::policy::Policy,
@@ -126,33 +156,68 @@ pub fn minibatch_loss(
     k: usize,
     dev: &candle_core::Device,
 ) -> anyhow::Result<MinibatchLoss> {
+    let out = replay(policy, ro, chunk, dev)?;
     let rows = ro.rows(chunk);
+    loss_of_outputs(policy, ro, &out, &rows, adv, returns, p, imitation, k, dev)
+}
+
+/// One minibatch's loss and gradients with its envs `chunk` split into
+/// `p.shards` shards (`shards::backward`): each shard's forward and backward
+/// on its own rayon task, the loss once over all of them.
+#[allow(clippy::too_many_arguments)] // the update's inputs, each used once
+pub fn minibatch_gradients(
+    policy: &dyn crate::policy::Policy,
+    ro: &super::rollout::Rollout,
+    adv: &[f32],
+    returns: &[f32],
+    chunk: &[usize],
+    p: &super::PpoConfig,
+    imitation: f32,
+    k: usize,
+    vars: &[candle_core::Var],
+    dev: &candle_core::Device,
+) -> anyhow::Result<(MinibatchLoss, candle_core::backprop::GradStore)> {
+    if p.shards <= 1 {
+        let mb = minibatch_loss(policy, ro, adv, returns, chunk, p, imitation, k, dev)?;
+        let grads = mb.total.backward()?;
+        return Ok((mb, grads));
+    }
+    let shards = super::shards::split(chunk, p.shards, ro.t, ro.n);
+    let rows = super::shards::rows(&shards);
+    super::shards::backward(
+        &shards,
+        vars,
+        |s| replay(policy, ro, &s.envs, dev),
+        |out| {
+            let mb = loss_of_outputs(policy, ro, out, &rows, adv, returns, p, imitation, k, dev)?;
+            Ok((mb.total.clone(), mb))
+        },
+    )
+}
+
+/// The loss of `out`, the model's outputs at the rollout's `rows` (in that
+/// order), against the rollout's actions, advantages and targets there.
+#[allow(clippy::too_many_arguments)] // the update's inputs, each used once
+fn loss_of_outputs(
+    policy: &dyn crate::policy::Policy,
+    ro: &super::rollout::Rollout,
+    out: &crate::policy::SequenceOutput,
+    rows: &[u32],
+    adv: &[f32],
+    returns: &[f32],
+    p: &super::PpoConfig,
+    imitation: f32,
+    k: usize,
+    dev: &candle_core::Device,
+) -> anyhow::Result<MinibatchLoss> {
     let pick = |v: &[f32]| rows.iter().map(|&r| v[r as usize]).collect::<Vec<f32>>();
-    let rows_t = Tensor::from_slice(&rows, rows.len(), dev)?;
-    let envs_t = Tensor::from_vec(
-        chunk.iter().map(|&e| e as u32).collect::<Vec<_>>(),
-        chunk.len(),
-        dev,
-    )?;
-    let obs = ro.obs_rows(&rows_t)?;
     let m = rows.len();
-    let actions: Vec<u32> = rows.iter().map(|&r| ro.actions[r as usize]).collect();
-    let actions_t = Tensor::from_vec(actions, (ro.t, chunk.len()), dev)?;
-    let starts_t = Tensor::from_vec(pick(&ro.starts), (ro.t, chunk.len()), dev)?;
-    let seq = Sequence {
-        obs: obs.as_obs(),
-        actions: &actions_t,
-        starts: &starts_t,
-        t: ro.t,
-        b: chunk.len(),
-    };
-    let out = policy.evaluate_sequence(&seq, &ro.init_for(&envs_t)?)?;
+    let flat_actions = Tensor::from_vec(pick_u32(&ro.actions, rows), m, dev)?;
     let mb_adv = if p.normalize_advantages {
         normalize(&pick(adv))
     } else {
         pick(adv)
     };
-    let flat_actions = actions_t.flatten_all()?;
     let l = ppo_loss(
         &PpoBatch {
             logits: &out.logits,
@@ -188,7 +253,7 @@ pub fn minibatch_loss(
         let Some(expert) = &ro.expert else {
             anyhow::bail!("imitation is on but the rollout recorded no expert actions");
         };
-        let expert = Tensor::from_vec(pick_u32(expert, &rows), m, dev)?;
+        let expert = Tensor::from_vec(pick_u32(expert, rows), m, dev)?;
         let i = imitation_loss(&out.logits, &expert)?;
         total = (total + (&i * imitation as f64)?)?;
         imit = Some(i);
@@ -333,22 +398,16 @@ mod gradient_tests {
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
-    /// The whole PPO + forward loss of a real particle rollout reaches every
-    /// parameter of every model (candle drops gradients silently otherwise).
-    #[test]
-    fn every_parameter_of_every_model_gets_a_ppo_gradient() {
-        let dev = Device::Cpu;
-        let env = EnvSection::Particle {
-            task: render::envs::particle::ParticleTask::ObjectPush,
-            config: Default::default(),
-            drift_deg: (-90.0, 90.0),
-        };
-        let p = crate::ppo::PpoConfig {
-            num_envs: 3,
-            rollout: 6,
-            ..Default::default()
-        };
-        let cfg = crate::models::ModelConfig {
+    struct Setup {
+        varmap: candle_nn::VarMap,
+        policy: Box<dyn crate::policy::Policy>,
+        ro: crate::ppo::rollout::Rollout,
+        adv: Vec<f32>,
+        ret: Vec<f32>,
+    }
+
+    fn small_config() -> crate::models::ModelConfig {
+        crate::models::ModelConfig {
             belief: 16,
             impact: 16,
             state_change: 16,
@@ -359,42 +418,79 @@ mod gradient_tests {
             // Meta-RL's inner step fires inside the rollouts.
             meta_every: 3,
             ..crate::models::ModelConfig::particle(10)
+        }
+    }
+
+    /// `name` with fresh weights and the second of two particle ObjectPush
+    /// rollouts of `envs` envs (so it starts mid-episode), with its GAE.
+    fn setup(name: &str, cfg: &crate::models::ModelConfig, envs: usize, rollout: usize) -> Setup {
+        let dev = Device::Cpu;
+        let env = EnvSection::Particle {
+            task: render::envs::particle::ParticleTask::ObjectPush,
+            config: Default::default(),
+            drift_deg: (-90.0, 90.0),
         };
-        for name in crate::models::MODEL_NAMES {
-            let (varmap, vb) = nn::seeded_var_builder(1, &dev);
-            let policy = crate::models::build(name, vb, &cfg).unwrap();
-            let mut envs = make_envs(&env, p.num_envs, 0, None).unwrap();
-            let mut rec = policy.initial_state(3).unwrap();
-            let mut starts = vec![1.0; 3];
-            let mut rng = ChaCha8Rng::seed_from_u64(0);
-            // Two rollouts, so the second starts mid-episode.
-            let mut ro = None;
-            for _ in 0..2 {
-                ro = Some(
-                    collect(
-                        policy.as_ref(),
-                        envs.as_mut(),
-                        &cfg,
-                        p.rollout,
-                        &mut rec,
-                        &mut starts,
-                        &mut rng,
-                        None,
-                        &dev,
-                    )
-                    .unwrap(),
-                );
-            }
-            let ro = ro.unwrap();
-            let (adv, ret) = gae(
-                &ro.rewards,
-                &ro.values,
-                &ro.dones,
-                &ro.last_values,
-                3,
-                0.99,
-                0.95,
+        let (varmap, vb) = nn::seeded_var_builder(1, &dev);
+        let policy = crate::models::build(name, vb, cfg).unwrap();
+        let mut envs_ = make_envs(&env, envs, 0, None).unwrap();
+        let mut rec = policy.initial_state(envs).unwrap();
+        let mut starts = vec![1.0; envs];
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut ro = None;
+        for _ in 0..2 {
+            ro = Some(
+                collect(
+                    policy.as_ref(),
+                    envs_.as_mut(),
+                    cfg,
+                    rollout,
+                    &mut rec,
+                    &mut starts,
+                    &mut rng,
+                    None,
+                    &dev,
+                )
+                .unwrap(),
             );
+        }
+        let ro = ro.unwrap();
+        let (adv, ret) = gae(
+            &ro.rewards,
+            &ro.values,
+            &ro.dones,
+            &ro.last_values,
+            envs,
+            0.99,
+            0.95,
+        );
+        Setup {
+            varmap,
+            policy,
+            ro,
+            adv,
+            ret,
+        }
+    }
+
+    /// The whole PPO + forward loss of a real particle rollout reaches every
+    /// parameter of every model (candle drops gradients silently otherwise).
+    #[test]
+    fn every_parameter_of_every_model_gets_a_ppo_gradient() {
+        let dev = Device::Cpu;
+        let p = crate::ppo::PpoConfig {
+            num_envs: 3,
+            rollout: 6,
+            ..Default::default()
+        };
+        let cfg = small_config();
+        for name in crate::models::MODEL_NAMES {
+            let Setup {
+                varmap,
+                policy,
+                ro,
+                adv,
+                ret,
+            } = setup(name, &cfg, p.num_envs, p.rollout);
             let mb = minibatch_loss(policy.as_ref(), &ro, &adv, &ret, &[2, 0], &p, 0.0, 4, &dev)
                 .unwrap();
             let has_forward = !["embclip", "action-semantics", "rma"].contains(&name);
@@ -403,6 +499,100 @@ mod gradient_tests {
             let mut missing = nn::grads_all_nonzero(&grads, &varmap);
             missing.retain(|n| policy.trainable(n));
             assert!(missing.is_empty(), "{name}: no gradient for {missing:?}");
+        }
+    }
+
+    /// Sharded minibatches (`ppo::shards`) give every model the unsharded
+    /// loss and gradients up to float rounding, and the same bits on one
+    /// thread as on two: RMA's second stage (a loss of its own) included.
+    #[test]
+    fn sharded_gradients_match_the_unsharded_ones_on_any_thread_count() {
+        let dev = Device::Cpu;
+        let base = crate::ppo::PpoConfig {
+            num_envs: 5,
+            rollout: 6,
+            ..Default::default()
+        };
+        let chunk = [4, 0, 2, 1, 3];
+        let mut cases: Vec<(String, crate::models::ModelConfig)> = crate::models::MODEL_NAMES
+            .iter()
+            .map(|m| (m.to_string(), small_config()))
+            .collect();
+        cases.push((
+            "rma".into(),
+            crate::models::ModelConfig {
+                rma_stage: 2,
+                ..small_config()
+            },
+        ));
+        let pool = |n| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .unwrap()
+        };
+        for (name, cfg) in cases {
+            let s = setup(&name, &cfg, base.num_envs, base.rollout);
+            let vars = crate::optim::Adam::new_filtered(&s.varmap, 1e-3, |n| {
+                crate::models::trains(s.policy.as_ref(), &cfg, n)
+            })
+            .unwrap()
+            .vars();
+            let grads = |p: &crate::ppo::PpoConfig| {
+                let (mb, g) = minibatch_gradients(
+                    s.policy.as_ref(),
+                    &s.ro,
+                    &s.adv,
+                    &s.ret,
+                    &chunk,
+                    p,
+                    0.0,
+                    4,
+                    &vars,
+                    &dev,
+                )
+                .unwrap();
+                let g: Vec<Vec<f32>> = vars
+                    .iter()
+                    .map(|v| match g.get(v.as_tensor()) {
+                        Some(t) => t.flatten_all().unwrap().to_vec1().unwrap(),
+                        None => vec![],
+                    })
+                    .collect();
+                (mb.total.to_scalar::<f32>().unwrap(), g)
+            };
+            let (l1, g1) = grads(&base);
+            for shards in [2, 3] {
+                let p = crate::ppo::PpoConfig {
+                    shards,
+                    ..base.clone()
+                };
+                let (l, g) = pool(1).install(|| grads(&p));
+                let (l2, g2) = pool(2).install(|| grads(&p));
+                assert_eq!(
+                    (l, &g),
+                    (l2, &g2),
+                    "{name}, {shards} shards: 1 and 2 threads differ"
+                );
+                assert!(
+                    (l - l1).abs() <= 1e-5 * l1.abs().max(1.0),
+                    "{name}: loss {l} vs {l1}"
+                );
+                for (i, (a, b)) in g.iter().zip(&g1).enumerate() {
+                    assert_eq!(
+                        a.len(),
+                        b.len(),
+                        "{name}: var {i} has a gradient on one side only"
+                    );
+                    let scale = b.iter().fold(1e-3f32, |m, x| m.max(x.abs()));
+                    for (x, y) in a.iter().zip(b) {
+                        assert!(
+                            (x - y).abs() <= 1e-4 * scale,
+                            "{name}, {shards} shards, var {i}: {x} vs {y} (max {scale})"
+                        );
+                    }
+                }
+            }
         }
     }
 }

@@ -7,6 +7,7 @@ pub mod gae;
 pub mod log;
 pub mod loss;
 pub mod rollout;
+pub mod shards;
 
 pub use config::{EnvSection, PpoConfig, TrainConfig};
 pub mod state;

@@ -156,9 +156,7 @@ pub fn collect(
 impl Rollout {
     /// Rows `t·N + e` for the envs `envs`, time-major over the subset.
     pub fn rows(&self, envs: &[usize]) -> Vec<u32> {
-        (0..self.t)
-            .flat_map(|t| envs.iter().map(move |&e| (t * self.n + e) as u32))
-            .collect()
+        super::shards::rows_of(envs, self.t, self.n)
     }
 
     /// Input, goal, drift and odometry of `rows`.
@@ -174,14 +172,6 @@ impl Rollout {
 
     /// The initial recurrent state of the envs `envs`.
     pub fn init_for(&self, envs: &Tensor) -> Result<RecState> {
-        let s = &self.init;
-        Ok(RecState {
-            belief: s.belief.index_select(envs, 0)?,
-            memory: s.memory.index_select(envs, 0)?,
-            prev_feature: s.prev_feature.index_select(envs, 0)?,
-            prev_goal: s.prev_goal.index_select(envs, 0)?,
-            prev_action: s.prev_action.index_select(envs, 0)?,
-            valid: s.valid.index_select(envs, 0)?,
-        })
+        Ok(self.init.index_select(envs)?)
     }
 }

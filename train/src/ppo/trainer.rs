@@ -6,7 +6,7 @@ use super::envs::{make_envs, EpisodeStats};
 use super::gae::gae;
 pub use super::log::UpdateLog;
 use super::log::{Accum, MetricsFiles, WINDOW};
-use super::loss::minibatch_loss;
+use super::loss::minibatch_gradients;
 use super::rollout::collect;
 use super::state::{self, TrainState};
 use super::TrainConfig;
@@ -175,7 +175,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             let mut order: Vec<usize> = (0..n).collect();
             order.shuffle(&mut rng);
             for chunk in order.chunks(mb_envs) {
-                let mb = minibatch_loss(
+                let (mb, mut grads) = minibatch_gradients(
                     policy.as_ref(),
                     &ro,
                     &adv,
@@ -184,9 +184,9 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                     p,
                     imitation,
                     k,
+                    &vars,
                     &dev,
                 )?;
-                let mut grads = mb.total.backward()?;
                 let norm = nn::clip_grad_norm(&mut grads, &vars, p.max_grad_norm)?;
                 // A non-finite loss or gradient skips the step (and names it).
                 let values = mb.named_values(norm);
