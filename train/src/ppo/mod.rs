@@ -4,6 +4,8 @@
 pub mod config;
 pub mod envs;
 pub mod gae;
+#[cfg(test)]
+mod gradient_tests;
 pub mod log;
 pub mod loss;
 pub mod rollout;
