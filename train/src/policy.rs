@@ -132,7 +132,9 @@ pub struct SequenceOutput {
     pub value: Tensor,
     /// `[T·B, A, k]` for models with a forward head.
     pub forward: Option<Tensor>,
-    /// A model-specific loss the trainer adds (RMA stage 2's latent regression).
+    /// A model-specific loss the trainer adds (RMA stage 2's latent
+    /// regression): a mean over the sequence's rows, so that the trainer's
+    /// shards (`ppo::shards`) weigh it by their rows.
     pub extra_loss: Option<Tensor>,
 }
 

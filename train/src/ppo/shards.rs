@@ -68,6 +68,9 @@ pub fn backward<L>(
     forward: impl Fn(&Shard) -> Result<SequenceOutput> + Sync,
     loss: impl FnOnce(&SequenceOutput) -> Result<(Tensor, L)>,
 ) -> Result<(L, GradStore)> {
+    if shards.is_empty() {
+        anyhow::bail!("a minibatch needs at least one shard");
+    }
     // On one thread the tasks would only move the work off the caller's
     // thread (and its allocator heap): run them in place, to the same bits.
     let parallel =
@@ -92,28 +95,30 @@ pub fn backward<L>(
     };
     let logits = leaf(&|o| &o.logits)?;
     let value = leaf(&|o| &o.value)?;
+    // One model gives every shard the same kinds of output.
+    if outs.iter().any(|o| {
+        (o.forward.is_some(), o.extra_loss.is_some())
+            != (outs[0].forward.is_some(), outs[0].extra_loss.is_some())
+    }) {
+        anyhow::bail!("the shards of one minibatch gave different kinds of output");
+    }
     let fwd = match outs[0].forward {
-        Some(_) => Some(leaf(&|o| {
-            o.forward.as_ref().expect("every shard runs one model")
-        })?),
+        // Every shard has one (checked above).
+        Some(_) => Some(leaf(&|o| o.forward.as_ref().unwrap_or(&o.value))?),
         None => None,
     };
     let extra = match outs[0].extra_loss {
         Some(_) => {
             let mut sum = None::<Tensor>;
             for (o, w) in outs.iter().zip(&weights) {
-                let e = (o
-                    .extra_loss
-                    .as_ref()
-                    .expect("every shard runs one model")
-                    .detach()
-                    * *w)?;
+                let Some(e) = &o.extra_loss else { continue };
+                let e = (e.detach() * *w)?;
                 sum = Some(match sum {
                     Some(s) => (s + e)?,
                     None => e,
                 });
             }
-            Some(Var::from_tensor(&sum.expect("at least one shard"))?)
+            sum.map(|s| Var::from_tensor(&s)).transpose()?
         }
         None => None,
     };
