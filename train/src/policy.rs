@@ -60,8 +60,6 @@ impl RecState {
         Ok(())
     }
 
-    /// The same state with every tensor cut from the autograd graph (the
-    /// start of a rollout is a constant for the update).
     /// The state of the envs `envs` (`[k]` u32 indices), in that order.
     pub fn index_select(&self, envs: &Tensor) -> Result<RecState> {
         Ok(RecState {
@@ -74,6 +72,8 @@ impl RecState {
         })
     }
 
+    /// The same state with every tensor cut from the autograd graph (the
+    /// start of a rollout is a constant for the update).
     pub fn detach(&self) -> RecState {
         RecState {
             belief: self.belief.detach(),
