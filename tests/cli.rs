@@ -387,4 +387,15 @@ fn devices_and_kernels_are_chosen_from_the_command_line() {
         .unwrap();
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && e.contains("AAP_KERNELS"), "{e}");
+    // Shards: none is refused; two run and are reported.
+    let e = fails(&[&bench[..], &["--shards", "0"]].concat());
+    assert!(e.contains("--shards"), "{e}");
+    let out = common::command()
+        .args(bench)
+        .args(["--shards", "2", "--json"])
+        .output()
+        .unwrap();
+    common::assert_ok(&out);
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["shards"], 2, "{r}");
 }
