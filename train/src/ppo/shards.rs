@@ -89,12 +89,6 @@ pub fn backward<L>(
     let weights: Vec<f64> = (shards.iter())
         .map(|s| s.rows.len() as f64 / total_rows as f64)
         .collect();
-    let leaf = |f: &dyn Fn(&SequenceOutput) -> &Tensor| -> Result<Var> {
-        let parts: Vec<Tensor> = outs.iter().map(|o| f(o).detach()).collect();
-        Ok(Var::from_tensor(&Tensor::cat(&parts, 0)?)?)
-    };
-    let logits = leaf(&|o| &o.logits)?;
-    let value = leaf(&|o| &o.value)?;
     // One model gives every shard the same kinds of output.
     if outs.iter().any(|o| {
         (o.forward.is_some(), o.extra_loss.is_some())
@@ -102,26 +96,31 @@ pub fn backward<L>(
     }) {
         anyhow::bail!("the shards of one minibatch gave different kinds of output");
     }
-    let fwd = match outs[0].forward {
-        // Every shard has one (checked above).
-        Some(_) => Some(leaf(&|o| o.forward.as_ref().unwrap_or(&o.value))?),
-        None => None,
+    // A leaf of every shard's output, when the model gives one.
+    let leaf = |f: &dyn Fn(&SequenceOutput) -> Option<&Tensor>| -> Result<Option<Var>> {
+        let Some(parts) = outs
+            .iter()
+            .map(|o| f(o).map(Tensor::detach))
+            .collect::<Option<Vec<_>>>()
+        else {
+            return Ok(None);
+        };
+        Ok(Some(Var::from_tensor(&Tensor::cat(&parts, 0)?)?))
     };
-    let extra = match outs[0].extra_loss {
-        Some(_) => {
-            let mut sum = None::<Tensor>;
-            for (o, w) in outs.iter().zip(&weights) {
-                let Some(e) = &o.extra_loss else { continue };
-                let e = (e.detach() * *w)?;
-                sum = Some(match sum {
-                    Some(s) => (s + e)?,
-                    None => e,
-                });
-            }
-            sum.map(|s| Var::from_tensor(&s)).transpose()?
-        }
-        None => None,
-    };
+    let logits = leaf(&|o| Some(&o.logits))?.expect("every model gives logits");
+    let value = leaf(&|o| Some(&o.value))?.expect("every model gives values");
+    let fwd = leaf(&|o| o.forward.as_ref())?;
+    // The whole minibatch's extra loss: the shards' means weighted by rows.
+    let mut extra_sum = None::<Tensor>;
+    for (o, w) in outs.iter().zip(&weights) {
+        let Some(e) = &o.extra_loss else { continue };
+        let e = (e.detach() * *w)?;
+        extra_sum = Some(match extra_sum {
+            Some(s) => (s + e)?,
+            None => e,
+        });
+    }
+    let extra = extra_sum.map(|s| Var::from_tensor(&s)).transpose()?;
     let joined = SequenceOutput {
         logits: logits.as_tensor().clone(),
         value: value.as_tensor().clone(),
