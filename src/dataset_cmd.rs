@@ -4,7 +4,7 @@ use anyhow::{Context, Result};
 use clap::Subcommand;
 use dataset::config::DatasetConfig;
 use dataset::generate::{generate_with_student, merge, GenerateOptions};
-use dataset::splits::{write_splits, SplitsConfig};
+use dataset::splits::{write_splits, SceneFolders, SplitsConfig};
 use render::sim::TaskKind;
 use std::path::PathBuf;
 
@@ -61,8 +61,19 @@ pub enum DatasetCmd {
     },
     /// Write the episode-spec files of every split.
     Splits {
+        /// Holds the `train/`, `val/` and `test/` scene folders.
         #[arg(long, default_value = "assets/scenes")]
         scenes: PathBuf,
+        /// The training scenes, in place of `SCENES/train`.
+        #[arg(long)]
+        train_scenes: Option<PathBuf>,
+        /// The validation scenes, in place of `SCENES/val` (e.g. the 20 houses of
+        /// `aap scenes generate --count 20 --seed 2`).
+        #[arg(long)]
+        val_scenes: Option<PathBuf>,
+        /// The test scenes, in place of `SCENES/test`.
+        #[arg(long)]
+        test_scenes: Option<PathBuf>,
         #[arg(long)]
         out: PathBuf,
         #[arg(long, default_value = "pointnav")]
@@ -194,6 +205,9 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
         }
         DatasetCmd::Splits {
             scenes,
+            train_scenes,
+            val_scenes,
+            test_scenes,
             out,
             task,
             seed,
@@ -208,7 +222,13 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
                 val_episodes,
                 test_episodes,
             };
-            let s = write_splits(&scenes, &out, &cfg)?;
+            let under = SceneFolders::under(&scenes);
+            let folders = SceneFolders {
+                train: train_scenes.unwrap_or(under.train),
+                val: val_scenes.unwrap_or(under.val),
+                test: test_scenes.unwrap_or(under.test),
+            };
+            let s = write_splits(&folders, &out, &cfg)?;
             for split in &s.splits {
                 println!(
                     "{:<22} {:>5} episodes  {}",

@@ -291,6 +291,62 @@ fn splits_cover_the_protocol_on_disjoint_scenes() {
 }
 
 #[test]
+fn splits_take_another_val_folder_and_name_a_missing_one() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let dir = tempfile::tempdir().unwrap();
+    // Val read from the shipped test houses: its episodes name them, test's stay as they were.
+    let out = dir.path().join("splits");
+    let val = format!("{root}/assets/scenes/test");
+    run_ok(&[
+        "dataset",
+        "splits",
+        "--scenes",
+        &format!("{root}/assets/scenes"),
+        "--val-scenes",
+        &val,
+        "--out",
+        out.to_str().unwrap(),
+        "--train-episodes",
+        "2",
+        "--val-episodes",
+        "4",
+        "--test-episodes",
+        "2",
+    ]);
+    let val_file = std::fs::read_to_string(out.join("val.jsonl")).unwrap();
+    assert_eq!(val_file.lines().count(), 4);
+    assert!(
+        val_file.lines().all(|l| l.contains("/test/house_3_")),
+        "{val_file}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("splits.json")).unwrap()).unwrap();
+    assert_eq!(summary["scene_folders"]["val"], val.as_str());
+    assert!(summary["scene_folders"]["train"]
+        .as_str()
+        .unwrap()
+        .ends_with("assets/scenes/train"));
+    // A folder that is not there: refused, naming it and the set; nothing written.
+    let out2 = dir.path().join("splits2");
+    let missing = dir.path().join("no_such_houses");
+    let o = aap()
+        .args(["dataset", "splits", "--val-scenes"])
+        .arg(&missing)
+        .arg("--out")
+        .arg(&out2)
+        .current_dir(root)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("no_such_houses") && err.contains("val scene folder"),
+        "{err}"
+    );
+    assert!(!out2.exists());
+}
+
+#[test]
 fn a_folder_refuses_another_config_and_names_from_files_stay_in_their_folder() {
     let root = env!("CARGO_MANIFEST_DIR");
     let dir = tempfile::tempdir().unwrap();

@@ -84,7 +84,37 @@ pub struct SplitInfo {
 #[derive(Clone, Debug, Serialize)]
 pub struct SplitsSummary {
     pub config: SplitsConfig,
+    /// The folders each scene set was read from.
+    pub scene_folders: SceneFolders,
     pub splits: Vec<SplitInfo>,
+}
+
+/// Where the train, val and test scenes are read from. `under(root)` is the
+/// shipped layout (`root/{train,val,test}`); any folder can be replaced, e.g.
+/// val by the 20 houses of `aap scenes generate --count 20 --seed 2`.
+#[derive(Clone, Debug, Serialize)]
+pub struct SceneFolders {
+    pub train: PathBuf,
+    pub val: PathBuf,
+    pub test: PathBuf,
+}
+
+impl SceneFolders {
+    pub fn under(root: &Path) -> Self {
+        SceneFolders {
+            train: root.join("train"),
+            val: root.join("val"),
+            test: root.join("test"),
+        }
+    }
+
+    fn get(&self, set: &str) -> &Path {
+        match set {
+            "train" => &self.train,
+            "val" => &self.val,
+            _ => &self.test,
+        }
+    }
 }
 
 fn name_of(v: f32) -> String {
@@ -212,17 +242,17 @@ fn assign(spec: &mut EpisodeSpec, drift: Drift, rng: &mut impl Rng) {
     }
 }
 
-/// Writes every split under `out` from the scenes in `scenes/{train,val,test}`.
-pub fn write_splits(scenes: &Path, out: &Path, cfg: &SplitsConfig) -> Result<SplitsSummary> {
+/// Writes every split under `out` from the scenes of `scenes`.
+pub fn write_splits(
+    scenes: &SceneFolders,
+    out: &Path,
+    cfg: &SplitsConfig,
+) -> Result<SplitsSummary> {
     let task = TaskConfig::default();
-    let load = |sub: &str| -> Result<Vec<(String, Arc<SceneAssets>)>> {
-        render::scene::scene_files(&scenes.join(sub))
-            .with_context(|| {
-                format!(
-                    "{}: expected train/, val/ and test/ scene folders",
-                    scenes.display()
-                )
-            })?
+    let load = |set: &str| -> Result<Vec<(String, Arc<SceneAssets>)>> {
+        let dir = scenes.get(set);
+        render::scene::scene_files(dir)
+            .with_context(|| format!("{}: the {set} scene folder", dir.display()))?
             .into_iter()
             .map(|p| {
                 Ok((
@@ -266,6 +296,7 @@ pub fn write_splits(scenes: &Path, out: &Path, cfg: &SplitsConfig) -> Result<Spl
     }
     let summary = SplitsSummary {
         config: cfg.clone(),
+        scene_folders: scenes.clone(),
         splits,
     };
     render::atomic::write_json_atomic(&out.join("splits.json"), &summary)?;

@@ -324,7 +324,7 @@ fn eval_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
 
 fn write_splits(cfg: &QuickstartConfig, o: &QuickstartOptions, dir: &Path, n: usize) -> Result<()> {
     dataset::splits::write_splits(
-        &o.assets.join("scenes"),
+        &dataset::splits::SceneFolders::under(&o.assets.join("scenes")),
         dir,
         &dataset::splits::SplitsConfig {
             seed: cfg.seed,

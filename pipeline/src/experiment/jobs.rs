@@ -245,7 +245,7 @@ fn execute(
                 lock(&l, "the visual splits")?;
                 if !splits_dir.join("splits.json").exists() {
                     dataset::splits::write_splits(
-                        &o.assets.join("scenes"),
+                        &dataset::splits::SceneFolders::under(&o.assets.join("scenes")),
                         &splits_dir,
                         &dataset::splits::SplitsConfig {
                             test_episodes: cfg.visual_episodes,
