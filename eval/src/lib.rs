@@ -32,6 +32,7 @@ pub mod evaluate;
 pub mod examples;
 pub mod metrics;
 pub mod model_card;
+pub mod per_scene;
 pub mod plots;
 pub mod pooled;
 pub mod probe;

@@ -42,11 +42,16 @@ pub struct EpisodeRecord {
     pub disabled_uses: Option<u32>,
     /// Most uses of any single disabled action; None when none is disabled.
     pub max_disabled_uses: Option<u32>,
+    /// Navigation: the spec's scene file (absent in the particle
+    /// environment and in results written before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene: Option<String>,
 }
 
 impl EpisodeRecord {
-    /// A navigation episode's record; `has_disabled`: its spec disables actions.
-    pub fn from_nav(m: &EpisodeMetrics, has_disabled: bool) -> EpisodeRecord {
+    /// A navigation episode's record; `has_disabled`: its spec disables
+    /// actions; `scene`: its spec's scene file.
+    pub fn from_nav(m: &EpisodeMetrics, has_disabled: bool, scene: &str) -> EpisodeRecord {
         EpisodeRecord {
             id: m.id,
             success: m.success,
@@ -63,6 +68,7 @@ impl EpisodeRecord {
             collisions: Some(m.collisions),
             disabled_uses: has_disabled.then_some(m.disabled_uses),
             max_disabled_uses: has_disabled.then_some(m.max_disabled_uses),
+            scene: Some(scene.to_string()),
         }
     }
 
@@ -83,6 +89,7 @@ impl EpisodeRecord {
             collisions: None,
             disabled_uses: None,
             max_disabled_uses: None,
+            scene: None,
         }
     }
 }
@@ -342,6 +349,7 @@ mod tests {
                 collisions: 0,
             },
             true,
+            "house.glb",
         )
     }
 

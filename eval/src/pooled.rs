@@ -170,6 +170,7 @@ mod tests {
             collisions: None,
             disabled_uses: disabled.map(|d| d.0),
             max_disabled_uses: disabled.map(|d| d.1),
+            scene: None,
         }
     }
 

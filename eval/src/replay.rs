@@ -231,7 +231,8 @@ pub fn replay_nav(
                 let r = running[i].take().expect("running");
                 rngs[i] = None;
                 let spec = &specs[r.index];
-                records[r.index] = Some(EpisodeRecord::from_nav(m, spec.disabled != 0));
+                records[r.index] =
+                    Some(EpisodeRecord::from_nav(m, spec.disabled != 0, &spec.scene));
                 if r.index < opts.trajectories {
                     run.trajectories.push(Trajectory {
                         spec: spec.clone(),

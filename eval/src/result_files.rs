@@ -3,6 +3,7 @@
 //! groups). Files are written atomically (temporary name, fsync, rename).
 
 use crate::metrics::METRICS;
+use crate::per_scene::per_scene_markdown;
 use crate::pooled::{pooled, pooled_markdown};
 use crate::results::{EvalResults, RESULTS_CSV, RESULTS_JSON, RESULTS_MD};
 use anyhow::{Context, Result};
@@ -65,8 +66,8 @@ impl EvalResults {
     }
 
     /// A markdown table of mean ± std per split, then the splits pooled by
-    /// drift range, then the embedding probe's decodability (models with
-    /// action embeddings).
+    /// drift range, then SR per scene (two scenes or more), then the
+    /// embedding probe's decodability (models with action embeddings).
     pub fn markdown(&self) -> String {
         let who = match self.checkpoints.len() {
             0 => format!("Seed {}", self.seed),
@@ -101,6 +102,11 @@ impl EvalResults {
         }
         s.push('\n');
         s.push_str(&pooled_markdown(&pooled(self)));
+        let scenes = per_scene_markdown(self);
+        if !scenes.is_empty() {
+            s.push('\n');
+            s.push_str(&scenes);
+        }
         if let Some(p) = &self.probe {
             s.push('\n');
             s.push_str(&p.markdown());
