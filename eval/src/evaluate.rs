@@ -10,7 +10,7 @@ use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use render::camera::Camera;
 use render::envs::particle::{ParticleConfig, ParticleSpec, ParticleTask};
-use render::sim::{read_specs, EpisodeSpec, TaskKind};
+use render::sim::{angle_diff, read_specs, EpisodeSpec, TaskKind};
 use render::tasks::oracle::Teacher;
 use render::tasks::TaskConfig;
 use std::path::{Path, PathBuf};
@@ -191,6 +191,31 @@ pub fn nav_splits(
             Ok((name, file, specs))
         })
         .collect()
+}
+
+/// What `results.json` says of a split's drifts (`SplitResult`'s fields).
+struct SplitMeta {
+    name: String,
+    source: String,
+    drift_m: Option<f32>,
+    drift_r: Option<f32>,
+    disabled: u16,
+    drift_extent: Option<[f32; 2]>,
+    drift_changes: bool,
+}
+
+/// The largest |d_m| and |d_r| of specs that do not share one drift.
+fn drift_extent(specs: &[EpisodeSpec]) -> Option<[f32; 2]> {
+    let shared = common(specs.iter().map(|s| s.drift_m)).is_some()
+        && common(specs.iter().map(|s| s.drift_r)).is_some();
+    (!shared).then(|| {
+        specs.iter().fold([0.0f32; 2], |[m, r], s| {
+            [
+                m.max(s.drift_m.abs()),
+                r.max(angle_diff(0.0, s.drift_r).abs()),
+            ]
+        })
+    })
 }
 
 /// One shared value, if all agree.
@@ -475,51 +500,51 @@ pub(crate) fn assemble(
             particle,
         )
     });
-    // (name, source, shared d_m, shared d_r, union of disabled masks) per split.
-    type Meta = (String, String, Option<f32>, Option<f32>, u16);
-    let meta: Vec<Meta> = match &splits {
+    let meta: Vec<SplitMeta> = match &splits {
         Splits::Nav { splits, .. } => splits
             .iter()
-            .map(|(name, file, specs)| {
-                (
-                    name.clone(),
-                    file.display().to_string(),
-                    common(specs.iter().map(|s| s.drift_m)),
-                    common(specs.iter().map(|s| s.drift_r)),
-                    specs.iter().fold(0u16, |a, s| a | s.disabled),
-                )
+            .map(|(name, file, specs)| SplitMeta {
+                name: name.clone(),
+                source: file.display().to_string(),
+                drift_m: common(specs.iter().map(|s| s.drift_m)),
+                drift_r: common(specs.iter().map(|s| s.drift_r)),
+                disabled: specs.iter().fold(0u16, |a, s| a | s.disabled),
+                drift_extent: drift_extent(specs),
+                drift_changes: specs.iter().any(|s| s.drift_change.is_some()),
             })
             .collect(),
         Splits::Particle { splits, .. } => splits
             .iter()
-            .map(|(name, specs)| {
-                (
-                    name.clone(),
-                    format!(
-                        "{:?} at fixed drift, seed {}",
-                        specs[0].task, cfg.replay.seed
-                    ),
-                    None,
-                    common(specs.iter().map(|s| s.drift_deg)),
-                    0,
-                )
+            .map(|(name, specs)| SplitMeta {
+                name: name.clone(),
+                source: format!(
+                    "{:?} at fixed drift, seed {}",
+                    specs[0].task, cfg.replay.seed
+                ),
+                drift_m: None,
+                drift_r: common(specs.iter().map(|s| s.drift_deg)),
+                disabled: 0,
+                drift_extent: None,
+                drift_changes: false,
             })
             .collect(),
     };
     let split_results = meta
         .into_iter()
         .enumerate()
-        .map(|(j, (name, source, drift_m, drift_r, disabled))| {
+        .map(|(j, m)| {
             let per_checkpoint: Vec<SplitMetrics> = runs
                 .iter()
                 .map(|r| SplitMetrics::from_records(&r[j].records))
                 .collect();
             SplitResult {
-                name,
-                source,
-                drift_m,
-                drift_r,
-                disabled,
+                name: m.name,
+                source: m.source,
+                drift_m: m.drift_m,
+                drift_r: m.drift_r,
+                disabled: m.disabled,
+                drift_extent: m.drift_extent,
+                drift_changes: m.drift_changes,
                 aggregate: AggregateMetrics::across(&per_checkpoint),
                 per_checkpoint,
                 episodes: runs.iter().map(|r| r[j].records.clone()).collect(),
@@ -570,4 +595,27 @@ pub(crate) fn assemble(
     };
     render::atomic::write_json_atomic(&out.join(crate::results::PROVENANCE_JSON), &provenance)?;
     Ok(results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(drift_m: f32, drift_r: f32) -> EpisodeSpec {
+        serde_json::from_value(serde_json::json!({
+            "id": 0, "scene": "a.glb", "task": "pointnav",
+            "start": {"x": 0.0, "z": 0.0, "yaw": 0.0}, "goal": {"point": {"x": 1.0, "z": 0.0}},
+            "drift_m": drift_m, "drift_r": drift_r, "noise_seed": 1, "geodesic": 1.0
+        }))
+        .unwrap()
+    }
+
+    #[test]
+    fn drawn_drifts_have_an_extent_the_short_way_round() {
+        // 317.5° clockwise is 42.5° the other way; 200° is 160°.
+        let drawn = [spec(0.18, 317.5), spec(-0.12, 200.0), spec(0.1, 30.0)];
+        assert_eq!(drift_extent(&drawn), Some([0.18, 160.0]));
+        // A split that shares one drift keeps it (`drift_m`, `drift_r`) instead.
+        assert_eq!(drift_extent(&[spec(0.2, 0.0), spec(0.2, 0.0)]), None);
+    }
 }

@@ -146,6 +146,8 @@ mod tests {
                         drift_m: None,
                         drift_r: None,
                         disabled: 0,
+                        drift_extent: None,
+                        drift_changes: false,
                         aggregate: AggregateMetrics::across(&per_checkpoint),
                         per_checkpoint,
                         episodes,

@@ -18,7 +18,9 @@ pub enum DriftGroup {
     TurnLarge,
     /// Both a movement and a rotation drift beyond the small range.
     Both,
-    /// The drift is not one value for the whole split (it changes).
+    /// The drift changes partway through the episodes.
+    Changes,
+    /// Older results that do not say how a split's drifts vary.
     Varies,
     Disabled,
 }
@@ -28,10 +30,15 @@ impl DriftGroup {
         if split.disabled != 0 {
             return DriftGroup::Disabled;
         }
-        // The particle env has no movement drift: `None` there means 0.
-        let (m, r) = match (split.drift_m, split.drift_r) {
-            (None, None) => return DriftGroup::Varies,
-            (m, r) => (m.unwrap_or(0.0).abs(), r.unwrap_or(0.0).abs()),
+        if split.drift_changes {
+            return DriftGroup::Changes;
+        }
+        // Episodes that draw their own drifts go by the largest; the particle
+        // env has no movement drift, so `None` there means 0.
+        let (m, r) = match (split.drift_m, split.drift_r, split.drift_extent) {
+            (_, _, Some([m, r])) => (m, r),
+            (None, None, None) => return DriftGroup::Varies,
+            (m, r, None) => (m.unwrap_or(0.0).abs(), r.unwrap_or(0.0).abs()),
         };
         // Split drifts are written as decimals (0.05): compare with slack.
         let small_m = m <= 0.05 + 1e-4;
@@ -55,7 +62,8 @@ impl DriftGroup {
             DriftGroup::TurnMid => "d_r ±15–45°",
             DriftGroup::TurnLarge => "d_r beyond ±45°",
             DriftGroup::Both => "movement and rotation drift",
-            DriftGroup::Varies => "drift changes within the episode",
+            DriftGroup::Changes => "drift changes within the episode",
+            DriftGroup::Varies => "drift drawn per episode or changing (older results)",
             DriftGroup::Disabled => "actions disabled",
         }
     }
@@ -201,6 +209,8 @@ mod tests {
             drift_m: m,
             drift_r: r,
             disabled,
+            drift_extent: None,
+            drift_changes: false,
             aggregate: AggregateMetrics::across(&per_checkpoint),
             per_checkpoint,
             episodes,
@@ -224,6 +234,16 @@ mod tests {
         assert_eq!(g(None, Some(0.0), 0), DriftGroup::Small);
         assert_eq!(g(Some(0.1), Some(30.0), 0), DriftGroup::Both);
         assert_eq!(g(None, None, 0), DriftGroup::Varies);
+        // Drifts drawn per episode go by the largest of them.
+        let drawn = |extent: [f32; 2], changes: bool| {
+            let mut s = split("s", None, None, 0, &[0]);
+            s.drift_extent = Some(extent);
+            s.drift_changes = changes;
+            DriftGroup::of(&s)
+        };
+        assert_eq!(drawn([0.05, 15.0], false), DriftGroup::Small);
+        assert_eq!(drawn([0.2, 180.0], false), DriftGroup::Both);
+        assert_eq!(drawn([0.05, 15.0], true), DriftGroup::Changes);
         assert_eq!(g(Some(0.2), Some(0.0), 0b110), DriftGroup::Disabled);
     }
 

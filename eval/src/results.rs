@@ -52,6 +52,14 @@ pub struct SplitResult {
     pub drift_r: Option<f32>,
     /// Union of the disabled-action bitmasks of its episodes.
     pub disabled: u16,
+    /// When its episodes draw their own drifts: the largest |d_m| (m) and
+    /// |d_r| (degrees, the short way round) among them, so the split can
+    /// still be pooled by drift size. Absent in older results.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drift_extent: Option<[f32; 2]>,
+    /// Some episode's drift changes partway (`test_drift_change`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub drift_changes: bool,
     pub per_checkpoint: Vec<SplitMetrics>,
     pub aggregate: AggregateMetrics,
     /// `[checkpoint][episode]`, in spec order.
