@@ -2,7 +2,6 @@
 //! write the result files.
 
 use crate::agents::{Agent, OracleAgent, PolicyAgent, RandomAgent};
-use crate::metrics::{AggregateMetrics, SplitMetrics};
 use crate::probe::{self, ProbeSample};
 use crate::replay::{self, NavContext, ReplayOptions, SplitRun};
 use crate::results::{EnvKind, EvalResults, SplitResult, FORMAT_VERSION, SOFT_SPL_NOTE};
@@ -533,22 +532,15 @@ pub(crate) fn assemble(
         .into_iter()
         .enumerate()
         .map(|(j, m)| {
-            let per_checkpoint: Vec<SplitMetrics> = runs
-                .iter()
-                .map(|r| SplitMetrics::from_records(&r[j].records))
-                .collect();
+            let episodes = runs.iter().map(|r| r[j].records.clone()).collect();
             SplitResult {
-                name: m.name,
-                source: m.source,
                 drift_m: m.drift_m,
                 drift_r: m.drift_r,
                 disabled: m.disabled,
                 drift_extent: m.drift_extent,
                 drift_changes: m.drift_changes,
-                aggregate: AggregateMetrics::across(&per_checkpoint),
-                per_checkpoint,
-                episodes: runs.iter().map(|r| r[j].records.clone()).collect(),
                 trajectories: runs[0][j].trajectories.clone(),
+                ..SplitResult::from_episodes(m.name, m.source, episodes)
             }
         })
         .collect();

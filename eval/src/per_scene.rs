@@ -98,7 +98,6 @@ pub fn per_scene_markdown(results: &EvalResults) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::{AggregateMetrics, SplitMetrics};
     use crate::results::{EnvKind, SplitResult, FORMAT_VERSION};
 
     fn episode(scene: Option<&str>, success: bool, collisions: u32) -> EpisodeRecord {
@@ -136,23 +135,7 @@ mod tests {
             splits: splits
                 .into_iter()
                 .map(|(name, episodes)| {
-                    let per_checkpoint: Vec<SplitMetrics> = episodes
-                        .iter()
-                        .map(|e| SplitMetrics::from_records(e))
-                        .collect();
-                    SplitResult {
-                        name: name.into(),
-                        source: String::new(),
-                        drift_m: None,
-                        drift_r: None,
-                        disabled: 0,
-                        drift_extent: None,
-                        drift_changes: false,
-                        aggregate: AggregateMetrics::across(&per_checkpoint),
-                        per_checkpoint,
-                        episodes,
-                        trajectories: vec![],
-                    }
+                    SplitResult::from_episodes(name.into(), String::new(), episodes)
                 })
                 .collect(),
             probe: None,

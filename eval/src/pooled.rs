@@ -159,7 +159,6 @@ pub fn pooled_markdown(groups: &[PooledGroup]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::AggregateMetrics;
 
     fn episode(success: bool, disabled: Option<(u32, u32)>) -> EpisodeRecord {
         EpisodeRecord {
@@ -199,22 +198,11 @@ mod tests {
                     .collect()
             })
             .collect();
-        let per_checkpoint: Vec<SplitMetrics> = episodes
-            .iter()
-            .map(|e| SplitMetrics::from_records(e))
-            .collect();
         SplitResult {
-            name: name.into(),
-            source: String::new(),
             drift_m: m,
             drift_r: r,
             disabled,
-            drift_extent: None,
-            drift_changes: false,
-            aggregate: AggregateMetrics::across(&per_checkpoint),
-            per_checkpoint,
-            episodes,
-            trajectories: vec![],
+            ..SplitResult::from_episodes(name.into(), String::new(), episodes)
         }
     }
 

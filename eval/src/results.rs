@@ -68,6 +68,30 @@ pub struct SplitResult {
     pub trajectories: Vec<Trajectory>,
 }
 
+impl SplitResult {
+    /// A split's result from each checkpoint's episode records, its metrics
+    /// computed from them; the drift fields say nothing until set.
+    pub fn from_episodes(name: String, source: String, episodes: Vec<Vec<EpisodeRecord>>) -> Self {
+        let per_checkpoint: Vec<SplitMetrics> = episodes
+            .iter()
+            .map(|e| SplitMetrics::from_records(e))
+            .collect();
+        SplitResult {
+            name,
+            source,
+            drift_m: None,
+            drift_r: None,
+            disabled: 0,
+            drift_extent: None,
+            drift_changes: false,
+            aggregate: AggregateMetrics::across(&per_checkpoint),
+            per_checkpoint,
+            episodes,
+            trajectories: vec![],
+        }
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalResults {
     pub format_version: u32,
