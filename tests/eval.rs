@@ -138,6 +138,11 @@ fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_sectio
     // The test houses each hold some of a split's episodes: one row each, every split a column.
     let ep = &results["splits"][0]["episodes"][0][0];
     assert!(ep["scene"].as_str().unwrap().ends_with(".glb"), "{ep}");
+    let failed = md
+        .split("## How episodes failed")
+        .nth(1)
+        .expect("a failures table");
+    assert!(failed.contains("| test_disabled_right | 8 |"), "{md}");
     let scenes = md.split("## Per scene").nth(1).expect("a per-scene table");
     assert!(
         scenes.contains("| scene | test_dm_+0.1 | test_dr_+90 | test_disabled_right |")

@@ -30,6 +30,7 @@ pub mod curves;
 pub mod decode;
 pub mod evaluate;
 pub mod examples;
+pub mod failures;
 pub mod metrics;
 pub mod model_card;
 pub mod per_scene;

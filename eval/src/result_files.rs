@@ -2,6 +2,7 @@
 //! and `results.md` rendered from it (the markdown with the pooled drift
 //! groups). Files are written atomically (temporary name, fsync, rename).
 
+use crate::failures::failures_markdown;
 use crate::metrics::METRICS;
 use crate::per_scene::per_scene_markdown;
 use crate::pooled::{pooled, pooled_markdown};
@@ -102,6 +103,11 @@ impl EvalResults {
         }
         s.push('\n');
         s.push_str(&pooled_markdown(&pooled(self)));
+        let failed = failures_markdown(self);
+        if !failed.is_empty() {
+            s.push('\n');
+            s.push_str(&failed);
+        }
         let scenes = per_scene_markdown(self);
         if !scenes.is_empty() {
             s.push('\n');
