@@ -130,6 +130,14 @@ pub enum EnvSection {
         /// How start/goal pairs are drawn in each house.
         #[serde(default)]
         sampler: SamplerConfig,
+        /// PointNav: the radius `End` must fall within to succeed in the
+        /// training episodes only (default: `rules.pointnav_success_distance`).
+        /// Below the eval's radius it trains a stopping margin (measured in
+        /// docs/RESULTS.md, "a stopping margin": `End` moves inwards, SR
+        /// stays level). `env.json` keeps `rules`, so evaluation still uses
+        /// their radius.
+        #[serde(default)]
+        train_success_distance: Option<f32>,
     },
 }
 
@@ -305,11 +313,17 @@ impl TrainConfig {
                 rules,
                 camera,
                 drift,
+                train_success_distance,
                 ..
             } => {
                 rules
                     .validate()
                     .map_err(|e| anyhow::anyhow!("env.rules: {e}"))?;
+                if let Some(r) = train_success_distance {
+                    if !(r.is_finite() && *r > 0.0) {
+                        bail!("env.train_success_distance must be finite and > 0, got {r}");
+                    }
+                }
                 camera
                     .validate()
                     .map_err(|e| anyhow::anyhow!("env.camera: {e}"))?;
@@ -479,6 +493,10 @@ mod tests {
         );
         let plain = TrainConfig::load(p).unwrap();
         assert_eq!(cfg.ppo.epochs, plain.ppo.epochs, "the rest is the file's");
+        // A training-only radius leaves the rules evaluation rebuilds alone.
+        let margin =
+            TrainConfig::load_with(p, &sets(&["env.train_success_distance=0.15"])).unwrap();
+        assert_eq!(margin.env_config(), plain.env_config());
 
         for (set, says) in [
             ("ppo.lrr=1", "lrr"),
@@ -488,6 +506,10 @@ mod tests {
             ("ppo..lr=1", "dotted"),
             ("ppo.lr=-1", "ppo.lr"),
             ("env.drift.random_disabled=1.5", "env.drift.random_disabled"),
+            (
+                "env.train_success_distance=-0.1",
+                "env.train_success_distance",
+            ),
         ] {
             let err = format!(
                 "{:#}",

@@ -93,7 +93,13 @@ pub fn make_envs(
             camera,
             drift,
             sampler,
+            train_success_distance,
         } => {
+            let rules = &TaskConfig {
+                pointnav_success_distance: train_success_distance
+                    .unwrap_or(rules.pointnav_success_distance),
+                ..rules.clone()
+            };
             let stream = NavSpecStream::new(scenes, *task, rules, sampler.clone(), *drift, seed)?;
             Box::new(NavEnvs::new(stream, rules, *camera, num_envs, snapshot)?)
         }
@@ -534,5 +540,34 @@ impl TrainEnvs for NavEnvs {
             .collect();
         let next_spec = slots.iter().map(|(s, _)| s.id + 1).max().unwrap_or(0);
         EnvSnapshot::Nav { next_spec, slots }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `End` at the first step, in houses where every start is ≥ 1 m from
+    /// its goal: a success only where the training radius reaches that far.
+    fn first_step_end_succeeds(train_success_distance: Option<f32>) -> Vec<bool> {
+        let env = EnvSection::Nav {
+            scenes: concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/scenes/val").into(),
+            task: TaskKind::PointNav,
+            rules: TaskConfig::default(),
+            camera: render::camera::Camera::with_size(8, 8),
+            drift: DriftDist::PAPER_TRAIN,
+            sampler: Default::default(),
+            train_success_distance,
+        };
+        let mut envs = make_envs(&env, 3, 0, None).unwrap();
+        let step = envs.step(&[END; 3]).unwrap();
+        assert_eq!(step.finished.len(), 3);
+        step.finished.iter().map(|s| s.success).collect()
+    }
+
+    #[test]
+    fn train_success_distance_sets_the_training_radius_only() {
+        assert_eq!(first_step_end_succeeds(None), [false; 3]);
+        assert_eq!(first_step_end_succeeds(Some(100.0)), [true; 3]);
     }
 }
