@@ -40,7 +40,9 @@ pub fn failures<'a>(
     for e in episodes {
         f.episodes += 1;
         if e.success {
-        } else if e.episode_length >= max_steps {
+            continue;
+        }
+        if e.episode_length >= max_steps {
             f.timed_out += 1;
         } else if e.final_distance <= radius + NEAR_BAND {
             f.end_near += 1;
@@ -51,7 +53,9 @@ pub fn failures<'a>(
     f
 }
 
-/// The table as markdown; empty outside navigation (no task rules).
+/// The table as markdown; empty outside navigation (no task rules). The
+/// band is PointNav's: the results do not name the task, so for ObjectNav
+/// "just outside" counts failed `End`s within 0.5 m of the goal.
 pub fn failures_markdown(results: &EvalResults) -> String {
     let Some(task) = &results.task else {
         return String::new();
