@@ -90,25 +90,16 @@ pub fn failures_markdown(results: &EvalResults) -> String {
 mod tests {
     use super::*;
 
+    /// A record with only what `failures` reads (the particle record has
+    /// no navigation fields).
     fn episode(success: bool, length: u32, distance: f32) -> EpisodeRecord {
-        EpisodeRecord {
-            id: 0,
+        let summary = render::envs::particle::EpisodeSummary {
             success,
-            oracle_success: None,
-            first_reached: None,
-            steps_at_goal: None,
-            left_goal: None,
-            spl: None,
-            soft_spl: None,
-            episode_length: length,
+            steps: length,
             total_reward: 0.0,
             final_distance: distance,
-            path_length: None,
-            collisions: None,
-            disabled_uses: None,
-            max_disabled_uses: None,
-            scene: None,
-        }
+        };
+        EpisodeRecord::from_particle(0, &summary)
     }
 
     #[test]
