@@ -142,6 +142,14 @@ cases! {
     powf: [2, 3], true, |x| x.powf(1.7);
     transpose: [2, 3], false, |x| x.t()?.sqr();
     permute: [2, 3, 2], false, |x| x.permute((2, 0, 1))?.sqr();
+    // Views pass their gradient on as views: a chain of them, and an op under one.
+    permute_of_permute: [2, 3, 2], false, |x| {
+        x.sqr()?.permute((2, 0, 1))?.t()?.permute((1, 0, 2))?.sin()
+    };
+    custom_op_under_a_permute: [9], false, |x| {
+        let (a, b) = split(x, &[2, 3], &[3])?;
+        train::nn::ops::add_bias(&a, &b)?.t()?.sqr()
+    };
     custom_op1_sigmoid: [2, 3], false, candle_nn::ops::sigmoid;
     custom_op2_add_bias: [9], false, |x| {
         let (a, b) = split(x, &[2, 3], &[3])?;
@@ -170,8 +178,9 @@ fn max_pool2d_keeps_upstreams_scale() {
     check(&[1, 1, 4, 4], false, 1e-6, 0.25, |x| x.max_pool2d(2));
 }
 
-/// A gradient that arrives as a strided view (transpose, narrow, broadcast) is
-/// stored contiguous, as the zeroed sum was: downstream ops see the layout they saw.
+/// A gradient that arrives as a strided view (transpose, narrow, broadcast,
+/// permute) is handed back contiguous, as the zeroed sum was: callers see the
+/// layout they saw.
 #[test]
 fn first_contributions_are_stored_contiguous() -> Result<()> {
     let x = Var::from_vec(input(6, false), (2, 3), &Device::Cpu)?;
@@ -179,6 +188,11 @@ fn first_contributions_are_stored_contiguous() -> Result<()> {
         x.as_tensor().t()?.sqr()?.sum_all()?,
         x.as_tensor().narrow(1, 0, 2)?.sum_all()?,
         x.as_tensor().sum_keepdim(D::Minus1)?.sum_all()?,
+        x.as_tensor()
+            .reshape((2, 3, 1))?
+            .permute((2, 0, 1))?
+            .sqr()?
+            .sum_all()?,
     ] {
         let grads = y.backward()?;
         assert!(grads.get(x.as_tensor()).unwrap().is_contiguous());

@@ -1,8 +1,8 @@
-//! Convolution + bias + relu as im2col and one matmul.
+//! Convolution + bias + relu as im2col and a matmul per chunk of images.
 
 use super::bias::add_bias_relu;
 use super::contiguous;
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use num_traits::Float;
 
 // ---- convolution as im2col + matmul ---------------------------------------
@@ -38,67 +38,89 @@ impl Order {
             Order::Hwc => w.permute((0, 2, 3, 1))?.contiguous()?.reshape((o, ())),
         }
     }
-
-    /// A `[O, cols]` gradient, columns in this order, as the weight's `[O, C, K, K]`.
-    fn weight_grad(self, dw: &Tensor, w: &Tensor) -> Result<Tensor> {
-        match self {
-            Order::Chw => dw.reshape(w.shape()),
-            Order::Hwc => {
-                let (o, c, k, _) = w.dims4()?;
-                dw.reshape((o, k, k, c))?.permute((0, 3, 1, 2))
-            }
-        }
-    }
 }
 
-/// `[N, C, H, W]` (any strides; `Hwc` needs the channel stride 1) → columns
-/// `[N·OH·OW, C·K·K]` (rows n, oh, ow; columns in `order`), no padding.
-struct Im2Col {
+/// The geometry of one convolution: input `[N, C, H, W]` (`x` read through
+/// its layout: any strides; `Hwc` needs the channel stride 1), square kernel
+/// `k`, `stride`, no padding, the columns in `order`.
+#[derive(Clone, Copy, Debug)]
+struct Geometry {
+    n: usize,
+    c: usize,
+    h: usize,
+    w: usize,
     k: usize,
     stride: usize,
     order: Order,
+    /// Column entries per chunk ([`CHUNK_ENTRIES`]; tests make it small).
+    chunk_entries: usize,
 }
 
-impl Im2Col {
-    fn out_hw(&self, h: usize, w: usize) -> (usize, usize) {
+impl Geometry {
+    fn out_hw(&self) -> (usize, usize) {
         (
-            (h - self.k) / self.stride + 1,
-            (w - self.k) / self.stride + 1,
+            (self.h - self.k) / self.stride + 1,
+            (self.w - self.k) / self.stride + 1,
         )
     }
+
+    /// Column rows per image.
+    fn rows(&self) -> usize {
+        let (oh, ow) = self.out_hw();
+        oh * ow
+    }
+
+    /// Entries of a column row.
+    fn cols(&self) -> usize {
+        self.c * self.k * self.k
+    }
+
+    /// Images per chunk: at least one, at most `chunk_entries` column entries.
+    fn images_per_chunk(&self) -> usize {
+        (self.chunk_entries / (self.rows() * self.cols())).max(1)
+    }
 }
 
-fn im2col<T: WithDType + Float>(
-    x: &CpuStorage,
+/// About 128k column entries (512 KB of f32) a chunk, so a chunk's columns
+/// stay in L2 between im2col and the matmul. Whole columns of a batch were up
+/// to 88 MB (the 64×64 CNN's first layer over 512 frames), and writing,
+/// faulting in and re-reading them was a fifth of a learned-CNN update
+/// (measured, docs/BENCHMARKS.md).
+const CHUNK_ENTRIES: usize = 128 * 1024;
+
+/// Columns of images `n0..n1` into `out` (resized to fit): rows (n, oh, ow),
+/// entries in `g.order`.
+fn im2col_into<T: Float>(
+    x: &[T],
     lx: &Layout,
-    op: &Im2Col,
-) -> Result<(CpuStorage, Shape)> {
-    let (n, c, h, w) = lx.shape().dims4()?;
-    if h < op.k || w < op.k {
-        candle_core::bail!("conv: input {h}x{w} smaller than kernel {}", op.k);
-    }
-    let (oh, ow) = op.out_hw(h, w);
-    let x = x.as_slice::<T>()?;
+    g: &Geometry,
+    (n0, n1): (usize, usize),
+    out: &mut Vec<T>,
+) {
     let st = lx.stride();
     let o0 = lx.start_offset();
-    let (k, s) = (op.k, op.stride);
-    let cols = c * k * k;
-    // Every entry is written once, in order: no zero fill first.
-    let mut out: Vec<T> = Vec::with_capacity(n * oh * ow * cols);
-    for ni in 0..n {
+    let (oh, ow) = g.out_hw();
+    let (c, k, s) = (g.c, g.k, g.stride);
+    out.resize((n1 - n0) * g.rows() * g.cols(), T::zero());
+    let mut j = 0;
+    for ni in n0..n1 {
         for y in 0..oh {
             for xo in 0..ow {
-                match op.order {
+                match g.order {
                     Order::Chw => {
                         for ci in 0..c {
                             let base = o0 + ni * st[0] + ci * st[1];
                             for kh in 0..k {
                                 let b = base + (y * s + kh) * st[2] + xo * s * st[3];
+                                let dst = &mut out[j..j + k];
                                 if st[3] == 1 {
-                                    out.extend_from_slice(&x[b..b + k]);
+                                    copy_run(dst, &x[b..b + k]);
                                 } else {
-                                    out.extend((0..k).map(|kw| x[b + kw * st[3]]));
+                                    for (kw, d) in dst.iter_mut().enumerate() {
+                                        *d = x[b + kw * st[3]];
+                                    }
                                 }
+                                j += k;
                             }
                         }
                     }
@@ -107,11 +129,13 @@ fn im2col<T: WithDType + Float>(
                         for kh in 0..k {
                             let b = base + (y * s + kh) * st[2];
                             if st[3] == c {
-                                out.extend_from_slice(&x[b..b + k * c]);
+                                copy_run(&mut out[j..j + k * c], &x[b..b + k * c]);
+                                j += k * c;
                             } else {
                                 for kw in 0..k {
                                     let p = b + kw * st[3];
-                                    out.extend_from_slice(&x[p..p + c]);
+                                    copy_run(&mut out[j..j + c], &x[p..p + c]);
+                                    j += c;
                                 }
                             }
                         }
@@ -120,185 +144,204 @@ fn im2col<T: WithDType + Float>(
             }
         }
     }
-    Ok((
-        T::to_cpu_storage_owned(out),
-        Shape::from((n * oh * ow, cols)),
-    ))
 }
 
-impl CustomOp1 for Im2Col {
-    fn name(&self) -> &'static str {
-        "fused-im2col"
-    }
-
-    fn cpu_fwd(&self, x: &CpuStorage, lx: &Layout) -> Result<(CpuStorage, Shape)> {
-        if self.order == Order::Hwc && lx.stride()[1] != 1 {
-            candle_core::bail!("im2col: channels-last order needs the channel stride 1");
-        }
-        by_dtype!(x, im2col(x, lx, self))
+/// `dst.copy_from_slice(src)`, the image's short kernel rows (8, 4 or 3
+/// entries) copied inline: one `memmove` call per 32 bytes was 9% of a
+/// learned-CNN update (measured).
+#[inline(always)]
+fn copy_run<T: Copy>(dst: &mut [T], src: &[T]) {
+    match src.len() {
+        8 => dst[..8].copy_from_slice(&src[..8]),
+        4 => dst[..4].copy_from_slice(&src[..4]),
+        3 => dst[..3].copy_from_slice(&src[..3]),
+        _ => dst.copy_from_slice(src),
     }
 }
 
-/// The adjoint of [`Im2Col`]: columns `[N·OH·OW, C·K·K]` → the input's
-/// gradient, overlapping windows summed: `[N, C, H, W]` contiguous for `Chw`,
-/// `[N, H, W, C]` contiguous for `Hwc` (returned to the graph as an
-/// `[N, C, H, W]` view, so it matches the NHWC view it is the gradient of
-/// without a strided copy).
-struct Col2Im {
-    k: usize,
-    stride: usize,
-    order: Order,
-    n: usize,
-    c: usize,
-    h: usize,
-    w: usize,
-}
-
-fn col2im<T: WithDType + Float>(
-    g: &CpuStorage,
-    lg: &Layout,
-    op: &Col2Im,
-) -> Result<(CpuStorage, Shape)> {
-    let g = contiguous::<T>(g, lg)?;
-    let (k, s, c, h, w) = (op.k, op.stride, op.c, op.h, op.w);
-    let (oh, ow) = ((h - k) / s + 1, (w - k) / s + 1);
-    let cols = c * k * k;
-    if g.len() != op.n * oh * ow * cols {
-        candle_core::bail!("col2im: gradient has the wrong size");
-    }
-    let mut out = vec![T::zero(); op.n * c * h * w];
-    let mut r = 0;
-    for ni in 0..op.n {
-        for y in 0..oh {
-            for xo in 0..ow {
-                let row = &g[r * cols..(r + 1) * cols];
-                match op.order {
-                    Order::Chw => {
-                        let mut j = 0;
-                        for ci in 0..c {
-                            let base = (ni * c + ci) * h * w;
-                            for kh in 0..k {
-                                let b = base + (y * s + kh) * w + xo * s;
-                                for (o, &v) in out[b..b + k].iter_mut().zip(&row[j..j + k]) {
-                                    *o = *o + v;
-                                }
-                                j += k;
-                            }
+/// The adjoint of [`im2col_into`] for images `n0..`: column gradients `cols`
+/// added into `dx`, the gradient of those images (contiguous: `[C, H, W]`
+/// per image for `Chw`, `[H, W, C]` for `Hwc`), overlapping windows summed.
+fn col2im_add<T: Float>(cols: &[T], g: &Geometry, dx: &mut [T]) {
+    let (oh, ow) = g.out_hw();
+    let (c, h, w, k, s) = (g.c, g.h, g.w, g.k, g.stride);
+    let width = g.cols();
+    for (r, row) in cols.chunks_exact(width).enumerate() {
+        let (ni, y, xo) = (r / (oh * ow), r / ow % oh, r % ow);
+        match g.order {
+            Order::Chw => {
+                let mut j = 0;
+                for ci in 0..c {
+                    let base = (ni * c + ci) * h * w;
+                    for kh in 0..k {
+                        let b = base + (y * s + kh) * w + xo * s;
+                        for (o, &v) in dx[b..b + k].iter_mut().zip(&row[j..j + k]) {
+                            *o = *o + v;
                         }
-                    }
-                    Order::Hwc => {
-                        // k·c contiguous entries per kernel row, in both.
-                        for kh in 0..k {
-                            let b = ((ni * h + y * s + kh) * w + xo * s) * c;
-                            let src = &row[kh * k * c..(kh + 1) * k * c];
-                            for (o, &v) in out[b..b + k * c].iter_mut().zip(src) {
-                                *o = *o + v;
-                            }
-                        }
+                        j += k;
                     }
                 }
-                r += 1;
+            }
+            Order::Hwc => {
+                // k·c contiguous entries per kernel row, in both.
+                for kh in 0..k {
+                    let b = ((ni * h + y * s + kh) * w + xo * s) * c;
+                    let src = &row[kh * k * c..(kh + 1) * k * c];
+                    for (o, &v) in dx[b..b + k * c].iter_mut().zip(src) {
+                        *o = *o + v;
+                    }
+                }
             }
         }
     }
-    let shape = match op.order {
-        Order::Chw => Shape::from((op.n, c, h, w)),
-        Order::Hwc => Shape::from((op.n, h, w, c)),
-    };
-    Ok((T::to_cpu_storage_owned(out), shape))
 }
 
-impl CustomOp1 for Col2Im {
-    fn name(&self) -> &'static str {
-        "fused-col2im"
-    }
-
-    fn cpu_fwd(&self, g: &CpuStorage, lg: &Layout) -> Result<(CpuStorage, Shape)> {
-        by_dtype!(g, col2im(g, lg, self))
-    }
-}
-
-/// Attaches the convolution's backward to `y = cols · Wᵀ` computed without a graph:
-/// forward copies `y`; backward gives dW = dyᵀ · cols and, only when asked,
-/// dx = col2im(dy · W). candle's matmul backward would always form the (large,
-/// useless for the image) column gradient.
-struct ConvGrad {
-    cols: Tensor,
-    /// The weight as `[O, cols]` in `order` (what the forward multiplied by).
-    wf: Tensor,
-    order: Order,
+/// `y = im2col(x) · wfᵀ` `[N·OH·OW, O]`, chunk by chunk (`wf` `[O, cols]`,
+/// columns in the geometry's order). Backward ([`ConvBwd`]): dwf = Σ dyᵀ ·
+/// cols, the columns formed again chunk by chunk instead of kept, and, only
+/// when asked, dx = col2im(dy · wf). candle's conv backward (a naive
+/// transposed convolution, computed for the image too) dominated the visual
+/// update (docs/PROTOCOL.md §Library notes).
+struct Conv {
+    geometry: Geometry,
     input_grad: bool,
-    k: usize,
-    stride: usize,
 }
 
-fn copy_out<T: WithDType>(y: &CpuStorage, ly: &Layout) -> Result<(CpuStorage, Shape)> {
-    Ok((
-        T::to_cpu_storage_owned(contiguous::<T>(y, ly)?.to_vec()),
-        ly.shape().clone(),
-    ))
+fn conv_fwd<T: WithDType + Float>(
+    x: &CpuStorage,
+    lx: &Layout,
+    wf: &CpuStorage,
+    lw: &Layout,
+    g: &Geometry,
+) -> Result<(CpuStorage, Shape)> {
+    let x = x.as_slice::<T>()?;
+    let wf = contiguous::<T>(wf, lw)?;
+    let (rows, cols) = (g.rows(), g.cols());
+    let o = wf.len() / cols;
+    let mut y = vec![T::zero(); g.n * rows * o];
+    let mut buf = Vec::with_capacity(g.images_per_chunk() * rows * cols);
+    for n0 in (0..g.n).step_by(g.images_per_chunk()) {
+        let n1 = (n0 + g.images_per_chunk()).min(g.n);
+        im2col_into(x, lx, g, (n0, n1), &mut buf);
+        let m = (n1 - n0) * rows;
+        let out = &mut y[n0 * rows * o..n1 * rows * o];
+        super::encoder_layer::matmul(out, (m, o, cols), &buf, false, wf, true, false);
+    }
+    Ok((T::to_cpu_storage_owned(y), Shape::from((g.n * rows, o))))
 }
 
-impl CustomOp3 for ConvGrad {
+impl CustomOp2 for Conv {
     fn name(&self) -> &'static str {
-        "fused-conv-grad"
+        "fused-conv"
     }
 
     fn cpu_fwd(
         &self,
-        y: &CpuStorage,
-        ly: &Layout,
-        _x: &CpuStorage,
-        _lx: &Layout,
-        _w: &CpuStorage,
-        _lw: &Layout,
+        x: &CpuStorage,
+        lx: &Layout,
+        wf: &CpuStorage,
+        lw: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        match y {
-            CpuStorage::F32(_) => copy_out::<f32>(y, ly),
-            CpuStorage::F64(_) => copy_out::<f64>(y, ly),
-            _ => candle_core::bail!("fused op: only f32 and f64 are supported"),
-        }
+        by_dtype!(x, conv_fwd(x, lx, wf, lw, &self.geometry))
     }
 
     fn bwd(
         &self,
-        _y: &Tensor,
         x: &Tensor,
-        w: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let g = grad.contiguous()?;
-        let dw = self.order.weight_grad(&g.t()?.matmul(&self.cols)?, w)?;
+        wf: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = self.geometry;
+        let op = ConvBwd {
+            geometry: g,
+            input_grad: self.input_grad,
+        };
+        let flat = x
+            .detach()
+            .apply_op3_no_bwd(&wf.detach(), &dy.contiguous()?, &op)?;
+        let nw = wf.elem_count();
+        let dwf = flat.narrow(0, 0, nw)?.reshape(wf.shape())?;
         let dx = if self.input_grad {
-            let (n, c, h, wd) = x.dims4()?;
-            let op = Col2Im {
-                k: self.k,
-                stride: self.stride,
-                order: self.order,
-                n,
-                c,
-                h,
-                w: wd,
-            };
-            let dx = g.matmul(&self.wf)?.apply_op1_no_bwd(&op)?;
-            Some(match self.order {
-                Order::Chw => dx,
-                Order::Hwc => dx.permute((0, 3, 1, 2))?,
+            let dx = flat.narrow(0, nw, flat.elem_count() - nw)?;
+            Some(match g.order {
+                Order::Chw => dx.reshape((g.n, g.c, g.h, g.w))?,
+                // The NHWC buffer as the `[N, C, H, W]` view it is the gradient of:
+                // no strided copy on the way to the layer before.
+                Order::Hwc => dx.reshape((g.n, g.h, g.w, g.c))?.permute((0, 3, 1, 2))?,
             })
         } else {
             None
         };
-        Ok((None, dx, Some(dw)))
+        Ok((dx, Some(dwf)))
+    }
+}
+
+/// [`Conv`]'s backward: `(x, wf, dy)` → `[dwf | dx]` flat (dx only when asked).
+struct ConvBwd {
+    geometry: Geometry,
+    input_grad: bool,
+}
+
+fn conv_bwd<T: WithDType + Float>(
+    x: (&CpuStorage, &Layout),
+    wf: (&CpuStorage, &Layout),
+    dy: (&CpuStorage, &Layout),
+    op: &ConvBwd,
+) -> Result<(CpuStorage, Shape)> {
+    let g = &op.geometry;
+    let (xs, lx) = (x.0.as_slice::<T>()?, x.1);
+    let wf = contiguous::<T>(wf.0, wf.1)?;
+    let dy = contiguous::<T>(dy.0, dy.1)?;
+    let (rows, cols) = (g.rows(), g.cols());
+    let o = wf.len() / cols;
+    if dy.len() != g.n * rows * o {
+        candle_core::bail!("conv backward: gradient has the wrong size");
+    }
+    let image = g.c * g.h * g.w;
+    let nx = if op.input_grad { g.n * image } else { 0 };
+    let mut out = vec![T::zero(); o * cols + nx];
+    let (dwf, dx) = out.split_at_mut(o * cols);
+    let per = g.images_per_chunk();
+    let mut buf = Vec::with_capacity(per * rows * cols);
+    let mut dcols = vec![T::zero(); if op.input_grad { per * rows * cols } else { 0 }];
+    for n0 in (0..g.n).step_by(per) {
+        let n1 = (n0 + per).min(g.n);
+        let m = (n1 - n0) * rows;
+        let dyc = &dy[n0 * rows * o..n1 * rows * o];
+        im2col_into(xs, lx, g, (n0, n1), &mut buf);
+        super::encoder_layer::matmul(dwf, (o, cols, m), dyc, true, &buf, false, true);
+        if op.input_grad {
+            let dc = &mut dcols[..m * cols];
+            super::encoder_layer::matmul(dc, (m, cols, o), dyc, false, wf, false, false);
+            col2im_add(dc, g, &mut dx[n0 * image..n1 * image]);
+        }
+    }
+    Ok((T::to_cpu_storage_owned(out), Shape::from(o * cols + nx)))
+}
+
+impl CustomOp3 for ConvBwd {
+    fn name(&self) -> &'static str {
+        "fused-conv-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        lx: &Layout,
+        wf: &CpuStorage,
+        lw: &Layout,
+        dy: &CpuStorage,
+        ld: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        by_dtype!(x, conv_bwd((x, lx), (wf, lw), (dy, ld), self))
     }
 }
 
 /// `relu(conv2d(x, w, stride) + b)` (no padding, square kernel `w` `[O, C, K, K]`)
-/// as im2col + one matmul. Returns `[N, O, OH, OW]` as a strided view of an NHWC
-/// buffer (the next call reads it without a copy). `input_grad: false` skips dx
-/// (the image). Measured: candle's conv backward (a naive transposed convolution,
-/// computed for the image too) dominated the visual update (docs/PROTOCOL.md
-/// §Library notes).
+/// as im2col + one matmul per chunk of images ([`Conv`]). Returns `[N, O, OH, OW]`
+/// as a strided view of an NHWC buffer (the next call reads it without a copy).
+/// `input_grad: false` skips dx (the image).
 pub fn conv2d_relu(
     x: &Tensor,
     w: &Tensor,
@@ -306,27 +349,44 @@ pub fn conv2d_relu(
     stride: usize,
     input_grad: bool,
 ) -> Result<Tensor> {
+    conv2d_relu_in_chunks(x, w, b, stride, input_grad, CHUNK_ENTRIES)
+}
+
+fn conv2d_relu_in_chunks(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    stride: usize,
+    input_grad: bool,
+    chunk_entries: usize,
+) -> Result<Tensor> {
     let (o, c, k, k2) = w.dims4()?;
     let (n, xc, h, wd) = x.dims4()?;
     if k != k2 || c != xc {
         candle_core::bail!("conv2d_relu: weight {:?} vs input {:?}", w.dims(), x.dims());
     }
+    if h < k || wd < k {
+        candle_core::bail!("conv2d_relu: input {h}x{wd} smaller than kernel {k}");
+    }
     let order = Order::of(x)?;
-    let im = Im2Col { k, stride, order };
-    let (oh, ow) = im.out_hw(h, wd);
-    let cols = x.detach().apply_op1_no_bwd(&im)?;
-    let wf = order.flat_weight(&w.detach())?;
-    let y = cols.matmul(&wf.t()?)?;
-    let y = y.apply_op3(
-        x,
-        w,
-        ConvGrad {
-            cols,
-            wf,
-            order,
+    let geometry = Geometry {
+        n,
+        c,
+        h,
+        w: wd,
+        k,
+        stride,
+        order,
+        chunk_entries,
+    };
+    let (oh, ow) = geometry.out_hw();
+    // The image needs no gradient: keep its graph out of the op.
+    let x = if input_grad { x.clone() } else { x.detach() };
+    let y = x.apply_op2(
+        &order.flat_weight(w)?,
+        Conv {
+            geometry,
             input_grad,
-            k,
-            stride,
         },
     )?;
     add_bias_relu(&y, b)?
@@ -343,16 +403,17 @@ mod tests {
 
     #[test]
     fn conv_equals_candle_conv_values_and_gradients() -> Result<()> {
-        let x = Var::from_tensor(&rand(21, &[2, 3, 11, 9], DType::F64)?)?;
+        let x = Var::from_tensor(&rand(21, &[3, 3, 11, 9], DType::F64)?)?;
         let w = Var::from_tensor(&rand(22, &[4, 3, 3, 3], DType::F64)?)?;
         let b = Var::from_tensor(&rand(23, &[4], DType::F64)?)?;
         let w2 = Var::from_tensor(&rand(24, &[5, 4, 2, 2], DType::F64)?)?;
         let b2 = Var::from_tensor(&rand(25, &[5], DType::F64)?)?;
         // Two layers: the second reads the first's strided NHWC view.
-        let fused = |x: &Tensor| -> Result<Tensor> {
-            let y = conv2d_relu(x, &w, &b, 2, true)?;
-            conv2d_relu(&y, &w2, &b2, 1, true)
+        let chained = |x: &Tensor, chunk: usize| -> Result<Tensor> {
+            let y = conv2d_relu_in_chunks(x, &w, &b, 2, true, chunk)?;
+            conv2d_relu_in_chunks(&y, &w2, &b2, 1, true, chunk)
         };
+        let fused = |x: &Tensor| chained(x, CHUNK_ENTRIES);
         let composed = |x: &Tensor| -> Result<Tensor> {
             let y = x
                 .conv2d(&w, 0, 2, 1, 1)?
@@ -367,11 +428,16 @@ mod tests {
         assert_eq!(yf.dims(), yc.dims());
         assert!(max_diff(&yf, &yc)? < 1e-12);
         let c = rand(26, yc.dims(), DType::F64)?;
-        let gf = (&yf * &c)?.sum_all()?.backward()?;
         let gc = (&yc * &c)?.sum_all()?.backward()?;
-        for v in [&x, &w, &b, &w2, &b2] {
-            let e = max_diff(gf.get(v).unwrap(), gc.get(v).unwrap())?;
-            assert!(e < 1e-10, "gradient differs by {e}");
+        // One chunk for the batch, and one image a chunk (x has 3).
+        for chunk in [CHUNK_ENTRIES, 1] {
+            let yf = chained(&x, chunk)?;
+            assert!(max_diff(&yf, &yc)? < 1e-12);
+            let gf = (&yf * &c)?.sum_all()?.backward()?;
+            for v in [&x, &w, &b, &w2, &b2] {
+                let e = max_diff(gf.get(v).unwrap(), gc.get(v).unwrap())?;
+                assert!(e < 1e-10, "chunk {chunk}: gradient differs by {e}");
+            }
         }
         let loss = || (fused(&x)? * &c)?.sum_all();
         for (name, v) in [("x", &x), ("w", &w), ("w2", &w2), ("b2", &b2)] {

@@ -66,6 +66,26 @@ fn sigmoid<T: Float>(v: T) -> T {
     T::one() / (T::one() + (-v).exp())
 }
 
+/// `tanh` through `exp`, as the sigmoids are, without a branch. Why: glibc's
+/// `tanhf` goes through `expm1f`, and the two were 11% of a learned-CNN EmbCLIP
+/// update, against 1.3% for the sigmoids' `expf` (measured, docs/BENCHMARKS.md).
+/// Within 2e-7 of `tanh` in f32 and 1e-15 in f64 (tested; absolute: near 0
+/// the form cancels, which the GRU's `n + z (h − n)` does not feel). Clamped
+/// at ±20, where `tanh` is ±1 in both.
+fn tanh<T: Float>(x: T) -> T {
+    let lim = T::from(20.0).unwrap();
+    // Comparisons rather than max/min, which would turn a NaN into ±20.
+    let x = if x > lim {
+        lim
+    } else if x < -lim {
+        -lim
+    } else {
+        x
+    };
+    let t = (-(x + x)).exp();
+    (T::one() - t) / (T::one() + t)
+}
+
 /// The forward's per-step values the backward reads, `[T·B, H]` each.
 struct Cache<T> {
     row: Vec<T>,
@@ -122,7 +142,7 @@ fn scan_fwd<T: 'static + Float>(
                 let ghn = g[2 * h + k] + p.bhh[2 * h + k];
                 let r = sigmoid(xg[k] + g[k] + p.bhh[k]);
                 let zz = sigmoid(xg[h + k] + g[h + k] + p.bhh[h + k]);
-                let n = (xg[2 * h + k] + r * ghn).tanh();
+                let n = tanh(xg[2 * h + k] + r * ghn);
                 let j = i * h + k;
                 (c.r[j], c.z[j], c.n[j], c.ghn[j]) = (r, zz, n, ghn);
                 if s.valid[i] {
@@ -361,4 +381,26 @@ pub fn memory_scan(
         keep: x.track_op() || m0.track_op() || params.track_op(),
     };
     x.contiguous()?.apply_op3(&m0.contiguous()?, &params, op)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn tanh_through_exp_is_within_2e7_of_tanh() {
+        let (mut worst32, mut worst64) = (0f64, 0f64);
+        for i in -40_000..=40_000 {
+            // Dense near 0, out to ±20 and past it.
+            let v = f64::from(i) * 1e-5 * (1.0 + (f64::from(i) / 4e3).powi(2));
+            let v32 = v as f32;
+            let got32 = f64::from(super::tanh(v32));
+            worst32 = worst32.max((got32 - f64::from(v32).tanh()).abs());
+            worst64 = worst64.max((super::tanh(v) - v.tanh()).abs());
+        }
+        assert!(worst32 < 2e-7, "f32: {worst32}");
+        assert!(worst64 < 1e-15, "f64: {worst64}");
+        assert_eq!(super::tanh(0.0f32), 0.0);
+        assert_eq!(super::tanh(f32::INFINITY), 1.0);
+        assert_eq!(super::tanh(-50.0f64), -1.0);
+        assert!(super::tanh(f32::NAN).is_nan());
+    }
 }
