@@ -455,8 +455,9 @@ mod tests {
     fn every_input_layout_gives_candles_values_and_gradients() -> Result<()> {
         let w = Var::from_tensor(&rand(31, &[4, 3, 3, 3], DType::F64)?)?;
         let b = Var::from_tensor(&rand(32, &[4], DType::F64)?)?;
-        // 9 x 9: candle's own conv backward gets the input's shape wrong where
-        // the stride does not divide (H - K); the finite differences below check 9 x 8.
+        // 9 x 9: candle's own conv backward pads the width as the height, so its
+        // gradient of a 9 x 8 input is 9 x 7 (vendor/candle-core/PATCH.md); the
+        // finite differences below check 9 x 8.
         let x = Var::from_tensor(&rand(33, &[2, 3, 9, 9], DType::F64)?)?;
         // The same input (and graph back to it) as NCHW contiguous, W not
         // innermost (a transposed view), channels last with dense pixels,
