@@ -146,7 +146,7 @@ cases! {
     permute_of_permute: [2, 3, 2], false, |x| {
         x.sqr()?.permute((2, 0, 1))?.t()?.permute((1, 0, 2))?.sin()
     };
-    custom_op_under_a_permute: [9], false, |x| {
+    custom_op_under_a_transpose: [9], false, |x| {
         let (a, b) = split(x, &[2, 3], &[3])?;
         train::nn::ops::add_bias(&a, &b)?.t()?.sqr()
     };

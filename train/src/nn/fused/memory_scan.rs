@@ -71,7 +71,9 @@ fn sigmoid<T: Float>(v: T) -> T {
 /// update, against 1.3% for the sigmoids' `expf` (measured, docs/BENCHMARKS.md).
 /// Within 2e-7 of `tanh` in f32 and 1e-15 in f64 (tested; absolute: near 0
 /// the form cancels, which the GRU's `n + z (h − n)` does not feel). Clamped
-/// at ±20, where `tanh` is ±1 in both.
+/// at ±20, where `tanh` is ±1 in both. Acting steps the GRU through candle's
+/// `tanh` (`nn::ops::gru_cell`); the two paths agree to that bound, and the
+/// tests comparing a rollout's steps with its sequence still pass.
 fn tanh<T: Float>(x: T) -> T {
     let lim = T::from(20.0).unwrap();
     // Comparisons rather than max/min, which would turn a NaN into ±20.
