@@ -79,6 +79,12 @@ impl Geometry {
     fn images_per_chunk(&self) -> usize {
         (self.chunk_entries / (self.rows() * self.cols())).max(1)
     }
+
+    /// The chunks of images, `(first, end)`, in order.
+    fn chunks(&self) -> impl Iterator<Item = (usize, usize)> {
+        let (n, per) = (self.n, self.images_per_chunk());
+        (0..n).step_by(per).map(move |n0| (n0, (n0 + per).min(n)))
+    }
 }
 
 /// About 128k column entries (512 KB of f32) a chunk, so a chunk's columns
@@ -220,8 +226,7 @@ fn conv_fwd<T: WithDType + Float>(
     let o = wf.len() / cols;
     let mut y = vec![T::zero(); g.n * rows * o];
     let mut buf = Vec::with_capacity(g.images_per_chunk() * rows * cols);
-    for n0 in (0..g.n).step_by(g.images_per_chunk()) {
-        let n1 = (n0 + g.images_per_chunk()).min(g.n);
+    for (n0, n1) in g.chunks() {
         im2col_into(x, lx, g, (n0, n1), &mut buf);
         let m = (n1 - n0) * rows;
         let out = &mut y[n0 * rows * o..n1 * rows * o];
@@ -305,8 +310,7 @@ fn conv_bwd<T: WithDType + Float>(
     let per = g.images_per_chunk();
     let mut buf = Vec::with_capacity(per * rows * cols);
     let mut dcols = vec![T::zero(); if op.input_grad { per * rows * cols } else { 0 }];
-    for n0 in (0..g.n).step_by(per) {
-        let n1 = (n0 + per).min(g.n);
+    for (n0, n1) in g.chunks() {
         let m = (n1 - n0) * rows;
         let dyc = &dy[n0 * rows * o..n1 * rows * o];
         im2col_into(xs, lx, g, (n0, n1), &mut buf);
