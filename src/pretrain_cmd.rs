@@ -145,6 +145,14 @@ pub struct PretrainEncoderArgs {
     /// Output size of the CNN.
     #[arg(long, default_value_t = 256)]
     pub features: usize,
+    /// G of the semantic target's G×G grid of category presence.
+    #[arg(long, default_value_t = train::encoder::pretrain::SEMANTIC_GRID)]
+    pub semantic_grid: usize,
+    /// Probe a finished encoder folder instead: its CNN frozen, only the
+    /// targets' heads train (a linear probe of its features); writes the
+    /// scores (metrics.jsonl, summary.json), no encoder.
+    #[arg(long)]
+    pub probe: Option<PathBuf>,
 }
 
 pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
@@ -162,6 +170,8 @@ pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
         eval_every: a.eval_every,
         val_batches: a.val_batches,
         features: a.features,
+        semantic_grid: a.semantic_grid,
+        probe: a.probe,
         ..EncoderPretrainConfig::default()
     };
     let command = std::env::args().collect::<Vec<_>>().join(" ");
@@ -169,16 +179,17 @@ pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
     if let Some(last) = &s.last {
         println!("step {}: train loss {:.4}", last.step, last.train_loss);
         println!(
-            "{:<10} {:>9} {:>9} {:>10}",
-            "target", "val MSE", "mean", "explained"
+            "{:<10} {:>9} {:>9} {:>10} {:>6}",
+            "target", "val error", "mean", "explained", "AUC"
         );
         for v in &last.val {
             println!(
-                "{:<10} {:>9.4} {:>9.4} {:>9.1}%",
+                "{:<10} {:>9.4} {:>9.4} {:>9.1}% {:>6}",
                 format!("{:?}", v.target).to_lowercase(),
-                v.mse,
-                v.baseline_mse,
-                100.0 * v.explained
+                v.loss,
+                v.baseline_loss,
+                100.0 * v.explained,
+                v.auc.map_or("".to_string(), |a| format!("{a:.3}"))
             );
         }
     }

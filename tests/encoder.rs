@@ -75,8 +75,8 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
     let scores = card["val_scores"].as_array().unwrap();
     assert_eq!(scores.len(), 2, "depth and egomotion are scored");
     for sc in scores {
-        assert!(sc["mse"].as_f64().unwrap().is_finite(), "{sc}");
-        assert!(sc["baseline_mse"].as_f64().unwrap() > 0.0, "{sc}");
+        assert!(sc["loss"].as_f64().unwrap().is_finite(), "{sc}");
+        assert!(sc["baseline_loss"].as_f64().unwrap() > 0.0, "{sc}");
     }
     assert!(a.join("MODEL_CARD.md").exists() && a.join("summary.json").exists());
     let metrics = std::fs::read_to_string(b.join("metrics.jsonl")).unwrap();
@@ -196,6 +196,7 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
 /// `semantic = true` validate, read back as classes that agree with the
 /// simulator's success rule (an episode won by `End` shows its target in
 /// the frame it ended on), and train the encoder's `semantic` target; a
+/// probe of that encoder trains the head alone and writes no encoder; a
 /// dataset without them is refused, naming the folder.
 #[test]
 fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
@@ -246,15 +247,17 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
     assert!(frames_with_targets > ended_in_view);
 
     let out = d.join("enc");
-    let pretrain = |targets: &str| {
-        aap(&[
-            "pretrain-encoder",
-            "--data",
-            &s(&train),
-            "--val",
-            &s(&val),
-            "--out",
-            &s(&out),
+    let pretrain_to = |out: &Path, targets: &str, extra: &[&str]| {
+        let mut args = vec![
+            "pretrain-encoder".to_string(),
+            "--data".into(),
+            s(&train),
+            "--val".into(),
+            s(&val),
+            "--out".into(),
+            s(out),
+        ];
+        for a in [
             "--steps",
             "2",
             "--eval-every",
@@ -269,8 +272,15 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
             "16",
             "--targets",
             targets,
-        ])
+        ]
+        .iter()
+        .chain(extra)
+        {
+            args.push(a.to_string());
+        }
+        aap(&args.iter().map(String::as_str).collect::<Vec<_>>())
     };
+    let pretrain = |targets: &str| pretrain_to(&out, targets, &[]);
     let run = pretrain("depth,semantic");
     assert!(!run.status.success(), "depth was asked for but not stored");
     assert!(String::from_utf8_lossy(&run.stderr).contains("depth"));
@@ -279,8 +289,38 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
     let scores = card["val_scores"].as_array().unwrap();
     assert_eq!(scores.len(), 1);
     assert_eq!(scores[0]["target"], "semantic");
-    assert!(scores[0]["baseline_mse"].as_f64().unwrap() > 0.0, "{card}");
-    assert!(scores[0]["mse"].as_f64().unwrap().is_finite(), "{card}");
+    assert!(scores[0]["baseline_loss"].as_f64().unwrap() > 0.0, "{card}");
+    assert!(scores[0]["loss"].as_f64().unwrap().is_finite(), "{card}");
+    let auc = scores[0]["auc"]
+        .as_f64()
+        .expect("semantic is scored by AUC");
+    assert!((0.0..=1.0).contains(&auc), "{card}");
+
+    // The probe of that encoder, on a finer grid: the CNN stays the
+    // encoder's bit for bit, the head trains, no encoder is written.
+    let probe = d.join("probe");
+    common::assert_ok(&pretrain_to(
+        &probe,
+        "semantic",
+        &["--probe", &s(&out), "--semantic-grid", "4"],
+    ));
+    assert!(!probe.join("encoder.safetensors").exists());
+    let net = tensors(&probe.join("checkpoint/net.safetensors"));
+    let enc = tensors(&out.join("encoder.safetensors"));
+    for (name, w) in &enc {
+        assert_eq!(
+            &net[&format!("visual.{name}")],
+            w,
+            "the probe changed {name}"
+        );
+    }
+    assert_eq!(
+        net["semantic_head.weight"].len(),
+        16 * 12 * 16,
+        "12 categories × 4² cells from 16 features"
+    );
+    let summary = common::json(&probe.join("summary.json"));
+    assert_eq!(summary["last"]["val"][0]["target"], "semantic", "{summary}");
 
     // Shards without semantic frames: refused, naming the folder.
     let plain = common::dataset(d, "plain", &objectnav(3, false));

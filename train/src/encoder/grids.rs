@@ -35,12 +35,10 @@ pub fn depth_grid(depth: &[f32], w: usize, h: usize, g: usize) -> Vec<f32> {
     out
 }
 
-/// G of the semantic target's G×G grid. Coarse on purpose: at 8×8 the
-/// share of a cell covered by a category is so rarely non-zero that the
-/// MSE of predicting its mean was 2e-4, and pretraining with that term
-/// normalised by it drove the whole CNN to the mean (every target at 0%
-/// explained, docs/RESULTS.md); presence in a quarter of the frame is
-/// common enough to learn.
+/// The default G of the semantic target's G×G grid: presence in each
+/// quarter of the frame. (An 8×8 grid of covered shares under a normalised
+/// MSE once drove the whole CNN to the mean, docs/RESULTS.md; the target is
+/// now presence under BCE, which finer grids do not break that way.)
 pub const SEMANTIC_GRID: usize = 2;
 
 /// Per frame, category-major: 1 where a category (semantic class 1 +

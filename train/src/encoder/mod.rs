@@ -7,6 +7,7 @@
 
 mod grids;
 pub mod pretrain;
+mod semantic;
 
 use crate::models::{FrameEncoder, InputKind, ModelConfig};
 use anyhow::{bail, Context, Result};

@@ -8,15 +8,24 @@
 //! - `egomotion`: the scaled agent-frame Δs = (Δx ×10, Δz ×10, Δyaw ÷ 30°)
 //!   between consecutive frames, from [r_t, r_{t+1}] without the action
 //!   (visual odometry: what the action-impact encoder reads off r);
-//! - `semantic`: which of the 12 ObjectNav categories show in each quarter
-//!   of the frame (`SEMANTIC_GRID`), from r_t alone (what the object is and
-//!   roughly where: the paper's CLIP features know objects, depth does not).
+//! - `semantic`: which of the 12 ObjectNav categories show in each cell of
+//!   a G×G grid over the frame (`semantic_grid`, default 2: its quarters),
+//!   from r_t alone (what the object is and roughly where: the paper's CLIP
+//!   features know objects, depth does not), as binary cross-entropy on
+//!   logits (`super::semantic`); validation also scores how well the head
+//!   tells each category is in the frame at all (ROC AUC).
 //!
-//! Each target's loss is its MSE divided by the MSE of predicting its
-//! training mean, so 1 means "learned nothing" whatever the units, and the
-//! loss is their sum. Validation reports the same ratio per target.
+//! Each target's loss is its error (MSE; BCE for `semantic`) divided by
+//! the error of predicting its training mean, so 1 means "learned nothing"
+//! whatever the units, and the loss is their sum. Validation reports the
+//! same ratio per target.
+//!
+//! `probe`: the CNN of a finished encoder is loaded and kept frozen, and
+//! only the heads train — a linear probe (an MLP for egomotion) of what
+//! the features a frozen policy sees already carry.
 
 pub use super::grids::{depth_grid, semantic_grid, CATEGORIES, SEMANTIC_GRID};
+use super::semantic::{bce_of_prior, bce_with_logits, PresenceScores};
 use super::{EncoderCard, FORMAT_VERSION};
 use crate::checkpoint;
 use crate::models::encoders::VisualEncoder;
@@ -90,6 +99,18 @@ pub struct EncoderPretrainConfig {
     pub depth_grid: usize,
     /// Hidden width of the egomotion head.
     pub egomotion_hidden: usize,
+    /// G of the semantic target's G×G grid (default `SEMANTIC_GRID`).
+    #[serde(default = "default_semantic_grid")]
+    pub semantic_grid: usize,
+    /// A finished encoder folder to probe: its CNN is loaded and frozen,
+    /// only the heads train, and no encoder is written (`conv_channels`
+    /// and `features` come from its card).
+    #[serde(default)]
+    pub probe: Option<PathBuf>,
+}
+
+fn default_semantic_grid() -> usize {
+    SEMANTIC_GRID
 }
 
 impl Default for EncoderPretrainConfig {
@@ -111,6 +132,8 @@ impl Default for EncoderPretrainConfig {
             features: 256,
             depth_grid: 8,
             egomotion_hidden: 128,
+            semantic_grid: SEMANTIC_GRID,
+            probe: None,
         }
     }
 }
@@ -128,6 +151,7 @@ impl EncoderPretrainConfig {
             ("features", self.features),
             ("depth_grid", self.depth_grid),
             ("egomotion_hidden", self.egomotion_hidden),
+            ("semantic_grid", self.semantic_grid),
         ] {
             if v == 0 {
                 bail!("{name} must be at least 1");
@@ -157,11 +181,18 @@ impl EncoderPretrainConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Score {
     pub target: Target,
-    pub mse: f64,
-    /// MSE of predicting the training mean.
-    pub baseline_mse: f64,
-    /// 1 − mse / baseline_mse: the share of the target's spread explained.
+    /// MSE (depth, egomotion) or binary cross-entropy in nats (semantic).
+    #[serde(alias = "mse")]
+    pub loss: f64,
+    /// The same error when predicting the training mean.
+    #[serde(alias = "baseline_mse")]
+    pub baseline_loss: f64,
+    /// 1 − loss / baseline_loss: the share of the target's spread explained.
     pub explained: f64,
+    /// Semantic only: the mean over categories of the ROC AUC of "the
+    /// category is in the frame", scored by the head's best cell.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub auc: Option<f64>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -216,6 +247,8 @@ pub struct EncoderPretrainSummary {
 /// The CNN and one head per target.
 struct PretextNet {
     cnn: VisualEncoder,
+    /// A probe: the CNN's features carry no gradient.
+    frozen: bool,
     depth: Option<Linear>,
     egomotion: Option<(Linear, Linear)>,
     semantic: Option<Linear>,
@@ -230,6 +263,7 @@ impl PretextNet {
         let f = cfg.features;
         Ok(PretextNet {
             cnn: VisualEncoder::new(vb.pp("visual"), &card.cnn_config())?,
+            frozen: cfg.probe.is_some(),
             depth: if cfg.has(Target::Depth) {
                 let g = cfg.depth_grid;
                 Some(linear(f, g * g, vb.pp("depth_head"))?)
@@ -237,7 +271,7 @@ impl PretextNet {
                 None
             },
             semantic: if cfg.has(Target::Semantic) {
-                let g = SEMANTIC_GRID;
+                let g = cfg.semantic_grid;
                 Some(linear(f, CATEGORIES * g * g, vb.pp("semantic_head"))?)
             } else {
                 None
@@ -263,7 +297,7 @@ struct Batch {
     l: usize,
     /// `[B·L, G²]` ln-depth per cell.
     depth: Option<Tensor>,
-    /// `[B·L, 12·4]` category presence per quarter of the frame.
+    /// `[B·L, 12·G²]` category presence per grid cell.
     semantic: Option<Tensor>,
     /// `[B·(L−1), 3]` scaled Δs of each pair, and its mask (0 at `End`).
     egomotion: Tensor,
@@ -288,7 +322,7 @@ fn to_batch(w: &WindowBatch, cfg: &EncoderPretrainConfig, dev: &Device) -> Resul
     };
     let semantic = match (&w.semantic, cfg.has(Target::Semantic)) {
         (Some(c), true) => {
-            let g = SEMANTIC_GRID;
+            let g = cfg.semantic_grid;
             Some(Tensor::from_vec(
                 semantic_grid(c, wd, h, g),
                 (b * l, CATEGORIES * g * g),
@@ -329,10 +363,11 @@ struct Baselines {
     /// Per grid cell, `[G²]`.
     depth: Option<Vec<f32>>,
     egomotion: [f32; 3],
-    /// Per grid cell and category, `[12·G²]`.
+    /// Per grid cell and category, `[12·G²]`: the share of frames showing it.
     #[serde(default)]
     semantic: Option<Vec<f32>>,
-    /// MSE of predicting those means on the training data.
+    /// Error of predicting those means on the training data (for semantic
+    /// the BCE of that prior: the mean binary entropy of the cells).
     depth_mse: f64,
     egomotion_mse: f64,
     #[serde(default = "one")]
@@ -348,8 +383,8 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
     let g2 = cfg.depth_grid * cfg.depth_grid;
     let (mut dsum, mut dsq, mut dn) = (vec![0f64; g2], vec![0f64; g2], 0f64);
     let (mut esum, mut esq, mut en) = ([0f64; 3], [0f64; 3], 0f64);
-    let s2 = CATEGORIES * SEMANTIC_GRID * SEMANTIC_GRID;
-    let (mut ssum, mut ssq, mut sn) = (vec![0f64; s2], vec![0f64; s2], 0f64);
+    let s2 = CATEGORIES * cfg.semantic_grid * cfg.semantic_grid;
+    let (mut ssum, mut sn) = (vec![0f64; s2], 0f64);
     for w in train.windows(&wcfg)?.take(64) {
         let w = w?;
         if let (Some(d), true) = (&w.depth, cfg.has(Target::Depth)) {
@@ -363,11 +398,10 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
             }
         }
         if let (Some(c), true) = (&w.semantic, cfg.has(Target::Semantic)) {
-            let grid = semantic_grid(c, w.width as usize, w.height as usize, SEMANTIC_GRID);
+            let grid = semantic_grid(c, w.width as usize, w.height as usize, cfg.semantic_grid);
             for frame in grid.chunks_exact(s2) {
                 for (k, v) in frame.iter().enumerate() {
                     ssum[k] += *v as f64;
-                    ssq[k] += (*v as f64).powi(2);
                 }
                 sn += 1.0;
             }
@@ -406,17 +440,24 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
             .sum::<f64>()
             / s.len() as f64
     };
+    let prior: Vec<f32> = ssum.iter().map(|s| (s / sn.max(1.0)) as f32).collect();
+    let entropy = prior
+        .iter()
+        .map(|&p| {
+            let p = (p as f64).clamp(1e-6, 1.0 - 1e-6);
+            -(p * p.ln() + (1.0 - p) * (1.0 - p).ln())
+        })
+        .sum::<f64>()
+        / prior.len().max(1) as f64;
     Ok(Baselines {
         depth: cfg
             .has(Target::Depth)
             .then(|| dsum.iter().map(|s| (s / dn) as f32).collect()),
         egomotion: esum.map(|s| (s / en.max(1.0)) as f32),
-        semantic: cfg
-            .has(Target::Semantic)
-            .then(|| ssum.iter().map(|s| (s / sn) as f32).collect()),
+        semantic: cfg.has(Target::Semantic).then_some(prior),
         depth_mse: if dn > 0.0 { var(&dsum, &dsq, dn) } else { 1.0 },
         egomotion_mse: if en > 0.0 { var(&esum, &esq, en) } else { 1.0 },
-        semantic_mse: if sn > 0.0 { var(&ssum, &ssq, sn) } else { 1.0 },
+        semantic_mse: if sn > 0.0 { entropy.max(1e-9) } else { 1.0 },
     })
 }
 
@@ -432,17 +473,28 @@ fn window_config(cfg: &EncoderPretrainConfig, seed: u64, rgb: bool) -> WindowCon
     }
 }
 
-/// Per-target MSEs of one batch (each a scalar tensor, with gradient).
+/// Per-target errors of one batch (each a scalar tensor, with gradient).
 fn losses(net: &PretextNet, batch: &Batch) -> Result<Vec<(Target, Tensor)>> {
+    Ok(outputs(net, batch)?.0)
+}
+
+/// Per-target errors, and the semantic head's logits `[B·L, 12·G²]` when it has one.
+type Outputs = (Vec<(Target, Tensor)>, Option<Tensor>);
+
+/// `losses` and the semantic logits.
+fn outputs(net: &PretextNet, batch: &Batch) -> Result<Outputs> {
     let r = net.cnn.cnn(&batch.frames)?;
+    let r = if net.frozen { r.detach() } else { r };
     let mut out = Vec::new();
+    let mut logits = None;
     if let (Some(head), Some(target)) = (&net.depth, &batch.depth) {
         let pred = head.forward(&r)?;
         out.push((Target::Depth, (pred - target)?.sqr()?.mean_all()?));
     }
     if let (Some(head), Some(target)) = (&net.semantic, &batch.semantic) {
         let pred = head.forward(&r)?;
-        out.push((Target::Semantic, (pred - target)?.sqr()?.mean_all()?));
+        out.push((Target::Semantic, bce_with_logits(&pred, target)?));
+        logits = Some(pred);
     }
     if let Some((h0, h1)) = &net.egomotion {
         let (b, l) = (batch.b, batch.l);
@@ -456,7 +508,7 @@ fn losses(net: &PretextNet, batch: &Batch) -> Result<Vec<(Target, Tensor)>> {
         let n = m.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
         out.push((Target::Egomotion, ((se * m)?.sum_all()? / n)?));
     }
-    Ok(out)
+    Ok((out, logits))
 }
 
 fn baseline_of(base: &Baselines, t: Target) -> f64 {
@@ -475,16 +527,26 @@ fn evaluate(
     dev: &Device,
 ) -> Result<Vec<Score>> {
     let mut acc: std::collections::BTreeMap<Target, (f64, f64, usize)> = Default::default();
+    let mut presence = PresenceScores::default();
     for w in val
         .windows(&window_config(cfg, 12345, true))?
         .take(cfg.val_batches)
     {
         let batch = to_batch(&w?, cfg, dev)?;
-        for (t, l) in losses(net, &batch)? {
+        let (ls, logits) = outputs(net, &batch)?;
+        for (t, l) in ls {
             let e = acc.entry(t).or_default();
             e.0 += l.to_scalar::<f32>()? as f64;
-            e.1 += baseline_mse_on(&batch, base, t)?;
+            e.1 += baseline_on(&batch, base, t)?;
             e.2 += 1;
+        }
+        if let (Some(l), Some(y)) = (logits, &batch.semantic) {
+            let cells = cfg.semantic_grid * cfg.semantic_grid;
+            presence.add(
+                &l.flatten_all()?.to_vec1::<f32>()?,
+                &y.flatten_all()?.to_vec1::<f32>()?,
+                cells,
+            );
         }
     }
     if acc.is_empty() {
@@ -496,20 +558,23 @@ fn evaluate(
     }
     Ok(acc
         .into_iter()
-        .map(|(target, (mse, b, n))| {
-            let (mse, b) = (mse / n as f64, b / n as f64);
+        .map(|(target, (loss, b, n))| {
+            let (loss, b) = (loss / n as f64, b / n as f64);
             Score {
                 target,
-                mse,
-                baseline_mse: b,
-                explained: 1.0 - mse / b,
+                loss,
+                baseline_loss: b,
+                explained: 1.0 - loss / b,
+                auc: (target == Target::Semantic)
+                    .then(|| presence.mean_auc())
+                    .flatten(),
             }
         })
         .collect())
 }
 
-/// The MSE of predicting the training mean on this (validation) batch.
-fn baseline_mse_on(batch: &Batch, base: &Baselines, t: Target) -> Result<f64> {
+/// The error of predicting the training mean on this (validation) batch.
+fn baseline_on(batch: &Batch, base: &Baselines, t: Target) -> Result<f64> {
     let dev = batch.frames.device();
     let per_cell = |target: Option<&Tensor>, mean: Option<&Vec<f32>>| -> Result<f64> {
         let target = target.context("grid target batch")?;
@@ -523,7 +588,11 @@ fn baseline_mse_on(batch: &Batch, base: &Baselines, t: Target) -> Result<f64> {
     };
     Ok(match t {
         Target::Depth => per_cell(batch.depth.as_ref(), base.depth.as_ref())?,
-        Target::Semantic => per_cell(batch.semantic.as_ref(), base.semantic.as_ref())?,
+        Target::Semantic => {
+            let y = batch.semantic.as_ref().context("semantic target batch")?;
+            let prior = base.semantic.as_ref().context("semantic baseline")?;
+            bce_of_prior(&y.flatten_all()?.to_vec1::<f32>()?, prior)
+        }
         Target::Egomotion => {
             let m = Tensor::from_slice(&base.egomotion, (1, 3), dev)?;
             let se = batch.egomotion.broadcast_sub(&m)?.sqr()?.mean(1)?;
@@ -562,13 +631,25 @@ impl checkpoint::StageState for State {
 /// Trains (resuming from `out/checkpoint` when it holds a run of the same
 /// settings), then writes `out/encoder.safetensors`, `out/encoder.json`,
 /// `out/MODEL_CARD.md`, `out/metrics.jsonl` and `out/summary.json`.
-/// `command` is recorded in the model card.
+/// `command` is recorded in the model card. A probe (`cfg.probe`) writes
+/// only `metrics.jsonl`, `summary.json` and its checkpoint.
 pub fn pretrain_encoder(
     cfg: &EncoderPretrainConfig,
     command: &str,
     progress: bool,
 ) -> Result<EncoderPretrainSummary> {
     cfg.validate()?;
+    let mut cfg = cfg.clone();
+    let probed = match &cfg.probe {
+        Some(dir) => {
+            let card = super::read_card(dir)?;
+            cfg.conv_channels = card.conv_channels;
+            cfg.features = card.features;
+            Some(card)
+        }
+        None => None,
+    };
+    let cfg = &cfg;
     let dev = crate::device::current();
     let train = DatasetReader::open(&cfg.data)?;
     let val = DatasetReader::open(&cfg.val)?;
@@ -600,10 +681,29 @@ pub fn pretrain_encoder(
     card.cnn_config()
         .validate()
         .map_err(|e| anyhow::anyhow!("{}: {e}", cfg.data.display()))?;
+    if let (Some(p), Some(dir)) = (&probed, &cfg.probe) {
+        if (p.width, p.height) != (card.width, card.height) {
+            bail!(
+                "--probe {}: the encoder reads {}x{} frames but --data {} holds {}x{}",
+                dir.display(),
+                p.width,
+                p.height,
+                cfg.data.display(),
+                card.width,
+                card.height
+            );
+        }
+    }
     std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
     let (mut varmap, vb) = nn::seeded_var_builder(cfg.seed, &dev);
     let net = PretextNet::new(vb, cfg, &card)?;
-    let mut opt = Adam::new(&varmap, cfg.lr)?;
+    let mut opt = match &cfg.probe {
+        Some(dir) => {
+            super::load_into(dir, &varmap, &dev)?;
+            Adam::new_filtered(&varmap, cfg.lr, |name| !name.starts_with("visual."))?
+        }
+        None => Adam::new(&varmap, cfg.lr)?,
+    };
     let ckpt = RunDir::new(&cfg.out).checkpoint();
     let (start, base, wall0) =
         match checkpoint::resume_stage::<State>(&ckpt, cfg, cfg.steps, "pretraining")? {
@@ -720,7 +820,9 @@ pub fn pretrain_encoder(
     card.val_scores = last.as_ref().map(|r| r.val.clone()).unwrap_or_default();
     card.steps = cfg.steps;
     let wall = records.last().map_or(0.0, |r| r.wall_seconds);
-    save_encoder(&cfg.out, &varmap, &card, &records, command)?;
+    if cfg.probe.is_none() {
+        save_encoder(&cfg.out, &varmap, &card, &records, command)?;
+    }
     let summary = EncoderPretrainSummary {
         config: cfg.clone(),
         steps: cfg.steps,
@@ -796,19 +898,25 @@ fn model_card(card: &EncoderCard, records: &[EvalRecord], command: &str, params:
             r.wall_seconds
         );
     }
-    s += "\n## Validation (held-out houses)\n\n| step | target | MSE | predict the training mean | explained |\n|---|---|---|---|---|\n";
+    s += "\n## Validation (held-out houses)\n\nThe error is the MSE (BCE in nats for semantic); AUC: semantic's mean ROC AUC of \"the category is in the frame\".\n\n| step | target | error | predict the training mean | explained | AUC |\n|---|---|---|---|---|---|\n";
     for r in records {
         for v in &r.val {
             s += &format!(
-                "| {} | {:?} | {:.4} | {:.4} | {:.1}% |\n",
+                "| {} | {:?} | {:.4} | {:.4} | {:.1}% | {} |\n",
                 r.step,
                 v.target,
-                v.mse,
-                v.baseline_mse,
-                100.0 * v.explained
+                v.loss,
+                v.baseline_loss,
+                100.0 * v.explained,
+                v.auc.map_or("".to_string(), |a| format!("{a:.3}"))
             );
         }
     }
-    s += "\n## Limits\n\nTrained on procedural houses at one camera setting; it knows nothing of real images. The features say what the targets needed (layout depth, motion between frames), not object categories.\n";
+    s += "\n## Limits\n\nTrained on procedural houses at one camera setting; it knows nothing of real images. The features say what the targets needed (layout depth, motion between frames";
+    s += if card.targets.contains(&Target::Semantic) {
+        ", which categories show in which cell of the frame), no more.\n"
+    } else {
+        "), not object categories.\n"
+    };
     s
 }
