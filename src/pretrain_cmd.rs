@@ -179,17 +179,18 @@ pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
     if let Some(last) = &s.last {
         println!("step {}: train loss {:.4}", last.step, last.train_loss);
         println!(
-            "{:<10} {:>9} {:>9} {:>10} {:>6}",
-            "target", "val error", "mean", "explained", "AUC"
+            "{:<10} {:>9} {:>9} {:>10} {:>6} {:>10}",
+            "target", "val error", "mean", "explained", "AUC", "AUC large"
         );
         for v in &last.val {
             println!(
-                "{:<10} {:>9.4} {:>9.4} {:>9.1}% {:>6}",
+                "{:<10} {:>9.4} {:>9.4} {:>9.1}% {:>6} {:>10}",
                 format!("{:?}", v.target).to_lowercase(),
                 v.loss,
                 v.baseline_loss,
                 100.0 * v.explained,
-                v.auc.map_or("".to_string(), |a| format!("{a:.3}"))
+                v.auc.map_or("".to_string(), |a| format!("{a:.3}")),
+                v.auc_large.map_or("".to_string(), |a| format!("{a:.3}"))
             );
         }
     }

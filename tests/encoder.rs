@@ -296,6 +296,29 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
         .expect("semantic is scored by AUC");
     assert!((0.0..=1.0).contains(&auc), "{card}");
 
+    // The semantic head ships with the CNN as the ObjectNav detector, and
+    // PPO on ObjectNav with that encoder keeps it frozen with the CNN.
+    assert_eq!(card["detector_cells"], 4, "{card}");
+    let enc = tensors(&out.join("encoder.safetensors"));
+    assert_eq!(enc["detector.weight"].len(), 12 * 4 * 16);
+    let cfg = d.join("train_objectnav.toml");
+    std::fs::write(
+        &cfg,
+        common::tiny_visual_train_config(1, &format!("[encoder]\npath = \"{}\"\n", s(&out)))
+            .replace("task = \"pointnav\"", "task = \"objectnav\""),
+    )
+    .unwrap();
+    let run = d.join("run_objectnav");
+    ok(&["train", "--config", &s(&cfg), "--out", &s(&run)]);
+    let model = tensors(&run.join("checkpoint/model.safetensors"));
+    for name in ["detector.weight", "detector.bias", "conv0.weight"] {
+        assert_eq!(
+            model[&format!("visual.{name}")],
+            enc[name],
+            "visual.{name} changed"
+        );
+    }
+
     // The probe of that encoder, on a finer grid: the CNN stays the
     // encoder's bit for bit, the head trains, no encoder is written.
     let probe = d.join("probe");
@@ -305,15 +328,16 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
         &["--probe", &s(&out), "--semantic-grid", "4"],
     ));
     assert!(!probe.join("encoder.safetensors").exists());
+    // (The encoder's detector is not loaded: the probe trains its own head.)
     let net = tensors(&probe.join("checkpoint/net.safetensors"));
-    let enc = tensors(&out.join("encoder.safetensors"));
-    for (name, w) in &enc {
+    for (name, w) in enc.iter().filter(|(n, _)| !n.starts_with("detector.")) {
         assert_eq!(
             &net[&format!("visual.{name}")],
             w,
             "the probe changed {name}"
         );
     }
+    assert!(!net.contains_key("visual.detector.weight"));
     assert_eq!(
         net["semantic_head.weight"].len(),
         16 * 12 * 16,

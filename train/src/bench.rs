@@ -54,6 +54,7 @@ pub fn cases() -> Vec<(&'static str, ModelConfig, usize, usize)> {
                 frame_encoder: models::FrameEncoder::Pretrained {
                     features: 256,
                     frozen: true,
+                    detector_cells: 0,
                 },
                 ..ModelConfig::default()
             },

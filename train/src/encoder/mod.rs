@@ -23,6 +23,8 @@ pub const WEIGHTS: &str = "encoder.safetensors";
 pub const CARD: &str = "encoder.json";
 /// The human-readable model card.
 pub const MODEL_CARD: &str = "MODEL_CARD.md";
+/// Where `encoder.safetensors` keeps the semantic head, if trained.
+pub const DETECTOR: &str = "detector.";
 
 /// What rebuilds the CNN and what it was trained on (`encoder.json`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -43,6 +45,11 @@ pub struct EncoderCard {
     pub val: PathBuf,
     /// Validation scores at the last step.
     pub val_scores: Vec<pretrain::Score>,
+    /// Cells of the semantic head saved with the CNN as `detector.*`
+    /// (G² of its grid; 0: none). A policy built from the card feeds it to
+    /// ObjectNav's goal (`models::encoders::GoalEmbedder`).
+    #[serde(default)]
+    pub detector_cells: usize,
 }
 
 impl EncoderCard {
@@ -57,6 +64,7 @@ impl EncoderCard {
         cfg.frame_encoder = FrameEncoder::Pretrained {
             features: self.features,
             frozen: !fine_tune,
+            detector_cells: self.detector_cells,
         };
     }
 
@@ -104,7 +112,9 @@ pub fn read_card(dir: &Path) -> Result<EncoderCard> {
 
 /// Loads `dir`'s CNN into the `visual.` variables of a model built with
 /// `EncoderCard::apply`; every tensor of the file must find its variable
-/// with the same shape. Returns how many were loaded.
+/// with the same shape, but the detector's (`detector.*`) are skipped by a
+/// model without one (a probe, which trains its own head). Returns how
+/// many were loaded.
 pub fn load_into(dir: &Path, varmap: &VarMap, dev: &Device) -> Result<usize> {
     let path = dir.join(WEIGHTS);
     let saved = candle_core::safetensors::load(&path, dev)
@@ -114,6 +124,9 @@ pub fn load_into(dir: &Path, varmap: &VarMap, dev: &Device) -> Result<usize> {
     names.sort();
     for name in &names {
         let full = format!("visual.{name}");
+        if name.starts_with(DETECTOR) && !data.contains_key(&full) {
+            continue;
+        }
         let Some(var) = data.get(&full) else {
             bail!(
                 "{}: tensor {name:?} has no variable {full:?} in this model",

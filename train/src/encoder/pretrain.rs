@@ -25,7 +25,7 @@
 //! the features a frozen policy sees already carry.
 
 pub use super::grids::{depth_grid, semantic_grid, CATEGORIES, SEMANTIC_GRID};
-use super::semantic::{bce_of_prior, bce_with_logits, PresenceScores};
+use super::semantic::{bce_of_prior, bce_with_logits, large_in_frame, PresenceScores};
 use super::{EncoderCard, FORMAT_VERSION};
 use crate::checkpoint;
 use crate::models::encoders::VisualEncoder;
@@ -193,6 +193,10 @@ pub struct Score {
     /// category is in the frame", scored by the head's best cell.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub auc: Option<f64>,
+    /// Semantic only: the same AUC with only frames that show the category
+    /// over `LARGE_PIXELS` as positives (as large as a target one stops at).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub auc_large: Option<f64>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -299,6 +303,8 @@ struct Batch {
     depth: Option<Tensor>,
     /// `[B·L, 12·G²]` category presence per grid cell.
     semantic: Option<Tensor>,
+    /// `[B·L·12]`: the category covers `LARGE_PIXELS` or more (with `semantic`).
+    large: Vec<bool>,
     /// `[B·(L−1), 3]` scaled Δs of each pair, and its mask (0 at `End`).
     egomotion: Tensor,
     egomotion_mask: Tensor,
@@ -332,6 +338,10 @@ fn to_batch(w: &WindowBatch, cfg: &EncoderPretrainConfig, dev: &Device) -> Resul
         (None, true) => bail!("windows were read without semantic frames"),
         _ => None,
     };
+    let large = match (&w.semantic, cfg.has(Target::Semantic)) {
+        (Some(c), true) => large_in_frame(c, wd, h),
+        _ => vec![],
+    };
     let (mut ego, mut mask) = (Vec::new(), Vec::new());
     for win in 0..b {
         for t in 0..l - 1 {
@@ -352,6 +362,7 @@ fn to_batch(w: &WindowBatch, cfg: &EncoderPretrainConfig, dev: &Device) -> Resul
         l,
         depth,
         semantic,
+        large,
         egomotion: Tensor::from_vec(ego, (pairs, 3), dev)?,
         egomotion_mask: Tensor::from_vec(mask, pairs, dev)?,
     })
@@ -545,6 +556,7 @@ fn evaluate(
             presence.add(
                 &l.flatten_all()?.to_vec1::<f32>()?,
                 &y.flatten_all()?.to_vec1::<f32>()?,
+                &batch.large,
                 cells,
             );
         }
@@ -567,6 +579,9 @@ fn evaluate(
                 explained: 1.0 - loss / b,
                 auc: (target == Target::Semantic)
                     .then(|| presence.mean_auc())
+                    .flatten(),
+                auc_large: (target == Target::Semantic)
+                    .then(|| presence.mean_auc_large())
                     .flatten(),
             }
         })
@@ -677,6 +692,11 @@ pub fn pretrain_encoder(
         data: cfg.data.clone(),
         val: cfg.val.clone(),
         val_scores: vec![],
+        detector_cells: if cfg.has(Target::Semantic) {
+            cfg.semantic_grid * cfg.semantic_grid
+        } else {
+            0
+        },
     };
     card.cnn_config()
         .validate()
@@ -835,7 +855,8 @@ pub fn pretrain_encoder(
     Ok(summary)
 }
 
-/// Writes the CNN (`visual.` stripped), its card and the model card.
+/// Writes the CNN (`visual.` stripped) and the semantic head (as
+/// `detector.`), its card and the model card.
 fn save_encoder(
     out: &Path,
     varmap: &candle_nn::VarMap,
@@ -849,8 +870,11 @@ fn save_encoder(
         .unwrap()
         .iter()
         .filter_map(|(k, v)| {
-            k.strip_prefix("visual.")
-                .map(|n| (n.to_string(), v.as_tensor().clone()))
+            let name = match k.strip_prefix("semantic_head.") {
+                Some(p) => Some(format!("{}{p}", super::DETECTOR)),
+                None => k.strip_prefix("visual.").map(str::to_string),
+            };
+            name.map(|n| (n, v.as_tensor().clone()))
         })
         .collect();
     let weights = out.join(super::WEIGHTS);
@@ -898,17 +922,18 @@ fn model_card(card: &EncoderCard, records: &[EvalRecord], command: &str, params:
             r.wall_seconds
         );
     }
-    s += "\n## Validation (held-out houses)\n\nThe error is the MSE (BCE in nats for semantic); AUC: semantic's mean ROC AUC of \"the category is in the frame\".\n\n| step | target | error | predict the training mean | explained | AUC |\n|---|---|---|---|---|---|\n";
+    s += "\n## Validation (held-out houses)\n\nThe error is the MSE (BCE in nats for semantic); AUC: semantic's mean ROC AUC of \"the category is in the frame\" (large: over 16 pixels of it, against none).\n\n| step | target | error | predict the training mean | explained | AUC | AUC, large |\n|---|---|---|---|---|---|---|\n";
     for r in records {
         for v in &r.val {
             s += &format!(
-                "| {} | {:?} | {:.4} | {:.4} | {:.1}% | {} |\n",
+                "| {} | {:?} | {:.4} | {:.4} | {:.1}% | {} | {} |\n",
                 r.step,
                 v.target,
                 v.loss,
                 v.baseline_loss,
                 100.0 * v.explained,
-                v.auc.map_or("".to_string(), |a| format!("{a:.3}"))
+                v.auc.map_or("".to_string(), |a| format!("{a:.3}")),
+                v.auc_large.map_or("".to_string(), |a| format!("{a:.3}"))
             );
         }
     }

@@ -2,7 +2,8 @@
 //! categories show in each cell of a G×G grid, as binary cross-entropy on
 //! logits (a rare category is a rare positive, not a tiny variance, so a
 //! fine grid cannot drown the other targets as the MSE did), and how well
-//! the head tells a category is in view at all (ROC AUC per category).
+//! the head tells a category is in view at all (ROC AUC per category), and
+//! in view as large as a target one could stop at is (`LARGE_PIXELS`).
 
 use super::grids::CATEGORIES;
 use candle_core::{Result, Tensor};
@@ -26,25 +27,49 @@ pub fn bce_of_prior(y: &[f32], p: &[f32]) -> f64 {
     sum / y.len().max(1) as f64
 }
 
+/// Pixels a category must cover for `PresenceScores::mean_auc_large`:
+/// ObjectNav's winning `End`s (the explorer's, 64² frames) show their
+/// target over 32 pixels at the median and 16 or more three times in four.
+pub const LARGE_PIXELS: usize = 16;
+
+/// Per frame, category-major: whether each category covers at least
+/// `LARGE_PIXELS` pixels of the frame, `frames × CATEGORIES`.
+pub fn large_in_frame(classes: &[u8], w: usize, h: usize) -> Vec<bool> {
+    classes
+        .chunks_exact(w * h)
+        .flat_map(|c| {
+            let mut n = [0usize; CATEGORIES];
+            for &v in c {
+                if let Some(k) = (v as usize).checked_sub(1) {
+                    n[k.min(CATEGORIES - 1)] += 1;
+                }
+            }
+            n.map(|n| n >= LARGE_PIXELS)
+        })
+        .collect()
+}
+
 /// Frame-level presence, per category: any cell of the frame, with the
 /// frame's score the highest of its cells' logits. Collected over
 /// validation batches for `mean_auc`.
 #[derive(Default)]
 pub struct PresenceScores {
-    /// Per category: (score, present) of every frame.
-    frames: Vec<Vec<(f32, bool)>>,
+    /// Per category: (score, present, large) of every frame.
+    frames: Vec<Vec<(f32, bool, bool)>>,
 }
 
 impl PresenceScores {
-    /// `logits` and `targets` are `frames × CATEGORIES × G²`, category-major.
-    pub fn add(&mut self, logits: &[f32], targets: &[f32], cells: usize) {
+    /// `logits` and `targets` are `frames × CATEGORIES × G²`, category-major;
+    /// `large` is `large_in_frame`'s.
+    pub fn add(&mut self, logits: &[f32], targets: &[f32], large: &[bool], cells: usize) {
         if self.frames.is_empty() {
             self.frames = vec![Vec::new(); CATEGORIES];
         }
         let per_frame = CATEGORIES * cells;
-        for (l, t) in logits
+        for (f, (l, t)) in logits
             .chunks_exact(per_frame)
             .zip(targets.chunks_exact(per_frame))
+            .enumerate()
         {
             for k in 0..CATEGORIES {
                 let cell = k * cells..(k + 1) * cells;
@@ -52,7 +77,7 @@ impl PresenceScores {
                     .iter()
                     .fold(f32::NEG_INFINITY, |m, &v| m.max(v));
                 let present = t[cell].iter().any(|&v| v > 0.5);
-                self.frames[k].push((score, present));
+                self.frames[k].push((score, present, large[f * CATEGORIES + k]));
             }
         }
     }
@@ -61,7 +86,25 @@ impl PresenceScores {
     /// tell frames that show it from frames that do not; 1: always can),
     /// over the categories seen both present and absent; None if none is.
     pub fn mean_auc(&self) -> Option<f64> {
-        let aucs: Vec<f64> = self.frames.iter().filter_map(|f| auc(f)).collect();
+        self.mean_over(|_| true)
+    }
+
+    /// As `mean_auc`, with only the frames that show the category large
+    /// (`LARGE_PIXELS`) against those that do not show it.
+    pub fn mean_auc_large(&self) -> Option<f64> {
+        self.mean_over(|f| f.2 || !f.1)
+    }
+
+    fn mean_over(&self, keep: impl Fn(&(f32, bool, bool)) -> bool) -> Option<f64> {
+        let aucs: Vec<f64> = self
+            .frames
+            .iter()
+            .filter_map(|f| {
+                let kept: Vec<(f32, bool)> =
+                    f.iter().filter(|v| keep(v)).map(|v| (v.0, v.1)).collect();
+                auc(&kept)
+            })
+            .collect();
         (!aucs.is_empty()).then(|| aucs.iter().sum::<f64>() / aucs.len() as f64)
     }
 }
@@ -156,8 +199,30 @@ mod tests {
         lb[3 * cells] = 0.0;
         logits.extend(lb);
         targets.extend(vec![0f32; CATEGORIES * cells]);
+        // Frame C: category 3 small (not large), scored below frame B.
+        let mut lc = vec![-5f32; CATEGORIES * cells];
+        lc[3 * cells] = -1.0;
+        logits.extend(lc);
+        let mut tc = vec![0f32; CATEGORIES * cells];
+        tc[3 * cells] = 1.0;
+        targets.extend(tc);
+        let mut large = vec![false; 3 * CATEGORIES];
+        large[3] = true;
         let mut p = PresenceScores::default();
-        p.add(&logits, &targets, cells);
-        assert_eq!(p.mean_auc(), Some(1.0), "only category 3 has both classes");
+        p.add(&logits, &targets, &large, cells);
+        // Category 3: A (2.0, present) and C (−1.0, present) against B (0.0).
+        assert_eq!(p.mean_auc(), Some(0.5), "only category 3 has both classes");
+        assert_eq!(p.mean_auc_large(), Some(1.0), "C is not large: A against B");
+    }
+
+    #[test]
+    fn large_counts_pixels_per_category() {
+        let mut c = vec![0u8; 64];
+        c[..LARGE_PIXELS].fill(4);
+        c[LARGE_PIXELS..LARGE_PIXELS + 3].fill(7);
+        let l = large_in_frame(&c, 8, 8);
+        assert_eq!(l.len(), CATEGORIES);
+        assert!(l[3] && !l[6]);
+        assert_eq!(l.iter().filter(|&&v| v).count(), 1);
     }
 }

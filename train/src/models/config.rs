@@ -54,7 +54,15 @@ pub enum FrameEncoder {
     /// `Policy::preprocess` turns frames into its features once, so a
     /// rollout keeps features and the update never runs the CNN (the paper
     /// freezes its CLIP ResNet-50 the same way). Not frozen: fine-tuned.
-    Pretrained { features: usize, frozen: bool },
+    /// `detector_cells` > 0: the encoder's semantic head came with it (a
+    /// G×G grid, G² cells), and ObjectNav's g_t carries where it sees the
+    /// target category (`GoalEmbedder`).
+    Pretrained {
+        features: usize,
+        frozen: bool,
+        #[serde(default)]
+        detector_cells: usize,
+    },
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -246,6 +254,14 @@ impl ModelConfig {
             return Err("model.conv_channels must all be at least 1".into());
         }
         Ok(())
+    }
+
+    /// Cells of the pretrained encoder's target detector (0: none).
+    pub fn detector_cells(&self) -> usize {
+        match self.frame_encoder {
+            FrameEncoder::Pretrained { detector_cells, .. } => detector_cells,
+            FrameEncoder::Learned => 0,
+        }
     }
 
     /// Whether the parameter `name` belongs to a frozen pretrained CNN (the

@@ -16,6 +16,11 @@ pub struct VisualEncoder {
     mlp: Vec<Linear>,
     out: Linear,
     adapter: Option<Linear>,
+    /// The pretrained encoder's semantic head: features → logits of each
+    /// ObjectNav category in each grid cell, `[N, CATEGORIES · cells]`.
+    detector: Option<Linear>,
+    /// The CNN's output size (where a frozen input's detector logits start).
+    features: usize,
     /// The CNN is frozen: `forward` takes its features, not frames.
     frozen: bool,
 }
@@ -43,11 +48,21 @@ impl VisualEncoder {
                 }
                 let (cnn_out, adapter, frozen) = match cfg.frame_encoder {
                     FrameEncoder::Learned => (cfg.visual_features, None, false),
-                    FrameEncoder::Pretrained { features, frozen } => (
+                    FrameEncoder::Pretrained {
+                        features, frozen, ..
+                    } => (
                         features,
                         Some(linear(features, cfg.visual_features, vb.pp("adapter"))?),
                         frozen,
                     ),
+                };
+                let detector = match cfg.detector_cells() {
+                    0 => None,
+                    cells => Some(linear(
+                        cnn_out,
+                        DETECTOR_CATEGORIES * cells,
+                        vb.pp("detector"),
+                    )?),
                 };
                 let out = linear(c2 * w * h, cnn_out, vb.pp("fc"))?;
                 Ok(VisualEncoder {
@@ -56,6 +71,8 @@ impl VisualEncoder {
                     mlp: vec![],
                     out,
                     adapter,
+                    detector,
+                    features: cnn_out,
                     frozen,
                 })
             }
@@ -72,6 +89,8 @@ impl VisualEncoder {
                     mlp,
                     out,
                     adapter: None,
+                    detector: None,
+                    features: cfg.visual_features,
                     frozen: false,
                 })
             }
@@ -99,30 +118,64 @@ impl VisualEncoder {
     }
 
     /// What `forward` takes for these frames: the frames, or the frozen
-    /// CNN's features (no gradient).
+    /// CNN's features (no gradient), followed by its detector's logits
+    /// when it has one.
     pub fn preprocess(&self, x: &Tensor) -> Result<Tensor> {
-        if self.frozen {
-            Ok(self.cnn(x)?.detach())
-        } else {
-            Ok(x.clone())
+        if !self.frozen {
+            return Ok(x.clone());
         }
+        let f = self.cnn(x)?;
+        Ok(match &self.detector {
+            Some(d) => Tensor::cat(&[&f, &d.forward(&f)?], D::Minus1)?,
+            None => f,
+        }
+        .detach())
     }
 
     /// `preprocess`'s output → r_t `[N, visual_features]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let f = if self.frozen { x.clone() } else { self.cnn(x)? };
-        match &self.adapter {
-            Some(a) => a.forward_relu(&f),
-            None => Ok(f),
-        }
+        Ok(self.forward_parts(x)?.0)
+    }
+
+    /// `preprocess`'s output → r_t and, with a detector, its logits
+    /// `[N, CATEGORIES · cells]`.
+    pub fn forward_parts(&self, x: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
+        let (f, det) = if self.frozen {
+            let f = x.narrow(D::Minus1, 0, self.features)?;
+            let det = match &self.detector {
+                Some(_) => {
+                    Some(x.narrow(D::Minus1, self.features, x.dim(D::Minus1)? - self.features)?)
+                }
+                None => None,
+            };
+            (f, det)
+        } else {
+            let f = self.cnn(x)?;
+            let det = self.detector.as_ref().map(|d| d.forward(&f)).transpose()?;
+            (f, det)
+        };
+        let r = match &self.adapter {
+            Some(a) => a.forward_relu(&f)?,
+            None => f,
+        };
+        Ok((r, det))
     }
 }
 
+/// The categories a detector scores (the ObjectNav set).
+const DETECTOR_CATEGORIES: usize = render::tasks::OBJECTNAV_CATEGORIES.len();
+
 /// g_t: an MLP on (ρ, cos φ, sin φ) for PointNav, a category embedding for
-/// ObjectNav, nothing when the goal is part of the state.
+/// ObjectNav, nothing when the goal is part of the state. With a pretrained
+/// detector (`FrameEncoder::Pretrained::detector_cells`), ObjectNav's g_t
+/// also carries the detector's probability of the target category in each
+/// grid cell of the frame: where a frozen CLIP policy compares the frame
+/// with the goal's embedding, this one reads the comparison off a head
+/// pretrained on the renderer's instance masks.
 pub enum GoalEmbedder {
     Point(Linear),
-    Object(Embedding),
+    /// The embedding, and the detector's cells (0: none).
+    Object(Embedding, usize),
     None,
 }
 
@@ -130,9 +183,10 @@ impl GoalEmbedder {
     pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
         Ok(match cfg.goal {
             GoalKind::PointNav => GoalEmbedder::Point(linear(3, cfg.goal_dim, vb.pp("point"))?),
-            GoalKind::ObjectNav { categories } => {
-                GoalEmbedder::Object(embedding(categories, cfg.goal_dim, vb.pp("object"))?)
-            }
+            GoalKind::ObjectNav { categories } => GoalEmbedder::Object(
+                embedding(categories, cfg.goal_dim, vb.pp("object"))?,
+                cfg.detector_cells(),
+            ),
             GoalKind::None => GoalEmbedder::None,
         })
     }
@@ -140,12 +194,33 @@ impl GoalEmbedder {
     pub fn dim(cfg: &ModelConfig) -> usize {
         match cfg.goal {
             GoalKind::None => 0,
-            _ => cfg.goal_dim,
+            GoalKind::ObjectNav { .. } => cfg.goal_dim + cfg.detector_cells(),
+            GoalKind::PointNav => cfg.goal_dim,
         }
     }
 
     /// PointNav: `[N, 2]` (ρ, φ); ObjectNav: `[N]` u32 category indices.
-    pub fn forward(&self, goal: Option<&Tensor>) -> Result<Option<Tensor>> {
+    /// `detector`: `VisualEncoder::forward_parts`'s logits.
+    pub fn forward(
+        &self,
+        goal: Option<&Tensor>,
+        detector: Option<&Tensor>,
+    ) -> Result<Option<Tensor>> {
+        if let (GoalEmbedder::Object(e, cells), Some(g)) = (self, goal) {
+            if *cells > 0 {
+                let det = detector.ok_or_else(|| {
+                    candle_core::Error::msg("this model's goal needs its encoder's detector")
+                })?;
+                let n = g.dim(0)?;
+                let det = det.reshape((n, DETECTOR_CATEGORIES, *cells))?;
+                let idx = g
+                    .reshape((n, 1, 1))?
+                    .broadcast_as((n, 1, *cells))?
+                    .contiguous()?;
+                let seen = candle_nn::ops::sigmoid(&det.gather(&idx, 1)?.squeeze(1)?)?;
+                return Ok(Some(Tensor::cat(&[e.forward(g)?, seen], D::Minus1)?));
+            }
+        }
         match (self, goal) {
             (GoalEmbedder::None, _) => Ok(None),
             (GoalEmbedder::Point(l), Some(g)) => {
@@ -154,7 +229,7 @@ impl GoalEmbedder {
                 let feat = Tensor::cat(&[rho, phi.cos()?, phi.sin()?], D::Minus1)?;
                 Ok(Some(l.forward_relu(&feat)?))
             }
-            (GoalEmbedder::Object(e), Some(g)) => Ok(Some(e.forward(g)?)),
+            (GoalEmbedder::Object(e, _), Some(g)) => Ok(Some(e.forward(g)?)),
             (_, None) => candle_core::bail!("this model needs a goal input"),
         }
     }
@@ -180,10 +255,8 @@ impl StateEncoder {
 
     /// (r_t, g_t) for a batch of observations.
     pub fn encode(&self, obs: &crate::policy::Obs) -> Result<(Tensor, Option<Tensor>)> {
-        Ok((
-            self.visual.forward(obs.input)?,
-            self.goal.forward(obs.goal)?,
-        ))
+        let (r, det) = self.visual.forward_parts(obs.input)?;
+        Ok((r, self.goal.forward(obs.goal, det.as_ref())?))
     }
 
     /// One step of the part every model shares: (r_t, b_t).

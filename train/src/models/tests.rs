@@ -403,6 +403,7 @@ fn pretrained(frozen: bool) -> ModelConfig {
         frame_encoder: FrameEncoder::Pretrained {
             features: 24,
             frozen,
+            detector_cells: 0,
         },
         ..small()
     }
@@ -708,5 +709,59 @@ fn a_goal_dependent_action_is_learned_by_imitation() {
         let last = ce(model.as_ref()).to_scalar::<f32>().unwrap();
         eprintln!("{name}: imitation CE {first:.3} -> {last:.3}");
         assert!(last < 0.3 * first, "{name}: {first} -> {last}");
+    }
+}
+
+/// With a pretrained detector, every model's ObjectNav goal reads the
+/// detector's logits of the target category and of no other: raising
+/// another category's logit leaves the policy as it was.
+#[test]
+fn an_objectnav_goal_reads_the_detector_at_its_own_category_only() {
+    let (n, cells, target) = (3, 4, 5u32);
+    let cfg = ModelConfig {
+        goal: GoalKind::ObjectNav { categories: 12 },
+        frame_encoder: FrameEncoder::Pretrained {
+            features: 24,
+            frozen: true,
+            detector_cells: cells,
+        },
+        ..small()
+    };
+    let dev = Device::Cpu;
+    for (mi, name) in MODEL_NAMES.iter().enumerate() {
+        let (_vm, vb) = nn::seeded_var_builder(40 + mi as u64, &dev);
+        let model = super::build(name, vb, &cfg).unwrap();
+        let input = model.preprocess(&frames(n, &cfg, 7)).unwrap();
+        assert_eq!(input.dims(), &[n, 24 + 12 * cells], "{name}");
+        let g = Tensor::from_vec(vec![target; n], n, &dev).unwrap();
+        let (dr, odo) = (drift(n), odometry(n, cfg.forward_out));
+        let logits = |x: &Tensor| {
+            let obs = Obs {
+                input: x,
+                goal: Some(&g),
+                drift: Some(&dr),
+                odometry: Some(&odo),
+            };
+            let s = model.initial_state(n).unwrap();
+            model.step(&obs, &s).unwrap().0.logits
+        };
+        let bump = |col: usize| {
+            let mut v = vec![0f32; 24 + 12 * cells];
+            v[col] = 5.0;
+            let d = Tensor::from_vec(v, (1, 24 + 12 * cells), &dev).unwrap();
+            input.broadcast_add(&d).unwrap()
+        };
+        let base = logits(&input);
+        let other = logits(&bump(24 + 7 * cells + 1));
+        let own = logits(&bump(24 + target as usize * cells + 1));
+        assert_eq!(
+            max_diff(&other, &base),
+            0.0,
+            "{name}: read another category"
+        );
+        assert!(
+            max_diff(&own, &base) > 1e-6,
+            "{name}: ignored its target's cells"
+        );
     }
 }
