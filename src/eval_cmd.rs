@@ -13,6 +13,9 @@ pub enum ScriptedAgent {
     /// ObjectNav's exploring teacher: searches what it has not seen yet,
     /// then goes to the target it saw (PointNav: the oracle).
     Explorer,
+    /// ObjectNav's reactive teacher: searches by the free space around it,
+    /// with no map, then goes to the target it saw (PointNav: the oracle).
+    Wanderer,
     /// Uniformly random actions.
     Random,
 }
@@ -140,6 +143,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let agent = match args.agent {
         Some(ScriptedAgent::Oracle) => AgentSpec::Oracle,
         Some(ScriptedAgent::Explorer) => AgentSpec::Explorer,
+        Some(ScriptedAgent::Wanderer) => AgentSpec::Wanderer,
         Some(ScriptedAgent::Random) => AgentSpec::Random,
         None => AgentSpec::Checkpoints(args.checkpoint),
     };

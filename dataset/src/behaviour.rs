@@ -1,5 +1,6 @@
 //! Who acts in a generated episode: the drift-aware teacher
-//! (`behaviour.teacher`: the oracle or, for ObjectNav, the explorer), ε-random
+//! (`behaviour.teacher`: the oracle or, for ObjectNav, the explorer or the
+//! wanderer), ε-random
 //! actions, probing bursts, and — for DAgger rounds — a student policy whose
 //! own states are then recorded. Whoever acts, every row's label
 //! (`oracle_action`) is the teacher's action at the recorded state.

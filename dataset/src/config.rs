@@ -17,9 +17,10 @@ use std::path::{Path, PathBuf};
 #[serde(default, deny_unknown_fields)]
 pub struct BehaviourConfig {
     /// Who acts and labels every row's `oracle_action`: `"oracle"` (the
-    /// privileged shortest-path oracle, the default) or `"explorer"`
+    /// privileged shortest-path oracle, the default), `"explorer"`
     /// (ObjectNav: the exploring teacher, which acts only on what has been
-    /// in view; PointNav: the oracle).
+    /// in view; PointNav: the oracle) or `"wanderer"` (ObjectNav: the
+    /// reactive search, which needs no map until the target shows).
     #[serde(skip_serializing_if = "is_oracle")]
     pub teacher: Teacher,
     /// Probability of a random (non-End) action instead of the expert's.

@@ -246,6 +246,7 @@ impl Agent for OracleAgent {
         match self.teacher {
             Teacher::Oracle => "oracle",
             Teacher::Explorer => "explorer",
+            Teacher::Wanderer => "wanderer",
         }
     }
 

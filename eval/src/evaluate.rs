@@ -27,6 +27,9 @@ pub enum AgentSpec {
     /// ObjectNav's exploring teacher (`render::tasks::oracle::explorer_action`;
     /// PointNav: the oracle).
     Explorer,
+    /// ObjectNav's reactive teacher (`render::tasks::oracle::wanderer_action`;
+    /// PointNav: the oracle).
+    Wanderer,
     /// Uniformly random actions.
     Random,
 }
@@ -303,6 +306,7 @@ pub(crate) fn prepare(cfg: &EvalConfig) -> Result<Prepared> {
     let model = match (&cfg.agent, loaded.first()) {
         (AgentSpec::Oracle, _) => "oracle".to_string(),
         (AgentSpec::Explorer, _) => "explorer".to_string(),
+        (AgentSpec::Wanderer, _) => "wanderer".to_string(),
         (AgentSpec::Random, _) => "random".to_string(),
         (_, Some(l)) => l.model.clone(),
         (_, None) => unreachable!("checked above"),
@@ -384,6 +388,7 @@ pub(crate) fn prepare(cfg: &EvalConfig) -> Result<Prepared> {
     match &cfg.agent {
         AgentSpec::Oracle => agents.push(Box::new(OracleAgent::default())),
         AgentSpec::Explorer => agents.push(Box::new(OracleAgent::new(Teacher::Explorer))),
+        AgentSpec::Wanderer => agents.push(Box::new(OracleAgent::new(Teacher::Wanderer))),
         AgentSpec::Random => agents.push(Box::new(RandomAgent {
             num_actions: match &splits {
                 Splits::Nav { .. } => render::sim::NUM_ACTIONS,

@@ -579,7 +579,16 @@ fn objectnav_env() -> NavEnv {
 /// until one of the two episodes has seen its target.
 #[test]
 fn objectnav_explorer_ignores_the_target_until_it_has_seen_it() {
-    use render::tasks::oracle::explorer_action;
+    ignores_the_target_until_it_has_seen_it(render::tasks::oracle::explorer_action);
+}
+
+/// The reactive teacher too: its search is blind to the category.
+#[test]
+fn objectnav_wanderer_ignores_the_target_until_it_has_seen_it() {
+    ignores_the_target_until_it_has_seen_it(render::tasks::oracle::wanderer_action);
+}
+
+fn ignores_the_target_until_it_has_seen_it(teacher: fn(&NavSim) -> usize) {
     let name = "train/house_1_000.glb";
     let a = assets(name);
     let mut categories: Vec<String> = a
@@ -627,7 +636,7 @@ fn objectnav_explorer_ignores_the_target_until_it_has_seen_it() {
                 if !sim.exploration().seen_targets().is_empty() || acts.len() >= 150 {
                     return acts;
                 }
-                let act = explorer_action(sim);
+                let act = teacher(sim);
                 acts.push(act);
                 if env.step(act).unwrap().done() {
                     return acts;
@@ -693,6 +702,72 @@ fn objectnav_explorer_searches_and_succeeds_under_unseen_drift() {
     assert!(
         steps > oracle_steps,
         "a search takes longer than the oracle's straight walk ({steps} vs {oracle_steps} steps)"
+    );
+}
+
+/// The reactive teacher finds the target without a map, under unseen
+/// drift and with a rotation direction disabled, slower than the explorer;
+/// while it searches it walks only where the floor ahead is clear, turns
+/// only to live rotations, and draws the same choices for the same episode.
+#[test]
+fn objectnav_wanderer_searches_by_free_space_and_succeeds_under_unseen_drift() {
+    use render::sim::COUNTER_CLOCKWISE_ROTATIONS;
+    use render::tasks::oracle::{explorer_action, wanderer_action};
+    use render::tasks::wander::{free_along, CLEAR_AHEAD};
+    let mut env = objectnav_env();
+    let (mut wins, mut episodes, mut steps, mut explorer_steps) = (0, 0, 0, 0);
+    for name in ["train/house_1_000.glb", "train/house_1_005.glb"] {
+        let a = assets(name);
+        for drift in [
+            DriftDist::fixed(0.0, 90.0),
+            DriftDist::fixed(0.4, 0.0),
+            DriftDist {
+                disabled: COUNTER_CLOCKWISE_ROTATIONS,
+                ..DriftDist::fixed(0.0, 0.0)
+            },
+        ] {
+            let specs =
+                sample_objectnav(&a, &scene(name), 4, 3, &SamplerConfig::default(), &drift, 0)
+                    .unwrap();
+            for spec in specs {
+                env.reset(&spec).unwrap();
+                let mut acts = Vec::new();
+                let (won, n) = loop {
+                    let sim = env.sim().unwrap();
+                    let act = wanderer_action(sim);
+                    assert_eq!(act, wanderer_action(sim), "one choice per state");
+                    assert_eq!(spec.disabled & (1 << act), 0, "a dead action chosen");
+                    if sim.exploration().seen_targets().is_empty() && act <= 2 {
+                        assert!(
+                            free_along(&sim.assets.grid, sim.pose, 0.0) >= CLEAR_AHEAD,
+                            "walked at a wall"
+                        );
+                    }
+                    acts.push(act);
+                    let s = env.step(act).unwrap();
+                    if let Some(m) = s.info.episode {
+                        break (m.success, m.episode_length);
+                    }
+                };
+                // The same episode again: the same actions.
+                env.reset(&spec).unwrap();
+                for &want in &acts {
+                    let got = wanderer_action(env.sim().unwrap());
+                    assert_eq!(got, want, "episode {} replayed otherwise", spec.id);
+                    env.step(got).unwrap();
+                }
+                (wins, episodes, steps) = (wins + won as u32, episodes + 1, steps + n);
+                explorer_steps += run_teacher(&mut env, &spec, explorer_action).1;
+            }
+        }
+    }
+    assert!(
+        wins * 10 >= episodes * 7,
+        "the wanderer succeeded in {wins} of {episodes}"
+    );
+    assert!(
+        steps > explorer_steps,
+        "a search without a map takes longer ({steps} vs the explorer's {explorer_steps} steps)"
     );
 }
 

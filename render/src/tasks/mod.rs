@@ -11,6 +11,7 @@ pub mod explore;
 pub mod metrics;
 pub mod oracle;
 pub mod sampler;
+pub mod wander;
 
 pub use assets::{SceneAssets, SceneCache};
 pub use episode::{NavInfo, NavSim};

@@ -110,6 +110,9 @@ pub enum Teacher {
     /// only on what has been in view. PointNav goals are known from the
     /// GPS, so there it is the oracle.
     Explorer,
+    /// ObjectNav: the reactive search (`wanderer_action`), which needs no
+    /// map until the target has shown. PointNav: the oracle.
+    Wanderer,
 }
 
 impl Teacher {
@@ -118,8 +121,50 @@ impl Teacher {
         match self {
             Teacher::Oracle => oracle_action(sim),
             Teacher::Explorer => explorer_action(sim),
+            Teacher::Wanderer => wanderer_action(sim),
         }
     }
+}
+
+/// ObjectNav's reactive teacher: until an instance of the target has shown
+/// in a frame it searches by the free space around it
+/// (`super::wander::search_turn`: walk while the floor ahead is clear, turn
+/// the least way to a clear heading when not, a tenth of the time turn
+/// anyway), never by a map; once one has shown, it goes to a view of the
+/// instances seen and ends, as the explorer does. Disabled actions are
+/// never chosen (the teacher knows them, as the oracle knows the drift).
+/// PointNav: the oracle.
+pub fn wanderer_action(sim: &NavSim) -> usize {
+    use super::wander::{coin, search_turn};
+    let Goal::Object { category } = &sim.spec.goal else {
+        return oracle_action(sim);
+    };
+    if !sim.exploration().seen_targets().is_empty() {
+        let guide = sim.exploration().guide(&sim.assets, sim.pose);
+        if let Guide::Seen(field) = guide {
+            let here = field.at(sim.pose.x, sim.pose.z);
+            return object_endgame(sim, category, here).unwrap_or_else(|| descend(sim, &field).0);
+        }
+    }
+    let live = |a: usize| sim.spec.disabled & (1 << a) == 0;
+    // The live rotations and where each turns the agent under the drift.
+    let turns: Vec<(usize, f32)> = (4..END)
+        .filter(|&a| live(a))
+        .map(|a| {
+            let d = (predict(sim, sim.pose, a).yaw - sim.pose.yaw).rem_euclid(360.0);
+            (a, if d > 180.0 { d - 360.0 } else { d })
+        })
+        .collect();
+    let turn = search_turn(
+        &sim.assets.grid,
+        sim.pose,
+        &turns,
+        coin(sim.spec.noise_seed, sim.steps()),
+    );
+    // Else the longest live move; with every move dead, a live turn.
+    turn.or_else(|| [2, 1, 0].into_iter().find(|&a| live(a)))
+        .or_else(|| turns.first().map(|t| t.0))
+        .unwrap_or(END)
 }
 
 /// ObjectNav's exploring teacher: until an instance of the target has shown

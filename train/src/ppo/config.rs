@@ -50,8 +50,9 @@ pub struct PpoConfig {
     pub imitation_coef: f32,
     /// β decays linearly to 0 over this many env steps (0: constant β).
     pub imitation_steps: u64,
-    /// Navigation: whose action a* is, `"oracle"` (privileged, the default)
-    /// or `"explorer"` (ObjectNav: acts only on what has been in view).
+    /// Navigation: whose action a* is, `"oracle"` (privileged, the default),
+    /// `"explorer"` (ObjectNav: acts only on what has been in view) or
+    /// `"wanderer"` (ObjectNav: searches by the free space around it).
     pub teacher: Teacher,
     /// Each minibatch's envs are split into this many shards, each replayed
     /// and differentiated on its own rayon task (`ppo::shards`), the loss
