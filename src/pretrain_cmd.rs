@@ -145,6 +145,9 @@ pub struct PretrainEncoderArgs {
     /// Output size of the CNN.
     #[arg(long, default_value_t = 256)]
     pub features: usize,
+    /// Output channels of the CNN's three conv layers, comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = [32, 64, 64])]
+    pub conv_channels: Vec<usize>,
     /// G of the semantic target's G×G grid of category presence.
     #[arg(long, default_value_t = train::encoder::pretrain::SEMANTIC_GRID)]
     pub semantic_grid: usize,
@@ -170,6 +173,10 @@ pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
         eval_every: a.eval_every,
         val_batches: a.val_batches,
         features: a.features,
+        conv_channels: a
+            .conv_channels
+            .try_into()
+            .map_err(|_| anyhow::anyhow!("--conv-channels takes three numbers"))?,
         semantic_grid: a.semantic_grid,
         probe: a.probe,
         ..EncoderPretrainConfig::default()
