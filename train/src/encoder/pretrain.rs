@@ -25,7 +25,9 @@
 //! the features a frozen policy sees already carry.
 
 pub use super::grids::{depth_grid, semantic_grid, CATEGORIES, SEMANTIC_GRID};
-use super::semantic::{bce_of_prior, bce_with_logits, large_in_frame, PresenceScores};
+use super::semantic::{
+    bce_of_prior, bce_with_logits, large_in_frame, mean_entropy, PresenceScores,
+};
 use super::{EncoderCard, FORMAT_VERSION};
 use crate::checkpoint;
 use crate::models::encoders::VisualEncoder;
@@ -452,14 +454,7 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
             / s.len() as f64
     };
     let prior: Vec<f32> = ssum.iter().map(|s| (s / sn.max(1.0)) as f32).collect();
-    let entropy = prior
-        .iter()
-        .map(|&p| {
-            let p = (p as f64).clamp(1e-6, 1.0 - 1e-6);
-            -(p * p.ln() + (1.0 - p) * (1.0 - p).ln())
-        })
-        .sum::<f64>()
-        / prior.len().max(1) as f64;
+    let entropy = mean_entropy(&prior);
     Ok(Baselines {
         depth: cfg
             .has(Target::Depth)

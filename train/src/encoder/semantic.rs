@@ -15,16 +15,27 @@ pub fn bce_with_logits(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     ((x.relu()? - (x * y)?)? + soft)?.mean_all()
 }
 
+/// A probability kept off 0 and 1, where its logarithms would blow up.
+fn clamp(p: f32) -> f64 {
+    (p as f64).clamp(1e-6, 1.0 - 1e-6)
+}
+
 /// The BCE of predicting each cell's probability `p` for targets `y`
 /// (rows of `p.len()`), averaged as `bce_with_logits` averages.
 pub fn bce_of_prior(y: &[f32], p: &[f32]) -> f64 {
-    let clamp = |v: f32| (v as f64).clamp(1e-6, 1.0 - 1e-6);
     let mut sum = 0f64;
     for (i, &t) in y.iter().enumerate() {
         let q = clamp(p[i % p.len()]);
         sum -= if t > 0.5 { q.ln() } else { (1.0 - q).ln() };
     }
     sum / y.len().max(1) as f64
+}
+
+/// The mean binary entropy (nats) of the cells' probabilities `p`: the BCE
+/// of predicting them on the data they were counted on.
+pub fn mean_entropy(p: &[f32]) -> f64 {
+    let h = |q: f64| -(q * q.ln() + (1.0 - q) * (1.0 - q).ln());
+    p.iter().map(|&v| h(clamp(v))).sum::<f64>() / p.len().max(1) as f64
 }
 
 /// Pixels a category must cover for `PresenceScores::mean_auc_large`:
@@ -166,6 +177,8 @@ mod tests {
         let xl = Tensor::full((p / (1.0 - p)).ln(), 4, &dev)?;
         let bl = bce_with_logits(&xl, &Tensor::new(&yv, &dev)?)?.to_scalar::<f32>()? as f64;
         assert!((bl - bce_of_prior(&yv, &[p])).abs() < 1e-6);
+        // On targets whose shares are the prior, that BCE is its entropy.
+        assert!((bce_of_prior(&yv, &[p]) - mean_entropy(&[p])).abs() < 1e-6);
         Ok(())
     }
 
