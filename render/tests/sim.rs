@@ -667,14 +667,11 @@ fn run_teacher(env: &mut NavEnv, spec: &EpisodeSpec, teacher: fn(&NavSim) -> usi
     }
 }
 
-/// It still finds the target: it searches the house, then plans a view as
-/// the oracle does, under unseen drift and with a rotation direction disabled.
-#[test]
-fn objectnav_explorer_searches_and_succeeds_under_unseen_drift() {
+/// ObjectNav episodes under drifts no training episode has: d_r 90°,
+/// d_m +0.4 m and the counter-clockwise turns disabled, in two houses.
+fn unseen_drift_objectnav_specs() -> Vec<EpisodeSpec> {
     use render::sim::COUNTER_CLOCKWISE_ROTATIONS;
-    use render::tasks::oracle::explorer_action;
-    let mut env = objectnav_env();
-    let (mut wins, mut episodes, mut steps, mut oracle_steps) = (0, 0, 0, 0);
+    let mut specs = Vec::new();
     for name in ["train/house_1_000.glb", "train/house_1_005.glb"] {
         let a = assets(name);
         for drift in [
@@ -685,15 +682,26 @@ fn objectnav_explorer_searches_and_succeeds_under_unseen_drift() {
                 ..DriftDist::fixed(0.0, 0.0)
             },
         ] {
-            let specs =
+            specs.extend(
                 sample_objectnav(&a, &scene(name), 4, 3, &SamplerConfig::default(), &drift, 0)
-                    .unwrap();
-            for spec in specs {
-                let (won, n) = run_teacher(&mut env, &spec, explorer_action);
-                (wins, episodes, steps) = (wins + won as u32, episodes + 1, steps + n);
-                oracle_steps += run_teacher(&mut env, &spec, oracle_action).1;
-            }
+                    .unwrap(),
+            );
         }
+    }
+    specs
+}
+
+/// It still finds the target: it searches the house, then plans a view as
+/// the oracle does, under unseen drift and with a rotation direction disabled.
+#[test]
+fn objectnav_explorer_searches_and_succeeds_under_unseen_drift() {
+    use render::tasks::oracle::explorer_action;
+    let mut env = objectnav_env();
+    let (mut wins, mut episodes, mut steps, mut oracle_steps) = (0, 0, 0, 0);
+    for spec in unseen_drift_objectnav_specs() {
+        let (won, n) = run_teacher(&mut env, &spec, explorer_action);
+        (wins, episodes, steps) = (wins + won as u32, episodes + 1, steps + n);
+        oracle_steps += run_teacher(&mut env, &spec, oracle_action).1;
     }
     assert!(
         wins * 10 >= episodes * 9,
@@ -711,55 +719,39 @@ fn objectnav_explorer_searches_and_succeeds_under_unseen_drift() {
 /// only to live rotations, and draws the same choices for the same episode.
 #[test]
 fn objectnav_wanderer_searches_by_free_space_and_succeeds_under_unseen_drift() {
-    use render::sim::COUNTER_CLOCKWISE_ROTATIONS;
     use render::tasks::oracle::{explorer_action, wanderer_action};
     use render::tasks::wander::{free_along, CLEAR_AHEAD};
     let mut env = objectnav_env();
     let (mut wins, mut episodes, mut steps, mut explorer_steps) = (0, 0, 0, 0);
-    for name in ["train/house_1_000.glb", "train/house_1_005.glb"] {
-        let a = assets(name);
-        for drift in [
-            DriftDist::fixed(0.0, 90.0),
-            DriftDist::fixed(0.4, 0.0),
-            DriftDist {
-                disabled: COUNTER_CLOCKWISE_ROTATIONS,
-                ..DriftDist::fixed(0.0, 0.0)
-            },
-        ] {
-            let specs =
-                sample_objectnav(&a, &scene(name), 4, 3, &SamplerConfig::default(), &drift, 0)
-                    .unwrap();
-            for spec in specs {
-                env.reset(&spec).unwrap();
-                let mut acts = Vec::new();
-                let (won, n) = loop {
-                    let sim = env.sim().unwrap();
-                    let act = wanderer_action(sim);
-                    assert_eq!(act, wanderer_action(sim), "one choice per state");
-                    assert_eq!(spec.disabled & (1 << act), 0, "a dead action chosen");
-                    if sim.exploration().seen_targets().is_empty() && act <= 2 {
-                        assert!(
-                            free_along(&sim.assets.grid, sim.pose, 0.0) >= CLEAR_AHEAD,
-                            "walked at a wall"
-                        );
-                    }
-                    acts.push(act);
-                    let s = env.step(act).unwrap();
-                    if let Some(m) = s.info.episode {
-                        break (m.success, m.episode_length);
-                    }
-                };
-                // The same episode again: the same actions.
-                env.reset(&spec).unwrap();
-                for &want in &acts {
-                    let got = wanderer_action(env.sim().unwrap());
-                    assert_eq!(got, want, "episode {} replayed otherwise", spec.id);
-                    env.step(got).unwrap();
-                }
-                (wins, episodes, steps) = (wins + won as u32, episodes + 1, steps + n);
-                explorer_steps += run_teacher(&mut env, &spec, explorer_action).1;
+    for spec in unseen_drift_objectnav_specs() {
+        env.reset(&spec).unwrap();
+        let mut acts = Vec::new();
+        let (won, n) = loop {
+            let sim = env.sim().unwrap();
+            let act = wanderer_action(sim);
+            assert_eq!(act, wanderer_action(sim), "one choice per state");
+            assert_eq!(spec.disabled & (1 << act), 0, "a dead action chosen");
+            if sim.exploration().seen_targets().is_empty() && act <= 2 {
+                assert!(
+                    free_along(&sim.assets.grid, sim.pose, 0.0) >= CLEAR_AHEAD,
+                    "walked at a wall"
+                );
             }
+            acts.push(act);
+            let s = env.step(act).unwrap();
+            if let Some(m) = s.info.episode {
+                break (m.success, m.episode_length);
+            }
+        };
+        // The same episode again: the same actions.
+        env.reset(&spec).unwrap();
+        for &want in &acts {
+            let got = wanderer_action(env.sim().unwrap());
+            assert_eq!(got, want, "episode {} replayed otherwise", spec.id);
+            env.step(got).unwrap();
         }
+        (wins, episodes, steps) = (wins + won as u32, episodes + 1, steps + n);
+        explorer_steps += run_teacher(&mut env, &spec, explorer_action).1;
     }
     assert!(
         wins * 10 >= episodes * 7,
