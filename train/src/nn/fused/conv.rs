@@ -224,13 +224,15 @@ fn conv_fwd<T: WithDType + Float>(
     let wf = contiguous::<T>(wf, lw)?;
     let (rows, cols) = (g.rows(), g.cols());
     let o = wf.len() / cols;
+    // The weight as `[cols, O]`, which gemm reads in place (`super::transposed`).
+    let wt = super::transposed(wf, o, cols);
     let mut y = vec![T::zero(); g.n * rows * o];
     let mut buf = Vec::with_capacity(g.images_per_chunk() * rows * cols);
     for (n0, n1) in g.chunks() {
         im2col_into(x, lx, g, (n0, n1), &mut buf);
         let m = (n1 - n0) * rows;
         let out = &mut y[n0 * rows * o..n1 * rows * o];
-        super::encoder_layer::matmul(out, (m, o, cols), &buf, false, wf, true, false);
+        super::encoder_layer::matmul(out, (m, o, cols), &buf, false, &wt, false, false);
     }
     Ok((T::to_cpu_storage_owned(y), Shape::from((g.n * rows, o))))
 }

@@ -115,6 +115,8 @@ fn scan_fwd<T: 'static + Float>(
     };
     let mut mem = m0.to_vec();
     let mut gh = vec![T::zero(); bsz * 3 * h];
+    // W_hhᵀ `[H, 3H]` once, so that each step's product reads it unpacked.
+    let whh_t = super::transposed(p.whh, 3 * h, h);
     for t in 0..s.t {
         let base = t * bsz;
         // Reset, then gather each sample's row of its previous action.
@@ -132,7 +134,7 @@ fn scan_fwd<T: 'static + Float>(
             }
         }
         let rows = &c.row[base * h..(base + bsz) * h];
-        super::encoder_layer::matmul(&mut gh, (bsz, 3 * h, h), rows, false, p.whh, true, false);
+        super::encoder_layer::matmul(&mut gh, (bsz, 3 * h, h), rows, false, &whh_t, false, false);
         for b in 0..bsz {
             let i = base + b;
             let (xg, g) = (

@@ -22,6 +22,29 @@ fn contiguous<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]
     }
 }
 
+/// `a` `[r, c]` row-major as `[c, r]` row-major, in tiles so that reads and
+/// writes both stay in cache. Why: a weight handed to gemm as the transpose
+/// of its `[out, in]` storage is repacked by gemm on every call, and for the
+/// few rows of a recurrent step that packing costs more than the product
+/// (measured: `[16, 256] · W_hhᵀ`, W_hh `[768, 256]`, ~120 µs against ~40
+/// µs with W_hhᵀ stored; docs/BENCHMARKS.md). Transposing once per op and
+/// passing the `[in, out]` copy lets gemm read it in place.
+fn transposed<T: Copy>(a: &[T], r: usize, c: usize) -> Vec<T> {
+    const TILE: usize = 32;
+    debug_assert_eq!(a.len(), r * c);
+    let mut out = a.to_vec(); // every entry is overwritten below
+    for i0 in (0..r).step_by(TILE) {
+        for j0 in (0..c).step_by(TILE) {
+            for i in i0..(i0 + TILE).min(r) {
+                for j in j0..(j0 + TILE).min(c) {
+                    out[j * r + i] = a[i * c + j];
+                }
+            }
+        }
+    }
+    out
+}
+
 /// Calls `$f::<f32>` or `$f::<f64>` by the storage's dtype.
 macro_rules! by_dtype {
     ($s:expr, $f:ident ( $($arg:expr),* )) => {
@@ -94,6 +117,20 @@ pub(crate) mod test_util {
 
     /// `f` on the boundary's composed path (`nn::ops`): the candle-op
     /// reference every fused kernel is checked against.
+    #[test]
+    fn transposed_swaps_rows_and_columns() {
+        // Sizes across the tile edge, and a single row and column.
+        for (r, c) in [(1, 1), (1, 40), (40, 1), (33, 70), (64, 32)] {
+            let a: Vec<u32> = (0..(r * c) as u32).collect();
+            let t = super::transposed(&a, r, c);
+            for i in 0..r {
+                for j in 0..c {
+                    assert_eq!(t[j * r + i], a[i * c + j], "{r}x{c} at ({i}, {j})");
+                }
+            }
+        }
+    }
+
     pub(crate) fn composed<R>(f: impl FnOnce() -> R) -> R {
         crate::nn::ops::with_kernels(crate::nn::ops::Kernels::Composed, f)
     }
