@@ -52,89 +52,195 @@ fn attn_dims(l: &Layout, heads: usize) -> Result<(usize, AttnDims)> {
     Ok((b, AttnDims::new(n, d3 / 3, heads)))
 }
 
-/// Σ a·b with eight independent accumulators: a serial fold is one
-/// dependent add chain and does not vectorise (this op's dot products were
-/// a fifth of a particle AAP update, docs/BENCHMARKS.md).
-#[inline]
-fn dot<T: Float>(a: &[T], b: &[T]) -> T {
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let mut s = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .fold(T::zero(), |s, (&x, &y)| s + x * y);
-    let mut acc = [T::zero(); 8];
-    for (x, y) in ca.zip(cb) {
-        for i in 0..8 {
-            acc[i] = acc[i] + x[i] * y[i];
-        }
-    }
-    for v in acc {
-        s = s + v;
-    }
-    s
-}
-
-/// o += w · x.
-#[inline]
-fn axpy<T: Float>(w: T, x: &[T], o: &mut [T]) {
-    for (o, &x) in o.iter_mut().zip(x) {
-        *o = *o + w * x;
-    }
-}
-
-/// One (sample, head)'s q, k and v as contiguous `[n, dh]` blocks, so the
-/// kernels below run over plain slices.
-struct HeadQkv<T> {
+/// One sample's q, k and v in *head lanes*: entry (t, i, h) of each at
+/// `t·d + i·heads + h`, dimension i of head h side by side for all heads.
+/// Why: a head is 16 wide here and a sample 17 tokens, so the per-head dot
+/// products and axpys were short loops each ending in a horizontal sum
+/// (the attention kernels were a quarter of a visual AAP update, measured,
+/// docs/BENCHMARKS.md). With the heads as the innermost index every step
+/// below is one vector operation over all heads, and sums run down, never
+/// across, a vector.
+struct Lanes<T> {
     q: Vec<T>,
     k: Vec<T>,
     v: Vec<T>,
 }
 
-impl<T: Float> HeadQkv<T> {
+impl<T: Float> Lanes<T> {
     fn new(a: &AttnDims) -> Self {
-        let z = vec![T::zero(); a.n * a.dh];
-        HeadQkv {
+        let z = vec![T::zero(); a.n * a.d];
+        Lanes {
             q: z.clone(),
             k: z.clone(),
             v: z,
         }
     }
 
-    /// Copies head `head` of one sample's `[n, 3d]` rows `xs`.
-    fn load(&mut self, xs: &[T], a: &AttnDims, head: usize) {
-        let (d, dh) = (a.d, a.dh);
+    /// q, k and v of one sample's `[n, 3d]` rows `xs`, in lanes.
+    #[inline(always)]
+    fn load(&mut self, xs: &[T], a: &AttnDims) {
+        let d = a.d;
         for t in 0..a.n {
             let row = &xs[t * 3 * d..(t + 1) * 3 * d];
-            let o = head * dh;
-            self.q[t * dh..(t + 1) * dh].copy_from_slice(&row[o..o + dh]);
-            self.k[t * dh..(t + 1) * dh].copy_from_slice(&row[d + o..d + o + dh]);
-            self.v[t * dh..(t + 1) * dh].copy_from_slice(&row[2 * d + o..2 * d + o + dh]);
+            let dst = t * d..(t + 1) * d;
+            to_lanes(&row[..d], &mut self.q[dst.clone()], a);
+            to_lanes(&row[d..2 * d], &mut self.k[dst.clone()], a);
+            to_lanes(&row[2 * d..], &mut self.v[dst], a);
         }
     }
+}
 
-    /// Probabilities `p[t·n + u]` = softmax_u(q_t · k_u · scale).
-    fn probs(&self, n: usize, dh: usize, scale: T, p: &mut [T]) {
-        for t in 0..n {
-            let q = &self.q[t * dh..(t + 1) * dh];
-            let row = &mut p[t * n..(t + 1) * n];
-            let mut mx = T::neg_infinity();
-            for (u, r) in row.iter_mut().enumerate() {
-                let s = dot(q, &self.k[u * dh..(u + 1) * dh]) * scale;
-                *r = s;
-                mx = Float::max(mx, s);
+/// A token's `d` entries, heads side by side (`h·dh + i`), into lanes (`i·heads + h`).
+#[inline(always)]
+fn to_lanes<T: Copy>(src: &[T], dst: &mut [T], a: &AttnDims) {
+    for h in 0..a.h {
+        for i in 0..a.dh {
+            dst[i * a.h + h] = src[h * a.dh + i];
+        }
+    }
+}
+
+/// [`to_lanes`]' inverse.
+#[inline(always)]
+fn from_lanes<T: Copy>(src: &[T], dst: &mut [T], a: &AttnDims) {
+    for h in 0..a.h {
+        for i in 0..a.dh {
+            dst[h * a.dh + i] = src[i * a.h + h];
+        }
+    }
+}
+
+/// `s[h] = Σ_i x[i·heads + h] · y[i·heads + h]`: one head-lane dot product
+/// per head. `H` is the head count where it is 4, 8 or 16 ([`by_heads`]) and
+/// 0 (any, read from `s`) otherwise: at a compile-time width the
+/// accumulators stay in registers (measured: with a run-time width they went
+/// through memory, and the kernels were slower than per-head dot products).
+#[inline(always)]
+fn lane_dots<T: Float, const H: usize>(x: &[T], y: &[T], s: &mut [T]) {
+    if H == 0 {
+        s.fill(T::zero());
+        for (xi, yi) in x.chunks_exact(s.len()).zip(y.chunks_exact(s.len())) {
+            for ((s, &x), &y) in s.iter_mut().zip(xi).zip(yi) {
+                *s = *s + x * y;
             }
-            let mut z = T::zero();
-            for r in row.iter_mut() {
-                *r = (*r - mx).exp();
-                z = z + *r;
+        }
+        return;
+    }
+    let mut acc = [T::zero(); H];
+    for (xi, yi) in x.chunks_exact(H).zip(y.chunks_exact(H)) {
+        for j in 0..H {
+            acc[j] = acc[j] + xi[j] * yi[j];
+        }
+    }
+    s[..H].copy_from_slice(&acc);
+}
+
+/// `o[i·heads + h] += w[h] · x[i·heads + h]`: one axpy per head (`H` as in [`lane_dots`]).
+#[inline(always)]
+fn lane_axpy<T: Float, const H: usize>(w: &[T], x: &[T], o: &mut [T]) {
+    if H == 0 {
+        for (oi, xi) in o.chunks_exact_mut(w.len()).zip(x.chunks_exact(w.len())) {
+            for ((o, &x), &w) in oi.iter_mut().zip(xi).zip(w) {
+                *o = *o + w * x;
             }
-            let inv = T::one() / z;
-            for r in row.iter_mut() {
-                *r = *r * inv;
+        }
+        return;
+    }
+    let mut wl = [T::zero(); H];
+    wl.copy_from_slice(&w[..H]);
+    for (oi, xi) in o.chunks_exact_mut(H).zip(x.chunks_exact(H)) {
+        for j in 0..H {
+            oi[j] = oi[j] + wl[j] * xi[j];
+        }
+    }
+}
+
+/// Calls `$f::<T, H>(args)` with `H` the head count `$h` where it is 4, 8
+/// or 16 (the particle AAP's, the visual AAP's, the paper's), else `H = 0`.
+macro_rules! by_heads {
+    ($h:expr, $f:ident ( $($arg:expr),* )) => {
+        match $h {
+            4 => $f::<T, 4>($($arg),*),
+            8 => $f::<T, 8>($($arg),*),
+            16 => $f::<T, 16>($($arg),*),
+            _ => $f::<T, 0>($($arg),*),
+        }
+    };
+}
+
+/// Probabilities `p[(t·n + u)·heads + h]` = softmax_u(q_t · k_u · scale) of head h.
+/// `mx` and `z` are `heads` wide scratch.
+#[inline(always)]
+fn lane_probs<T: Float, const H: usize>(
+    l: &Lanes<T>,
+    a: &AttnDims,
+    p: &mut [T],
+    mx: &mut [T],
+    z: &mut [T],
+) {
+    let (n, d, h) = (a.n, a.d, a.h);
+    let scale = T::from(1.0 / (a.dh as f64).sqrt()).unwrap();
+    for t in 0..n {
+        let q = &l.q[t * d..(t + 1) * d];
+        let row = &mut p[t * n * h..(t + 1) * n * h];
+        mx.fill(T::neg_infinity());
+        for (u, s) in row.chunks_exact_mut(h).enumerate() {
+            lane_dots::<T, H>(q, &l.k[u * d..(u + 1) * d], s);
+            for (s, m) in s.iter_mut().zip(mx.iter_mut()) {
+                *s = *s * scale;
+                *m = Float::max(*m, *s);
+            }
+        }
+        z.fill(T::zero());
+        for s in row.chunks_exact_mut(h) {
+            for ((s, &m), z) in s.iter_mut().zip(mx.iter()).zip(z.iter_mut()) {
+                *s = (*s - m).exp();
+                *z = *z + *s;
+            }
+        }
+        for z in z.iter_mut() {
+            *z = T::one() / *z;
+        }
+        for s in row.chunks_exact_mut(h) {
+            for (s, &z) in s.iter_mut().zip(z.iter()) {
+                *s = *s * z;
             }
         }
     }
+}
+
+/// Runs `$kernel(args)` compiled for the widest SIMD this CPU has: AVX-512,
+/// else AVX2, else the build's baseline (SSE2 on x86-64, which the build
+/// targets so the binary runs on any x86-64). The head-lane loops are plain
+/// element-wise loops that the compiler vectorises at whatever width it is
+/// given; with no fused multiply-add contraction in Rust, every path does
+/// the same float operations in the same order, so the results are
+/// bit-identical whichever runs (tested).
+macro_rules! widest_simd {
+    ($name:ident => $kernel:ident ($($arg:ident : $ty:ty),*)) => {
+        fn $name<T: Float>($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512<T: Float>($($arg: $ty),*) {
+                    $kernel($($arg),*)
+                }
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2<T: Float>($($arg: $ty),*) {
+                    $kernel($($arg),*)
+                }
+                if std::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the features the function is compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::is_x86_feature_detected!("avx2") {
+                    // SAFETY: as above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $kernel($($arg),*)
+        }
+    };
 }
 
 fn attn_fwd<T: WithDType + Float>(
@@ -181,21 +287,30 @@ fn samples_per_thread(samples: usize) -> usize {
         .max(1)
 }
 
-fn attention_rows_serial<T: Float>(x: &[T], a: &AttnDims, out: &mut [T]) {
-    let (n, d, dh) = (a.n, a.d, a.dh);
-    let scale = T::from(1.0 / (dh as f64).sqrt()).unwrap();
-    let mut p = vec![T::zero(); n * n];
-    let mut hq = HeadQkv::new(a);
+widest_simd!(attention_rows_serial => attention_rows_lanes(x: &[T], a: &AttnDims, out: &mut [T]));
+
+#[inline(always)]
+fn attention_rows_lanes<T: Float>(x: &[T], a: &AttnDims, out: &mut [T]) {
+    by_heads!(a.h, attention_rows_heads(x, a, out))
+}
+
+#[inline(always)]
+fn attention_rows_heads<T: Float, const H: usize>(x: &[T], a: &AttnDims, out: &mut [T]) {
+    let (n, d, h) = (a.n, a.d, a.h);
+    let mut p = vec![T::zero(); n * n * h];
+    let (mut mx, mut z) = (vec![T::zero(); h], vec![T::zero(); h]);
+    let mut ctx = vec![T::zero(); d];
+    let mut l = Lanes::new(a);
     for (xs, os) in x.chunks_exact(n * 3 * d).zip(out.chunks_exact_mut(n * d)) {
-        for head in 0..a.h {
-            hq.load(xs, a, head);
-            hq.probs(n, dh, scale, &mut p);
-            for t in 0..n {
-                let o = &mut os[t * d + head * dh..t * d + head * dh + dh];
-                for u in 0..n {
-                    axpy(p[t * n + u], &hq.v[u * dh..(u + 1) * dh], o);
-                }
+        l.load(xs, a);
+        lane_probs::<T, H>(&l, a, &mut p, &mut mx, &mut z);
+        for t in 0..n {
+            ctx.fill(T::zero());
+            for u in 0..n {
+                let w = &p[(t * n + u) * h..(t * n + u + 1) * h];
+                lane_axpy::<T, H>(w, &l.v[u * d..(u + 1) * d], &mut ctx);
             }
+            from_lanes(&ctx, &mut os[t * d..(t + 1) * d], a);
         }
     }
 }
@@ -266,58 +381,84 @@ fn attention_rows_bwd_chunked<T: Float + Send + Sync>(
         .for_each(|((xs, gs), os)| attention_rows_bwd_serial(xs, gs, a, os));
 }
 
-fn attention_rows_bwd_serial<T: Float>(x: &[T], g: &[T], a: &AttnDims, out: &mut [T]) {
-    let (n, d, dh) = (a.n, a.d, a.dh);
-    let scale = T::from(1.0 / (dh as f64).sqrt()).unwrap();
-    let mut p = vec![T::zero(); n * n];
-    let mut ds = vec![T::zero(); n * n];
-    let mut hq = HeadQkv::new(a);
-    let mut dh_qkv = HeadQkv::new(a);
+widest_simd!(attention_rows_bwd_serial => attention_rows_bwd_lanes(
+    x: &[T], g: &[T], a: &AttnDims, out: &mut [T]
+));
+
+#[inline(always)]
+fn attention_rows_bwd_lanes<T: Float>(x: &[T], g: &[T], a: &AttnDims, out: &mut [T]) {
+    by_heads!(a.h, attention_rows_bwd_heads(x, g, a, out))
+}
+
+#[inline(always)]
+fn attention_rows_bwd_heads<T: Float, const H: usize>(
+    x: &[T],
+    g: &[T],
+    a: &AttnDims,
+    out: &mut [T],
+) {
+    let (n, d, h) = (a.n, a.d, a.h);
+    let scale = T::from(1.0 / (a.dh as f64).sqrt()).unwrap();
+    let mut p = vec![T::zero(); n * n * h];
+    let mut ds = vec![T::zero(); n * n * h];
+    let (mut mx, mut z) = (vec![T::zero(); h], vec![T::zero(); h]);
+    let mut pdp = vec![T::zero(); h];
+    let mut l = Lanes::new(a);
+    // The context's gradient in lanes, then d q, d k, d v.
+    let mut gl = vec![T::zero(); n * d];
+    let mut dl = Lanes::new(a);
     for ((xs, gs), dxs) in x
         .chunks_exact(n * 3 * d)
         .zip(g.chunks_exact(n * d))
         .zip(out.chunks_exact_mut(n * 3 * d))
     {
-        for head in 0..a.h {
-            hq.load(xs, a, head);
-            hq.probs(n, dh, scale, &mut p);
-            let c0 = head * dh;
-            for v in [&mut dh_qkv.q, &mut dh_qkv.k, &mut dh_qkv.v] {
-                v.fill(T::zero());
+        l.load(xs, a);
+        lane_probs::<T, H>(&l, a, &mut p, &mut mx, &mut z);
+        for t in 0..n {
+            to_lanes(&gs[t * d..(t + 1) * d], &mut gl[t * d..(t + 1) * d], a);
+        }
+        for v in [&mut dl.q, &mut dl.k, &mut dl.v] {
+            v.fill(T::zero());
+        }
+        // dp = dctx vᵀ; dv = pᵀ dctx; ds = p ⊙ (dp - Σ_u p dp) · scale.
+        for t in 0..n {
+            let gt = &gl[t * d..(t + 1) * d];
+            let prow = &p[t * n * h..(t + 1) * n * h];
+            let srow = &mut ds[t * n * h..(t + 1) * n * h];
+            pdp.fill(T::zero());
+            for (u, (w, dp)) in prow
+                .chunks_exact(h)
+                .zip(srow.chunks_exact_mut(h))
+                .enumerate()
+            {
+                lane_dots::<T, H>(gt, &l.v[u * d..(u + 1) * d], dp);
+                for ((s, &w), &dp) in pdp.iter_mut().zip(w).zip(dp.iter()) {
+                    *s = *s + w * dp;
+                }
+                lane_axpy::<T, H>(w, gt, &mut dl.v[u * d..(u + 1) * d]);
             }
-            // dp = dctx vᵀ; dv = pᵀ dctx; ds = p ⊙ (dp - Σ_u p dp).
-            for t in 0..n {
-                let gt = &gs[t * d + c0..t * d + c0 + dh];
-                let mut pdp = T::zero();
-                for u in 0..n {
-                    let dp = dot(gt, &hq.v[u * dh..(u + 1) * dh]);
-                    let w = p[t * n + u];
-                    ds[t * n + u] = dp;
-                    pdp = pdp + w * dp;
-                    axpy(w, gt, &mut dh_qkv.v[u * dh..(u + 1) * dh]);
-                }
-                for u in 0..n {
-                    ds[t * n + u] = p[t * n + u] * (ds[t * n + u] - pdp) * scale;
-                }
-            }
-            // dq = ds k; dk = dsᵀ q (the scale is already in ds).
-            for t in 0..n {
-                let dq = &mut dh_qkv.q[t * dh..(t + 1) * dh];
-                for u in 0..n {
-                    axpy(ds[t * n + u], &hq.k[u * dh..(u + 1) * dh], dq);
-                }
-                let qt = &hq.q[t * dh..(t + 1) * dh];
-                for u in 0..n {
-                    axpy(ds[t * n + u], qt, &mut dh_qkv.k[u * dh..(u + 1) * dh]);
+            for (w, s) in prow.chunks_exact(h).zip(srow.chunks_exact_mut(h)) {
+                for ((s, &w), &m) in s.iter_mut().zip(w).zip(pdp.iter()) {
+                    *s = w * (*s - m) * scale;
                 }
             }
-            for t in 0..n {
-                let row = &mut dxs[t * 3 * d..(t + 1) * 3 * d];
-                let s = t * dh..(t + 1) * dh;
-                row[c0..c0 + dh].copy_from_slice(&dh_qkv.q[s.clone()]);
-                row[d + c0..d + c0 + dh].copy_from_slice(&dh_qkv.k[s.clone()]);
-                row[2 * d + c0..2 * d + c0 + dh].copy_from_slice(&dh_qkv.v[s]);
+        }
+        // dq = ds k; dk = dsᵀ q (the scale is already in ds).
+        for t in 0..n {
+            let (td, tn) = (t * d..(t + 1) * d, t * n * h);
+            for u in 0..n {
+                let w = &ds[tn + u * h..tn + (u + 1) * h];
+                let ud = u * d..(u + 1) * d;
+                lane_axpy::<T, H>(w, &l.k[ud.clone()], &mut dl.q[td.clone()]);
+                lane_axpy::<T, H>(w, &l.q[td.clone()], &mut dl.k[ud]);
             }
+        }
+        for t in 0..n {
+            let row = &mut dxs[t * 3 * d..(t + 1) * 3 * d];
+            let s = t * d..(t + 1) * d;
+            from_lanes(&dl.q[s.clone()], &mut row[..d], a);
+            from_lanes(&dl.k[s.clone()], &mut row[d..2 * d], a);
+            from_lanes(&dl.v[s], &mut row[2 * d..], a);
         }
     }
 }
@@ -372,11 +513,10 @@ mod tests {
         Ok(())
     }
 
-    /// dh = 16 (two full 8-lane chunks) and 12 (one chunk and a remainder),
-    /// the widths the dot product's fast path takes.
+    /// dh = 16 and 12 at 2 heads, and the visual AAP's 8 heads of 16.
     #[test]
     fn attention_equals_composed_at_wide_heads() -> Result<()> {
-        for (seed, d3, h) in [(21, 96, 2), (23, 72, 2)] {
+        for (seed, d3, h) in [(21, 96, 2), (23, 72, 2), (27, 384, 8)] {
             let x = Var::from_tensor(&rand(seed, &[2, 13, d3], DType::F64)?)?;
             let c = rand(seed + 1, &[2, 13, d3 / 3], DType::F64)?;
             let fused = self_attention(&x, h)?;
@@ -407,6 +547,31 @@ mod tests {
             let mut got = vec![0f32; b * n * 3 * d];
             attention_rows_bwd_chunked(&x, &g, &a, &mut got, per);
             assert_eq!(got, want_bwd, "backward, {per} per task");
+        }
+        Ok(())
+    }
+
+    /// The dispatched kernels (AVX-512 or AVX2 where the CPU has them) give
+    /// the bits of the same kernels built for the baseline.
+    #[test]
+    fn attention_is_bit_identical_on_every_simd_path() -> Result<()> {
+        for (b, n, d, heads) in [
+            (3, 17, 128, 8),
+            (2, 5, 48, 3),
+            (2, 9, 64, 4),
+            (2, 6, 64, 16),
+        ] {
+            let a = AttnDims::new(n, d, heads);
+            let x = rand(41, &[b * n * 3 * d], DType::F32)?.to_vec1::<f32>()?;
+            let g = rand(42, &[b * n * d], DType::F32)?.to_vec1::<f32>()?;
+            let (mut fast, mut base) = (vec![0f32; b * n * d], vec![0f32; b * n * d]);
+            attention_rows_serial(&x, &a, &mut fast);
+            attention_rows_lanes(&x, &a, &mut base);
+            assert_eq!(fast, base, "forward, {heads} heads");
+            let (mut fast, mut base) = (vec![0f32; x.len()], vec![0f32; x.len()]);
+            attention_rows_bwd_serial(&x, &g, &a, &mut fast);
+            attention_rows_bwd_lanes(&x, &g, &a, &mut base);
+            assert_eq!(fast, base, "backward, {heads} heads");
         }
         Ok(())
     }
