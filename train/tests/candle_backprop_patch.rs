@@ -199,3 +199,29 @@ fn first_contributions_are_stored_contiguous() -> Result<()> {
     }
     Ok(())
 }
+
+/// The third patch: `utils::without_barrier_pool` runs this thread's
+/// element-wise ops inline (as the pool's workers do), to the same values,
+/// and restores the setting afterwards, also when its closure panics.
+#[test]
+fn without_barrier_pool_runs_inline_to_the_same_values_and_restores() -> Result<()> {
+    use candle_core::utils::{barrier_pool_inline, without_barrier_pool};
+    // Above candle's 64k-element threshold for splitting over the pool.
+    let n = 200_000;
+    let x = Tensor::from_vec(input(n, false), n, &Device::Cpu)?.to_dtype(DType::F32)?;
+    let f = |x: &Tensor| -> Result<Vec<f32>> { ((x * 1.5)? + x.exp()?)?.to_vec1() };
+    assert!(!barrier_pool_inline());
+    let pooled = f(&x)?;
+    let inline = without_barrier_pool(|| {
+        assert!(barrier_pool_inline());
+        f(&x)
+    })?;
+    assert!(!barrier_pool_inline());
+    assert_eq!(pooled, inline);
+    let nested = without_barrier_pool(|| without_barrier_pool(|| 1) + barrier_pool_inline() as i32);
+    assert_eq!(nested, 2, "an inner call leaves the outer one inline");
+    let caught = std::panic::catch_unwind(|| without_barrier_pool(|| panic!("in the closure")));
+    assert!(caught.is_err());
+    assert!(!barrier_pool_inline(), "restored after a panic");
+    Ok(())
+}

@@ -55,6 +55,21 @@ pub fn rows(shards: &[Shard]) -> Vec<u32> {
     shards.iter().flat_map(|s| s.rows.iter().copied()).collect()
 }
 
+/// Runs a shard's work on a rayon thread with the caller's `kernels` and,
+/// when the shards run in `parallel`, candle's element-wise ops inline: the
+/// shards are then the parallelism (measured: two shards sharing candle's
+/// barrier pool queued on its lock while its worker spun on a core they
+/// needed, and two threads trained a small model slower than one).
+fn in_task<R>(kernels: crate::nn::ops::Kernels, parallel: bool, f: impl FnOnce() -> R) -> R {
+    crate::nn::ops::with_kernels(kernels, || {
+        if parallel {
+            candle_core::utils::without_barrier_pool(f)
+        } else {
+            f()
+        }
+    })
+}
+
 /// Runs `forward` on every shard (in parallel on a CPU), computes `loss` on
 /// their concatenated outputs (shard by shard, in `rows(shards)` order) and
 /// returns its result with the summed gradients of `vars`.
@@ -76,8 +91,7 @@ pub fn backward<L>(
     let parallel =
         shards.len() > 1 && crate::device::current().is_cpu() && rayon::current_num_threads() > 1;
     let kernels = crate::nn::ops::kernels();
-    // The tasks run on rayon's threads; each keeps the caller's kernels.
-    let run = |s: &Shard| crate::nn::ops::with_kernels(kernels, || forward(s));
+    let run = |s: &Shard| in_task(kernels, parallel, || forward(s));
     let outs: Vec<SequenceOutput> = if parallel {
         shards.par_iter().map(run).collect::<Result<_>>()?
     } else {
@@ -146,7 +160,7 @@ pub fn backward<L>(
     // Each task owns its shard's graph and keeps only the parameters'
     // gradients, so the graph is freed on the thread that walked it.
     let back = |(i, o): (usize, SequenceOutput)| -> Result<Vec<Option<Tensor>>> {
-        crate::nn::ops::with_kernels(kernels, || {
+        in_task(kernels, parallel, || {
             let (at, len) = (offsets[i], shards[i].rows.len());
             let mut terms = Vec::new();
             for (out, g) in [
