@@ -84,6 +84,7 @@ mod attention;
 mod bias;
 mod conv;
 mod encoder_layer;
+mod lanes;
 mod memory_scan;
 mod norm;
 
