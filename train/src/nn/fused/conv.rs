@@ -1,8 +1,8 @@
 //! Convolution + bias + relu as im2col and a matmul per chunk of images.
 
-use super::bias::add_bias_relu;
+use super::bias::column_sums;
 use super::contiguous;
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor, WithDType};
 use num_traits::Float;
 
 // ---- convolution as im2col + matmul ---------------------------------------
@@ -202,10 +202,13 @@ fn col2im_add<T: Float>(cols: &[T], g: &Geometry, dx: &mut [T]) {
     }
 }
 
-/// `y = im2col(x) · wfᵀ` `[N·OH·OW, O]`, chunk by chunk (`wf` `[O, cols]`,
-/// columns in the geometry's order). Backward ([`ConvBwd`]): dwf = Σ dyᵀ ·
-/// cols, the columns formed again chunk by chunk instead of kept, and, only
-/// when asked, dx = col2im(dy · wf). candle's conv backward (a naive
+/// `y = relu(im2col(x) · wfᵀ + b)` `[N·OH·OW, O]`, chunk by chunk (`wf`
+/// `[O, cols]`, columns in the geometry's order), the bias and relu applied
+/// to each chunk while it is in cache rather than as a pass of their own
+/// over the whole output (and its buffer). Backward ([`ConvBwd`]): the
+/// relu's mask on dy, db its column sums, dwf = Σ dyᵀ · cols with the
+/// columns formed again chunk by chunk instead of kept, and, only when
+/// asked, dx = col2im(dy · wf). candle's conv backward (a naive
 /// transposed convolution, computed for the image too) dominated the visual
 /// update (docs/PROTOCOL.md §Library notes).
 struct Conv {
@@ -214,14 +217,14 @@ struct Conv {
 }
 
 fn conv_fwd<T: WithDType + Float>(
-    x: &CpuStorage,
-    lx: &Layout,
-    wf: &CpuStorage,
-    lw: &Layout,
+    x: (&CpuStorage, &Layout),
+    wf: (&CpuStorage, &Layout),
+    b: (&CpuStorage, &Layout),
     g: &Geometry,
 ) -> Result<(CpuStorage, Shape)> {
-    let x = x.as_slice::<T>()?;
-    let wf = contiguous::<T>(wf, lw)?;
+    let (x, lx) = (x.0.as_slice::<T>()?, x.1);
+    let wf = contiguous::<T>(wf.0, wf.1)?;
+    let bias = contiguous::<T>(b.0, b.1)?;
     let (rows, cols) = (g.rows(), g.cols());
     let o = wf.len() / cols;
     // The weight as `[cols, O]`, which gemm reads in place (`super::transposed`).
@@ -233,11 +236,16 @@ fn conv_fwd<T: WithDType + Float>(
         let m = (n1 - n0) * rows;
         let out = &mut y[n0 * rows * o..n1 * rows * o];
         super::encoder_layer::matmul(out, (m, o, cols), &buf, false, &wt, false, false);
+        for row in out.chunks_exact_mut(o) {
+            for (v, &b) in row.iter_mut().zip(bias) {
+                *v = Float::max(*v + b, T::zero());
+            }
+        }
     }
     Ok((T::to_cpu_storage_owned(y), Shape::from((g.n * rows, o))))
 }
 
-impl CustomOp2 for Conv {
+impl CustomOp3 for Conv {
     fn name(&self) -> &'static str {
         "fused-conv"
     }
@@ -248,29 +256,34 @@ impl CustomOp2 for Conv {
         lx: &Layout,
         wf: &CpuStorage,
         lw: &Layout,
+        b: &CpuStorage,
+        lb: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        by_dtype!(x, conv_fwd(x, lx, wf, lw, &self.geometry))
+        by_dtype!(x, conv_fwd((x, lx), (wf, lw), (b, lb), &self.geometry))
     }
 
     fn bwd(
         &self,
         x: &Tensor,
         wf: &Tensor,
-        _y: &Tensor,
+        b: &Tensor,
+        y: &Tensor,
         dy: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let g = self.geometry;
         let op = ConvBwd {
             geometry: g,
             input_grad: self.input_grad,
+            y: y.detach(),
         };
         let flat = x
             .detach()
             .apply_op3_no_bwd(&wf.detach(), &dy.contiguous()?, &op)?;
-        let nw = wf.elem_count();
+        let (nw, nb) = (wf.elem_count(), b.elem_count());
         let dwf = flat.narrow(0, 0, nw)?.reshape(wf.shape())?;
+        let db = flat.narrow(0, nw, nb)?.reshape(b.shape())?;
         let dx = if self.input_grad {
-            let dx = flat.narrow(0, nw, flat.elem_count() - nw)?;
+            let dx = flat.narrow(0, nw + nb, flat.elem_count() - nw - nb)?;
             Some(match g.order {
                 Order::Chw => dx.reshape((g.n, g.c, g.h, g.w))?,
                 // The NHWC buffer as the `[N, C, H, W]` view it is the gradient of:
@@ -280,14 +293,17 @@ impl CustomOp2 for Conv {
         } else {
             None
         };
-        Ok((dx, Some(dwf)))
+        Ok((dx, Some(dwf), Some(db)))
     }
 }
 
-/// [`Conv`]'s backward: `(x, wf, dy)` → `[dwf | dx]` flat (dx only when asked).
+/// [`Conv`]'s backward: `(x, wf, dy)` → `[dwf | db | dx]` flat (dx only when
+/// asked), through the relu of the forward's output `y` (a fourth input,
+/// which a candle op cannot take as an argument).
 struct ConvBwd {
     geometry: Geometry,
     input_grad: bool,
+    y: Tensor,
 }
 
 fn conv_bwd<T: WithDType + Float>(
@@ -300,21 +316,35 @@ fn conv_bwd<T: WithDType + Float>(
     let (xs, lx) = (x.0.as_slice::<T>()?, x.1);
     let wf = contiguous::<T>(wf.0, wf.1)?;
     let dy = contiguous::<T>(dy.0, dy.1)?;
+    let (ys, ly) = op.y.storage_and_layout();
+    let Storage::Cpu(ys) = &*ys else {
+        candle_core::bail!("conv backward: the output is not on the CPU");
+    };
+    let y = contiguous::<T>(ys, ly)?;
     let (rows, cols) = (g.rows(), g.cols());
     let o = wf.len() / cols;
-    if dy.len() != g.n * rows * o {
+    if dy.len() != g.n * rows * o || y.len() != dy.len() {
         candle_core::bail!("conv backward: gradient has the wrong size");
     }
     let image = g.c * g.h * g.w;
     let nx = if op.input_grad { g.n * image } else { 0 };
-    let mut out = vec![T::zero(); o * cols + nx];
-    let (dwf, dx) = out.split_at_mut(o * cols);
+    let mut out = vec![T::zero(); o * cols + o + nx];
+    let (dwf, rest) = out.split_at_mut(o * cols);
+    let (db, dx) = rest.split_at_mut(o);
     let per = g.images_per_chunk();
     let mut buf = Vec::with_capacity(per * rows * cols);
     let mut dcols = vec![T::zero(); if op.input_grad { per * rows * cols } else { 0 }];
+    let mut dmask = vec![T::zero(); per * rows * o];
     for (n0, n1) in g.chunks() {
         let m = (n1 - n0) * rows;
-        let dyc = &dy[n0 * rows * o..n1 * rows * o];
+        // dy through the relu (0 where the output is 0, at the kink too).
+        let dyc = &mut dmask[..m * o];
+        let span = n0 * rows * o..n1 * rows * o;
+        for ((d, &dv), &y) in dyc.iter_mut().zip(&dy[span.clone()]).zip(&y[span]) {
+            *d = if y > T::zero() { dv } else { T::zero() };
+        }
+        column_sums(dyc, db);
+        let dyc = &dmask[..m * o];
         im2col_into(xs, lx, g, (n0, n1), &mut buf);
         super::encoder_layer::matmul(dwf, (o, cols, m), dyc, true, &buf, false, true);
         if op.input_grad {
@@ -323,7 +353,7 @@ fn conv_bwd<T: WithDType + Float>(
             col2im_add(dc, g, &mut dx[n0 * image..n1 * image]);
         }
     }
-    Ok((T::to_cpu_storage_owned(out), Shape::from(o * cols + nx)))
+    Ok((T::to_cpu_storage_owned(out), Shape::from(o * cols + o + nx)))
 }
 
 impl CustomOp3 for ConvBwd {
@@ -388,16 +418,15 @@ fn conv2d_relu_in_chunks(
     let (oh, ow) = geometry.out_hw();
     // The image needs no gradient: keep its graph out of the op.
     let x = if input_grad { x.clone() } else { x.detach() };
-    let y = x.apply_op2(
+    let y = x.apply_op3(
         &order.flat_weight(w)?,
+        &b.contiguous()?,
         Conv {
             geometry,
             input_grad,
         },
     )?;
-    add_bias_relu(&y, b)?
-        .reshape((n, oh, ow, o))?
-        .permute((0, 3, 1, 2))
+    y.reshape((n, oh, ow, o))?.permute((0, 3, 1, 2))
 }
 
 #[cfg(test)]
