@@ -154,13 +154,20 @@ fn im2col_into<T: Float>(
 
 /// `dst.copy_from_slice(src)`, the image's short kernel rows (8, 4 or 3
 /// entries) copied inline: one `memmove` call per 32 bytes was 9% of a
-/// learned-CNN update (measured).
+/// learned-CNN update (measured). Channels-last rows of a multiple of 16
+/// entries (the 64×64 CNN's 128 and 192) go in 16-entry blocks, also inline.
 #[inline(always)]
 fn copy_run<T: Copy>(dst: &mut [T], src: &[T]) {
     match src.len() {
         8 => dst[..8].copy_from_slice(&src[..8]),
         4 => dst[..4].copy_from_slice(&src[..4]),
         3 => dst[..3].copy_from_slice(&src[..3]),
+        n if n % 16 == 0 && n <= 512 => {
+            for (d, s) in dst[..n].chunks_exact_mut(16).zip(src.chunks_exact(16)) {
+                let block: [T; 16] = s.try_into().expect("16 entries");
+                d.copy_from_slice(&block);
+            }
+        }
         _ => dst.copy_from_slice(src),
     }
 }
