@@ -16,7 +16,7 @@
 //! `[T·B, A, H]`. The GRU is `nn::GruCell`'s (PyTorch's equations) with the
 //! input already projected (`x = W_ih f + b_ih`, `[T·B, 3H]`).
 
-use super::{contiguous, Stash};
+use super::{contiguous, Exp, Stash};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use num_traits::Float;
 use std::sync::Arc;
@@ -62,8 +62,9 @@ impl<'a, T> Params<'a, T> {
     }
 }
 
-fn sigmoid<T: Float>(v: T) -> T {
-    T::one() / (T::one() + (-v).exp())
+#[inline(always)]
+fn sigmoid<T: Exp>(v: T) -> T {
+    T::one() / (T::one() + (-v).fast_exp())
 }
 
 /// `tanh` through `exp`, as the sigmoids are, without a branch. Why: glibc's
@@ -74,7 +75,8 @@ fn sigmoid<T: Float>(v: T) -> T {
 /// at ±20, where `tanh` is ±1 in both. Acting steps the GRU through candle's
 /// `tanh` (`nn::ops::gru_cell`); the two paths agree to that bound, and the
 /// tests comparing a rollout's steps with its sequence still pass.
-fn tanh<T: Float>(x: T) -> T {
+#[inline(always)]
+fn tanh<T: Exp>(x: T) -> T {
     let lim = T::from(20.0).unwrap();
     // Comparisons rather than max/min, which would turn a NaN into ±20.
     let x = if x > lim {
@@ -84,7 +86,7 @@ fn tanh<T: Float>(x: T) -> T {
     } else {
         x
     };
-    let t = (-(x + x)).exp();
+    let t = (-(x + x)).fast_exp();
     (T::one() - t) / (T::one() + t)
 }
 
@@ -97,12 +99,43 @@ struct Cache<T> {
     ghn: Vec<T>,
 }
 
-fn scan_fwd<T: 'static + Float>(
-    x: &[T],
-    m0: &[T],
-    p: &Params<T>,
-    s: &Schedule,
-) -> (Vec<T>, Cache<T>) {
+/// The forward compiled for the widest SIMD found at run time (the gates'
+/// loops vectorise, `exp` included: `Exp::fast_exp`).
+fn scan_fwd<T: Exp>(x: &[T], m0: &[T], p: &Params<T>, s: &Schedule) -> (Vec<T>, Cache<T>) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        unsafe fn avx512<T: Exp>(
+            x: &[T],
+            m0: &[T],
+            p: &Params<T>,
+            s: &Schedule,
+        ) -> (Vec<T>, Cache<T>) {
+            scan_fwd_kernel(x, m0, p, s)
+        }
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2<T: Exp>(
+            x: &[T],
+            m0: &[T],
+            p: &Params<T>,
+            s: &Schedule,
+        ) -> (Vec<T>, Cache<T>) {
+            scan_fwd_kernel(x, m0, p, s)
+        }
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the features the function is compiled for.
+            return unsafe { avx512(x, m0, p, s) };
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: as above.
+            return unsafe { avx2(x, m0, p, s) };
+        }
+    }
+    scan_fwd_kernel(x, m0, p, s)
+}
+
+#[inline(always)]
+fn scan_fwd_kernel<T: Exp>(x: &[T], m0: &[T], p: &Params<T>, s: &Schedule) -> (Vec<T>, Cache<T>) {
     let (bsz, a, h) = (s.b, s.a, s.h);
     let mut out = vec![T::zero(); s.t * bsz * a * h];
     let z = || vec![T::zero(); s.t * bsz * h];
@@ -142,17 +175,34 @@ fn scan_fwd<T: 'static + Float>(
                 &gh[b * 3 * h..(b + 1) * 3 * h],
             );
             let act = s.prev_action[i] as usize;
+            // One pass per gate over contiguous rows, so that each loop
+            // (its `exp` included) vectorises.
+            let j = i * h..(i + 1) * h;
+            let (r, z) = (&mut c.r[j.clone()], &mut c.z[j.clone()]);
+            let (n, ghn) = (&mut c.n[j.clone()], &mut c.ghn[j.clone()]);
+            let (bh, gg, xx) = (&p.bhh, g, xg);
             for k in 0..h {
-                let ghn = g[2 * h + k] + p.bhh[2 * h + k];
-                let r = sigmoid(xg[k] + g[k] + p.bhh[k]);
-                let zz = sigmoid(xg[h + k] + g[h + k] + p.bhh[h + k]);
-                let n = tanh(xg[2 * h + k] + r * ghn);
-                let j = i * h + k;
-                (c.r[j], c.z[j], c.n[j], c.ghn[j]) = (r, zz, n, ghn);
-                if s.valid[i] {
-                    let new = n + zz * (c.row[j] - n);
-                    let off = p.h0.map_or(T::zero(), |h0| h0[act * h + k]);
-                    mem[(b * a + act) * h + k] = new - off;
+                ghn[k] = gg[2 * h + k] + bh[2 * h + k];
+            }
+            for k in 0..h {
+                r[k] = sigmoid(xx[k] + gg[k] + bh[k]);
+            }
+            for k in 0..h {
+                z[k] = sigmoid(xx[h + k] + gg[h + k] + bh[h + k]);
+            }
+            for k in 0..h {
+                n[k] = tanh(xx[2 * h + k] + r[k] * ghn[k]);
+            }
+            if s.valid[i] {
+                let row = &c.row[j];
+                let slot = &mut mem[(b * a + act) * h..(b * a + act + 1) * h];
+                for k in 0..h {
+                    slot[k] = n[k] + z[k] * (row[k] - n[k]);
+                }
+                if let Some(h0) = p.h0 {
+                    for (v, &o) in slot.iter_mut().zip(&h0[act * h..(act + 1) * h]) {
+                        *v = *v - o;
+                    }
                 }
             }
         }
@@ -243,7 +293,7 @@ struct MemoryScanOp {
     keep: bool,
 }
 
-fn fwd<T: WithDType + Float>(
+fn fwd<T: WithDType + Exp>(
     op: &MemoryScanOp,
     x: &CpuStorage,
     lx: &Layout,
@@ -272,7 +322,7 @@ fn fwd<T: WithDType + Float>(
     ))
 }
 
-fn bwd<T: WithDType + Float>(
+fn bwd<T: WithDType + Exp>(
     op: &MemoryScanOp,
     x: &Tensor,
     m0: &Tensor,

@@ -14,6 +14,7 @@
 //! first (a no-op when they already are); f32 and f64 are supported.
 
 use candle_core::{CpuStorage, Layout, Result, WithDType};
+use num_traits::Float;
 
 fn contiguous<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
     match l.contiguous_offsets() {
@@ -43,6 +44,44 @@ fn transposed<T: Copy>(a: &[T], r: usize, c: usize) -> Vec<T> {
         }
     }
     out
+}
+
+/// e^x as plain arithmetic that the compiler vectorises, for the memory
+/// scan's gates: glibc's `expf` is a call per element. f32: the Cephes
+/// `expf` polynomial after reducing by ln 2, rounding with the 1.5·2²³
+/// trick so that no `floor` or float-to-int call is left; within 2 ulp of
+/// `f32::exp` (tested). Inputs are clamped to [-87.3, 88], where results
+/// are normal floats. f64: `f64::exp`.
+pub(crate) trait Exp: Float + 'static {
+    fn fast_exp(self) -> Self;
+}
+
+impl Exp for f32 {
+    #[inline(always)]
+    fn fast_exp(self) -> f32 {
+        const MAGIC: f32 = 12_582_912.0; // 1.5 · 2²³
+        let x = self.clamp(-87.336_55, 88.0); // a NaN stays NaN
+        let t = x * std::f32::consts::LOG2_E + MAGIC;
+        let n = t - MAGIC; // round(x / ln 2)
+        let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+        let p = 1.987_569_1e-4_f32;
+        let p = p * r + 1.398_199_9e-3;
+        let p = p * r + 8.333_452e-3;
+        let p = p * r + 4.166_579_6e-2;
+        let p = p * r + 1.666_666_5e-1;
+        let p = p * r + 0.5;
+        let y = p * r * r + r + 1.0;
+        // t's low mantissa bits hold n: 2ⁿ built from its exponent field.
+        let n = t.to_bits().wrapping_sub(MAGIC.to_bits());
+        y * f32::from_bits(n.wrapping_add(127) << 23)
+    }
+}
+
+impl Exp for f64 {
+    #[inline(always)]
+    fn fast_exp(self) -> f64 {
+        self.exp()
+    }
 }
 
 /// Calls `$f::<f32>` or `$f::<f64>` by the storage's dtype.
@@ -118,6 +157,25 @@ pub(crate) mod test_util {
 
     /// `f` on the boundary's composed path (`nn::ops`): the candle-op
     /// reference every fused kernel is checked against.
+    #[test]
+    fn fast_exp_is_within_two_ulp_of_exp() {
+        use super::Exp;
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let (got, want) = (x.fast_exp(), x.exp());
+            let ulp = f64::from(f32::from_bits(want.to_bits() + 1) - want);
+            worst = worst.max(f64::from((got - want).abs()) / ulp);
+            x += 0.000_731;
+        }
+        assert!(worst <= 2.0, "{worst} ulp");
+        assert_eq!(0f32.fast_exp(), 1.0);
+        assert_eq!(f32::INFINITY.fast_exp(), 88f32.fast_exp());
+        assert!(f32::NEG_INFINITY.fast_exp() > 0.0);
+        assert!(f32::NAN.fast_exp().is_nan());
+        assert_eq!(1.5f64.fast_exp(), 1.5f64.exp());
+    }
+
     #[test]
     fn transposed_swaps_rows_and_columns() {
         // Sizes across the tile edge, and a single row and column.
