@@ -160,41 +160,9 @@ fn lane_probs<T: Float, const H: usize>(
     }
 }
 
-/// Runs `$kernel(args)` compiled for the widest SIMD this CPU has: AVX-512,
-/// else AVX2, else the build's baseline (SSE2 on x86-64, which the build
-/// targets so the binary runs on any x86-64). The head-lane loops are plain
-/// element-wise loops that the compiler vectorises at whatever width it is
-/// given; with no fused multiply-add contraction in Rust, every path does
-/// the same float operations in the same order, so the results are
-/// bit-identical whichever runs (tested).
-macro_rules! widest_simd {
-    ($vis:vis $name:ident => $kernel:ident ($($arg:ident : $ty:ty),*)) => {
-        $vis fn $name<T: Float>($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                unsafe fn avx512<T: Float>($($arg: $ty),*) {
-                    $kernel($($arg),*)
-                }
-                #[target_feature(enable = "avx2")]
-                unsafe fn avx2<T: Float>($($arg: $ty),*) {
-                    $kernel($($arg),*)
-                }
-                if std::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has the features the function is compiled for.
-                    return unsafe { avx512($($arg),*) };
-                }
-                if std::is_x86_feature_detected!("avx2") {
-                    // SAFETY: as above.
-                    return unsafe { avx2($($arg),*) };
-                }
-            }
-            $kernel($($arg),*)
-        }
-    };
-}
-
-widest_simd!(pub(super) attention_rows_serial => attention_rows_lanes(x: &[T], a: &AttnDims, out: &mut [T]));
+widest_simd!(pub(super) attention_rows_serial<T: Float> => attention_rows_lanes(
+    x: &[T], a: &AttnDims, out: &mut [T]
+));
 
 #[inline(always)]
 pub(super) fn attention_rows_lanes<T: Float>(x: &[T], a: &AttnDims, out: &mut [T]) {
@@ -222,7 +190,7 @@ fn attention_rows_heads<T: Float, const H: usize>(x: &[T], a: &AttnDims, out: &m
     }
 }
 
-widest_simd!(pub(super) attention_rows_bwd_serial => attention_rows_bwd_lanes(
+widest_simd!(pub(super) attention_rows_bwd_serial<T: Float> => attention_rows_bwd_lanes(
     x: &[T], g: &[T], a: &AttnDims, out: &mut [T]
 ));
 

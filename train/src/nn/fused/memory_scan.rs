@@ -99,40 +99,11 @@ struct Cache<T> {
     ghn: Vec<T>,
 }
 
-/// The forward compiled for the widest SIMD found at run time (the gates'
-/// loops vectorise, `exp` included: `Exp::fast_exp`).
-fn scan_fwd<T: Exp>(x: &[T], m0: &[T], p: &Params<T>, s: &Schedule) -> (Vec<T>, Cache<T>) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx512f")]
-        unsafe fn avx512<T: Exp>(
-            x: &[T],
-            m0: &[T],
-            p: &Params<T>,
-            s: &Schedule,
-        ) -> (Vec<T>, Cache<T>) {
-            scan_fwd_kernel(x, m0, p, s)
-        }
-        #[target_feature(enable = "avx2")]
-        unsafe fn avx2<T: Exp>(
-            x: &[T],
-            m0: &[T],
-            p: &Params<T>,
-            s: &Schedule,
-        ) -> (Vec<T>, Cache<T>) {
-            scan_fwd_kernel(x, m0, p, s)
-        }
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the features the function is compiled for.
-            return unsafe { avx512(x, m0, p, s) };
-        }
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: as above.
-            return unsafe { avx2(x, m0, p, s) };
-        }
-    }
-    scan_fwd_kernel(x, m0, p, s)
-}
+// The forward compiled for the widest SIMD found at run time (the gates'
+// loops vectorise, `exp` included: `Exp::fast_exp`).
+widest_simd!(scan_fwd<T: Exp> => scan_fwd_kernel(
+    x: &[T], m0: &[T], p: &Params<T>, s: &Schedule
+) -> (Vec<T>, Cache<T>));
 
 #[inline(always)]
 fn scan_fwd_kernel<T: Exp>(x: &[T], m0: &[T], p: &Params<T>, s: &Schedule) -> (Vec<T>, Cache<T>) {

@@ -84,6 +84,41 @@ impl Exp for f64 {
     }
 }
 
+/// Defines `$name`, which runs `$kernel(args)` compiled for the widest SIMD
+/// this CPU has: AVX-512, else AVX2, else the build's baseline (SSE2 on
+/// x86-64, which the build targets so the binary runs on any x86-64). The
+/// kernels it wraps (the attention's head lanes, the memory scan's gates)
+/// are plain element-wise loops that the compiler vectorises at whatever
+/// width it is given; with no fused multiply-add contraction in Rust, every
+/// path does the same float operations in the same order, so the results
+/// are bit-identical whichever runs (tested).
+macro_rules! widest_simd {
+    ($vis:vis $name:ident<T: $bound:path> => $kernel:ident ($($arg:ident : $ty:ty),*) $(-> $ret:ty)?) => {
+        $vis fn $name<T: $bound>($($arg: $ty),*) $(-> $ret)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512<T: $bound>($($arg: $ty),*) $(-> $ret)? {
+                    $kernel($($arg),*)
+                }
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2<T: $bound>($($arg: $ty),*) $(-> $ret)? {
+                    $kernel($($arg),*)
+                }
+                if std::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the features the function is compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::is_x86_feature_detected!("avx2") {
+                    // SAFETY: as above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $kernel($($arg),*)
+        }
+    };
+}
+
 /// Calls `$f::<f32>` or `$f::<f64>` by the storage's dtype.
 macro_rules! by_dtype {
     ($s:expr, $f:ident ( $($arg:expr),* )) => {
