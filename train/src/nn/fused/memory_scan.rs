@@ -151,18 +151,17 @@ fn scan_fwd_kernel<T: Exp>(x: &[T], m0: &[T], p: &Params<T>, s: &Schedule) -> (V
             let j = i * h..(i + 1) * h;
             let (r, z) = (&mut c.r[j.clone()], &mut c.z[j.clone()]);
             let (n, ghn) = (&mut c.n[j.clone()], &mut c.ghn[j.clone()]);
-            let (bh, gg, xx) = (&p.bhh, g, xg);
             for k in 0..h {
-                ghn[k] = gg[2 * h + k] + bh[2 * h + k];
+                ghn[k] = g[2 * h + k] + p.bhh[2 * h + k];
             }
             for k in 0..h {
-                r[k] = sigmoid(xx[k] + gg[k] + bh[k]);
+                r[k] = sigmoid(xg[k] + g[k] + p.bhh[k]);
             }
             for k in 0..h {
-                z[k] = sigmoid(xx[h + k] + gg[h + k] + bh[h + k]);
+                z[k] = sigmoid(xg[h + k] + g[h + k] + p.bhh[h + k]);
             }
             for k in 0..h {
-                n[k] = tanh(xx[2 * h + k] + r[k] * ghn[k]);
+                n[k] = tanh(xg[2 * h + k] + r[k] * ghn[k]);
             }
             if s.valid[i] {
                 let row = &c.row[j];

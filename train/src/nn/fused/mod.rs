@@ -192,39 +192,6 @@ pub(crate) mod test_util {
 
     /// `f` on the boundary's composed path (`nn::ops`): the candle-op
     /// reference every fused kernel is checked against.
-    #[test]
-    fn fast_exp_is_within_two_ulp_of_exp() {
-        use super::Exp;
-        let mut worst = 0f64;
-        let mut x = -87.0f32;
-        while x < 88.0 {
-            let (got, want) = (x.fast_exp(), x.exp());
-            let ulp = f64::from(f32::from_bits(want.to_bits() + 1) - want);
-            worst = worst.max(f64::from((got - want).abs()) / ulp);
-            x += 0.000_731;
-        }
-        assert!(worst <= 2.0, "{worst} ulp");
-        assert_eq!(0f32.fast_exp(), 1.0);
-        assert_eq!(f32::INFINITY.fast_exp(), 88f32.fast_exp());
-        assert!(f32::NEG_INFINITY.fast_exp() > 0.0);
-        assert!(f32::NAN.fast_exp().is_nan());
-        assert_eq!(1.5f64.fast_exp(), 1.5f64.exp());
-    }
-
-    #[test]
-    fn transposed_swaps_rows_and_columns() {
-        // Sizes across the tile edge, and a single row and column.
-        for (r, c) in [(1, 1), (1, 40), (40, 1), (33, 70), (64, 32)] {
-            let a: Vec<u32> = (0..(r * c) as u32).collect();
-            let t = super::transposed(&a, r, c);
-            for i in 0..r {
-                for j in 0..c {
-                    assert_eq!(t[j * r + i], a[i * c + j], "{r}x{c} at ({i}, {j})");
-                }
-            }
-        }
-    }
-
     pub(crate) fn composed<R>(f: impl FnOnce() -> R) -> R {
         crate::nn::ops::with_kernels(crate::nn::ops::Kernels::Composed, f)
     }
@@ -247,5 +214,37 @@ mod tests {
         assert!(max_diff(&softmax_last_dim(&x)?, &sm)? < 1e-6);
         assert_eq!(max_diff(&add_bias(&x, &b)?, &x.broadcast_add(&b)?)?, 0.0);
         Ok(())
+    }
+
+    #[test]
+    fn fast_exp_is_within_two_ulp_of_exp() {
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let (got, want) = (x.fast_exp(), x.exp());
+            let ulp = f64::from(f32::from_bits(want.to_bits() + 1) - want);
+            worst = worst.max(f64::from((got - want).abs()) / ulp);
+            x += 0.000_731;
+        }
+        assert!(worst <= 2.0, "{worst} ulp");
+        assert_eq!(0f32.fast_exp(), 1.0);
+        assert_eq!(f32::INFINITY.fast_exp(), 88f32.fast_exp());
+        assert!(f32::NEG_INFINITY.fast_exp() > 0.0);
+        assert!(f32::NAN.fast_exp().is_nan());
+        assert_eq!(1.5f64.fast_exp(), 1.5f64.exp());
+    }
+
+    #[test]
+    fn transposed_swaps_rows_and_columns() {
+        // Sizes across the tile edge, and a single row and column.
+        for (r, c) in [(1, 1), (1, 40), (40, 1), (33, 70), (64, 32)] {
+            let a: Vec<u32> = (0..(r * c) as u32).collect();
+            let t = transposed(&a, r, c);
+            for i in 0..r {
+                for j in 0..c {
+                    assert_eq!(t[j * r + i], a[i * c + j], "{r}x{c} at ({i}, {j})");
+                }
+            }
+        }
     }
 }
