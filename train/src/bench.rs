@@ -9,7 +9,7 @@
 //! run on the same inputs so that results read as ratios.
 
 use crate::models::{self, ModelConfig};
-use crate::nn::{clip_grad_norm, seeded_var_builder};
+use crate::nn::{grad_norm, seeded_var_builder};
 use crate::optim::Adam;
 use crate::policy::{Obs, Sequence};
 use crate::ppo::loss::{ppo_loss, PpoBatch};
@@ -158,9 +158,9 @@ pub fn time_updates(
     let input = policy.preprocess(&d.input)?;
     let init = policy.initial_state(b)?;
     let mut update = || -> Result<()> {
-        let mut grads = update_gradients(policy.as_ref(), &d, &input, &init, t, b, shards, &vars)?;
-        clip_grad_norm(&mut grads, &vars, 0.5)?;
-        opt.step(&grads)?;
+        let grads = update_gradients(policy.as_ref(), &d, &input, &init, t, b, shards, &vars)?;
+        let norm = grad_norm(&grads, &vars)?;
+        opt.step_clipped(&grads, norm, 0.5)?;
         Ok(())
     };
     update()?; // warm-up: first-touch allocations

@@ -3,6 +3,7 @@
 //! its moments private (nothing to checkpoint); the update is PyTorch's
 //! Adam without weight decay.
 
+use crate::nn::ops::{adam_step, AdamStep};
 use anyhow::{Context, Result};
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
@@ -58,26 +59,33 @@ impl Adam {
 
     /// One update from `grads`; parameters without a gradient are left alone.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.step_scaled(grads, None)
+    }
+
+    /// One update from `grads` clipped to the global norm `max_norm`
+    /// (PyTorch's `clip_grad_norm_` then `step`), `norm` being their norm
+    /// (`nn::grad_norm`). The scaling happens inside the update's pass.
+    pub fn step_clipped(&mut self, grads: &GradStore, norm: f64, max_norm: f64) -> Result<()> {
+        self.step_scaled(grads, crate::nn::clip_coef(norm, max_norm))
+    }
+
+    fn step_scaled(&mut self, grads: &GradStore, grad_scale: Option<f64>) -> Result<()> {
         self.step += 1;
         let t = self.step as i32;
-        let (b1, b2) = (self.beta1, self.beta2);
-        let c1 = 1.0 - b1.powi(t);
-        let c2 = 1.0 - b2.powi(t);
+        let k = AdamStep {
+            beta1: self.beta1,
+            beta2: self.beta2,
+            c1: 1.0 - self.beta1.powi(t),
+            c2: 1.0 - self.beta2.powi(t),
+            eps: self.eps,
+            lr: self.lr,
+            grad_scale,
+        };
         for (i, (_, var)) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            // A gradient can still reference the forward graph (candle does not
-            // detach the leaves' gradients); the moments must not, or every
-            // update's graph stays alive through them.
-            let g = &g.detach();
-            let m = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?;
-            let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
-            let denom = ((&v / c2)?.sqrt()? + self.eps)?;
-            let update = ((&m / c1)? / denom)?;
-            var.set(&(var.as_tensor() - (update * self.lr)?)?)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            adam_step(var, &mut self.m[i], &mut self.v[i], g, &k)?;
         }
         Ok(())
     }

@@ -435,15 +435,15 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
         let batch = to_batch(&w, &dev)?;
         let (loss, _) = forward_pass(&model, &batch, &dev)?;
         let value = loss.to_scalar::<f32>()? as f64;
-        let mut grads = loss.backward()?;
-        let norm = nn::clip_grad_norm(&mut grads, &vars, cfg.grad_clip)?;
+        let grads = loss.backward()?;
+        let norm = nn::grad_norm(&grads, &vars)?;
         let take = guard.check(
             &format!("step {}", step + 1),
             &[("forward loss", value), ("gradient norm", norm)],
             || format!("the last good checkpoint is {}", ckpt.display()),
         )?;
         if take {
-            opt.step(&grads)?;
+            opt.step_clipped(&grads, norm, cfg.grad_clip)?;
             recent.push(value);
         }
         bar.inc(1);

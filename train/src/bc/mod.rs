@@ -349,8 +349,8 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
         )?;
         let (total, ..) = loss(policy.as_ref(), &batch, &state, cfg)?;
         let value = total.to_scalar::<f32>()? as f64;
-        let mut grads = total.backward()?;
-        let norm = crate::nn::clip_grad_norm(&mut grads, &vars, cfg.grad_clip)?;
+        let grads = total.backward()?;
+        let norm = crate::nn::grad_norm(&grads, &vars)?;
         // The next segment starts where this one ended, under the weights
         // that acted in it (as a rollout's next state).
         let next_state = advance(policy.as_ref(), &batch, &state)?;
@@ -360,7 +360,7 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
             || format!("the last good checkpoint is in {}", ckpt.display()),
         )?;
         if take {
-            opt.step(&grads)?;
+            opt.step_clipped(&grads, norm, cfg.grad_clip)?;
             recent.push(value);
         }
         state = next_state;

@@ -793,15 +793,15 @@ pub fn pretrain_encoder(
         }
         let loss = loss.context("no target gave a loss")?;
         let value = loss.to_scalar::<f32>()? as f64;
-        let mut grads = loss.backward()?;
-        let norm = nn::clip_grad_norm(&mut grads, &vars, cfg.grad_clip)?;
+        let grads = loss.backward()?;
+        let norm = nn::grad_norm(&grads, &vars)?;
         let take = guard.check(
             &format!("step {}", step + 1),
             &[("loss", value), ("gradient norm", norm)],
             || format!("the last good checkpoint is in {}", ckpt.display()),
         )?;
         if take {
-            opt.step(&grads)?;
+            opt.step_clipped(&grads, norm, cfg.grad_clip)?;
             recent.push(value);
         }
         bar.inc(1);

@@ -1,4 +1,5 @@
-//! Gradient utilities candle lacks: global-norm clipping over a `GradStore`, and the
+//! Gradient utilities candle lacks: the global norm over a `GradStore` and its
+//! clipping coefficient, and the
 //! "every parameter got a gradient" check that catches candle ops which silently drop
 //! gradients (candle_nn::LayerNorm, ops::layer_norm/rms_norm/softmax_last_dim/sdpa).
 
@@ -6,37 +7,28 @@ use candle_core::backprop::GradStore;
 use candle_core::{DType, Result, Var};
 use candle_nn::VarMap;
 
-/// Squared L2 norm of one tensor, accumulated in f64.
-fn sq_norm(t: &candle_core::Tensor) -> Result<f64> {
-    t.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()
-}
-
-/// PyTorch's `clip_grad_norm_`: scales every gradient of `vars` by
-/// `max_norm / (total + 1e-6)` when the global L2 norm `total` exceeds `max_norm`.
-/// Returns `total` (before clipping). Vars without a gradient are skipped.
-/// A non-finite total is returned unchanged and nothing is scaled (the caller should
-/// skip the step); PyTorch would instead poison every gradient with NaN.
-pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Result<f64> {
+/// The global L2 norm of the gradients of `vars` (vars without one are
+/// skipped), as PyTorch's `clip_grad_norm_` measures it. The per-tensor sums
+/// are added smallest first, so the total does not depend on the order of
+/// `vars` (e.g. a HashMap's `all_vars`) and clipped runs are bit-reproducible.
+pub fn grad_norm(grads: &GradStore, vars: &[Var]) -> Result<f64> {
     let mut parts = Vec::with_capacity(vars.len());
     for v in vars {
         if let Some(g) = grads.get(v.as_tensor()) {
-            parts.push(sq_norm(g)?);
+            parts.push(super::ops::sq_norm(g)?);
         }
     }
-    // Sorting makes the sum independent of the order of `vars` (e.g. a HashMap's
-    // `all_vars`), so clipped gradients are bit-reproducible across runs.
     parts.sort_by(f64::total_cmp);
-    let total = parts.iter().sum::<f64>().sqrt();
-    if total.is_finite() && total > max_norm {
-        let coef = max_norm / (total + 1e-6);
-        for v in vars {
-            if let Some(g) = grads.get(v.as_tensor()) {
-                let scaled = g.affine(coef, 0.0)?;
-                grads.insert(v.as_tensor(), scaled);
-            }
-        }
-    }
-    Ok(total)
+    Ok(parts.iter().sum::<f64>().sqrt())
+}
+
+/// PyTorch's `clip_grad_norm_` as a coefficient: every gradient is to be
+/// scaled by `max_norm / (total + 1e-6)` when the global norm `total`
+/// exceeds `max_norm` (`Adam::step_clipped` does it inside its pass), else
+/// `None`. A non-finite total scales nothing (the caller should skip the
+/// step); PyTorch would instead poison every gradient with NaN.
+pub fn clip_coef(total: f64, max_norm: f64) -> Option<f64> {
+    (total.is_finite() && total > max_norm).then(|| max_norm / (total + 1e-6))
 }
 
 /// Names (sorted) of the parameters in `varmap` whose gradient is missing from `grads`
@@ -160,24 +152,27 @@ mod tests {
     use candle_nn::Init;
 
     #[test]
-    fn clip_scales_to_max_norm_and_returns_total() -> Result<()> {
+    fn grad_norm_and_clip_coef_follow_pytorch() -> Result<()> {
         let a = Var::from_tensor(&Tensor::new(&[1f32, 2.], &Device::Cpu)?)?;
         let b = Var::from_tensor(&Tensor::new(&[[3f32], [4.]], &Device::Cpu)?)?;
-        // loss = 3·Σa + 4·Σb... gradients [3,3] and [[4],[4]] -> norm sqrt(18+32)
+        let unused = Var::from_tensor(&Tensor::new(&[5f32], &Device::Cpu)?)?;
+        // loss = 3·Σa + 4·Σb: gradients [3, 3] and [[4], [4]], norm sqrt(18 + 32).
         let loss = ((a.as_tensor().sum_all()? * 3.0)? + (b.as_tensor().sum_all()? * 4.0)?)?;
-        let mut g = loss.backward()?;
-        let vars = vec![a.clone(), b.clone()];
-        let total = clip_grad_norm(&mut g, &vars, 0.5)?;
-        assert!((total - 50f64.sqrt()).abs() < 1e-6);
-        let after = (sq_norm(g.get(&a).unwrap())? + sq_norm(g.get(&b).unwrap())?).sqrt();
-        assert!((after - 0.5).abs() < 1e-5, "norm after clip {after}");
-        // direction is preserved
-        let ga = g.get(&a).unwrap().to_vec1::<f32>()?;
-        assert!((ga[0] - ga[1]).abs() < 1e-7);
-        // below the threshold nothing changes
-        let total2 = clip_grad_norm(&mut g, &vars, 10.0)?;
-        assert!((total2 - 0.5).abs() < 1e-5);
-        assert_eq!(g.get(&a).unwrap().to_vec1::<f32>()?, ga);
+        let g = loss.backward()?;
+        let vars = vec![a.clone(), unused, b.clone()];
+        let total = grad_norm(&g, &vars)?;
+        assert!((total - 50f64.sqrt()).abs() < 1e-12);
+        // The order of the vars does not change a bit of it.
+        assert_eq!(grad_norm(&g, &[b, a])?.to_bits(), total.to_bits());
+        let coef = clip_coef(total, 0.5).unwrap();
+        assert!(
+            (coef * total - 0.5).abs() < 1e-6,
+            "norm after clip {}",
+            coef * total
+        );
+        assert_eq!(clip_coef(total, 10.0), None);
+        assert_eq!(clip_coef(f64::NAN, 0.5), None);
+        assert_eq!(clip_coef(f64::INFINITY, 0.5), None);
         Ok(())
     }
 

@@ -13,7 +13,7 @@
 //! - [`Linear`]: PyTorch default init, rank-N input via one 2-D matmul.
 //! - [`seeded_var_builder`] / [`seed_varmap`]: reproducible initial weights from our own
 //!   ChaCha RNG (candle's init uses its own, unseedable one).
-//! - [`clip_grad_norm`], [`grads_all_nonzero`]: gradient utilities candle lacks;
+//! - [`grad_norm`], [`clip_coef`], [`grads_all_nonzero`]: gradient utilities candle lacks;
 //!   [`SkipNonFinite`]: every stage's rule for a step whose loss or norm is not finite.
 //!
 //! Conventions: `new(vb, ...)` then `forward`; f32 unless a builder with another dtype
@@ -29,7 +29,7 @@ pub mod ops;
 pub mod reseed;
 
 pub use attention::{MultiHeadSelfAttention, TransformerEncoder, TransformerEncoderLayer};
-pub use grad::{clip_grad_norm, grads_all_nonzero, SkipNonFinite};
+pub use grad::{clip_coef, grad_norm, grads_all_nonzero, SkipNonFinite};
 pub use gru::GruCell;
 pub use init::{
     linear, linear_no_bias, pytorch_linear_init, seeded_var_builder, seeded_var_builder_with_dtype,

@@ -9,7 +9,7 @@
 //! and it is what a GPU runs, so the tests below (and the model tests in
 //! `models`) run it on the CPU and check values and gradients equal.
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Result, Tensor, Var, D};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicU8, Ordering};
 
@@ -196,6 +196,44 @@ pub fn encoder_layer(
     let x = layer_norm(&(x + linear(&ctx, &w_out, &b_out)?)?, &g1, &be1, eps)?;
     let ff_out = linear(&linear(&x, &w1, &b1)?.relu()?, &w2, &b2)?;
     layer_norm(&(x + ff_out)?, &g2, &be2, eps)
+}
+
+/// `Σ g²` of one tensor, accumulated in f64.
+pub fn sq_norm(g: &Tensor) -> Result<f64> {
+    if fused_for(g) {
+        return super::fused::sq_norm(&g.contiguous()?);
+    }
+    g.to_dtype(candle_core::DType::F64)?
+        .sqr()?
+        .sum_all()?
+        .to_scalar::<f64>()
+}
+
+pub use super::fused::AdamStep;
+
+/// One step of PyTorch's Adam (no weight decay) for parameter `p` with
+/// gradient `g` (scaled by `k.grad_scale` first) and moments `m`, `v`, which
+/// are replaced by the new ones. Fused: `p`, `m` and `v` are updated in
+/// place (tensors that own their storage, as the optimiser's do).
+pub fn adam_step(p: &Var, m: &mut Tensor, v: &mut Tensor, g: &Tensor, k: &AdamStep) -> Result<()> {
+    if fused_for(p) && [p.as_tensor(), &*m, &*v].iter().all(|t| t.is_contiguous()) {
+        return super::fused::adam_step(p, m, v, g, k);
+    }
+    // A gradient can still reference the forward graph (candle does not
+    // detach the leaves' gradients); the moments must not, or every
+    // update's graph stays alive through them.
+    let g = match k.grad_scale {
+        Some(s) => g.detach().affine(s, 0.0)?,
+        None => g.detach(),
+    };
+    let m_new = ((&*m * k.beta1)? + (&g * (1.0 - k.beta1))?)?;
+    let v_new = ((&*v * k.beta2)? + (g.sqr()? * (1.0 - k.beta2))?)?;
+    let denom = ((&v_new / k.c2)?.sqrt()? + k.eps)?;
+    let update = ((&m_new / k.c1)? / denom)?;
+    p.set(&(p.as_tensor() - (update * k.lr)?)?)?;
+    *m = m_new;
+    *v = v_new;
+    Ok(())
 }
 
 /// One GRU cell step (PyTorch's `GRUCell`, composed of candle ops and

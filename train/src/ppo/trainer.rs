@@ -175,7 +175,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             let mut order: Vec<usize> = (0..n).collect();
             order.shuffle(&mut rng);
             for chunk in order.chunks(mb_envs) {
-                let (mb, mut grads) = minibatch_gradients(
+                let (mb, grads) = minibatch_gradients(
                     policy.as_ref(),
                     &ro,
                     &adv,
@@ -187,7 +187,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                     &vars,
                     &dev,
                 )?;
-                let norm = nn::clip_grad_norm(&mut grads, &vars, p.max_grad_norm)?;
+                let norm = nn::grad_norm(&grads, &vars)?;
                 // A non-finite loss or gradient skips the step (and names it).
                 let values = mb.named_values(norm);
                 let values: Vec<(&str, f64)> =
@@ -199,7 +199,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 if !guard.check(&format!("update {}", update + 1), &values, last_good)? {
                     continue;
                 }
-                opt.step(&grads)?;
+                opt.step_clipped(&grads, norm, p.max_grad_norm)?;
                 acc.add(&mb, imitation, norm);
             }
         }

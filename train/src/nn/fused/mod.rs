@@ -154,6 +154,7 @@ fn last_dim(l: &Layout) -> Result<usize> {
     }
 }
 
+mod adam;
 mod attention;
 mod bias;
 mod conv;
@@ -162,6 +163,7 @@ mod lanes;
 mod memory_scan;
 mod norm;
 
+pub use adam::{adam_step, sq_norm, AdamStep};
 pub use attention::self_attention;
 pub use bias::{add_bias, add_bias_relu};
 pub use conv::conv2d_relu;
