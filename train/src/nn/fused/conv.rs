@@ -236,12 +236,17 @@ fn conv_fwd<T: WithDType + Float>(
     let o = wf.len() / cols;
     // The weight as `[cols, O]`, which gemm reads in place (`super::transposed`).
     let wt = super::transposed(wf, o, cols);
-    let mut y = vec![T::zero(); g.n * rows * o];
+    // The output grows a chunk at a time, each chunk zeroed just before its
+    // matmul writes it, while it is in cache: zeroing the whole output up
+    // front was a pass of its own over memory (`memset`, 2.4% of the
+    // learned-CNN update, measured).
+    let mut y = Vec::with_capacity(g.n * rows * o);
     let mut buf = Vec::with_capacity(g.images_per_chunk() * rows * cols);
     for (n0, n1) in g.chunks() {
         im2col_into(x, lx, g, (n0, n1), &mut buf);
         let m = (n1 - n0) * rows;
-        let out = &mut y[n0 * rows * o..n1 * rows * o];
+        y.resize(n1 * rows * o, T::zero());
+        let out = &mut y[n0 * rows * o..];
         super::encoder_layer::matmul(out, (m, o, cols), &buf, false, &wt, false, false);
         for row in out.chunks_exact_mut(o) {
             for (v, &b) in row.iter_mut().zip(bias) {
@@ -335,15 +340,22 @@ fn conv_bwd<T: WithDType + Float>(
     }
     let image = g.c * g.h * g.w;
     let nx = if op.input_grad { g.n * image } else { 0 };
-    let mut out = vec![T::zero(); o * cols + o + nx];
-    let (dwf, rest) = out.split_at_mut(o * cols);
-    let (db, dx) = rest.split_at_mut(o);
+    // dW and db first; dx after them grows a chunk of images at a time, as
+    // the forward's output does.
+    let head = o * cols + o;
+    let mut out = Vec::with_capacity(head + nx);
+    out.resize(head, T::zero());
     let per = g.images_per_chunk();
     let mut buf = Vec::with_capacity(per * rows * cols);
     let mut dcols = vec![T::zero(); if op.input_grad { per * rows * cols } else { 0 }];
     let mut dmask = vec![T::zero(); per * rows * o];
     for (n0, n1) in g.chunks() {
         let m = (n1 - n0) * rows;
+        if op.input_grad {
+            out.resize(head + n1 * image, T::zero());
+        }
+        let (dwf, dx) = out.split_at_mut(head);
+        let (dwf, db) = dwf.split_at_mut(o * cols);
         // dy through the relu (0 where the output is 0, at the kink too).
         let dyc = &mut dmask[..m * o];
         let span = n0 * rows * o..n1 * rows * o;
@@ -357,7 +369,7 @@ fn conv_bwd<T: WithDType + Float>(
         if op.input_grad {
             let dc = &mut dcols[..m * cols];
             super::encoder_layer::matmul(dc, (m, cols, o), dyc, false, wf, false, false);
-            col2im_add(dc, g, &mut dx[n0 * image..n1 * image]);
+            col2im_add(dc, g, &mut dx[n0 * image..]);
         }
     }
     Ok((T::to_cpu_storage_owned(out), Shape::from(o * cols + o + nx)))
