@@ -225,3 +225,40 @@ fn without_barrier_pool_runs_inline_to_the_same_values_and_restores() -> Result<
     assert!(!barrier_pool_inline(), "restored after a panic");
     Ok(())
 }
+
+/// The fourth patch: a copy of a view with its last two dims swapped (a
+/// transposed weight's gradient) goes through tiled transposes; every entry
+/// lands where the generic strided gather puts it, across tile edges, with
+/// batch dims, size-1 dims and an offset into the storage.
+#[test]
+fn transposed_views_copy_to_the_same_entries() -> Result<()> {
+    let dev = Device::Cpu;
+    for dims in [
+        vec![70, 33],
+        vec![1, 40],
+        vec![3, 5, 37],
+        vec![2, 1, 33, 65],
+    ] {
+        let n: usize = dims.iter().product();
+        let base = Tensor::arange(0u32, n as u32 + 7, &dev)?.narrow(0, 7, n)?;
+        let k = dims.len();
+        let t = base.reshape(dims.as_slice())?.transpose(k - 2, k - 1)?;
+        let got = t.contiguous()?.flatten_all()?.to_vec1::<u32>()?;
+        // The entry at (.., i, j) of the view is the base's (.., j, i).
+        let (r, c) = (dims[k - 1], dims[k - 2]);
+        let want: Vec<u32> = (0..n)
+            .map(|e| {
+                let (b, i, j) = (e / (r * c), e / c % r, e % c);
+                (7 + b * r * c + j * r + i) as u32
+            })
+            .collect();
+        assert_eq!(got, want, "{dims:?}");
+        let f = t
+            .to_dtype(DType::F32)?
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        assert_eq!(f, want.iter().map(|&v| v as f32).collect::<Vec<_>>());
+    }
+    Ok(())
+}
