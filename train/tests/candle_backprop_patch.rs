@@ -226,10 +226,10 @@ fn without_barrier_pool_runs_inline_to_the_same_values_and_restores() -> Result<
     Ok(())
 }
 
-/// The fourth patch: a copy of a view with its last two dims swapped (a
-/// transposed weight's gradient) goes through tiled transposes; every entry
-/// lands where the generic strided gather puts it, across tile edges, with
-/// batch dims, size-1 dims and an offset into the storage.
+/// The tiled transposed copy (PATCH.md item 3): a view with its last two
+/// dims swapped (a transposed weight's gradient) is copied in tiles; every
+/// entry lands where the generic strided gather puts it, across tile edges,
+/// with batch dims, size-1 dims and an offset into the storage.
 #[test]
 fn transposed_views_copy_to_the_same_entries() -> Result<()> {
     let dev = Device::Cpu;
