@@ -197,6 +197,39 @@ mod tests {
         assert!(!opt.m[0].track_op() && !opt.v[0].track_op());
     }
 
+    /// `step_clipped` is `clip_grad_norm_` then `step`: the same bits as
+    /// a step on gradients scaled beforehand, and a plain step below the limit.
+    #[test]
+    fn step_clipped_is_a_step_on_clipped_gradients() {
+        for max_norm in [0.01, 1e6] {
+            let (vm_a, _) = problem(0);
+            let (vm_b, _) = problem(0);
+            let mut a = Adam::new(&vm_a, 0.05).unwrap();
+            let mut b = Adam::new(&vm_b, 0.05).unwrap();
+            for _ in 0..3 {
+                let ga = loss(&vm_a).backward().unwrap();
+                let norm = crate::nn::grad_norm(&ga, &a.vars()).unwrap();
+                a.step_clipped(&ga, norm, max_norm).unwrap();
+                let mut gb = loss(&vm_b).backward().unwrap();
+                if let Some(coef) = crate::nn::clip_coef(norm, max_norm) {
+                    for v in b.vars() {
+                        let g = gb.get(v.as_tensor()).unwrap().affine(coef, 0.0).unwrap();
+                        gb.insert(v.as_tensor(), g);
+                    }
+                }
+                b.step(&gb).unwrap();
+            }
+            let w = |vm: &VarMap| {
+                vm.all_vars()[0]
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            };
+            assert_eq!(w(&vm_a), w(&vm_b), "max norm {max_norm}");
+        }
+    }
+
     #[test]
     fn matches_candles_adam_and_resumes_exactly() {
         let (vm_a, _) = problem(0);

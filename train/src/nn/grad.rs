@@ -1,7 +1,7 @@
 //! Gradient utilities candle lacks: the global norm over a `GradStore` and its
-//! clipping coefficient, and the
-//! "every parameter got a gradient" check that catches candle ops which silently drop
-//! gradients (candle_nn::LayerNorm, ops::layer_norm/rms_norm/softmax_last_dim/sdpa).
+//! clipping coefficient, and the "every parameter got a gradient" check that
+//! catches candle ops which silently drop gradients (candle_nn::LayerNorm,
+//! ops::layer_norm/rms_norm/softmax_last_dim/sdpa).
 
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Result, Var};

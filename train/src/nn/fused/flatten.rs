@@ -2,9 +2,10 @@
 //! gradient back, as per-image tiled transposes. Why (measured, `aap bench
 //! train`, docs/BENCHMARKS.md): the convolutions hand on `[N, C, H, W]` views
 //! of NHWC buffers, and the `fc` layer reads them flattened as (c, h, w), so
-//! candle's flatten copies the view entry by entry through its strided
-//! index, and its gradient back the same way: 2.9% of the learned-CNN
-//! EmbCLIP update, in the backward.
+//! candle's flatten copied the view entry by entry through its strided
+//! index, and its gradient back the same way (with the transposed weights'
+//! gradients, 2.9% of the learned-CNN EmbCLIP update; this op took 0.4% of
+//! it off, vendor/candle-core/PATCH.md item 3 the rest).
 
 use super::transposed;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor, WithDType};
