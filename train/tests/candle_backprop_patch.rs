@@ -229,7 +229,8 @@ fn without_barrier_pool_runs_inline_to_the_same_values_and_restores() -> Result<
 /// The tiled transposed copy (PATCH.md item 3): a view with its last two
 /// dims swapped (a transposed weight's gradient) is copied in tiles; every
 /// entry lands where the generic strided gather puts it, across tile edges,
-/// with batch dims, size-1 dims and an offset into the storage.
+/// with batch dims, size-1 dims and an offset into the storage; and so does
+/// a `[N, C, H, W]` view of a channels-last buffer (the CNN's output).
 #[test]
 fn transposed_views_copy_to_the_same_entries() -> Result<()> {
     let dev = Device::Cpu;
@@ -260,5 +261,19 @@ fn transposed_views_copy_to_the_same_entries() -> Result<()> {
             .to_vec1::<f32>()?;
         assert_eq!(f, want.iter().map(|&v| v as f32).collect::<Vec<_>>());
     }
+    let (n, h, w, c) = (2, 3, 5, 37);
+    let nhwc = Tensor::arange(0u32, (n * h * w * c) as u32, &dev)?.reshape((n, h, w, c))?;
+    let got = nhwc
+        .permute((0, 3, 1, 2))?
+        .flatten_from(1)?
+        .flatten_all()?
+        .to_vec1::<u32>()?;
+    let want: Vec<u32> = (0..n * c * h * w)
+        .map(|e| {
+            let (ni, ci, hi, wi) = (e / (c * h * w), e / (h * w) % c, e / w % h, e % w);
+            (((ni * h + hi) * w + wi) * c + ci) as u32
+        })
+        .collect();
+    assert_eq!(got, want, "channels last");
     Ok(())
 }

@@ -109,7 +109,7 @@ impl VisualEncoder {
             x = crate::nn::ops::conv2d_relu(&x, c.weight(), bias, stride, i > 0)?;
         }
         if !self.convs.is_empty() {
-            x = crate::nn::ops::flatten_channels_first(&x)?;
+            x = x.flatten_from(1)?;
         }
         for l in &self.mlp {
             x = l.forward_relu(&x)?;

@@ -7,7 +7,7 @@
 //!   PyTorch layout and names, post-norm, no mask, no positional encoding.
 //! - [`GruCell`]: PyTorch `GRUCell` layout, with the input projection split out.
 //! - [`ops`]: the kernel boundary. Layer norm, softmax, bias adds, attention, the
-//!   encoder layer, the convolution, the CNN's flatten and the memory scan run as
+//!   encoder layer, the convolution and the memory scan run as
 //!   fused CPU kernels with hand-written backward passes, Adam's step and the
 //!   gradient norm as in-place passes (`fused`, private: the per-op overhead,
 //!   measured), on the CPU, and as composed candle ops on any other device or when asked.

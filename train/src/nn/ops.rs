@@ -155,16 +155,6 @@ pub fn conv2d_relu(
         .relu()
 }
 
-/// `x.flatten_from(1)` of `[N, C, H, W]`: `[N, C·H·W]` in (c, h, w) order
-/// (the convolutions' channels-last output, flattened for a linear layer).
-pub fn flatten_channels_first(x: &Tensor) -> Result<Tensor> {
-    if fused_for(x) {
-        super::fused::flatten_channels_first(x)
-    } else {
-        x.flatten_from(1)
-    }
-}
-
 /// `nn.TransformerEncoderLayer` (post-norm, relu, no dropout) on `x`
 /// `[b, n, d]`, its parameters flat in this order: in-projection weight
 /// `[3d, d]` and bias, out-projection `[d, d]` and bias, linear1 `[f, d]`

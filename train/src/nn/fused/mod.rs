@@ -159,7 +159,6 @@ mod attention;
 mod bias;
 mod conv;
 mod encoder_layer;
-mod flatten;
 mod lanes;
 mod memory_scan;
 mod norm;
@@ -169,7 +168,6 @@ pub use attention::self_attention;
 pub use bias::{add_bias, add_bias_relu};
 pub use conv::conv2d_relu;
 pub use encoder_layer::encoder_layer;
-pub use flatten::flatten_channels_first;
 pub use memory_scan::memory_scan;
 pub use norm::{layer_norm, softmax_last_dim};
 
