@@ -112,9 +112,10 @@ fn killed_particle_run_resumes_to_identical_weights_and_metrics() {
     );
 }
 
-/// `ppo.shards` replays the shards of a minibatch on rayon's threads; the
-/// shard count, not the thread count, decides the result, and it is not the
-/// unsharded run's (float sums in another order).
+/// `ppo.shards` replays the shards of a minibatch on rayon's threads and
+/// `ppo.env_groups` steps one group of envs while the policy acts for
+/// another; the settings, not the thread count, decide the result, and a
+/// sharded run is not the unsharded one's (float sums in another order).
 #[test]
 fn a_sharded_run_gives_the_same_bits_on_one_thread_and_on_two() {
     let dir = tempfile::tempdir().unwrap();
@@ -123,7 +124,7 @@ fn a_sharded_run_gives_the_same_bits_on_one_thread_and_on_two() {
         &cfg,
         "model = \"aap\"\nseed = 2\ntotal_steps = 192\n\
          [env]\nfamily = \"particle\"\ntask = \"object_push\"\n\
-         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 2\nlr = 1e-3\n\
+         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 2\nlr = 1e-3\nenv_groups = 2\n\
          [model_config]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\n",
     )
     .unwrap();
@@ -160,7 +161,7 @@ fn killed_visual_run_resumes_to_identical_weights_and_metrics() {
              [env]\nfamily = \"nav\"\nscenes = \"{root}/assets/scenes/val\"\ntask = \"pointnav\"\n\
              [env.rules]\nmax_steps = 20\n\
              [env.camera]\nwidth = 40\nheight = 40\n\
-             [ppo]\nnum_envs = 3\nrollout = 8\nepochs = 1\nimitation_coef = 0.5\nimitation_steps = 96\n\
+             [ppo]\nnum_envs = 3\nrollout = 8\nepochs = 1\nimitation_coef = 0.5\nimitation_steps = 96\nenv_groups = 2\n\
              [model_config]\nconv_channels = [4, 4, 4]\nbelief = 16\nimpact = 16\nstate_change = 16\nvisual_features = 16\noi_heads = 2\noi_ff = 16\noi_layers = 1\nforward_hidden = 8\n"
         ),
         8,
@@ -361,7 +362,7 @@ fn a_fine_tune_continues_its_inits_optimiser_when_asked() {
         &cfg,
         "model = \"embclip\"\nseed = 2\ntotal_steps = 128\n\
          [env]\nfamily = \"particle\"\ntask = \"point_nav\"\n\
-         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 2\nlr = 1e-3\n\
+         [ppo]\nnum_envs = 4\nrollout = 16\nepochs = 2\nlr = 1e-3\nenv_groups = 2\n\
          [model_config]\nbelief = 16\nvisual_features = 16\n",
     )
     .unwrap();
@@ -415,6 +416,7 @@ fn bad_training_configs_are_refused_by_field() {
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nnum_envs = 6\nminibatches = 4\n", "ppo.minibatches"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nlr = -1.0\n", "ppo.lr"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nshards = 0\n", "ppo.shards"),
+        ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nnum_envs = 2\nenv_groups = 3\n", "ppo.env_groups"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[model_config]\nbeleif = 3\n", "model_config.beleif"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nnum_env = 3\n", "num_env"),
         ("model = \"aap\"\ntotal_steps = 10\n[env]\nfamily = \"particle\"\ntask = \"point_nav\"\n[ppo]\nimitation_coef = -1.0\n", "ppo.imitation_coef"),

@@ -520,6 +520,50 @@ fn vec_env_matches_single_envs_and_resets_from_the_stream() {
     assert!(vec.sims().all(|s| s.is_none()));
 }
 
+/// Stepping the slots in two ranges, one after the other, is one `step` of
+/// all: the same frames, rewards and poses, and ended episodes replaced by
+/// the same specs in the same slots.
+#[test]
+fn vec_env_step_range_in_two_parts_is_one_step_of_all() {
+    let name = "train/house_1_003.glb";
+    let a = assets(name);
+    let specs = pointnav(&a, name, 9, 3, DriftDist::fixed(0.05, 10.0));
+    let gpu = Arc::new(Gpu::new().unwrap());
+    let cfg = TaskConfig {
+        max_steps: 7,
+        ..Default::default()
+    };
+    let cam = Camera::with_size(16, 16);
+    let make = || VecNavEnv::new(gpu.clone(), 4, cfg.clone(), cam, false, specs.clone()).unwrap();
+    let (mut whole, mut parts) = (make(), make());
+    assert_eq!(whole.reset().unwrap(), parts.reset().unwrap());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+    let mut ended = 0;
+    for t in 0..20 {
+        let actions: Vec<usize> = (0..4).map(|_| rng.random_range(0..=END)).collect();
+        let all = whole.step(&actions).unwrap();
+        let mut split = parts.step_range(0..1, &actions[..1]).unwrap();
+        split.extend(parts.step_range(1..4, &actions[1..]).unwrap());
+        for (k, (x, y)) in all.iter().zip(&split).enumerate() {
+            type NavStep = render::envs::Step<render::envs::nav::NavObs, render::tasks::NavInfo>;
+            let key = |s: &Option<NavStep>| {
+                s.as_ref()
+                    .map(|s| (s.obs.clone(), s.reward, s.info.clone()))
+            };
+            assert!(key(x) == key(y), "slot {k}, step {t}");
+            ended += x.as_ref().is_some_and(|s| s.info.episode.is_some()) as usize;
+        }
+        let ids = |v: &VecNavEnv| v.sims().map(|s| s.map(|s| s.spec.id)).collect::<Vec<_>>();
+        assert_eq!(ids(&whole), ids(&parts), "step {t}");
+    }
+    assert!(
+        ended >= 5,
+        "only {ended} episodes ended: the resets went untested"
+    );
+    assert!(parts.step_range(3..5, &[0, 0]).is_err());
+    assert!(parts.step_range(0..2, &[0]).is_err());
+}
+
 /// The imitation target's action sets: the oracle's own action always, a
 /// superset as the tolerance grows, and never an action whose plan loses
 /// ground; with no tolerance, (almost always) the oracle's action alone.

@@ -72,6 +72,34 @@ impl RecState {
         })
     }
 
+    /// The state of the `len` envs from `start` on.
+    pub fn narrow(&self, start: usize, len: usize) -> Result<RecState> {
+        let cut = |t: &Tensor| t.narrow(0, start, len);
+        Ok(RecState {
+            belief: cut(&self.belief)?,
+            memory: cut(&self.memory)?,
+            prev_feature: cut(&self.prev_feature)?,
+            prev_goal: cut(&self.prev_goal)?,
+            prev_action: cut(&self.prev_action)?,
+            valid: cut(&self.valid)?,
+        })
+    }
+
+    /// The states of consecutive groups of envs as one, in order (the
+    /// inverse of cutting a state with `narrow`).
+    pub fn cat(parts: &[RecState]) -> Result<RecState> {
+        let join =
+            |f: fn(&RecState) -> &Tensor| Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0);
+        Ok(RecState {
+            belief: join(|s| &s.belief)?,
+            memory: join(|s| &s.memory)?,
+            prev_feature: join(|s| &s.prev_feature)?,
+            prev_goal: join(|s| &s.prev_goal)?,
+            prev_action: join(|s| &s.prev_action)?,
+            valid: join(|s| &s.valid)?,
+        })
+    }
+
     /// The same state with every tensor cut from the autograd graph (the
     /// start of a rollout is a constant for the update).
     pub fn detach(&self) -> RecState {

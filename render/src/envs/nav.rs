@@ -9,6 +9,7 @@ use crate::tasks::{NavInfo, NavSim, SceneCache, TaskConfig};
 use anyhow::{anyhow, Result};
 use rayon::prelude::*;
 use std::collections::HashMap;
+use std::ops::Range;
 use std::sync::Arc;
 
 /// What the agent perceives.
@@ -177,10 +178,15 @@ impl VecNavEnv {
     }
 
     fn observe_all(&mut self) -> Result<Vec<Option<NavObs>>> {
-        let mut active: Vec<&mut NavSim> = self.sims.iter_mut().flatten().collect();
+        self.observe_range(0..self.sims.len())
+    }
+
+    /// Renders the slots `envs` in one batch.
+    fn observe_range(&mut self, envs: Range<usize>) -> Result<Vec<Option<NavObs>>> {
+        let slots = &mut self.sims[envs];
+        let mut active: Vec<&mut NavSim> = slots.iter_mut().flatten().collect();
         let mut obs = self.eyes.observe(&mut active)?.into_iter();
-        Ok(self
-            .sims
+        Ok(slots
             .iter()
             .map(|s| s.as_ref().and_then(|_| obs.next()))
             .collect())
@@ -236,25 +242,39 @@ impl VecNavEnv {
     /// step holds the final `info.episode` and the new episode's first
     /// observation.
     pub fn step(&mut self, actions: &[usize]) -> Result<Vec<Option<Step<NavObs, NavInfo>>>> {
-        if actions.len() != self.sims.len() {
+        self.step_range(0..self.sims.len(), actions)
+    }
+
+    /// `step` for the slots `envs` only (one action each, in order); the
+    /// others stand still. Ended episodes are replaced from the spec stream
+    /// in slot order, so stepping `0..k` and then `k..n` draws the same
+    /// episodes into the same slots as one `step` of all n.
+    pub fn step_range(
+        &mut self,
+        envs: Range<usize>,
+        actions: &[usize],
+    ) -> Result<Vec<Option<Step<NavObs, NavInfo>>>> {
+        if envs.end > self.sims.len() || envs.start > envs.end {
+            return Err(anyhow!("environments {envs:?} of {}", self.sims.len()));
+        }
+        if actions.len() != envs.len() {
             return Err(anyhow!(
                 "{} actions for {} environments",
                 actions.len(),
-                self.sims.len()
+                envs.len()
             ));
         }
-        let results: Vec<Option<(f32, bool, bool, NavInfo)>> = self
-            .sims
+        let results: Vec<Option<(f32, bool, bool, NavInfo)>> = self.sims[envs.clone()]
             .par_iter_mut()
             .zip(actions.par_iter())
             .map(|(sim, &a)| sim.as_mut().map(|s| s.step(a)))
             .collect();
-        for (k, r) in results.iter().enumerate() {
+        for (k, r) in envs.clone().zip(&results) {
             if matches!(r, Some((_, t, u, _)) if *t || *u) {
                 self.sims[k] = self.next_sim()?;
             }
         }
-        let obs = self.observe_all()?;
+        let obs = self.observe_range(envs)?;
         Ok(results
             .into_iter()
             .zip(obs)

@@ -62,6 +62,13 @@ pub struct PpoConfig {
     /// on any machine; 1 (the default, and what a config without it means)
     /// is the unsharded update.
     pub shards: usize,
+    /// The rollout's envs are cut into this many groups, and one group's
+    /// env step (physics, resets, rendering) runs on a second thread while
+    /// the policy acts for the next group (`ppo::rollout::collect`). The
+    /// policy then steps smaller batches, so the run depends on it (not on
+    /// the thread count); 1 (the default) is the ungrouped rollout, 2 keeps
+    /// two cores busy through a visual rollout.
+    pub env_groups: usize,
 }
 
 impl PpoConfig {
@@ -96,6 +103,7 @@ impl Default for PpoConfig {
             imitation_steps: 0,
             teacher: Teacher::Oracle,
             shards: 1,
+            env_groups: 1,
         }
     }
 }
@@ -245,6 +253,7 @@ impl TrainConfig {
             ("ppo.epochs", p.epochs),
             ("ppo.minibatches", p.minibatches),
             ("ppo.shards", p.shards),
+            ("ppo.env_groups", p.env_groups),
         ] {
             if v == 0 {
                 bail!("{name} must be at least 1");
@@ -254,6 +263,13 @@ impl TrainConfig {
             bail!(
                 "ppo.minibatches ({}) must divide ppo.num_envs ({}): minibatches hold whole env sequences",
                 p.minibatches,
+                p.num_envs
+            );
+        }
+        if p.env_groups > p.num_envs {
+            bail!(
+                "ppo.env_groups ({}) must be at most ppo.num_envs ({})",
+                p.env_groups,
                 p.num_envs
             );
         }

@@ -16,6 +16,7 @@ use render::tasks::oracle::Teacher;
 use render::tasks::sampler::{sample_episodes, DriftDist, SamplerConfig};
 use render::tasks::{SceneAssets, SceneCache, TaskConfig};
 use serde::{Deserialize, Serialize};
+use std::ops::Range;
 use std::sync::Arc;
 
 /// What a finished episode scored (SPL only where it is defined).
@@ -52,18 +53,35 @@ pub enum EnvSnapshot {
     },
 }
 
-pub trait TrainEnvs {
+/// Every method that takes `envs` works on that range of the envs alone,
+/// so a rollout can step one group of envs while the policy acts for
+/// another (`PpoConfig::env_groups`). Stepping `0..k` then `k..n` is one
+/// step of all n: ended episodes are replaced in env order either way.
+/// `Send`: a group's step runs on a worker thread.
+pub trait TrainEnvs: Send {
     fn num_envs(&self) -> usize;
     fn num_actions(&self) -> usize;
     /// Width k of the forward-loss target.
     fn target_dim(&self) -> usize;
-    fn observe(&self, cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors>;
-    fn step(&mut self, actions: &[usize]) -> Result<EnvStep>;
+    fn observe(&self, envs: Range<usize>, cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors>;
+    /// One action per env of `envs`, in order.
+    fn step(&mut self, envs: Range<usize>, actions: &[usize]) -> Result<EnvStep>;
     fn snapshot(&self) -> EnvSnapshot;
-    /// The drift-aware expert's action in every env now (the teacher of
-    /// `PpoConfig::imitation_coef`; particle tasks have one expert, whatever
-    /// `teacher` says); an error where the task has none.
-    fn expert_actions(&self, teacher: Teacher) -> Result<Vec<u32>>;
+    /// The drift-aware expert's action in the envs `envs` now (the teacher
+    /// of `PpoConfig::imitation_coef`; particle tasks have one expert,
+    /// whatever `teacher` says); an error where the task has none.
+    fn expert_actions(&self, envs: Range<usize>, teacher: Teacher) -> Result<Vec<u32>>;
+}
+
+/// `envs` checked against `n` envs and `actions` (one per env of the range).
+fn check_range(envs: &Range<usize>, n: usize, actions: usize) -> Result<()> {
+    if envs.start > envs.end || envs.end > n {
+        bail!("envs {envs:?} of {n}");
+    }
+    if actions != envs.len() {
+        bail!("{actions} actions for {} envs", envs.len());
+    }
+    Ok(())
 }
 
 /// Builds the run's envs, fresh (`None`) or from a snapshot.
@@ -198,23 +216,20 @@ impl TrainEnvs for ParticleEnvs {
     fn target_dim(&self) -> usize {
         render::envs::particle::DELTA_DIM
     }
-    fn observe(&self, cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors> {
-        let mut o = state_obs_tensors(&self.obs, cfg, dev)?;
-        let d: Vec<(f32, f32)> = self
-            .envs
-            .iter()
-            .map(|e| (0.0, e.spec().drift_deg))
-            .collect();
+    fn observe(&self, envs: Range<usize>, cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors> {
+        let dim = self.task.obs_dim();
+        let obs = &self.obs[envs.start * dim..envs.end * dim];
+        let mut o = state_obs_tensors(obs, cfg, dev)?;
+        let envs = &self.envs[envs];
+        let d: Vec<(f32, f32)> = envs.iter().map(|e| (0.0, e.spec().drift_deg)).collect();
         o.drift = Some(crate::obs::drift_tensor(&d, dev)?);
-        let odo: Vec<f32> = self.envs.iter().flat_map(|e| e.odometry()).collect();
+        let odo: Vec<f32> = envs.iter().flat_map(|e| e.odometry()).collect();
         o.odometry = Some(crate::obs::particle_odometry_tensor(&odo, dev)?);
         Ok(o)
     }
-    fn step(&mut self, actions: &[usize]) -> Result<EnvStep> {
-        let n = self.envs.len();
-        if actions.len() != n {
-            bail!("{} actions for {n} envs", actions.len());
-        }
+    fn step(&mut self, envs: Range<usize>, actions: &[usize]) -> Result<EnvStep> {
+        check_range(&envs, self.envs.len(), actions.len())?;
+        let n = envs.len();
         let k = self.target_dim();
         let d = self.task.obs_dim();
         let mut out = EnvStep {
@@ -224,15 +239,15 @@ impl TrainEnvs for ParticleEnvs {
             target_mask: vec![1.0; n],
             finished: Vec::new(),
         };
-        for (i, &a) in actions.iter().enumerate() {
+        for ((j, &a), i) in actions.iter().enumerate().zip(envs) {
             let (r, _term, _trunc, info) = self.envs[i].step_info(a);
             self.logs[i].push(a);
-            out.rewards[i] = r;
-            for (j, v) in info.delta.iter().enumerate() {
-                out.targets[i * k + j] = v * crate::obs::PARTICLE_DELTA_SCALE;
+            out.rewards[j] = r;
+            for (c, v) in info.delta.iter().enumerate() {
+                out.targets[j * k + c] = v * crate::obs::PARTICLE_DELTA_SCALE;
             }
             if let Some(ep) = info.episode {
-                out.dones[i] = 1.0;
+                out.dones[j] = 1.0;
                 out.finished.push(EpisodeStats {
                     success: ep.success,
                     spl: None,
@@ -247,17 +262,14 @@ impl TrainEnvs for ParticleEnvs {
         }
         Ok(out)
     }
-    fn expert_actions(&self, _: Teacher) -> Result<Vec<u32>> {
+    fn expert_actions(&self, envs: Range<usize>, _: Teacher) -> Result<Vec<u32>> {
         if let Some(why) = super::config::no_particle_expert(self.task) {
             bail!(why);
         }
         let d = self.task.obs_dim();
-        Ok(self
-            .envs
-            .iter()
-            .enumerate()
-            .map(|(i, e)| {
-                let obs = &self.obs[i * d..(i + 1) * d];
+        Ok(envs
+            .map(|i| {
+                let (e, obs) = (&self.envs[i], &self.obs[i * d..(i + 1) * d]);
                 render::envs::particle::scripted::pointnav_action(
                     obs,
                     e.spec().drift_deg,
@@ -470,20 +482,19 @@ impl TrainEnvs for NavEnvs {
     fn target_dim(&self) -> usize {
         3
     }
-    fn observe(&self, cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors> {
-        let refs: Vec<&NavObs> = self.obs.iter().collect();
+    fn observe(&self, envs: Range<usize>, cfg: &ModelConfig, dev: &Device) -> Result<ObsTensors> {
+        let refs: Vec<&NavObs> = self.obs[envs.clone()].iter().collect();
         let mut o = nav_obs_tensors(&refs, cfg, dev)?;
-        let d: Vec<(f32, f32)> = self
-            .env
-            .sims()
+        let d: Vec<(f32, f32)> = (self.env.sims().skip(envs.start).take(envs.len()))
             .map(|s| s.map_or((0.0, 0.0), |s| (s.spec.drift_m, s.spec.drift_r)))
             .collect();
         o.drift = Some(crate::obs::drift_tensor(&d, dev)?);
         Ok(o)
     }
-    fn step(&mut self, actions: &[usize]) -> Result<EnvStep> {
-        let n = self.obs.len();
-        let steps = self.env.step(actions)?;
+    fn step(&mut self, envs: Range<usize>, actions: &[usize]) -> Result<EnvStep> {
+        check_range(&envs, self.obs.len(), actions.len())?;
+        let n = envs.len();
+        let steps = self.env.step_range(envs.clone(), actions)?;
         let mut out = EnvStep {
             rewards: vec![0.0; n],
             dones: vec![0.0; n],
@@ -491,16 +502,16 @@ impl TrainEnvs for NavEnvs {
             target_mask: vec![1.0; n],
             finished: Vec::new(),
         };
-        for (i, s) in steps.into_iter().enumerate() {
+        for ((j, s), i) in steps.into_iter().enumerate().zip(envs) {
             let s = s.ok_or_else(|| ran_dry(&self.failure))?;
-            out.rewards[i] = s.reward;
+            out.rewards[j] = s.reward;
             let d = crate::obs::scaled_nav_delta(s.info.motion.delta);
-            out.targets[i * 3..i * 3 + 3].copy_from_slice(&d);
-            if actions[i] == END {
-                out.target_mask[i] = 0.0;
+            out.targets[j * 3..j * 3 + 3].copy_from_slice(&d);
+            if actions[j] == END {
+                out.target_mask[j] = 0.0;
             }
             if s.done() {
-                out.dones[i] = 1.0;
+                out.dones[j] = 1.0;
                 self.logs[i].clear();
                 if let Some(m) = &s.info.episode {
                     out.finished.push(EpisodeStats {
@@ -511,15 +522,14 @@ impl TrainEnvs for NavEnvs {
                     });
                 }
             } else {
-                self.logs[i].push(actions[i]);
+                self.logs[i].push(actions[j]);
             }
             self.obs[i] = s.obs;
         }
         Ok(out)
     }
-    fn expert_actions(&self, teacher: Teacher) -> Result<Vec<u32>> {
-        self.env
-            .sims()
+    fn expert_actions(&self, envs: Range<usize>, teacher: Teacher) -> Result<Vec<u32>> {
+        (self.env.sims().skip(envs.start).take(envs.len()))
             .map(|s| {
                 let s = s.ok_or_else(|| ran_dry(&self.failure))?;
                 Ok(teacher.action(s) as u32)
@@ -560,7 +570,7 @@ mod tests {
             train_success_distance,
         };
         let mut envs = make_envs(&env, 3, 0, None).unwrap();
-        let step = envs.step(&[END; 3]).unwrap();
+        let step = envs.step(0..3, &[END; 3]).unwrap();
         assert_eq!(step.finished.len(), 3);
         step.finished.iter().map(|s| s.success).collect()
     }

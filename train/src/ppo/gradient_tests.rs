@@ -57,6 +57,7 @@ fn setup(name: &str, cfg: &crate::models::ModelConfig, envs: usize, rollout: usi
                 envs_.as_mut(),
                 cfg,
                 rollout,
+                1,
                 &mut rec,
                 &mut starts,
                 &mut rng,

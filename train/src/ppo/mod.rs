@@ -9,6 +9,8 @@ mod gradient_tests;
 pub mod log;
 pub mod loss;
 pub mod rollout;
+#[cfg(test)]
+mod rollout_tests;
 pub mod shards;
 
 pub use config::{EnvSection, PpoConfig, TrainConfig};

@@ -29,18 +29,29 @@ pub struct Shard {
 /// `envs` cut into `shards` contiguous parts of near-equal size (fewer when
 /// there are fewer envs), over a rollout of `t` steps of `n` envs.
 pub fn split(envs: &[usize], shards: usize, t: usize, n: usize) -> Vec<Shard> {
-    let k = shards.clamp(1, envs.len().max(1));
-    let (base, extra) = (envs.len() / k, envs.len() % k);
-    let mut out = Vec::with_capacity(k);
+    (near_equal_ranges(envs.len(), shards).into_iter())
+        .map(|r| {
+            let part = envs[r].to_vec();
+            let rows = rows_of(&part, t, n);
+            Shard { envs: part, rows }
+        })
+        .collect()
+}
+
+/// `0..len` cut into `parts` contiguous ranges whose lengths differ by at
+/// most one, the longer first (fewer, never empty, when `len < parts`;
+/// one empty range when `len` is 0).
+pub fn near_equal_ranges(len: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
+    let k = parts.clamp(1, len.max(1));
+    let (base, extra) = (len / k, len % k);
     let mut at = 0;
-    for i in 0..k {
-        let len = base + usize::from(i < extra);
-        let part = envs[at..at + len].to_vec();
-        at += len;
-        let rows = rows_of(&part, t, n);
-        out.push(Shard { envs: part, rows });
-    }
-    out
+    (0..k)
+        .map(|i| {
+            let l = base + usize::from(i < extra);
+            at += l;
+            at - l..at
+        })
+        .collect()
 }
 
 /// Rows `s·n + e` of the envs `envs` over `t` steps of `n` envs, time-major.
@@ -60,7 +71,11 @@ pub fn rows(shards: &[Shard]) -> Vec<u32> {
 /// shards are then the parallelism (measured: two shards sharing candle's
 /// barrier pool queued on its lock while its worker spun on a core they
 /// needed, and two threads trained a small model slower than one).
-fn in_task<R>(kernels: crate::nn::ops::Kernels, parallel: bool, f: impl FnOnce() -> R) -> R {
+pub(super) fn in_task<R>(
+    kernels: crate::nn::ops::Kernels,
+    parallel: bool,
+    f: impl FnOnce() -> R,
+) -> R {
     crate::nn::ops::with_kernels(kernels, || {
         if parallel {
             candle_core::utils::without_barrier_pool(f)

@@ -146,6 +146,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             envs.as_mut(),
             &model_cfg,
             p.rollout,
+            p.env_groups,
             &mut rec,
             &mut next_start,
             &mut rng,
