@@ -83,6 +83,7 @@ fn specs_and_episodes_replay_exactly() {
         drift_r: (-15.0, 15.0),
         disabled: 0,
         random_disabled: 0.0,
+        long_moves: 0.0,
     };
     let specs = pointnav(&a, name, 12, 5, d);
     assert_eq!(specs, pointnav(&a, name, 12, 5, d));
@@ -190,6 +191,10 @@ fn oracle_succeeds_under_unseen_drift_and_random_policy_does_not() {
             random_disabled: 1.0,
             ..DriftDist::fixed(0.0, 0.0)
         },
+        DriftDist {
+            long_moves: 1.0,
+            ..DriftDist::fixed(0.05, 0.0)
+        },
     ] {
         let specs = pointnav(&a, name, 12, 21, drift);
         let (mut oracle, mut random) = (0, 0);
@@ -251,6 +256,29 @@ fn random_disabled_sets_keep_the_goal_reachable_and_the_test_splits_unseen() {
         (10..=30).contains(&some),
         "{some}/40 episodes disable actions"
     );
+    // Long-move episodes: both shorter moves off, Move(0.25) always on,
+    // whatever the random set drew.
+    let long = DriftDist {
+        long_moves: 1.0,
+        ..all
+    };
+    for s in pointnav(&a, name, 40, 3, long) {
+        assert_eq!(s.disabled & 0b111, 0b011, "{:#b}", s.disabled);
+    }
+    let some = pointnav(
+        &a,
+        name,
+        40,
+        3,
+        DriftDist {
+            long_moves: 0.5,
+            ..none
+        },
+    )
+    .iter()
+    .filter(|s| s.disabled == 0b011)
+    .count();
+    assert!((10..=30).contains(&some), "{some}/40 long-move episodes");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
     let mut sizes = [0usize; 6];
     for _ in 0..20_000 {

@@ -56,6 +56,13 @@ pub struct DriftDist {
     /// teacher show what to do when an action stops working.
     #[serde(default)]
     pub random_disabled: f32,
+    /// Share of episodes whose two shorter moves (0.05 and 0.15 m) are
+    /// disabled, so that every move covers 0.25 m ± d_m and the goal zone
+    /// (0.2 m) must be reached with long steps, as under a large positive
+    /// movement drift, while d_m itself stays in the training range. Not in
+    /// the paper. Move(0.25) is never disabled in those episodes.
+    #[serde(default)]
+    pub long_moves: f32,
 }
 
 impl DriftDist {
@@ -66,6 +73,7 @@ impl DriftDist {
         drift_r: (-15.0, 15.0),
         disabled: 0,
         random_disabled: 0.0,
+        long_moves: 0.0,
     };
 
     pub const NONE: DriftDist = DriftDist {
@@ -73,6 +81,7 @@ impl DriftDist {
         drift_r: (0.0, 0.0),
         disabled: 0,
         random_disabled: 0.0,
+        long_moves: 0.0,
     };
 
     pub fn fixed(drift_m: f32, drift_r: f32) -> DriftDist {
@@ -81,6 +90,7 @@ impl DriftDist {
             drift_r: (drift_r, drift_r),
             disabled: 0,
             random_disabled: 0.0,
+            long_moves: 0.0,
         }
     }
 
@@ -103,11 +113,13 @@ impl DriftDist {
                 ));
             }
         }
-        if !(0.0..=1.0).contains(&self.random_disabled) {
-            return Err(format!(
-                "random_disabled must be in [0, 1], got {}",
-                self.random_disabled
-            ));
+        for (name, v) in [
+            ("random_disabled", self.random_disabled),
+            ("long_moves", self.long_moves),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("{name} must be in [0, 1], got {v}"));
+            }
         }
         Ok(())
     }
@@ -124,16 +136,24 @@ impl DriftDist {
     }
 
     /// The episode's disabled mask: `disabled`, plus a random set with
-    /// probability `random_disabled` (no draw at all when it is 0, so
-    /// sampling without it is unchanged).
+    /// probability `random_disabled`, plus the two shorter moves with
+    /// probability `long_moves` (no draw at all where a share is 0, so
+    /// sampling without them is unchanged).
     fn draw_disabled(&self, rng: &mut impl Rng) -> u16 {
+        let mut mask = self.disabled;
         if self.random_disabled > 0.0 && rng.random::<f32>() < self.random_disabled {
-            self.disabled | draw_random_disabled(rng)
-        } else {
-            self.disabled
+            mask |= draw_random_disabled(rng);
         }
+        if self.long_moves > 0.0 && rng.random::<f32>() < self.long_moves {
+            mask = (mask | SHORT_MOVES) & !LONG_MOVE;
+        }
+        mask
     }
 }
+
+/// `Move(0.05)` and `Move(0.15)` (actions 0 and 1), and `Move(0.25)` (2).
+const SHORT_MOVES: u16 = 0b011;
+const LONG_MOVE: u16 = 0b100;
 
 /// 1..=5 distinct actions among the 15 that are not `End`, never all three
 /// moves (the goal would be out of reach) and never more than 2 of the 5
