@@ -157,6 +157,7 @@ pub fn default_scene() -> Result<PathBuf> {
 
 fn main() -> Result<()> {
     keep_freed_memory();
+    dataset::provenance::set_build_revision(env!("AAP_BUILD_REVISION"));
     env_logger::Builder::from_env(
         env_logger::Env::default().default_filter_or("info,wgpu_core=warn,wgpu_hal=warn,naga=warn"),
     )

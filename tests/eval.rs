@@ -128,6 +128,11 @@ fn eval_is_reproducible_oracle_succeeds_random_fails_and_report_has_every_sectio
         .unwrap()
         .iter()
         .any(|a| a == "eval"));
+    // The binary names the commit it was built from (this checkout's HEAD,
+    // which built the binary these tests run).
+    if let Some(head) = dataset::provenance::git_revision() {
+        assert_eq!(prov["build_revision"], head.as_str(), "{prov}");
+    }
     let md = std::fs::read_to_string(dir.path().join("eval_aap/results.md")).unwrap();
     assert!(
         md.contains("| test_disabled_right | 4 |")

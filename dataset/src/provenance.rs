@@ -22,6 +22,12 @@ pub struct Threads {
 pub struct Provenance {
     /// `git rev-parse HEAD` in the working directory, if it is a checkout.
     pub git_revision: Option<String>,
+    /// The commit the running binary was built from (`set_build_revision`;
+    /// the `aap` binary sets it at start). It differs from `git_revision`
+    /// when a binary built earlier runs beside a newer checkout. A binary
+    /// built from uncommitted changes names the commit they were made on.
+    #[serde(default)]
+    pub build_revision: Option<String>,
     pub host: Option<String>,
     /// The process's arguments, the program first.
     pub command: Vec<String>,
@@ -37,6 +43,7 @@ impl Provenance {
     pub fn here(adapter: Option<String>) -> Provenance {
         Provenance {
             git_revision: git_revision(),
+            build_revision: BUILD_REVISION.get().cloned(),
             host: host(),
             command: std::env::args().collect(),
             adapter,
@@ -54,6 +61,17 @@ impl Provenance {
     pub fn with_gpu() -> Provenance {
         let adapter = render::gpu::Gpu::new().ok().map(|g| g.describe());
         Provenance::here(adapter)
+    }
+}
+
+static BUILD_REVISION: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+
+/// Names the commit this process's binary was built from, for every
+/// `Provenance::here` after it (the first call wins; an empty one, from a
+/// build outside a checkout, is ignored).
+pub fn set_build_revision(revision: &str) {
+    if !revision.is_empty() {
+        let _ = BUILD_REVISION.set(revision.to_string());
     }
 }
 
