@@ -19,7 +19,9 @@ struct Setup {
     ret: Vec<f32>,
 }
 
-fn small_config() -> crate::models::ModelConfig {
+/// A particle model of a few thousand parameters over `state_dim`-d states
+/// (ObjectPush's 10, PointNav's 6), for the PPO tests.
+pub(super) fn small_config(state_dim: usize) -> crate::models::ModelConfig {
     crate::models::ModelConfig {
         belief: 16,
         impact: 16,
@@ -30,7 +32,7 @@ fn small_config() -> crate::models::ModelConfig {
         oi_layers: 1,
         // Meta-RL's inner step fires inside the rollouts.
         meta_every: 3,
-        ..crate::models::ModelConfig::particle(10)
+        ..crate::models::ModelConfig::particle(state_dim)
     }
 }
 
@@ -96,7 +98,7 @@ fn every_parameter_of_every_model_gets_a_ppo_gradient() {
         rollout: 6,
         ..Default::default()
     };
-    let cfg = small_config();
+    let cfg = small_config(10);
     for name in crate::models::MODEL_NAMES {
         let Setup {
             varmap,
@@ -130,13 +132,13 @@ fn sharded_gradients_match_the_unsharded_ones_on_any_thread_count() {
     let chunk = [4, 0, 2, 1, 3];
     let mut cases: Vec<(String, crate::models::ModelConfig)> = crate::models::MODEL_NAMES
         .iter()
-        .map(|m| (m.to_string(), small_config()))
+        .map(|m| (m.to_string(), small_config(10)))
         .collect();
     cases.push((
         "rma".into(),
         crate::models::ModelConfig {
             rma_stage: 2,
-            ..small_config()
+            ..small_config(10)
         },
     ));
     let pool = |n| {

@@ -50,17 +50,7 @@ fn nav_env() -> EnvSection {
 }
 
 fn small_particle() -> ModelConfig {
-    ModelConfig {
-        belief: 16,
-        impact: 16,
-        state_change: 16,
-        visual_features: 16,
-        oi_heads: 2,
-        oi_ff: 16,
-        oi_layers: 1,
-        meta_every: 3,
-        ..ModelConfig::particle(6)
-    }
+    super::gradient_tests::small_config(6)
 }
 
 /// Two rollouts of `t` steps of `n` envs in `groups` groups, run in a
