@@ -148,6 +148,12 @@ pub struct PretrainEncoderArgs {
     /// Output channels of the CNN's three conv layers, comma-separated.
     #[arg(long, value_delimiter = ',', default_values_t = [32, 64, 64])]
     pub conv_channels: Vec<usize>,
+    /// Kernel and stride of the three conv layers, as KxS, comma-separated
+    /// (no padding; a finer first layer such as 4x2,4x2,3x1 keeps objects of
+    /// a few pixels apart at 64x64, at several times the FLOPs).
+    #[arg(long, value_delimiter = ',', value_parser = parse_kernel_stride,
+          default_values = ["8x4", "4x2", "3x1"])]
+    pub conv_geometry: Vec<[usize; 2]>,
     /// G of the semantic target's G×G grid of category presence.
     #[arg(long, default_value_t = train::encoder::pretrain::SEMANTIC_GRID)]
     pub semantic_grid: usize,
@@ -156,6 +162,20 @@ pub struct PretrainEncoderArgs {
     /// scores (metrics.jsonl, summary.json), no encoder.
     #[arg(long)]
     pub probe: Option<PathBuf>,
+}
+
+/// `KxS` (kernel and stride of one conv layer), e.g. `8x4`.
+fn parse_kernel_stride(s: &str) -> std::result::Result<[usize; 2], String> {
+    let bad = || format!("{s:?}: expected KxS, kernel and stride at least 1 (e.g. 8x4)");
+    let (k, st) = s.split_once('x').ok_or_else(bad)?;
+    let (k, st): (usize, usize) = (
+        k.parse().map_err(|_| bad())?,
+        st.parse().map_err(|_| bad())?,
+    );
+    if k == 0 || st == 0 {
+        return Err(bad());
+    }
+    Ok([k, st])
 }
 
 pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
@@ -177,6 +197,10 @@ pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
             .conv_channels
             .try_into()
             .map_err(|_| anyhow::anyhow!("--conv-channels takes three numbers"))?,
+        conv_geometry: a
+            .conv_geometry
+            .try_into()
+            .map_err(|_| anyhow::anyhow!("--conv-geometry takes three KxS pairs"))?,
         semantic_grid: a.semantic_grid,
         probe: a.probe,
         ..EncoderPretrainConfig::default()

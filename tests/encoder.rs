@@ -46,6 +46,9 @@ fn pretrain(data: &Path, val: &Path, out: &Path, steps: &str, lr: &str) -> Outpu
         "16",
         "--lr",
         lr,
+        // A finer first layer than the default 8x4 (40 → 19 → 8 → 3).
+        "--conv-geometry",
+        "4x2,4x2,4x2",
     ])
 }
 
@@ -72,6 +75,15 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
         serde_json::from_slice(&std::fs::read(a.join("encoder.json")).unwrap()).unwrap();
     assert_eq!(card["features"], 16);
     assert_eq!(card["steps"], 4);
+    assert_eq!(
+        card["conv_geometry"],
+        serde_json::json!([[4, 2], [4, 2], [4, 2]])
+    );
+    let model_card = std::fs::read_to_string(a.join("MODEL_CARD.md")).unwrap();
+    assert!(
+        model_card.contains("conv 4x4/2 → 32, 4x4/2 → 64, 4x4/2 → 64"),
+        "{model_card}"
+    );
     let scores = card["val_scores"].as_array().unwrap();
     assert_eq!(scores.len(), 2, "depth and egomotion are scored");
     for sc in scores {
@@ -115,6 +127,33 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
     let no_depth = pretrain(&d.join("plain"), &val, &d.join("enc_c"), "2", "1e-3");
     assert!(!no_depth.status.success());
     assert!(String::from_utf8_lossy(&no_depth.stderr).contains("stores none"));
+    // A geometry the frames cannot hold, and one that does not parse, are
+    // refused by name before anything is written.
+    for (geometry, says) in [
+        ("8x4,4x2,30x1", "conv_geometry"),
+        ("8by4,4x2,3x1", "--conv-geometry"),
+    ] {
+        let out = d.join("enc_bad");
+        let r = aap(&[
+            "pretrain-encoder",
+            "--data",
+            &s(&train),
+            "--val",
+            &s(&val),
+            "--out",
+            &s(&out),
+            "--steps",
+            "2",
+            "--conv-geometry",
+            geometry,
+        ]);
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(
+            !r.status.success() && err.contains(says),
+            "{geometry}: {err}"
+        );
+        assert!(!out.join("encoder.json").exists());
+    }
 
     // PPO with the encoder frozen: the CNN is the encoder's, bit for bit.
     let cfg = d.join("train.toml");
@@ -157,6 +196,7 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
         meta["config"]["frame_encoder"]["pretrained"]["frozen"], true,
         "{meta}"
     );
+    assert_eq!(meta["config"]["conv_geometry"], card["conv_geometry"]);
 
     // The checkpoint holds the CNN: evaluation needs nothing else.
     let splits = d.join("splits");

@@ -9,7 +9,7 @@ mod grids;
 pub mod pretrain;
 mod semantic;
 
-use crate::models::{FrameEncoder, InputKind, ModelConfig};
+use crate::models::{FrameEncoder, InputKind, ModelConfig, DEFAULT_CONV_GEOMETRY};
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use candle_nn::VarMap;
@@ -34,6 +34,10 @@ pub struct EncoderCard {
     pub width: usize,
     pub height: usize,
     pub conv_channels: [usize; 3],
+    /// Kernel and stride of each conv layer (cards written before it
+    /// existed used `DEFAULT_CONV_GEOMETRY`).
+    #[serde(default = "default_conv_geometry")]
+    pub conv_geometry: [[usize; 2]; 3],
     /// Output size of the CNN (after its last layer and ReLU).
     pub features: usize,
     /// The pretext targets it was trained on.
@@ -52,6 +56,10 @@ pub struct EncoderCard {
     pub detector_cells: usize,
 }
 
+fn default_conv_geometry() -> [[usize; 2]; 3] {
+    DEFAULT_CONV_GEOMETRY
+}
+
 impl EncoderCard {
     /// A model config with this CNN: the size and channels of the card,
     /// `FrameEncoder::Pretrained` (frozen unless `fine_tune`).
@@ -61,6 +69,7 @@ impl EncoderCard {
             height: self.height,
         };
         cfg.conv_channels = self.conv_channels;
+        cfg.conv_geometry = self.conv_geometry;
         cfg.frame_encoder = FrameEncoder::Pretrained {
             features: self.features,
             frozen: !fine_tune,
@@ -76,6 +85,7 @@ impl EncoderCard {
                 height: self.height,
             },
             conv_channels: self.conv_channels,
+            conv_geometry: self.conv_geometry,
             visual_features: self.features,
             frame_encoder: FrameEncoder::Learned,
             ..ModelConfig::default()
@@ -106,6 +116,9 @@ pub fn read_card(dir: &Path) -> Result<EncoderCard> {
             "{}: features and conv_channels must be at least 1",
             path.display()
         );
+    }
+    if let Err(e) = card.cnn_config().validate() {
+        bail!("{}: {e}", path.display());
     }
     Ok(card)
 }
@@ -148,4 +161,28 @@ pub fn load_into(dir: &Path, varmap: &VarMap, dev: &Device) -> Result<usize> {
         bail!("{}: holds no tensor", path.display());
     }
     Ok(names.len())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_card_without_conv_geometry_reads_as_the_default_and_a_bad_one_is_refused() {
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/encoders/frame64");
+        let card = read_card(&shipped).unwrap();
+        assert_eq!(card.conv_geometry, DEFAULT_CONV_GEOMETRY);
+        let mut cfg = ModelConfig::default();
+        card.apply(&mut cfg, false);
+        assert_eq!(cfg.conv_geometry, DEFAULT_CONV_GEOMETRY);
+
+        let dir = tempfile::tempdir().unwrap();
+        let bad = EncoderCard {
+            conv_geometry: [[8, 4], [4, 2], [9, 1]],
+            ..card
+        };
+        std::fs::write(dir.path().join(CARD), serde_json::to_vec(&bad).unwrap()).unwrap();
+        let err = format!("{:#}", read_card(dir.path()).unwrap_err());
+        assert!(err.contains(CARD) && err.contains("conv_geometry"), "{err}");
+    }
 }

@@ -31,6 +31,7 @@ use super::semantic::{
 use super::{EncoderCard, FORMAT_VERSION};
 use crate::checkpoint;
 use crate::models::encoders::VisualEncoder;
+use crate::models::DEFAULT_CONV_GEOMETRY;
 use crate::nn::{self, linear, Linear};
 use crate::obs::{scaled_nav_delta, NAV_DELTA_SCALE};
 use crate::optim::Adam;
@@ -95,6 +96,10 @@ pub struct EncoderPretrainConfig {
     pub val_batches: usize,
     /// Output channels of the CNN's three conv layers (default 32, 64, 64).
     pub conv_channels: [usize; 3],
+    /// Kernel and stride of the three conv layers (default
+    /// `DEFAULT_CONV_GEOMETRY`: 8/4, 4/2, 3/1).
+    #[serde(default = "default_conv_geometry")]
+    pub conv_geometry: [[usize; 2]; 3],
     /// Output size of the CNN.
     pub features: usize,
     /// G of the G×G depth grid.
@@ -109,6 +114,10 @@ pub struct EncoderPretrainConfig {
     /// and `features` come from its card).
     #[serde(default)]
     pub probe: Option<PathBuf>,
+}
+
+fn default_conv_geometry() -> [[usize; 2]; 3] {
+    DEFAULT_CONV_GEOMETRY
 }
 
 fn default_semantic_grid() -> usize {
@@ -131,6 +140,7 @@ impl Default for EncoderPretrainConfig {
             eval_every: 250,
             val_batches: 16,
             conv_channels: [32, 64, 64],
+            conv_geometry: DEFAULT_CONV_GEOMETRY,
             features: 256,
             depth_grid: 8,
             egomotion_hidden: 128,
@@ -170,6 +180,9 @@ impl EncoderPretrainConfig {
         }
         if self.conv_channels.contains(&0) {
             bail!("conv_channels must all be at least 1");
+        }
+        if self.conv_geometry.iter().flatten().any(|&v| v == 0) {
+            bail!("conv_geometry: kernels and strides must be at least 1");
         }
         Ok(())
     }
@@ -654,6 +667,7 @@ pub fn pretrain_encoder(
         Some(dir) => {
             let card = super::read_card(dir)?;
             cfg.conv_channels = card.conv_channels;
+            cfg.conv_geometry = card.conv_geometry;
             cfg.features = card.features;
             Some(card)
         }
@@ -680,6 +694,7 @@ pub fn pretrain_encoder(
         width: frames.width as usize,
         height: frames.height as usize,
         conv_channels: cfg.conv_channels,
+        conv_geometry: cfg.conv_geometry,
         features: cfg.features,
         targets: cfg.targets.clone(),
         steps: cfg.steps,
@@ -889,11 +904,19 @@ fn save_encoder(
 
 fn model_card(card: &EncoderCard, records: &[EvalRecord], command: &str, params: usize) -> String {
     let mut s = String::new();
-    let [c0, c1, c2] = card.conv_channels;
+    let convs: Vec<String> = card
+        .conv_channels
+        .iter()
+        .zip(&card.conv_geometry)
+        .map(|(c, [k, s])| format!("{k}x{k}/{s} → {c}"))
+        .collect();
     s += "# Frame encoder\n\n";
     s += &format!(
-        "A {}x{} RGB CNN (conv 8x8/4 → {c0}, 4x4/2 → {c1}, 3x3/1 → {c2}, ReLU; a linear layer to {} features, ReLU; {params} parameters), pretrained offline by `aap pretrain-encoder` on rendered shards, to be loaded frozen by `aap train` and `aap pretrain` (`[encoder] path`).\n\n",
-        card.width, card.height, card.features
+        "A {}x{} RGB CNN (conv {}, ReLU; a linear layer to {} features, ReLU; {params} parameters), pretrained offline by `aap pretrain-encoder` on rendered shards, to be loaded frozen by `aap train` and `aap pretrain` (`[encoder] path`).\n\n",
+        card.width,
+        card.height,
+        convs.join(", "),
+        card.features
     );
     s += &format!("- command: `{command}`\n");
     s += &format!(

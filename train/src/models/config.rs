@@ -40,6 +40,28 @@ pub enum InitialEmbeddings {
     Learned,
 }
 
+/// Kernel and stride of the CNN's three conv layers: Nature-DQN's
+/// geometry, which maps 64×64 frames to 4×4.
+pub const DEFAULT_CONV_GEOMETRY: [[usize; 2]; 3] = [[8, 4], [4, 2], [3, 1]];
+
+/// The CNN's output grid `(width, height)` for `width`×`height` frames
+/// (no padding), or None when a layer's kernel does not fit its input.
+pub fn conv_output(
+    geometry: &[[usize; 2]; 3],
+    width: usize,
+    height: usize,
+) -> Option<(usize, usize)> {
+    let (mut w, mut h) = (width, height);
+    for &[k, s] in geometry {
+        if k > w || k > h || s == 0 {
+            return None;
+        }
+        w = (w - k) / s + 1;
+        h = (h - k) / s + 1;
+    }
+    Some((w, h))
+}
+
 /// Where the policy's CNN comes from (visual inputs only).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase", deny_unknown_fields)]
@@ -80,6 +102,9 @@ pub struct ModelConfig {
     pub visual_features: usize,
     /// Conv channels of the CPU-sized visual encoder.
     pub conv_channels: [usize; 3],
+    /// Kernel and stride of its three conv layers, `[[k, s]; 3]` (no
+    /// padding; default `DEFAULT_CONV_GEOMETRY`).
+    pub conv_geometry: [[usize; 2]; 3],
     /// Whether the CNN is learned with the policy or pretrained (and frozen).
     pub frame_encoder: FrameEncoder,
     /// State-encoder MLP width for state inputs (paper: 64).
@@ -131,6 +156,7 @@ impl Default for ModelConfig {
             end_action: Some(15),
             visual_features: 256,
             conv_channels: [32, 64, 64],
+            conv_geometry: DEFAULT_CONV_GEOMETRY,
             frame_encoder: FrameEncoder::Learned,
             state_hidden: 64,
             goal_dim: 8,
@@ -235,10 +261,14 @@ impl ModelConfig {
                 return Err(format!("model.{name} must be at least 1"));
             }
         }
+        if self.conv_geometry.iter().flatten().any(|&v| v == 0) {
+            return Err("model.conv_geometry: kernels and strides must be at least 1".into());
+        }
         if let InputKind::Visual { width, height } = self.input {
-            if width < 36 || height < 36 {
+            if conv_output(&self.conv_geometry, width, height).is_none() {
                 return Err(format!(
-                    "model.input {width}x{height}: the CNN needs at least 36x36"
+                    "model.input {width}x{height}: too small for the CNN's conv_geometry {:?}",
+                    self.conv_geometry
                 ));
             }
         }
@@ -273,5 +303,27 @@ impl ModelConfig {
             FrameEncoder::Pretrained { frozen: true, .. }
         ) && name.starts_with("visual.")
             && !name.starts_with("visual.adapter.")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn conv_geometry_sizes_the_grid_and_refuses_what_does_not_fit() {
+        assert_eq!(conv_output(&DEFAULT_CONV_GEOMETRY, 64, 64), Some((4, 4)));
+        assert_eq!(conv_output(&DEFAULT_CONV_GEOMETRY, 36, 44), Some((1, 2)));
+        assert_eq!(conv_output(&DEFAULT_CONV_GEOMETRY, 35, 64), None);
+        assert_eq!(
+            conv_output(&[[4, 2], [4, 2], [3, 1]], 64, 64),
+            Some((12, 12))
+        );
+        let mut cfg = ModelConfig::default();
+        assert!(cfg.validate().is_ok());
+        cfg.conv_geometry = [[4, 2], [4, 2], [30, 1]];
+        assert!(cfg.validate().unwrap_err().contains("conv_geometry"));
+        cfg.conv_geometry = [[4, 0], [4, 2], [3, 1]];
+        assert!(cfg.validate().unwrap_err().contains("conv_geometry"));
     }
 }

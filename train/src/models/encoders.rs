@@ -1,7 +1,7 @@
 //! The state encoder: `VisualEncoder` (a small CNN on the frame, or an MLP
 //! on a state vector) and `GoalEmbedder`, concatenated into h_t.
 
-use super::config::{FrameEncoder, GoalKind, InputKind, ModelConfig};
+use super::config::{conv_output, FrameEncoder, GoalKind, InputKind, ModelConfig};
 use crate::nn::{linear, Linear};
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{conv2d, embedding, Conv2d, Conv2dConfig, Embedding, VarBuilder};
@@ -25,27 +25,29 @@ pub struct VisualEncoder {
     frozen: bool,
 }
 
-fn conv_out(n: usize, k: usize, s: usize) -> usize {
-    (n - k) / s + 1
-}
-
 impl VisualEncoder {
     pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
         match cfg.input {
             InputKind::Visual { width, height } => {
                 let [c0, c1, c2] = cfg.conv_channels;
-                let spec = [(3, c0, 8, 4), (c0, c1, 4, 2), (c1, c2, 3, 1)];
                 let mut convs = Vec::new();
-                let (mut w, mut h) = (width, height);
-                for (i, &(cin, cout, k, s)) in spec.iter().enumerate() {
+                for (i, (&(cin, cout), &[k, s])) in [(3, c0), (c0, c1), (c1, c2)]
+                    .iter()
+                    .zip(&cfg.conv_geometry)
+                    .enumerate()
+                {
                     let c = Conv2dConfig {
                         stride: s,
                         ..Default::default()
                     };
                     convs.push(conv2d(cin, cout, k, c, vb.pp(format!("conv{i}")))?);
-                    w = conv_out(w, k, s);
-                    h = conv_out(h, k, s);
                 }
+                let (w, h) = conv_output(&cfg.conv_geometry, width, height).ok_or_else(|| {
+                    candle_core::Error::Msg(format!(
+                        "{width}x{height} frames are too small for conv_geometry {:?}",
+                        cfg.conv_geometry
+                    ))
+                })?;
                 let (cnn_out, adapter, frozen) = match cfg.frame_encoder {
                     FrameEncoder::Learned => (cfg.visual_features, None, false),
                     FrameEncoder::Pretrained {
@@ -67,7 +69,7 @@ impl VisualEncoder {
                 let out = linear(c2 * w * h, cnn_out, vb.pp("fc"))?;
                 Ok(VisualEncoder {
                     convs,
-                    strides: spec.iter().map(|s| s.3).collect(),
+                    strides: cfg.conv_geometry.iter().map(|g| g[1]).collect(),
                     mlp: vec![],
                     out,
                     adapter,

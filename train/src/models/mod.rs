@@ -12,7 +12,10 @@ pub mod rma;
 
 pub use aap::{Aap, ActorCriticHead};
 pub use baselines::{ActionSemantics, EmbClip, ModelBased};
-pub use config::{FrameEncoder, GoalKind, InitialEmbeddings, InputKind, ModelConfig};
+pub use config::{
+    conv_output, FrameEncoder, GoalKind, InitialEmbeddings, InputKind, ModelConfig,
+    DEFAULT_CONV_GEOMETRY,
+};
 
 use crate::policy::Policy;
 use candle_nn::VarBuilder;
