@@ -157,6 +157,11 @@ pub struct PretrainEncoderArgs {
     /// G of the semantic target's G×G grid of category presence.
     #[arg(long, default_value_t = train::encoder::pretrain::SEMANTIC_GRID)]
     pub semantic_grid: usize,
+    /// With `semantic`: one more detector cell per category, "a pixel of it
+    /// within this depth in metres" (needs depth frames); 1.5 covers 90% of
+    /// the views ObjectNav's winning `End`s see their target in.
+    #[arg(long)]
+    pub semantic_near: Option<f32>,
     /// Probe a finished encoder folder instead: its CNN frozen, only the
     /// targets' heads train (a linear probe of its features); writes the
     /// scores (metrics.jsonl, summary.json), no encoder.
@@ -202,6 +207,7 @@ pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
             .try_into()
             .map_err(|_| anyhow::anyhow!("--conv-geometry takes three KxS pairs"))?,
         semantic_grid: a.semantic_grid,
+        semantic_near: a.semantic_near,
         probe: a.probe,
         ..EncoderPretrainConfig::default()
     };
@@ -210,18 +216,19 @@ pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
     if let Some(last) = &s.last {
         println!("step {}: train loss {:.4}", last.step, last.train_loss);
         println!(
-            "{:<10} {:>9} {:>9} {:>10} {:>6} {:>10}",
-            "target", "val error", "mean", "explained", "AUC", "AUC large"
+            "{:<10} {:>9} {:>9} {:>10} {:>6} {:>10} {:>9}",
+            "target", "val error", "mean", "explained", "AUC", "AUC large", "AUC near"
         );
         for v in &last.val {
             println!(
-                "{:<10} {:>9.4} {:>9.4} {:>9.1}% {:>6} {:>10}",
+                "{:<10} {:>9.4} {:>9.4} {:>9.1}% {:>6} {:>10} {:>9}",
                 format!("{:?}", v.target).to_lowercase(),
                 v.loss,
                 v.baseline_loss,
                 100.0 * v.explained,
                 v.auc.map_or("".to_string(), |a| format!("{a:.3}")),
-                v.auc_large.map_or("".to_string(), |a| format!("{a:.3}"))
+                v.auc_large.map_or("".to_string(), |a| format!("{a:.3}")),
+                v.auc_near.map_or("".to_string(), |a| format!("{a:.3}"))
             );
         }
     }

@@ -125,7 +125,11 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
         &s(&d.join("plain")),
     ]);
     let no_depth = pretrain(&d.join("plain"), &val, &d.join("enc_c"), "2", "1e-3");
-    assert!(!no_depth.status.success());
+    let err = String::from_utf8_lossy(&no_depth.stderr);
+    assert!(
+        !no_depth.status.success() && err.contains("train") && err.contains("depth = true"),
+        "{err}"
+    );
     assert!(String::from_utf8_lossy(&no_depth.stderr).contains("stores none"));
     // A geometry the frames cannot hold, and one that does not parse, are
     // refused by name before anything is written.
@@ -287,13 +291,13 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
     assert!(frames_with_targets > ended_in_view);
 
     let out = d.join("enc");
-    let pretrain_to = |out: &Path, targets: &str, extra: &[&str]| {
+    let pretrain_on = |data: &Path, out: &Path, targets: &str, extra: &[&str]| {
         let mut args = vec![
             "pretrain-encoder".to_string(),
             "--data".into(),
-            s(&train),
+            s(data),
             "--val".into(),
-            s(&val),
+            s(if data == train { &val } else { data }),
             "--out".into(),
             s(out),
         ];
@@ -320,6 +324,8 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
         }
         aap(&args.iter().map(String::as_str).collect::<Vec<_>>())
     };
+    let pretrain_to =
+        |out: &Path, targets: &str, extra: &[&str]| pretrain_on(&train, out, targets, extra);
     let pretrain = |targets: &str| pretrain_to(&out, targets, &[]);
     let run = pretrain("depth,semantic");
     assert!(!run.status.success(), "depth was asked for but not stored");
@@ -385,6 +391,46 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
     );
     let summary = common::json(&probe.join("summary.json"));
     assert_eq!(summary["last"]["val"][0]["target"], "semantic", "{summary}");
+
+    // The near cell: one more detector cell per category ("a pixel of it
+    // within 1.5 m depth"), from depth frames, which these shards lack
+    // (refused, naming depth), then from shards that hold them.
+    let near_args = ["--semantic-near", "1.5"];
+    let no_depth = pretrain_to(&d.join("enc_near0"), "semantic", &near_args);
+    let err = String::from_utf8_lossy(&no_depth.stderr);
+    assert!(
+        !no_depth.status.success() && err.contains("train") && err.contains("depth = true"),
+        "{err}"
+    );
+    let with_depth =
+        objectnav(4, true).replace("semantic = true\n", "semantic = true\ndepth = true\n");
+    let train_d = common::dataset(d, "train_depth", &with_depth);
+    let near = d.join("enc_near");
+    // (Validated on its own shards.)
+    common::assert_ok(&pretrain_on(&train_d, &near, "semantic", &near_args));
+    let card = common::json(&near.join("encoder.json"));
+    assert_eq!(card["detector_cells"], 5, "{card}");
+    assert_eq!(card["semantic_near"], 1.5, "{card}");
+    assert_eq!(
+        tensors(&near.join("encoder.safetensors"))["detector.weight"].len(),
+        12 * 5 * 16
+    );
+    let md = std::fs::read_to_string(near.join("MODEL_CARD.md")).unwrap();
+    assert!(md.contains("within 1.5 m depth"), "{md}");
+    // An ObjectNav policy on it reads all five cells of its target.
+    std::fs::write(
+        &cfg,
+        common::tiny_visual_train_config(1, &format!("[encoder]\npath = \"{}\"\n", s(&near)))
+            .replace("task = \"pointnav\"", "task = \"objectnav\""),
+    )
+    .unwrap();
+    let run_near = d.join("run_objectnav_near");
+    ok(&["train", "--config", &s(&cfg), "--out", &s(&run_near)]);
+    let meta = common::json(&run_near.join("checkpoint/model.json"));
+    assert_eq!(
+        meta["config"]["frame_encoder"]["pretrained"]["detector_cells"], 5,
+        "{meta}"
+    );
 
     // Shards without semantic frames: refused, naming the folder.
     let plain = common::dataset(d, "plain", &objectnav(3, false));

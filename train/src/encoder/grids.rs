@@ -42,22 +42,41 @@ pub fn depth_grid(depth: &[f32], w: usize, h: usize, g: usize) -> Vec<f32> {
 pub const SEMANTIC_GRID: usize = 2;
 
 /// Per frame, category-major: 1 where a category (semantic class 1 +
-/// category; 0 is nothing) covers a pixel of a grid cell, else 0,
-/// `frames × CATEGORIES × G²`.
-pub fn semantic_grid(classes: &[u8], w: usize, h: usize, g: usize) -> Vec<f32> {
+/// category; 0 is nothing) covers a pixel of a grid cell, else 0, and with
+/// `near = (depth, metres)` one more cell per category after its grid's:
+/// 1 where a pixel of it lies at a depth of at most `metres` (ObjectNav's
+/// "visible and within reach": an `End` there wins), `frames × CATEGORIES
+/// × (G² + 1)`; without, `frames × CATEGORIES × G²`.
+pub fn semantic_grid(
+    classes: &[u8],
+    near: Option<(&[f32], f32)>,
+    w: usize,
+    h: usize,
+    g: usize,
+) -> Vec<f32> {
     let frames = classes.len() / (w * h);
-    let mut out = vec![0f32; frames * CATEGORIES * g * g];
+    let cells = g * g + near.is_some() as usize;
+    let mut out = vec![0f32; frames * CATEGORIES * cells];
     for f in 0..frames {
-        let c = &classes[f * w * h..(f + 1) * w * h];
-        let o = &mut out[f * CATEGORIES * g * g..(f + 1) * CATEGORIES * g * g];
+        let px = f * w * h..(f + 1) * w * h;
+        let c = &classes[px.clone()];
+        let o = &mut out[f * CATEGORIES * cells..(f + 1) * CATEGORIES * cells];
         for gy in 0..g {
             for gx in 0..g {
                 for y in span(gy, g, h) {
                     for x in span(gx, g, w) {
                         if let Some(k) = (c[y * w + x] as usize).checked_sub(1) {
-                            o[k.min(CATEGORIES - 1) * g * g + gy * g + gx] = 1.0;
+                            o[k.min(CATEGORIES - 1) * cells + gy * g + gx] = 1.0;
                         }
                     }
+                }
+            }
+        }
+        if let Some((depth, metres)) = near {
+            for (&v, &d) in c.iter().zip(&depth[px]) {
+                // Depth 0 is a ray that hit nothing: never near.
+                if let (Some(k), true) = ((v as usize).checked_sub(1), d > 0.0 && d <= metres) {
+                    o[k.min(CATEGORIES - 1) * cells + cells - 1] = 1.0;
                 }
             }
         }
@@ -79,11 +98,29 @@ mod tests {
         for (y, x) in [(2, 2), (2, 3), (3, 2), (3, 3)] {
             c[y * 4 + x] = 12;
         }
-        let s = semantic_grid(&c, 4, 4, 2);
+        let s = semantic_grid(&c, None, 4, 4, 2);
         assert_eq!(s.len(), CATEGORIES * 4);
         assert_eq!(s[0], 1.0);
         assert_eq!(s[11 * 4 + 3], 1.0);
         assert_eq!(s.iter().sum::<f32>(), 2.0);
+
+        // With a near cell (the fifth of each category): category 0 at
+        // 0.8 m is near, category 11 at 1.2 m and up is not, and a pixel
+        // with no hit (depth 0) is never near.
+        let mut d = vec![0f32; 16];
+        d[0] = 0.8;
+        d[1] = 3.0;
+        for (y, x) in [(2, 2), (2, 3), (3, 2), (3, 3)] {
+            d[y * 4 + x] = 1.2;
+        }
+        let n = semantic_grid(&c, Some((&d, 1.0)), 4, 4, 2);
+        assert_eq!(n.len(), CATEGORIES * 5);
+        assert_eq!((n[0], n[4]), (1.0, 1.0), "category 0: top-left, near");
+        assert_eq!((n[11 * 5 + 3], n[11 * 5 + 4]), (1.0, 0.0));
+        assert_eq!(n.iter().sum::<f32>(), 3.0);
+        d[0] = 0.0;
+        let n = semantic_grid(&c, Some((&d, 1.0)), 4, 4, 2);
+        assert_eq!(n[4], 0.0, "no hit is not near");
     }
 
     #[test]

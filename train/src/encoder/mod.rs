@@ -54,6 +54,10 @@ pub struct EncoderCard {
     /// ObjectNav's goal (`models::encoders::GoalEmbedder`).
     #[serde(default)]
     pub detector_cells: usize,
+    /// The detector's last cell per category is "within this depth" (the
+    /// `semantic_near` of its pretraining); None: grid cells only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub semantic_near: Option<f32>,
 }
 
 fn default_conv_geometry() -> [[usize; 2]; 3] {

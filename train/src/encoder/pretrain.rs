@@ -109,6 +109,11 @@ pub struct EncoderPretrainConfig {
     /// G of the semantic target's G×G grid (default `SEMANTIC_GRID`).
     #[serde(default = "default_semantic_grid")]
     pub semantic_grid: usize,
+    /// With `semantic`: one more cell per category, "a pixel of it lies at
+    /// a depth of at most this many metres" (needs depth frames). The
+    /// policy's detector then also says whether an `End` here would win.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub semantic_near: Option<f32>,
     /// A finished encoder folder to probe: its CNN is loaded and frozen,
     /// only the heads train, and no encoder is written (`conv_channels`
     /// and `features` come from its card).
@@ -145,6 +150,7 @@ impl Default for EncoderPretrainConfig {
             depth_grid: 8,
             egomotion_hidden: 128,
             semantic_grid: SEMANTIC_GRID,
+            semantic_near: None,
             probe: None,
         }
     }
@@ -184,7 +190,32 @@ impl EncoderPretrainConfig {
         if self.conv_geometry.iter().flatten().any(|&v| v == 0) {
             bail!("conv_geometry: kernels and strides must be at least 1");
         }
+        if let Some(m) = self.semantic_near {
+            if !(m.is_finite() && m > 0.0) {
+                bail!("semantic_near must be finite and > 0 metres, got {m}");
+            }
+            if !self.has(Target::Semantic) {
+                bail!("semantic_near needs the semantic target");
+            }
+        }
         Ok(())
+    }
+
+    /// Cells per category of the semantic target: the grid's, and the near
+    /// cell with `semantic_near`.
+    pub fn semantic_cells(&self) -> usize {
+        self.semantic_grid * self.semantic_grid + self.semantic_near.is_some() as usize
+    }
+
+    /// `semantic_grid`'s `near` argument for a batch's depth frames.
+    fn near<'a>(&self, depth: Option<&'a Vec<f32>>) -> Result<Option<(&'a [f32], f32)>> {
+        match self.semantic_near {
+            None => Ok(None),
+            Some(m) => {
+                let d = depth.context("semantic_near needs depth frames (`depth = true`)")?;
+                Ok(Some((d.as_slice(), m)))
+            }
+        }
     }
 
     fn has(&self, t: Target) -> bool {
@@ -212,6 +243,10 @@ pub struct Score {
     /// over `LARGE_PIXELS` as positives (as large as a target one stops at).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub auc_large: Option<f64>,
+    /// Semantic with `semantic_near` only: the ROC AUC of the near cell
+    /// for "the category lies within the near depth", mean over categories.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub auc_near: Option<f64>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -290,8 +325,8 @@ impl PretextNet {
                 None
             },
             semantic: if cfg.has(Target::Semantic) {
-                let g = cfg.semantic_grid;
-                Some(linear(f, CATEGORIES * g * g, vb.pp("semantic_head"))?)
+                let cells = cfg.semantic_cells();
+                Some(linear(f, CATEGORIES * cells, vb.pp("semantic_head"))?)
             } else {
                 None
             },
@@ -316,7 +351,7 @@ struct Batch {
     l: usize,
     /// `[B·L, G²]` ln-depth per cell.
     depth: Option<Tensor>,
-    /// `[B·L, 12·G²]` category presence per grid cell.
+    /// `[B·L, 12·cells]` category presence per grid cell (and near).
     semantic: Option<Tensor>,
     /// `[B·L·12]`: the category covers `LARGE_PIXELS` or more (with `semantic`).
     large: Vec<bool>,
@@ -342,14 +377,11 @@ fn to_batch(w: &WindowBatch, cfg: &EncoderPretrainConfig, dev: &Device) -> Resul
         _ => None,
     };
     let semantic = match (&w.semantic, cfg.has(Target::Semantic)) {
-        (Some(c), true) => {
-            let g = cfg.semantic_grid;
-            Some(Tensor::from_vec(
-                semantic_grid(c, wd, h, g),
-                (b * l, CATEGORIES * g * g),
-                dev,
-            )?)
-        }
+        (Some(c), true) => Some(Tensor::from_vec(
+            semantic_grid(c, cfg.near(w.depth.as_ref())?, wd, h, cfg.semantic_grid),
+            (b * l, CATEGORIES * cfg.semantic_cells()),
+            dev,
+        )?),
         (None, true) => bail!("windows were read without semantic frames"),
         _ => None,
     };
@@ -409,7 +441,7 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
     let g2 = cfg.depth_grid * cfg.depth_grid;
     let (mut dsum, mut dsq, mut dn) = (vec![0f64; g2], vec![0f64; g2], 0f64);
     let (mut esum, mut esq, mut en) = ([0f64; 3], [0f64; 3], 0f64);
-    let s2 = CATEGORIES * cfg.semantic_grid * cfg.semantic_grid;
+    let s2 = CATEGORIES * cfg.semantic_cells();
     let (mut ssum, mut sn) = (vec![0f64; s2], 0f64);
     for w in train.windows(&wcfg)?.take(64) {
         let w = w?;
@@ -424,7 +456,13 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
             }
         }
         if let (Some(c), true) = (&w.semantic, cfg.has(Target::Semantic)) {
-            let grid = semantic_grid(c, w.width as usize, w.height as usize, cfg.semantic_grid);
+            let grid = semantic_grid(
+                c,
+                cfg.near(w.depth.as_ref())?,
+                w.width as usize,
+                w.height as usize,
+                cfg.semantic_grid,
+            );
             for frame in grid.chunks_exact(s2) {
                 for (k, v) in frame.iter().enumerate() {
                     ssum[k] += *v as f64;
@@ -487,7 +525,7 @@ fn window_config(cfg: &EncoderPretrainConfig, seed: u64, rgb: bool) -> WindowCon
         seed,
         shuffle_buffer: 64,
         decode_rgb: rgb,
-        decode_depth: cfg.has(Target::Depth),
+        decode_depth: cfg.has(Target::Depth) || cfg.semantic_near.is_some(),
         decode_semantic: cfg.has(Target::Semantic),
     }
 }
@@ -560,12 +598,12 @@ fn evaluate(
             e.2 += 1;
         }
         if let (Some(l), Some(y)) = (logits, &batch.semantic) {
-            let cells = cfg.semantic_grid * cfg.semantic_grid;
             presence.add(
                 &l.flatten_all()?.to_vec1::<f32>()?,
                 &y.flatten_all()?.to_vec1::<f32>()?,
                 &batch.large,
-                cells,
+                cfg.semantic_cells(),
+                cfg.semantic_near.is_some(),
             );
         }
     }
@@ -590,6 +628,9 @@ fn evaluate(
                     .flatten(),
                 auc_large: (target == Target::Semantic)
                     .then(|| presence.mean_auc_large())
+                    .flatten(),
+                auc_near: (target == Target::Semantic)
+                    .then(|| presence.mean_auc_near())
                     .flatten(),
             }
         })
@@ -703,10 +744,11 @@ pub fn pretrain_encoder(
         val: cfg.val.clone(),
         val_scores: vec![],
         detector_cells: if cfg.has(Target::Semantic) {
-            cfg.semantic_grid * cfg.semantic_grid
+            cfg.semantic_cells()
         } else {
             0
         },
+        semantic_near: cfg.semantic_near,
     };
     card.cnn_config()
         .validate()
@@ -933,6 +975,11 @@ fn model_card(card: &EncoderCard, records: &[EvalRecord], command: &str, params:
         "- targets: {} (see `train/src/encoder/pretrain.rs`)\n",
         names.join(", ")
     );
+    if let Some(m) = card.semantic_near {
+        s += &format!(
+            "- the detector's last cell per category: a pixel of it within {m} m depth (an `End` there can win)\n"
+        );
+    }
     s += &format!("- steps: {}, seed {}\n", card.steps, card.seed);
     if let Some(r) = records.last() {
         s += &format!(
@@ -940,18 +987,19 @@ fn model_card(card: &EncoderCard, records: &[EvalRecord], command: &str, params:
             r.wall_seconds
         );
     }
-    s += "\n## Validation (held-out houses)\n\nThe error is the MSE (BCE in nats for semantic); AUC: semantic's mean ROC AUC of \"the category is in the frame\" (large: over 16 pixels of it, against none).\n\n| step | target | error | predict the training mean | explained | AUC | AUC, large |\n|---|---|---|---|---|---|---|\n";
+    s += "\n## Validation (held-out houses)\n\nThe error is the MSE (BCE in nats for semantic); AUC: semantic's mean ROC AUC of \"the category is in the frame\" (large: over 16 pixels of it, against none; near: the near cell, for a pixel of it within the near depth).\n\n| step | target | error | predict the training mean | explained | AUC | AUC, large | AUC, near |\n|---|---|---|---|---|---|---|---|\n";
     for r in records {
         for v in &r.val {
             s += &format!(
-                "| {} | {:?} | {:.4} | {:.4} | {:.1}% | {} | {} |\n",
+                "| {} | {:?} | {:.4} | {:.4} | {:.1}% | {} | {} | {} |\n",
                 r.step,
                 v.target,
                 v.loss,
                 v.baseline_loss,
                 100.0 * v.explained,
                 v.auc.map_or("".to_string(), |a| format!("{a:.3}")),
-                v.auc_large.map_or("".to_string(), |a| format!("{a:.3}"))
+                v.auc_large.map_or("".to_string(), |a| format!("{a:.3}")),
+                v.auc_near.map_or("".to_string(), |a| format!("{a:.3}"))
             );
         }
     }

@@ -67,30 +67,55 @@ pub fn large_in_frame(classes: &[u8], w: usize, h: usize) -> Vec<bool> {
 pub struct PresenceScores {
     /// Per category: (score, present, large) of every frame.
     frames: Vec<Vec<(f32, bool, bool)>>,
+    /// Per category, with a near cell: (its logit, near) of every frame.
+    near: Vec<Vec<(f32, bool)>>,
 }
 
 impl PresenceScores {
-    /// `logits` and `targets` are `frames × CATEGORIES × G²`, category-major;
-    /// `large` is `large_in_frame`'s.
-    pub fn add(&mut self, logits: &[f32], targets: &[f32], large: &[bool], cells: usize) {
+    /// `logits` and `targets` are `frames × CATEGORIES × cells`,
+    /// category-major; `near`: each category's last cell is the near cell
+    /// (`super::grids::semantic_grid`), the others its grid; `large` is
+    /// `large_in_frame`'s.
+    pub fn add(
+        &mut self,
+        logits: &[f32],
+        targets: &[f32],
+        large: &[bool],
+        cells: usize,
+        near: bool,
+    ) {
         if self.frames.is_empty() {
             self.frames = vec![Vec::new(); CATEGORIES];
+            self.near = vec![Vec::new(); CATEGORIES];
         }
         let per_frame = CATEGORIES * cells;
+        let grid = cells - near as usize;
         for (f, (l, t)) in logits
             .chunks_exact(per_frame)
             .zip(targets.chunks_exact(per_frame))
             .enumerate()
         {
             for k in 0..CATEGORIES {
-                let cell = k * cells..(k + 1) * cells;
+                let cell = k * cells..k * cells + grid;
                 let score = l[cell.clone()]
                     .iter()
                     .fold(f32::NEG_INFINITY, |m, &v| m.max(v));
                 let present = t[cell].iter().any(|&v| v > 0.5);
                 self.frames[k].push((score, present, large[f * CATEGORIES + k]));
+                if near {
+                    let i = (k + 1) * cells - 1;
+                    self.near[k].push((l[i], t[i] > 0.5));
+                }
             }
         }
+    }
+
+    /// The mean over categories of the ROC AUC of the near cell for "a
+    /// pixel of the category lies within the near depth" (None without a
+    /// near cell, or if no category was seen both near and not).
+    pub fn mean_auc_near(&self) -> Option<f64> {
+        let aucs: Vec<f64> = self.near.iter().filter_map(|f| auc(f)).collect();
+        (!aucs.is_empty()).then(|| aucs.iter().sum::<f64>() / aucs.len() as f64)
     }
 
     /// The mean over categories of the ROC AUC (0.5: the features cannot
@@ -222,10 +247,21 @@ mod tests {
         let mut large = vec![false; 3 * CATEGORIES];
         large[3] = true;
         let mut p = PresenceScores::default();
-        p.add(&logits, &targets, &large, cells);
+        p.add(&logits, &targets, &large, cells, false);
         // Category 3: A (2.0, present) and C (−1.0, present) against B (0.0).
         assert_eq!(p.mean_auc(), Some(0.5), "only category 3 has both classes");
         assert_eq!(p.mean_auc_large(), Some(1.0), "C is not large: A against B");
+        assert_eq!(p.mean_auc_near(), None, "no near cell");
+
+        // The same frames with cell 3 read as the near cell: presence is
+        // then scored on cells 0..3 only, and near on cell 3.
+        let mut q = PresenceScores::default();
+        q.add(&logits, &targets, &large, cells, true);
+        // Presence of category 3: only C's cell 0 is present, scored −1.0
+        // against A's −5 and B's 0.0 (1 of 2 pairs right).
+        assert_eq!(q.mean_auc(), Some(0.5));
+        // Near: A's near cell (2.0, near) against B's and C's (−5, not).
+        assert_eq!(q.mean_auc_near(), Some(1.0));
     }
 
     #[test]
