@@ -13,7 +13,9 @@
 //!   from r_t alone (what the object is and roughly where: the paper's CLIP
 //!   features know objects, depth does not), as binary cross-entropy on
 //!   logits (`super::semantic`); validation also scores how well the head
-//!   tells each category is in the frame at all (ROC AUC).
+//!   tells each category is in the frame at all (ROC AUC). With
+//!   `semantic_near`, one more cell per category: a pixel of it within that
+//!   depth (for ObjectNav's `End`: visible and within reach).
 //!
 //! Each target's loss is its error (MSE; BCE for `semantic`) divided by
 //! the error of predicting its training mean, so 1 means "learned nothing"
