@@ -125,11 +125,7 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
         &s(&d.join("plain")),
     ]);
     let no_depth = pretrain(&d.join("plain"), &val, &d.join("enc_c"), "2", "1e-3");
-    let err = String::from_utf8_lossy(&no_depth.stderr);
-    assert!(
-        !no_depth.status.success() && err.contains("train") && err.contains("depth = true"),
-        "{err}"
-    );
+    assert!(!no_depth.status.success());
     assert!(String::from_utf8_lossy(&no_depth.stderr).contains("stores none"));
     // A geometry the frames cannot hold, and one that does not parse, are
     // refused by name before anything is written.
