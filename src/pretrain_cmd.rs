@@ -149,7 +149,7 @@ pub struct PretrainEncoderArgs {
     #[arg(long, value_delimiter = ',', default_values_t = [32, 64, 64])]
     pub conv_channels: Vec<usize>,
     /// Kernel and stride of the three conv layers, as KxS, comma-separated
-    /// (no padding; a finer first layer such as 4x2,4x2,3x1 keeps objects of
+    /// (no padding; a finer first layer such as 4x2,4x2,4x2 keeps objects of
     /// a few pixels apart at 64x64, at several times the FLOPs).
     #[arg(long, value_delimiter = ',', value_parser = parse_kernel_stride,
           default_values = ["8x4", "4x2", "3x1"])]
