@@ -343,15 +343,20 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
     assert_eq!(card["detector_cells"], 4, "{card}");
     let enc = tensors(&out.join("encoder.safetensors"));
     assert_eq!(enc["detector.weight"].len(), 12 * 4 * 16);
-    let cfg = d.join("train_objectnav.toml");
-    std::fs::write(
-        &cfg,
-        common::tiny_visual_train_config(1, &format!("[encoder]\npath = \"{}\"\n", s(&out)))
-            .replace("task = \"pointnav\"", "task = \"objectnav\""),
-    )
-    .unwrap();
-    let run = d.join("run_objectnav");
-    ok(&["train", "--config", &s(&cfg), "--out", &s(&run)]);
+    // A tiny ObjectNav PPO run on an encoder folder, into `d/name`.
+    let train_objectnav_on = |enc: &Path, name: &str| {
+        let cfg = d.join(format!("{name}.toml"));
+        std::fs::write(
+            &cfg,
+            common::tiny_visual_train_config(1, &format!("[encoder]\npath = \"{}\"\n", s(enc)))
+                .replace("task = \"pointnav\"", "task = \"objectnav\""),
+        )
+        .unwrap();
+        let run = d.join(name);
+        ok(&["train", "--config", &s(&cfg), "--out", &s(&run)]);
+        run
+    };
+    let run = train_objectnav_on(&out, "run_objectnav");
     let model = tensors(&run.join("checkpoint/model.safetensors"));
     for name in ["detector.weight", "detector.bias", "conv0.weight"] {
         assert_eq!(
@@ -414,14 +419,7 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
     let md = std::fs::read_to_string(near.join("MODEL_CARD.md")).unwrap();
     assert!(md.contains("within 1.5 m depth"), "{md}");
     // An ObjectNav policy on it reads all five cells of its target.
-    std::fs::write(
-        &cfg,
-        common::tiny_visual_train_config(1, &format!("[encoder]\npath = \"{}\"\n", s(&near)))
-            .replace("task = \"pointnav\"", "task = \"objectnav\""),
-    )
-    .unwrap();
-    let run_near = d.join("run_objectnav_near");
-    ok(&["train", "--config", &s(&cfg), "--out", &s(&run_near)]);
+    let run_near = train_objectnav_on(&near, "run_objectnav_near");
     let meta = common::json(&run_near.join("checkpoint/model.json"));
     assert_eq!(
         meta["config"]["frame_encoder"]["pretrained"]["detector_cells"], 5,
