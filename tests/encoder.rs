@@ -344,7 +344,7 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
     let enc = tensors(&out.join("encoder.safetensors"));
     assert_eq!(enc["detector.weight"].len(), 12 * 4 * 16);
     // A tiny ObjectNav PPO run on an encoder folder, into `d/name`.
-    let train_objectnav_on = |enc: &Path, name: &str| {
+    let objectnav_config = |enc: &Path, name: &str| {
         let cfg = d.join(format!("{name}.toml"));
         std::fs::write(
             &cfg,
@@ -352,11 +352,16 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
                 .replace("task = \"pointnav\"", "task = \"objectnav\""),
         )
         .unwrap();
+        cfg
+    };
+    let train_objectnav_on = |enc: &Path, name: &str, extra: &[&str]| {
+        let cfg = objectnav_config(enc, name);
         let run = d.join(name);
-        ok(&["train", "--config", &s(&cfg), "--out", &s(&run)]);
+        let (cfg, out) = (s(&cfg), s(&run));
+        ok(&[&["train", "--config", &cfg, "--out", &out][..], extra].concat());
         run
     };
-    let run = train_objectnav_on(&out, "run_objectnav");
+    let run = train_objectnav_on(&out, "run_objectnav", &[]);
     let model = tensors(&run.join("checkpoint/model.safetensors"));
     for name in ["detector.weight", "detector.bias", "conv0.weight"] {
         assert_eq!(
@@ -419,11 +424,34 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
     let md = std::fs::read_to_string(near.join("MODEL_CARD.md")).unwrap();
     assert!(md.contains("within 1.5 m depth"), "{md}");
     // An ObjectNav policy on it reads all five cells of its target.
-    let run_near = train_objectnav_on(&near, "run_objectnav_near");
+    let run_near = train_objectnav_on(&near, "run_objectnav_near", &[]);
     let meta = common::json(&run_near.join("checkpoint/model.json"));
     assert_eq!(
         meta["config"]["frame_encoder"]["pretrained"]["detector_cells"], 5,
         "{meta}"
+    );
+    assert_eq!(meta["config"]["end_gate"], false, "{meta}");
+    // The End gate reads that near cell: trained and recorded with it, and
+    // refused, by name, on the encoder without one.
+    let gate = ["--set", "model_config.end_gate=true"];
+    let run_gate = train_objectnav_on(&near, "run_objectnav_gate", &gate);
+    let meta = common::json(&run_gate.join("checkpoint/model.json"));
+    assert_eq!(meta["config"]["end_gate"], true, "{meta}");
+    assert_eq!(
+        meta["config"]["frame_encoder"]["pretrained"]["near_cell"], true,
+        "{meta}"
+    );
+    let cfg = s(&objectnav_config(&out, "gate_no_near"));
+    let out_no = s(&d.join("gate_no_near"));
+    let refused =
+        common::fails(&[&["train", "--config", &cfg, "--out", &out_no][..], &gate].concat());
+    assert!(
+        refused.contains("model.end_gate") && refused.contains("--semantic-near"),
+        "{refused}"
+    );
+    assert!(
+        !d.join("gate_no_near").exists(),
+        "a refused run wrote its folder"
     );
 
     // Shards without semantic frames: refused, naming the folder.

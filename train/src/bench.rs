@@ -55,6 +55,7 @@ pub fn cases() -> Vec<(&'static str, ModelConfig, usize, usize)> {
                     features: 256,
                     frozen: true,
                     detector_cells: 0,
+                    near_cell: false,
                 },
                 ..ModelConfig::default()
             },

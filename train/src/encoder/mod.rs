@@ -78,6 +78,7 @@ impl EncoderCard {
             features: self.features,
             frozen: !fine_tune,
             detector_cells: self.detector_cells,
+            near_cell: self.semantic_near.is_some(),
         };
     }
 

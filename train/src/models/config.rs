@@ -78,12 +78,16 @@ pub enum FrameEncoder {
     /// freezes its CLIP ResNet-50 the same way). Not frozen: fine-tuned.
     /// `detector_cells` > 0: the encoder's semantic head came with it (a
     /// G×G grid, G² cells), and ObjectNav's g_t carries where it sees the
-    /// target category (`GoalEmbedder`).
+    /// target category (`GoalEmbedder`). `near_cell`: the last of each
+    /// category's cells is "a pixel of it within `semantic_near` metres of
+    /// depth" (`aap pretrain-encoder --semantic-near`), which `end_gate` reads.
     Pretrained {
         features: usize,
         frozen: bool,
         #[serde(default)]
         detector_cells: usize,
+        #[serde(default)]
+        near_cell: bool,
     },
 }
 
@@ -142,6 +146,13 @@ pub struct ModelConfig {
     /// SAVN's rate for a step on every weight; a step on a small context
     /// needs a larger one (CAVIA uses 1 to 10), so 1.0 is the default.
     pub meta_lr: f64,
+    /// ObjectNav with a frozen detector that has a near cell: `End`'s logit
+    /// is offset by log p(a target pixel within `semantic_near` m), the
+    /// detector's near cell for the target (`models::end_gate`), so `End`
+    /// is unlikely wherever the detector sees no target close by. Every
+    /// model gets it alike; it adds no parameters (default false: the
+    /// paper's policies, whose `End` is a logit like any other).
+    pub end_gate: bool,
 }
 
 impl Default for ModelConfig {
@@ -173,6 +184,7 @@ impl Default for ModelConfig {
             meta_context: 32,
             meta_every: 20,
             meta_lr: 1.0,
+            end_gate: false,
         }
     }
 }
@@ -282,6 +294,28 @@ impl ModelConfig {
         }
         if self.conv_channels.contains(&0) {
             return Err("model.conv_channels must all be at least 1".into());
+        }
+        if self.end_gate {
+            let frozen_near = matches!(
+                self.frame_encoder,
+                FrameEncoder::Pretrained {
+                    frozen: true,
+                    near_cell: true,
+                    detector_cells: 1..,
+                    ..
+                }
+            );
+            if !matches!(self.goal, GoalKind::ObjectNav { .. })
+                || self.end_action.is_none()
+                || !frozen_near
+            {
+                return Err(
+                    "model.end_gate needs ObjectNav, an End action and a frozen \
+                     encoder whose detector has a near cell (`aap pretrain-encoder \
+                     --semantic-near M`, then [encoder] without fine_tune)"
+                        .into(),
+                );
+            }
         }
         Ok(())
     }

@@ -165,7 +165,7 @@ impl VisualEncoder {
 }
 
 /// The categories a detector scores (the ObjectNav set).
-const DETECTOR_CATEGORIES: usize = render::tasks::OBJECTNAV_CATEGORIES.len();
+pub(crate) const DETECTOR_CATEGORIES: usize = render::tasks::OBJECTNAV_CATEGORIES.len();
 
 /// g_t: an MLP on (ρ, cos φ, sin φ) for PointNav, a category embedding for
 /// ObjectNav, nothing when the goal is part of the state. With a pretrained

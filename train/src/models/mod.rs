@@ -5,6 +5,7 @@ pub mod aap;
 pub mod baselines;
 pub mod config;
 pub mod encoders;
+pub mod end_gate;
 pub mod heads;
 pub mod impact;
 pub mod meta_rl;
@@ -37,7 +38,7 @@ pub fn build(
     vb: VarBuilder,
     cfg: &ModelConfig,
 ) -> candle_core::Result<Box<dyn Policy>> {
-    Ok(match name {
+    let model: Box<dyn Policy> = match name {
         "aap" => Box::new(Aap::new(vb, cfg)?),
         "lac" => Box::new(Aap::lac(vb, cfg)?),
         "action-semantics" => Box::new(ActionSemantics::new(vb, cfg)?),
@@ -46,6 +47,11 @@ pub fn build(
         "rma" => Box::new(rma::Rma::new(vb, cfg)?),
         "meta-rl" => Box::new(meta_rl::MetaRl::new(vb, cfg)?),
         other => candle_core::bail!("unknown model {other:?}; known: {}", MODEL_NAMES.join(", ")),
+    };
+    Ok(if cfg.end_gate {
+        Box::new(end_gate::EndGate::new(model, cfg)?)
+    } else {
+        model
     })
 }
 

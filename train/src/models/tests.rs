@@ -404,6 +404,7 @@ fn pretrained(frozen: bool) -> ModelConfig {
             features: 24,
             frozen,
             detector_cells: 0,
+            near_cell: false,
         },
         ..small()
     }
@@ -724,6 +725,7 @@ fn an_objectnav_goal_reads_the_detector_at_its_own_category_only() {
             features: 24,
             frozen: true,
             detector_cells: cells,
+            near_cell: false,
         },
         ..small()
     };
