@@ -224,6 +224,27 @@ fn pct(v: Option<f64>) -> String {
     v.map(|v| format!("{:.1}", 100.0 * v)).unwrap_or("–".into())
 }
 
+/// The task's success rule, as the card states it (and the `End` gate,
+/// which changes how the policy ends).
+fn success_words(cfg: &train::models::ModelConfig, task: &render::tasks::TaskConfig) -> String {
+    use train::models::GoalKind;
+    match cfg.goal {
+        GoalKind::ObjectNav { .. } => format!(
+            "ObjectNav success: `End` with an instance of the target in view and within {} m{}",
+            task.objectnav_success_distance,
+            if cfg.end_gate {
+                "; `End`'s logit is gated by the frozen detector's near cell (`model_config.end_gate`)"
+            } else {
+                ""
+            }
+        ),
+        _ => format!(
+            "PointNav success within {} m",
+            task.pointnav_success_distance
+        ),
+    }
+}
+
 fn markdown(
     card: &Card,
     env: &EnvConfig,
@@ -238,7 +259,7 @@ fn markdown(
     match env {
         EnvConfig::Nav { task, camera } => {
             s += &format!(
-                "- sees: {}x{} RGB, hfov {}°, eye height {} m, pitch {}°; goal: {:?}; {} actions{}\n- task: at most {} steps, PointNav success within {} m\n",
+                "- sees: {}x{} RGB, hfov {}°, eye height {} m, pitch {}°; goal: {:?}; {} actions{}\n- task: at most {} steps, {}\n",
                 camera.width,
                 camera.height,
                 camera.hfov,
@@ -250,7 +271,7 @@ fn markdown(
                     .map(|a| format!(" (End = {a})"))
                     .unwrap_or_default(),
                 task.max_steps,
-                task.pointnav_success_distance
+                success_words(cfg, task)
             );
         }
         EnvConfig::Particle { task, .. } => {
@@ -318,6 +339,35 @@ mod tests {
             run.display().to_string()
         );
         assert_eq!(portable_under(&run, None), run.display().to_string());
+    }
+
+    #[test]
+    fn the_success_rule_is_the_tasks() {
+        use train::models::{FrameEncoder, GoalKind, ModelConfig};
+        let task = render::tasks::TaskConfig::default();
+        let pointnav = ModelConfig::default();
+        assert_eq!(
+            success_words(&pointnav, &task),
+            "PointNav success within 0.2 m"
+        );
+        let mut objectnav = ModelConfig {
+            goal: GoalKind::ObjectNav { categories: 12 },
+            ..ModelConfig::default()
+        };
+        let words = success_words(&objectnav, &task);
+        assert!(
+            words.contains("ObjectNav") && words.contains("within 1 m"),
+            "{words}"
+        );
+        assert!(!words.contains("gate"), "{words}");
+        objectnav.end_gate = true;
+        objectnav.frame_encoder = FrameEncoder::Pretrained {
+            features: 8,
+            frozen: true,
+            detector_cells: 5,
+            near_cell: true,
+        };
+        assert!(success_words(&objectnav, &task).contains("end_gate"));
     }
 
     #[test]
