@@ -5,6 +5,7 @@
 mod common;
 
 use common::aap;
+use std::path::{Path, PathBuf};
 
 fn stages(dir: &std::path::Path) -> Vec<String> {
     let s: serde_json::Value =
@@ -51,18 +52,31 @@ fn tiny_quickstart_runs_every_stage_and_resumes() {
         assert!(out.join(f).exists(), "{f} missing");
     }
     let results = std::fs::read(out.join("eval/aap_demo/results.json")).unwrap();
-    // Every shipped visual checkpoint is evaluated beside the oracle, and
-    // reported; the particle ones are not (no houses to walk in).
-    let shipped: Vec<String> = std::fs::read_dir("assets/checkpoints")
+    // Every shipped visual PointNav checkpoint is evaluated beside the
+    // oracle, and reported; the particle ones are not (no houses to walk
+    // in), nor the ObjectNav ones (another task).
+    let pointnav = |p: &Path| {
+        let env = std::fs::read_to_string(p.join("env.json")).unwrap();
+        let model = common::json(&p.join("model.json"));
+        env.contains("\"family\": \"nav\"") && model["config"]["goal"] == "pointnav"
+    };
+    let (shipped, others): (Vec<PathBuf>, Vec<PathBuf>) = std::fs::read_dir("assets/checkpoints")
         .unwrap()
         .map(|e| e.unwrap().path())
-        .filter(|p| {
-            let env = std::fs::read_to_string(p.join("env.json")).unwrap();
-            env.contains("\"family\": \"nav\"")
-        })
-        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
-        .collect();
+        .partition(|p| pointnav(p));
+    let name = |p: &PathBuf| p.file_name().unwrap().to_string_lossy().into_owned();
+    let shipped: Vec<String> = shipped.iter().map(name).collect();
     assert!(shipped.len() >= 2, "{shipped:?}");
+    assert!(
+        others.iter().any(|p| name(p) == "aap_objectnav"),
+        "{others:?}"
+    );
+    for p in &others {
+        assert!(
+            !out.join("shipped/eval").join(name(p)).exists(),
+            "{p:?} evaluated"
+        );
+    }
     for name in shipped.iter().map(String::as_str).chain(["oracle"]) {
         let r = out.join("shipped/eval").join(name).join("results.json");
         assert!(r.is_file(), "{} missing", r.display());

@@ -362,6 +362,18 @@ pub fn shipped_checkpoints(assets: &Path) -> Result<Vec<(String, PathBuf)>> {
     Ok(v)
 }
 
+/// Whether the checkpoint folder `dir` holds a PointNav policy.
+fn is_pointnav(dir: &Path) -> Result<bool> {
+    let (_, json) = train::checkpoint::paths(dir);
+    let bytes = std::fs::read(&json).with_context(|| format!("reading {}", json.display()))?;
+    let meta: train::checkpoint::CheckpointMeta = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: not a checkpoint's model.json", json.display()))?;
+    Ok(matches!(
+        meta.config.goal,
+        train::models::GoalKind::PointNav
+    ))
+}
+
 /// The shipped checkpoints and the oracle on `shipped_splits`; each agent's
 /// folder is written whole, so a rerun redoes only the missing ones.
 fn shipped_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
@@ -373,11 +385,12 @@ fn shipped_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
         dir: splits,
         names: cfg.shipped_splits.clone(),
     };
-    // The visual ones: the particle checkpoints have no houses to walk in
-    // (their cards name their own evaluation).
+    // The visual PointNav ones: the particle checkpoints have no houses to
+    // walk in, the ObjectNav ones another task (their cards name their own
+    // evaluation).
     let mut agents = Vec::new();
     for (n, p) in shipped_checkpoints(&o.assets)? {
-        if matches!(EnvConfig::load(&p)?, Some(EnvConfig::Nav { .. })) {
+        if matches!(EnvConfig::load(&p)?, Some(EnvConfig::Nav { .. })) && is_pointnav(&p)? {
             agents.push((n, AgentSpec::Checkpoints(vec![p])));
         }
     }
