@@ -167,6 +167,18 @@ impl VisualEncoder {
 /// The categories a detector scores (the ObjectNav set).
 pub(crate) const DETECTOR_CATEGORIES: usize = render::tasks::OBJECTNAV_CATEGORIES.len();
 
+/// The detector's logits `[N, CATEGORIES · cells]` → those of each row's
+/// target category `goal` (`[N]` u32), `[N, cells]`.
+pub(crate) fn target_cells(det: &Tensor, goal: &Tensor, cells: usize) -> Result<Tensor> {
+    let n = goal.dim(0)?;
+    let det = det.reshape((n, DETECTOR_CATEGORIES, cells))?;
+    let idx = goal
+        .reshape((n, 1, 1))?
+        .broadcast_as((n, 1, cells))?
+        .contiguous()?;
+    det.gather(&idx, 1)?.squeeze(1)
+}
+
 /// g_t: an MLP on (ρ, cos φ, sin φ) for PointNav, a category embedding for
 /// ObjectNav, nothing when the goal is part of the state. With a pretrained
 /// detector (`FrameEncoder::Pretrained::detector_cells`), ObjectNav's g_t
@@ -213,13 +225,7 @@ impl GoalEmbedder {
                 let det = detector.ok_or_else(|| {
                     candle_core::Error::msg("this model's goal needs its encoder's detector")
                 })?;
-                let n = g.dim(0)?;
-                let det = det.reshape((n, DETECTOR_CATEGORIES, *cells))?;
-                let idx = g
-                    .reshape((n, 1, 1))?
-                    .broadcast_as((n, 1, *cells))?
-                    .contiguous()?;
-                let seen = candle_nn::ops::sigmoid(&det.gather(&idx, 1)?.squeeze(1)?)?;
+                let seen = candle_nn::ops::sigmoid(&target_cells(det, g, *cells)?)?;
                 return Ok(Some(Tensor::cat(&[e.forward(g)?, seen], D::Minus1)?));
             }
         }

@@ -10,7 +10,7 @@
 //! the detector is frozen, so the gradient is the model's as before.
 
 use super::config::{FrameEncoder, ModelConfig};
-use super::encoders::DETECTOR_CATEGORIES;
+use super::encoders::{target_cells, DETECTOR_CATEGORIES};
 use crate::policy::{Obs, Policy, PolicyOutput, RecState, Sequence, SequenceOutput};
 use candle_core::{Result, Tensor, D};
 
@@ -53,16 +53,10 @@ impl EndGate {
         let goal = obs
             .goal
             .ok_or_else(|| candle_core::Error::msg("the End gate needs the ObjectNav target"))?;
-        let n = goal.dim(0)?;
         let det = obs
             .input
-            .narrow(D::Minus1, self.features, DETECTOR_CATEGORIES * self.cells)?
-            .reshape((n, DETECTOR_CATEGORIES, self.cells))?;
-        let idx = goal.reshape((n, 1, 1))?.broadcast_as((n, 1, self.cells))?;
-        let near = det
-            .gather(&idx.contiguous()?, 1)?
-            .squeeze(1)?
-            .narrow(1, self.cells - 1, 1)?;
+            .narrow(D::Minus1, self.features, DETECTOR_CATEGORIES * self.cells)?;
+        let near = target_cells(&det, goal, self.cells)?.narrow(1, self.cells - 1, 1)?;
         // log σ(x) = min(x, 0) − ln(1 + e^−|x|), finite for any x.
         let log_p = (near.minimum(0f32)? - near.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?)?;
         let mut column = vec![0f32; self.num_actions];
