@@ -167,6 +167,13 @@ pub struct PretrainEncoderArgs {
     /// scores (metrics.jsonl, summary.json), no encoder.
     #[arg(long)]
     pub probe: Option<PathBuf>,
+    /// Refit a finished encoder folder's detector on --data: its CNN
+    /// frozen and unchanged, the detector trained on from the folder's,
+    /// and a whole encoder written to --out (the val scores at step 0 are
+    /// the old detector's), so policies trained on its features can read
+    /// the new detector. Needs --targets semantic and its grid and near depth.
+    #[arg(long, conflicts_with = "probe")]
+    pub refit: Option<PathBuf>,
 }
 
 /// `KxS` (kernel and stride of one conv layer), e.g. `8x4`.
@@ -209,17 +216,17 @@ pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
         semantic_grid: a.semantic_grid,
         semantic_near: a.semantic_near,
         probe: a.probe,
+        refit: a.refit,
         ..EncoderPretrainConfig::default()
     };
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let s = pretrain_encoder(&cfg, &command, true)?;
-    if let Some(last) = &s.last {
-        println!("step {}: train loss {:.4}", last.step, last.train_loss);
+    let table = |val: &[train::encoder::pretrain::Score]| {
         println!(
             "{:<10} {:>9} {:>9} {:>10} {:>6} {:>10} {:>9}",
             "target", "val error", "mean", "explained", "AUC", "AUC large", "AUC near"
         );
-        for v in &last.val {
+        for v in val {
             println!(
                 "{:<10} {:>9.4} {:>9.4} {:>9.1}% {:>6} {:>10} {:>9}",
                 format!("{:?}", v.target).to_lowercase(),
@@ -231,6 +238,14 @@ pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
                 v.auc_near.map_or("".to_string(), |a| format!("{a:.3}"))
             );
         }
+    };
+    if let Some(start) = &s.start_val {
+        println!("step 0 (the detector refit starts from):");
+        table(start);
+    }
+    if let Some(last) = &s.last {
+        println!("step {}: train loss {:.4}", last.step, last.train_loss);
+        table(&last.val);
     }
     println!("{}", a.out.join("summary.json").display());
     Ok(())

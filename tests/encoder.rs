@@ -423,6 +423,89 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
     );
     let md = std::fs::read_to_string(near.join("MODEL_CARD.md")).unwrap();
     assert!(md.contains("within 1.5 m depth"), "{md}");
+
+    // A refit of that detector on other frames: a whole encoder whose CNN
+    // is the old one bit for bit, whose detector starts from the old one
+    // (step 0 scores it) and moves, with the old card inside the new.
+    let refit = d.join("enc_refit");
+    let refit_args = [
+        "--refit",
+        &s(&near),
+        "--semantic-near",
+        "1.5",
+        "--lr",
+        "0.01",
+    ];
+    common::assert_ok(&pretrain_on(&train_d, &refit, "semantic", &refit_args));
+    let (old_w, new_w) = (
+        tensors(&near.join("encoder.safetensors")),
+        tensors(&refit.join("encoder.safetensors")),
+    );
+    assert_eq!(
+        old_w.keys().collect::<std::collections::BTreeSet<_>>(),
+        new_w.keys().collect()
+    );
+    for (name, w) in &old_w {
+        if name.starts_with("detector.") {
+            assert_ne!(&new_w[name], w, "the refit left {name} as it was");
+        } else {
+            assert_eq!(&new_w[name], w, "the refit changed the CNN's {name}");
+        }
+    }
+    let card = common::json(&refit.join("encoder.json"));
+    assert_eq!(card["detector_cells"], 5, "{card}");
+    assert_eq!(card["refit_of"]["semantic_near"], 1.5, "{card}");
+    assert_eq!(card["refit_of"]["data"], s(&train_d), "{card}");
+    let summary = common::json(&refit.join("summary.json"));
+    let start = &summary["start_val"][0];
+    // On its own training shards, the starting detector is the near
+    // encoder's last validation, to the digit.
+    let near_summary = common::json(&near.join("summary.json"));
+    assert_eq!(
+        start["loss"], near_summary["last"]["val"][0]["loss"],
+        "{summary}"
+    );
+    assert_ne!(
+        start["loss"], summary["last"]["val"][0]["loss"],
+        "{summary}"
+    );
+    let md = std::fs::read_to_string(refit.join("MODEL_CARD.md")).unwrap();
+    assert!(
+        md.contains("a refit") && md.contains("| 0 | Semantic"),
+        "{md}"
+    );
+    // Refused, by name: a detector of another shape, an encoder without one.
+    let err = common::fails(&[
+        "pretrain-encoder",
+        "--data",
+        &s(&train_d),
+        "--val",
+        &s(&train_d),
+        "--out",
+        &s(&d.join("refit_bad")),
+        "--targets",
+        "semantic",
+        "--refit",
+        &s(&near),
+    ]);
+    assert!(err.contains("--semantic-near 1.5"), "{err}");
+    let err = common::fails(&[
+        "pretrain-encoder",
+        "--data",
+        &s(&train_d),
+        "--val",
+        &s(&train_d),
+        "--out",
+        &s(&d.join("refit_bad")),
+        "--targets",
+        "semantic",
+        "--refit",
+        &format!("{ROOT}/assets/encoders/frame64"),
+    ]);
+    assert!(
+        err.contains("--refit") && err.contains("no detector"),
+        "{err}"
+    );
     // An ObjectNav policy on it reads all five cells of its target.
     let run_near = train_objectnav_on(&near, "run_objectnav_near", &[]);
     let meta = common::json(&run_near.join("checkpoint/model.json"));

@@ -58,6 +58,10 @@ pub struct EncoderCard {
     /// `semantic_near` of its pretraining); None: grid cells only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub semantic_near: Option<f32>,
+    /// A refit (`aap pretrain-encoder --refit`): the card of the encoder
+    /// whose CNN this is, unchanged; only the detector was trained on `data`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refit_of: Option<Box<EncoderCard>>,
 }
 
 fn default_conv_geometry() -> [[usize; 2]; 3] {
@@ -166,6 +170,42 @@ pub fn load_into(dir: &Path, varmap: &VarMap, dev: &Device) -> Result<usize> {
         bail!("{}: holds no tensor", path.display());
     }
     Ok(names.len())
+}
+
+/// Loads `dir`'s detector (`detector.*`) into the variables `prefix` + the
+/// rest of each name (a refit's semantic head), every one with its shape.
+pub fn load_detector_into(dir: &Path, varmap: &VarMap, prefix: &str) -> Result<usize> {
+    let path = dir.join(WEIGHTS);
+    let saved = candle_core::safetensors::load(&path, &Device::Cpu)
+        .with_context(|| format!("loading {}", path.display()))?;
+    let data = varmap.data().lock().unwrap();
+    let mut n = 0;
+    for (name, t) in &saved {
+        let Some(rest) = name.strip_prefix(DETECTOR) else {
+            continue;
+        };
+        let full = format!("{prefix}{rest}");
+        let var = data.get(&full).with_context(|| {
+            format!(
+                "{}: detector tensor {name:?} has no variable {full:?}",
+                path.display()
+            )
+        })?;
+        if t.dims() != var.dims() {
+            bail!(
+                "{}: detector tensor {name:?} is {:?} but {full:?} is {:?}",
+                path.display(),
+                t.dims(),
+                var.dims()
+            );
+        }
+        var.set(&t.to_device(var.device())?)?;
+        n += 1;
+    }
+    if n == 0 {
+        bail!("{}: holds no detector tensor", path.display());
+    }
+    Ok(n)
 }
 
 #[cfg(test)]

@@ -25,6 +25,12 @@
 //! `probe`: the CNN of a finished encoder is loaded and kept frozen, and
 //! only the heads train — a linear probe (an MLP for egomotion) of what
 //! the features a frozen policy sees already carry.
+//!
+//! `refit`: the same frozen CNN, the semantic head started from the
+//! encoder's detector and trained on new frames (say, the states a
+//! student visits), and a whole encoder written: that CNN bit for bit and
+//! the new detector. A policy trained on the old encoder's features reads
+//! the same features, and only the detector's cells in its goal change.
 
 pub use super::grids::{depth_grid, semantic_grid, CATEGORIES, SEMANTIC_GRID};
 use super::semantic::{
@@ -121,6 +127,13 @@ pub struct EncoderPretrainConfig {
     /// and `features` come from its card).
     #[serde(default)]
     pub probe: Option<PathBuf>,
+    /// A finished encoder folder whose detector to refit: its CNN loaded
+    /// and frozen, the semantic head started from its `detector.*`, only
+    /// the heads train, and a whole encoder is written (see the module
+    /// doc). Its grid and near depth must be `semantic_grid` and
+    /// `semantic_near`; `conv_channels` and `features` come from its card.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refit: Option<PathBuf>,
 }
 
 fn default_conv_geometry() -> [[usize; 2]; 3] {
@@ -154,6 +167,7 @@ impl Default for EncoderPretrainConfig {
             semantic_grid: SEMANTIC_GRID,
             semantic_near: None,
             probe: None,
+            refit: None,
         }
     }
 }
@@ -200,7 +214,23 @@ impl EncoderPretrainConfig {
                 bail!("semantic_near needs the semantic target");
             }
         }
+        if let Some(dir) = &self.refit {
+            if self.probe.is_some() {
+                bail!("--refit and --probe are exclusive (a probe writes no encoder)");
+            }
+            if !self.has(Target::Semantic) {
+                bail!(
+                    "--refit {}: refits the detector, so --targets must hold semantic",
+                    dir.display()
+                );
+            }
+        }
         Ok(())
+    }
+
+    /// The finished encoder whose CNN this run loads frozen (`probe` or `refit`).
+    fn frozen_from(&self) -> Option<&PathBuf> {
+        self.probe.as_ref().or(self.refit.as_ref())
     }
 
     /// Cells per category of the semantic target: the grid's, and the near
@@ -295,6 +325,10 @@ pub struct EncoderPretrainSummary {
     pub wall_seconds: f64,
     pub last: Option<EvalRecord>,
     pub card: EncoderCard,
+    /// A refit: the val scores of the detector it started from, on this
+    /// run's val frames (what the refit bought is `last` against these).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_val: Option<Vec<Score>>,
     /// Revision, host, threads and command line of this process.
     #[serde(default)]
     pub provenance: Option<dataset::provenance::Provenance>,
@@ -303,7 +337,7 @@ pub struct EncoderPretrainSummary {
 /// The CNN and one head per target.
 struct PretextNet {
     cnn: VisualEncoder,
-    /// A probe: the CNN's features carry no gradient.
+    /// A probe or a refit: the CNN's features carry no gradient.
     frozen: bool,
     depth: Option<Linear>,
     egomotion: Option<(Linear, Linear)>,
@@ -319,7 +353,7 @@ impl PretextNet {
         let f = cfg.features;
         Ok(PretextNet {
             cnn: VisualEncoder::new(vb.pp("visual"), &card.cnn_config())?,
-            frozen: cfg.probe.is_some(),
+            frozen: cfg.frozen_from().is_some(),
             depth: if cfg.has(Target::Depth) {
                 let g = cfg.depth_grid;
                 Some(linear(f, g * g, vb.pp("depth_head"))?)
@@ -706,12 +740,15 @@ pub fn pretrain_encoder(
 ) -> Result<EncoderPretrainSummary> {
     cfg.validate()?;
     let mut cfg = cfg.clone();
-    let probed = match &cfg.probe {
+    let probed = match cfg.frozen_from().cloned() {
         Some(dir) => {
-            let card = super::read_card(dir)?;
+            let card = super::read_card(&dir)?;
             cfg.conv_channels = card.conv_channels;
             cfg.conv_geometry = card.conv_geometry;
             cfg.features = card.features;
+            if cfg.refit.is_some() {
+                check_refit(&dir, &card, &cfg)?;
+            }
             Some(card)
         }
         None => None,
@@ -751,14 +788,23 @@ pub fn pretrain_encoder(
             0
         },
         semantic_near: cfg.semantic_near,
+        refit_of: match (&cfg.refit, &probed) {
+            (Some(_), Some(p)) => Some(Box::new(p.clone())),
+            _ => None,
+        },
     };
     card.cnn_config()
         .validate()
         .map_err(|e| anyhow::anyhow!("{}: {e}", cfg.data.display()))?;
-    if let (Some(p), Some(dir)) = (&probed, &cfg.probe) {
+    if let (Some(p), Some(dir)) = (&probed, cfg.frozen_from()) {
         if (p.width, p.height) != (card.width, card.height) {
             bail!(
-                "--probe {}: the encoder reads {}x{} frames but --data {} holds {}x{}",
+                "--{} {}: the encoder reads {}x{} frames but --data {} holds {}x{}",
+                if cfg.refit.is_some() {
+                    "refit"
+                } else {
+                    "probe"
+                },
                 dir.display(),
                 p.width,
                 p.height,
@@ -771,12 +817,20 @@ pub fn pretrain_encoder(
     std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
     let (mut varmap, vb) = nn::seeded_var_builder(cfg.seed, &dev);
     let net = PretextNet::new(vb, cfg, &card)?;
-    let mut opt = match &cfg.probe {
+    let mut opt = match cfg.frozen_from() {
         Some(dir) => {
             super::load_into(dir, &varmap, &dev)?;
+            if cfg.refit.is_some() {
+                super::load_detector_into(dir, &varmap, "semantic_head.")?;
+            }
             Adam::new_filtered(&varmap, cfg.lr, |name| !name.starts_with("visual."))?
         }
         None => Adam::new(&varmap, cfg.lr)?,
+    };
+    // The starting detector's scores, before a resume loads trained heads.
+    let start_val = match &cfg.refit {
+        Some(_) => Some(evaluate(&net, &val, cfg, &baselines(&train, cfg)?, &dev)?),
+        None => None,
     };
     let ckpt = RunDir::new(&cfg.out).checkpoint();
     let (start, base, wall0) =
@@ -895,7 +949,14 @@ pub fn pretrain_encoder(
     card.steps = cfg.steps;
     let wall = records.last().map_or(0.0, |r| r.wall_seconds);
     if cfg.probe.is_none() {
-        save_encoder(&cfg.out, &varmap, &card, &records, command)?;
+        save_encoder(
+            &cfg.out,
+            &varmap,
+            &card,
+            &records,
+            start_val.as_deref(),
+            command,
+        )?;
     }
     let summary = EncoderPretrainSummary {
         config: cfg.clone(),
@@ -903,10 +964,34 @@ pub fn pretrain_encoder(
         wall_seconds: wall,
         last,
         card,
+        start_val,
         provenance: Some(dataset::provenance::Provenance::here(None)),
     };
     render::atomic::write_json_atomic(&RunDir::new(&cfg.out).summary(Stage::Offline), &summary)?;
     Ok(summary)
+}
+
+/// A refit's detector must have the shape of the one it starts from.
+fn check_refit(dir: &Path, card: &EncoderCard, cfg: &EncoderPretrainConfig) -> Result<()> {
+    if card.detector_cells == 0 {
+        bail!(
+            "--refit {}: the encoder has no detector (it was not trained with semantic)",
+            dir.display()
+        );
+    }
+    if (card.detector_cells, card.semantic_near) != (cfg.semantic_cells(), cfg.semantic_near) {
+        let near = card.semantic_near.is_some() as usize;
+        let g = ((card.detector_cells - near) as f64).sqrt().round() as usize;
+        bail!(
+            "--refit {}: its detector has a {g}x{g} grid{}; pass --semantic-grid {g}{}",
+            dir.display(),
+            card.semantic_near
+                .map_or(String::new(), |m| format!(" and a near cell at {m} m")),
+            card.semantic_near
+                .map_or(String::new(), |m| format!(" --semantic-near {m}"))
+        );
+    }
+    Ok(())
 }
 
 /// Writes the CNN (`visual.` stripped) and the semantic head (as
@@ -916,6 +1001,7 @@ fn save_encoder(
     varmap: &candle_nn::VarMap,
     card: &EncoderCard,
     records: &[EvalRecord],
+    start_val: Option<&[Score]>,
     command: &str,
 ) -> Result<()> {
     let cnn: std::collections::HashMap<String, Tensor> = varmap
@@ -938,6 +1024,7 @@ fn save_encoder(
     let md = model_card(
         card,
         records,
+        start_val,
         command,
         cnn.values().map(|t| t.elem_count()).sum(),
     );
@@ -946,7 +1033,13 @@ fn save_encoder(
     render::atomic::write_json_atomic(&out.join(super::CARD), card)
 }
 
-fn model_card(card: &EncoderCard, records: &[EvalRecord], command: &str, params: usize) -> String {
+fn model_card(
+    card: &EncoderCard,
+    records: &[EvalRecord],
+    start_val: Option<&[Score]>,
+    command: &str,
+    params: usize,
+) -> String {
     let mut s = String::new();
     let convs: Vec<String> = card
         .conv_channels
@@ -983,6 +1076,18 @@ fn model_card(card: &EncoderCard, records: &[EvalRecord], command: &str, params:
         );
     }
     s += &format!("- steps: {}, seed {}\n", card.steps, card.seed);
+    if let Some(src) = &card.refit_of {
+        s += &format!(
+            "- a refit: the CNN is that of an encoder trained {} steps on `{}` (targets {}), loaded frozen and unchanged; only the detector was trained here, starting from that encoder's (step 0 below)\n",
+            src.steps,
+            src.data.display(),
+            src.targets
+                .iter()
+                .map(|t| format!("{t:?}").to_lowercase())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
     if let Some(r) = records.last() {
         s += &format!(
             "- wall time: {:.0} s of training, resumes included\n",
@@ -990,11 +1095,15 @@ fn model_card(card: &EncoderCard, records: &[EvalRecord], command: &str, params:
         );
     }
     s += "\n## Validation (held-out houses)\n\nThe error is the MSE (BCE in nats for semantic); AUC: semantic's mean ROC AUC of \"the category is in the frame\" (large: over 16 pixels of it, against none; near: the near cell, for a pixel of it within the near depth).\n\n| step | target | error | predict the training mean | explained | AUC | AUC, large | AUC, near |\n|---|---|---|---|---|---|---|---|\n";
-    for r in records {
-        for v in &r.val {
+    let start = start_val.map(|v| (0, v));
+    for (step, val) in start
+        .into_iter()
+        .chain(records.iter().map(|r| (r.step, &r.val[..])))
+    {
+        for v in val {
             s += &format!(
                 "| {} | {:?} | {:.4} | {:.4} | {:.1}% | {} | {} | {} |\n",
-                r.step,
+                step,
                 v.target,
                 v.loss,
                 v.baseline_loss,
