@@ -514,6 +514,36 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
         "{meta}"
     );
     assert_eq!(meta["config"]["end_gate"], false, "{meta}");
+    // That policy as the student of an ObjectNav dataset with depth and
+    // semantic frames (the frames a refit trains on): its states, its
+    // weights named in the manifest; a PointNav dataset refuses it by name.
+    let student = run_near.join("checkpoint");
+    let stu = common::dataset_with(
+        d,
+        "student_frames",
+        &with_depth,
+        &["--student", &s(&student), "--beta", "0"],
+    );
+    let m = common::json(&stu.join("manifest.json"));
+    assert_eq!(m["config"]["behaviour"]["student"], s(&student), "{m}");
+    let report = common::ok_json(&["dataset", "validate", &s(&stu), "--json"]);
+    assert_eq!(report["errors"], serde_json::json!([]), "{report}");
+    let pointnav = with_depth.replace("task = \"objectnav\"", "task = \"pointnav\"");
+    std::fs::write(d.join("pointnav_student.toml"), &pointnav).unwrap();
+    let err = common::fails(&[
+        "dataset",
+        "generate",
+        "--config",
+        &s(&d.join("pointnav_student.toml")),
+        "--out",
+        &s(&d.join("pointnav_student")),
+        "--student",
+        &s(&student),
+    ]);
+    assert!(
+        err.contains("ObjectNav policy") && err.contains("PointNav"),
+        "{err}"
+    );
     // The End gate reads that near cell: trained and recorded with it, and
     // refused, by name, on the encoder without one.
     let gate = ["--set", "model_config.end_gate=true"];

@@ -10,9 +10,11 @@ use candle_core::{Device, Tensor};
 use dataset::behaviour::Student;
 use dataset::config::DatasetConfig;
 use render::envs::nav::NavObs;
+use render::sim::TaskKind;
 use std::path::Path;
 
-/// A visual PointNav policy acting by its logits, recurrent state per slot.
+/// A visual navigation policy (PointNav or ObjectNav) acting by its
+/// logits, recurrent state per slot.
 pub struct PolicyStudent {
     policy: Box<dyn Policy>,
     config: ModelConfig,
@@ -26,10 +28,10 @@ impl PolicyStudent {
         let device = Device::Cpu;
         let LoadedPolicy { meta, policy, .. } = checkpoint::load_policy(dir, &device)?;
         if !matches!(meta.config.input, InputKind::Visual { .. })
-            || !matches!(meta.config.goal, GoalKind::PointNav)
+            || matches!(meta.config.goal, GoalKind::None)
         {
             bail!(
-                "{}: a DAgger student must be a visual PointNav policy",
+                "{}: a DAgger student must be a visual PointNav or ObjectNav policy",
                 dir.display()
             );
         }
@@ -58,6 +60,17 @@ impl PolicyStudent {
                 weights.display()
             ),
             _ => cfg.behaviour.student_sha256 = Some(sha),
+        }
+        let goal_task = match student.config.goal {
+            GoalKind::PointNav => TaskKind::PointNav,
+            _ => TaskKind::ObjectNav,
+        };
+        if goal_task != cfg.task {
+            bail!(
+                "{}: the student is a {goal_task:?} policy but the dataset's task is {:?}",
+                dir.display(),
+                cfg.task
+            );
         }
         let InputKind::Visual { width, height } = student.config.input else {
             unreachable!("checked on load");
