@@ -53,6 +53,20 @@ pub struct EvalArgs {
     /// (the paper samples; this shows what the policy ranks first).
     #[arg(long, conflicts_with = "agent")]
     pub greedy: bool,
+    /// A diagnostic for ObjectNav checkpoints on a frozen encoder with a
+    /// near cell: the detector's logits replaced by the ground truth of each
+    /// frame (the renderer's semantic and depth frames), its near cell at
+    /// this depth in metres (the encoder's `semantic_near`, e.g. 1.5), so
+    /// the same policy is scored as if its detector were perfect. Recorded
+    /// as `oracle_detector` in results.json.
+    #[arg(value_parser = crate::finite_f32, long, conflicts_with = "agent")]
+    pub oracle_detector: Option<f32>,
+    /// A diagnostic for navigation checkpoints: an oracle stop, `End`
+    /// taken exactly when it would succeed and never otherwise (the
+    /// policy's `End` masked), so SR scores the policy's search alone.
+    /// Recorded as `oracle_stop` in results.json.
+    #[arg(long, conflicts_with = "agent")]
+    pub oracle_stop: bool,
     /// Paths kept per split for the report's maps.
     #[arg(long, default_value_t = 4)]
     pub trajectories: usize,
@@ -175,6 +189,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
             ParticleTaskArg::ObjectPush => ParticleTask::ObjectPush,
         },
         greedy: args.greedy,
+        oracle_detector: args.oracle_detector,
+        oracle_stop: args.oracle_stop,
         progress: true,
     };
     if args.list_jobs {

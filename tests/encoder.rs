@@ -514,6 +514,87 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
         "{meta}"
     );
     assert_eq!(meta["config"]["end_gate"], false, "{meta}");
+    // `aap eval --oracle-detector`: the same policy reading the frames'
+    // ground truth instead of its detector acts otherwise, and says so in
+    // its results; a checkpoint whose detector has no near cell is refused.
+    let on_splits = d.join("on_splits");
+    ok(&[
+        "dataset",
+        "splits",
+        "--scenes",
+        &format!("{ROOT}/assets/scenes"),
+        "--task",
+        "objectnav",
+        "--out",
+        &s(&on_splits),
+        "--train-episodes",
+        "1",
+        "--val-episodes",
+        "3",
+        "--test-episodes",
+        "1",
+    ]);
+    let eval_near = |ckpt: &Path, name: &str, extra: &[&str]| {
+        let (c, sp, o) = (s(ckpt), s(&on_splits), s(&d.join(name)));
+        let base = [
+            "eval",
+            "--checkpoint",
+            &c,
+            "--splits",
+            &sp,
+            "--split",
+            "val_seen",
+            "--out",
+            &o,
+        ];
+        common::aap(&[&base[..], extra].concat())
+    };
+    let ckpt_near = run_near.join("checkpoint");
+    common::assert_ok(&eval_near(&ckpt_near, "eval_plain", &[]));
+    common::assert_ok(&eval_near(
+        &ckpt_near,
+        "eval_oracle",
+        &["--oracle-detector", "1.5"],
+    ));
+    let (plain, oracle) = (
+        common::json(&d.join("eval_plain/results.json")),
+        common::json(&d.join("eval_oracle/results.json")),
+    );
+    assert_eq!(oracle["oracle_detector"], 1.5, "{oracle}");
+    assert!(plain.get("oracle_detector").is_none(), "{plain}");
+    assert!(oracle["std_note"]
+        .as_str()
+        .unwrap()
+        .contains("ORACLE DETECTOR"));
+    assert_ne!(
+        plain["splits"][0]["trajectories"], oracle["splits"][0]["trajectories"],
+        "the ground truth did not change what the policy did"
+    );
+    // `--oracle-stop`: End exactly at the first step it would win, never
+    // elsewhere, so every episode either wins there or runs out of steps.
+    common::assert_ok(&eval_near(&ckpt_near, "eval_stop", &["--oracle-stop"]));
+    let stop = common::json(&d.join("eval_stop/results.json"));
+    assert_eq!(stop["oracle_stop"], true, "{stop}");
+    let max_steps = stop["task"]["max_steps"].as_u64().unwrap();
+    for e in stop["splits"][0]["episodes"][0].as_array().unwrap() {
+        let len = e["episode_length"].as_u64().unwrap();
+        assert_eq!(e["success"], e["oracle_success"], "{e}");
+        match e["first_reached"].as_u64() {
+            Some(step) => assert_eq!(len, step + 1, "{e}"),
+            None => assert_eq!(len, max_steps, "{e}"),
+        }
+    }
+    let refused = eval_near(
+        &run.join("checkpoint"),
+        "eval_no_near",
+        &["--oracle-detector", "1.5"],
+    );
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && err.contains("--oracle-detector") && err.contains("near cell"),
+        "{err}"
+    );
+
     // That policy as the student of an ObjectNav dataset with depth and
     // semantic frames (the frames a refit trains on): its states, its
     // weights named in the manifest; a PointNav dataset refuses it by name.

@@ -81,6 +81,11 @@ pub trait Agent {
     /// per-episode generator of slot `i` (None where inactive): drawing only
     /// from it keeps results independent of batching.
     fn act(&mut self, view: &View, rngs: &mut [Option<ChaCha8Rng>]) -> Result<Decision>;
+    /// Navigation observations must carry depth and semantic frames (an
+    /// agent that reads the ground truth, such as `--oracle-detector`).
+    fn needs_ground_truth(&self) -> bool {
+        false
+    }
 }
 
 /// Samples an index from `softmax(logits)` with one uniform draw.
@@ -121,6 +126,22 @@ pub struct PolicyAgent {
     state: RecState,
     device: Device,
     greedy: bool,
+    oracle_detector: Option<OracleDetector>,
+    oracle_stop: bool,
+}
+
+/// The logit the oracle detector gives a cell that holds its category
+/// (minus it where none): p ≈ 0.9975, as sure as the trained head gets.
+pub const ORACLE_DETECTOR_LOGIT: f32 = 6.0;
+
+/// `--oracle-detector`: the frozen encoder's detector logits replaced by
+/// the ground truth of the frame (the renderer's semantic and depth
+/// frames through the pretraining target, `semantic_grid`), so an
+/// evaluation measures what a perfect detector would give the same policy.
+#[derive(Clone, Copy, Debug)]
+struct OracleDetector {
+    grid: usize,
+    near_metres: f32,
 }
 
 impl PolicyAgent {
@@ -139,7 +160,97 @@ impl PolicyAgent {
             state,
             device: train::device::current(),
             greedy: false,
+            oracle_detector: None,
+            oracle_stop: false,
         })
+    }
+
+    /// An oracle stop (a diagnostic): `End` is taken exactly when it would
+    /// succeed and never otherwise (the policy's `End` logit is masked out),
+    /// so SR measures the policy's search alone. Refused for a model
+    /// without an `End` action.
+    pub fn oracle_stop(mut self, on: bool) -> Result<PolicyAgent> {
+        if on && self.config.end_action.is_none() {
+            bail!(
+                "--oracle-stop: the {} checkpoint has no End action",
+                self.name
+            );
+        }
+        self.oracle_stop = on;
+        Ok(self)
+    }
+
+    /// Read the ground truth instead of the frozen detector's logits
+    /// (`OracleDetector`), its near cell at `near_metres` of depth; refused
+    /// for a model without a frozen detector that has a near cell.
+    pub fn oracle_detector(mut self, near_metres: Option<f32>) -> Result<PolicyAgent> {
+        let Some(m) = near_metres else {
+            return Ok(self);
+        };
+        if !(m.is_finite() && m > 0.0) {
+            bail!("--oracle-detector must be finite and > 0 metres, got {m}");
+        }
+        let train::models::FrameEncoder::Pretrained {
+            detector_cells,
+            frozen: true,
+            near_cell: true,
+            ..
+        } = self.config.frame_encoder
+        else {
+            bail!(
+                "--oracle-detector: this {} checkpoint has no frozen encoder whose detector has a near cell (`aap pretrain-encoder --semantic-near`)",
+                self.name
+            );
+        };
+        if !matches!(self.config.goal, train::models::GoalKind::ObjectNav { .. }) {
+            bail!(
+                "--oracle-detector: the {} checkpoint is not an ObjectNav policy",
+                self.name
+            );
+        }
+        let grid = ((detector_cells - 1) as f64).sqrt().round() as usize;
+        if grid * grid + 1 != detector_cells {
+            bail!("--oracle-detector: {detector_cells} detector cells are not a square grid and a near cell");
+        }
+        self.oracle_detector = Some(OracleDetector {
+            grid,
+            near_metres: m,
+        });
+        Ok(self)
+    }
+
+    /// `preprocess`'s output with its detector logits (its last columns)
+    /// replaced by the ground truth of each slot's frame (0 where inactive).
+    fn ground_truth_logits(
+        &self,
+        input: &Tensor,
+        od: OracleDetector,
+        obs: &[Option<NavObs>],
+    ) -> Result<Tensor> {
+        use train::encoder::pretrain::{semantic_grid, CATEGORIES};
+        let (w, h) = match self.config.input {
+            train::models::InputKind::Visual { width, height } => (width, height),
+            train::models::InputKind::State { .. } => bail!("--oracle-detector needs frames"),
+        };
+        let cols = CATEGORIES * (od.grid * od.grid + 1);
+        let (n, d) = input.dims2()?;
+        let mut gt = vec![0f32; n * cols];
+        for (i, o) in obs.iter().enumerate() {
+            let Some(o) = o else { continue };
+            let (Some(classes), Some(depth)) = (&o.semantic, &o.depth) else {
+                bail!("--oracle-detector: slot {i}'s observation has no semantic or depth frame");
+            };
+            let cells = semantic_grid(classes, Some((depth, od.near_metres)), w, h, od.grid);
+            for (g, c) in gt[i * cols..(i + 1) * cols].iter_mut().zip(cells) {
+                *g = if c > 0.5 {
+                    ORACLE_DETECTOR_LOGIT
+                } else {
+                    -ORACLE_DETECTOR_LOGIT
+                };
+            }
+        }
+        let gt = Tensor::from_vec(gt, (n, cols), input.device())?;
+        Ok(Tensor::cat(&[&input.narrow(1, 0, d - cols)?, &gt], 1)?)
     }
 
     /// Act by the argmax of the logits instead of sampling from them.
@@ -185,12 +296,24 @@ impl Agent for PolicyAgent {
             }
         };
         tensors.input = self.policy.preprocess(&tensors.input)?;
+        if let (Some(od), View::Nav { obs, .. }) = (self.oracle_detector, view) {
+            tensors.input = self.ground_truth_logits(&tensors.input, od, obs)?;
+        }
         let (out, next) = self.policy.step(&tensors.as_obs(), &self.state)?;
         // Detached, as the trainer's rollout does: the weights are `Var`s, so
         // an attached state kept every step's graph alive until the split
         // ended (2.9 GB for 8 visual AAP episodes, and twice the time).
         self.state = next.detach();
-        let logits = out.logits.to_vec2::<f32>()?;
+        let mut logits = out.logits.to_vec2::<f32>()?;
+        let stop = match (self.oracle_stop, self.config.end_action, view) {
+            (true, Some(end), View::Nav { sims, .. }) => {
+                for l in &mut logits {
+                    l[end] = f32::NEG_INFINITY;
+                }
+                Some((end, *sims))
+            }
+            _ => None,
+        };
         let mut actions = vec![0usize; logits.len()];
         for (i, rng) in rngs.iter_mut().enumerate() {
             if let Some(rng) = rng {
@@ -200,6 +323,11 @@ impl Agent for PolicyAgent {
                     sample_softmax(&logits[i], rng)
                 }
                 .with_context(|| format!("{} in environment slot {i}", self.name))?;
+                if let Some((end, sims)) = stop {
+                    if sims[i].is_some_and(|s| s.succeeded_at_end()) {
+                        actions[i] = end;
+                    }
+                }
             }
         }
         let a: Vec<u32> = actions.iter().map(|&a| a as u32).collect();
@@ -220,6 +348,10 @@ impl Agent for PolicyAgent {
             actions,
             embeddings,
         })
+    }
+
+    fn needs_ground_truth(&self) -> bool {
+        self.oracle_detector.is_some()
     }
 }
 

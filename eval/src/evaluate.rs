@@ -66,6 +66,15 @@ pub struct EvalConfig {
     pub scripted_particle_task: ParticleTask,
     /// Checkpoints act by the argmax of their logits, not by sampling.
     pub greedy: bool,
+    /// ObjectNav checkpoints read the ground truth of each frame instead
+    /// of their frozen detector's logits, its near cell at this depth in
+    /// metres (`agents::PolicyAgent::oracle_detector`): a diagnostic of
+    /// what a perfect detector gives the same policy, never a result.
+    pub oracle_detector: Option<f32>,
+    /// Checkpoints stop by the oracle (`End` exactly when it would succeed,
+    /// never otherwise: `agents::PolicyAgent::oracle_stop`), so SR scores
+    /// the search alone: a diagnostic, never a result.
+    pub oracle_stop: bool,
     /// Show a progress bar on the terminal (default off).
     pub progress: bool,
 }
@@ -81,6 +90,8 @@ impl Default for EvalConfig {
             scripted_pitch: None,
             scripted_particle_task: ParticleTask::PointNav,
             greedy: false,
+            oracle_detector: None,
+            oracle_stop: false,
             progress: false,
         }
     }
@@ -382,7 +393,9 @@ pub(crate) fn prepare(cfg: &EvalConfig) -> Result<Prepared> {
     for l in loaded {
         agents.push(Box::new(
             PolicyAgent::new(&l.model, l.policy, l.config, cfg.replay.envs.max(1))?
-                .greedy(cfg.greedy),
+                .greedy(cfg.greedy)
+                .oracle_detector(cfg.oracle_detector)?
+                .oracle_stop(cfg.oracle_stop)?,
         ));
     }
     match &cfg.agent {
@@ -566,6 +579,8 @@ pub(crate) fn assemble(
         camera,
         task,
         soft_spl_note: SOFT_SPL_NOTE.into(),
+        oracle_detector: cfg.oracle_detector,
+        oracle_stop: cfg.oracle_stop,
         std_note: match &cfg.agent {
             AgentSpec::Checkpoints(_) if cfg.greedy => format!(
                 "Mean ± sample std (n - 1) over {runs_per_agent} checkpoint(s); greedy: each \
@@ -577,6 +592,15 @@ pub(crate) fn assemble(
             ),
             _ => "A scripted agent (one run; random draws seeded per (seed, split, episode))"
                 .to_string(),
+        } + &match cfg.oracle_detector {
+            Some(m) => format!(
+                "; ORACLE DETECTOR (a diagnostic): the detector's logits replaced by each frame's ground truth, near cell at {m} m"
+            ),
+            None => String::new(),
+        } + if cfg.oracle_stop {
+            "; ORACLE STOP (a diagnostic): End taken exactly when it would succeed, the policy's End masked"
+        } else {
+            ""
         },
         splits: split_results,
         probe,

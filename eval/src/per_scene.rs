@@ -131,6 +131,8 @@ mod tests {
             camera: None,
             task: None,
             soft_spl_note: String::new(),
+            oracle_detector: None,
+            oracle_stop: false,
             std_note: String::new(),
             splits: splits
                 .into_iter()

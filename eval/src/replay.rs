@@ -133,11 +133,12 @@ pub fn replay_nav(
         n,
         ctx.task.clone(),
         ctx.camera,
-        false,
+        agent.needs_ground_truth(),
         specs.to_vec(),
         ctx.scenes.clone(),
     )
-    .with_context(|| format!("split {split}"))?;
+    .with_context(|| format!("split {split}"))?
+    .with_semantic(agent.needs_ground_truth());
     agent.begin_split(n)?;
     let mut obs: Vec<Option<NavObs>> = env.reset().with_context(|| format!("split {split}"))?;
     let mut running: Vec<Option<Running>> = (0..n).map(|_| None).collect();

@@ -107,6 +107,15 @@ pub struct EvalResults {
     pub task: Option<render::tasks::TaskConfig>,
     pub soft_spl_note: String,
     pub std_note: String,
+    /// `--oracle-detector`: the policies read the frames' ground truth
+    /// instead of their detector, its near cell at this depth (metres); a
+    /// diagnostic, not the model's result.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub oracle_detector: Option<f32>,
+    /// `--oracle-stop`: `End` was the oracle's (exactly when it would
+    /// succeed), so SR scores the search alone; a diagnostic.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub oracle_stop: bool,
     pub splits: Vec<SplitResult>,
     pub probe: Option<Probe>,
     /// Environment steps taken (all checkpoints).

@@ -26,6 +26,10 @@ struct PartKey {
     specs_sha256: String,
     seed: u64,
     greedy: bool,
+    #[serde(default)]
+    oracle_detector: Option<f32>,
+    #[serde(default)]
+    oracle_stop: bool,
     trajectories: usize,
     probe_step: u32,
     probe_episodes: usize,
@@ -63,6 +67,8 @@ fn keys(cfg: &EvalConfig, p: &Prepared) -> Result<Vec<PartKey>> {
             specs_sha256: p.specs_sha256(j),
             seed: cfg.replay.seed,
             greedy: cfg.greedy,
+            oracle_detector: cfg.oracle_detector,
+            oracle_stop: cfg.oracle_stop,
             trajectories: cfg.replay.trajectories,
             probe_step: cfg.replay.probe_step,
             probe_episodes: cfg.replay.probe_episodes,

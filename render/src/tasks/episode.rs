@@ -204,7 +204,9 @@ impl NavSim {
             .expect("the exploration lock is never held across a panic")
     }
 
-    fn succeeded_at_end(&self) -> bool {
+    /// Whether `End` now would succeed (the goal rule on the state the
+    /// agent is in: what OSR counts, and what an oracle stop reads).
+    pub fn succeeded_at_end(&self) -> bool {
         match &self.spec.goal {
             Goal::Point { .. } => self.distance <= self.cfg.pointnav_success_distance,
             Goal::Object { category } => {
