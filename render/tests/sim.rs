@@ -105,6 +105,45 @@ fn specs_and_episodes_replay_exactly() {
     assert_ne!(run(&specs[0]), run(&other), "the noise seed matters");
 }
 
+/// `coverage_reward` is paid once per floor square: on the steps whose
+/// pose enters a square the episode had not visited, never for turns in
+/// place or for coming back.
+#[test]
+fn coverage_reward_is_paid_once_per_new_floor_square() {
+    let name = "train/house_1_000.glb";
+    let a = assets(name);
+    let cfg = Arc::new(TaskConfig {
+        coverage_reward: 1.0,
+        ..Default::default()
+    });
+    let mut spec = pointnav(&a, name, 1, 9, DriftDist::NONE).remove(0);
+    spec.noise_seed = 4;
+    let mut sim = NavSim::new(a.clone(), spec.clone(), cfg).unwrap();
+    let square = |x: f32, z: f32| {
+        let c = render::tasks::COVERAGE_CELL;
+        ((x / c).floor() as i32, (z / c).floor() as i32)
+    };
+    let mut seen = std::collections::HashSet::from([square(spec.start.x, spec.start.z)]);
+    let mut paid = 0;
+    // Ahead, a turn in place, ahead, ... and back the way it came.
+    let plan = [2, 2, 5, 2, 2, 2, 2, 9, 2, 2, 2, 2, 2, 2];
+    for &act in plan.iter() {
+        let before = sim.distance();
+        let (r, _, _, info) = sim.step(act);
+        let bonus = r - (-0.01 + before - info.distance);
+        let new = seen.insert(square(info.pose.x, info.pose.z));
+        assert!(
+            (bonus - if new { 1.0 } else { 0.0 }).abs() < 1e-4,
+            "action {act}: bonus {bonus}, new square {new}"
+        );
+        paid += new as usize;
+    }
+    assert!(
+        paid >= 2,
+        "only {paid} new squares: the bonus went untested"
+    );
+}
+
 #[test]
 fn reward_success_and_disabled_action_accounting() {
     let name = "train/house_1_000.glb";

@@ -60,7 +60,15 @@ pub struct NavSim {
     acted_at_goal: bool,
     /// Δs of the last action (zeros before the first).
     odometry: [f32; 3],
+    /// The `COVERAGE_CELL` squares visited so far (`coverage_reward`).
+    visited: std::collections::HashSet<(i32, i32)>,
     done: bool,
+}
+
+/// The `COVERAGE_CELL` square a floor point lies in.
+fn coverage_cell(x: f32, z: f32) -> (i32, i32) {
+    let c = super::COVERAGE_CELL;
+    ((x / c).floor() as i32, (z / c).floor() as i32)
 }
 
 impl NavSim {
@@ -115,6 +123,7 @@ impl NavSim {
             left_goal: 0,
             acted_at_goal: false,
             odometry: [0.0; 3],
+            visited: [coverage_cell(spec.start.x, spec.start.z)].into(),
             done: false,
             spec,
         })
@@ -269,8 +278,14 @@ impl NavSim {
         self.distance = self.field.at(self.pose.x, self.pose.z);
         let terminated = action == END;
         let success = terminated && self.succeeded_at_end();
+        let new_cell = self.visited.insert(coverage_cell(self.pose.x, self.pose.z));
         let reward = -self.cfg.step_penalty
             + (previous - self.distance)
+            + if new_cell {
+                self.cfg.coverage_reward
+            } else {
+                0.0
+            }
             + if success {
                 self.cfg.success_reward
             } else {

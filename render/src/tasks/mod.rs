@@ -32,6 +32,9 @@ pub fn category_index(name: &str) -> Option<u8> {
         .map(|i| i as u8)
 }
 
+/// The side of the floor squares `TaskConfig::coverage_reward` counts, metres.
+pub const COVERAGE_CELL: f32 = 0.5;
+
 /// The task's rules, shared by every episode of a run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -46,6 +49,11 @@ pub struct TaskConfig {
     pub step_penalty: f32,
     /// Reward added when `End` succeeds (default 10).
     pub success_reward: f32,
+    /// Reward added on each step that ends in a `COVERAGE_CELL` square of
+    /// the floor the episode had not yet visited (default 0: the paper's
+    /// reward). An exploration bonus for ObjectNav's search, where the
+    /// distance shaping says little until a target is near.
+    pub coverage_reward: f32,
     /// Actuator noise added to every move and rotation.
     pub noise: Noise,
     /// How each scene is turned into its navigation grid.
@@ -60,6 +68,7 @@ impl Default for TaskConfig {
             objectnav_success_distance: 1.0,
             step_penalty: 0.01,
             success_reward: 10.0,
+            coverage_reward: 0.0,
             noise: Noise::default(),
             nav: NavConfig::default(),
         }
@@ -82,6 +91,7 @@ impl TaskConfig {
             ("noise.rotate_std", self.noise.rotate_std),
             ("step_penalty", self.step_penalty),
             ("success_reward", self.success_reward),
+            ("coverage_reward", self.coverage_reward),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("task.{name} must be finite and >= 0, got {v}"));
