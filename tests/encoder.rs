@@ -475,33 +475,24 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
         "{md}"
     );
     // Refused, by name: a detector of another shape, an encoder without one.
-    let err = common::fails(&[
-        "pretrain-encoder",
-        "--data",
-        &s(&train_d),
-        "--val",
-        &s(&train_d),
-        "--out",
-        &s(&d.join("refit_bad")),
-        "--targets",
-        "semantic",
-        "--refit",
-        &s(&near),
-    ]);
+    let refit_refused = |encoder: &str| {
+        common::fails(&[
+            "pretrain-encoder",
+            "--data",
+            &s(&train_d),
+            "--val",
+            &s(&train_d),
+            "--out",
+            &s(&d.join("refit_bad")),
+            "--targets",
+            "semantic",
+            "--refit",
+            encoder,
+        ])
+    };
+    let err = refit_refused(&s(&near));
     assert!(err.contains("--semantic-near 1.5"), "{err}");
-    let err = common::fails(&[
-        "pretrain-encoder",
-        "--data",
-        &s(&train_d),
-        "--val",
-        &s(&train_d),
-        "--out",
-        &s(&d.join("refit_bad")),
-        "--targets",
-        "semantic",
-        "--refit",
-        &format!("{ROOT}/assets/encoders/frame64"),
-    ]);
+    let err = refit_refused(&format!("{ROOT}/assets/encoders/frame64"));
     assert!(
         err.contains("--refit") && err.contains("no detector"),
         "{err}"

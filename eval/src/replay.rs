@@ -128,17 +128,18 @@ pub fn replay_nav(
     bar: &ProgressBar,
 ) -> Result<SplitRun> {
     let n = opts.envs.clamp(1, specs.len().max(1));
+    let ground_truth = agent.needs_ground_truth();
     let mut env = VecNavEnv::with_scenes(
         ctx.gpu.clone(),
         n,
         ctx.task.clone(),
         ctx.camera,
-        agent.needs_ground_truth(),
+        ground_truth,
         specs.to_vec(),
         ctx.scenes.clone(),
     )
     .with_context(|| format!("split {split}"))?
-    .with_semantic(agent.needs_ground_truth());
+    .with_semantic(ground_truth);
     agent.begin_split(n)?;
     let mut obs: Vec<Option<NavObs>> = env.reset().with_context(|| format!("split {split}"))?;
     let mut running: Vec<Option<Running>> = (0..n).map(|_| None).collect();

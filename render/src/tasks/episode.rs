@@ -60,7 +60,8 @@ pub struct NavSim {
     acted_at_goal: bool,
     /// Δs of the last action (zeros before the first).
     odometry: [f32; 3],
-    /// The `COVERAGE_CELL` squares visited so far (`coverage_reward`).
+    /// The `COVERAGE_CELL` squares visited so far (tracked only while
+    /// `coverage_reward` pays for them).
     visited: std::collections::HashSet<(i32, i32)>,
     done: bool,
 }
@@ -278,7 +279,9 @@ impl NavSim {
         self.distance = self.field.at(self.pose.x, self.pose.z);
         let terminated = action == END;
         let success = terminated && self.succeeded_at_end();
-        let new_cell = self.visited.insert(coverage_cell(self.pose.x, self.pose.z));
+        // Only tracked when paid: every other run skips the set on this hot path.
+        let new_cell = self.cfg.coverage_reward > 0.0
+            && self.visited.insert(coverage_cell(self.pose.x, self.pose.z));
         let reward = -self.cfg.step_penalty
             + (previous - self.distance)
             + if new_cell {

@@ -138,9 +138,7 @@ pub fn read_card(dir: &Path) -> Result<EncoderCard> {
 /// model without one (a probe, which trains its own head). Returns how
 /// many were loaded.
 pub fn load_into(dir: &Path, varmap: &VarMap, dev: &Device) -> Result<usize> {
-    let path = dir.join(WEIGHTS);
-    let saved = candle_core::safetensors::load(&path, dev)
-        .with_context(|| format!("loading {}", path.display()))?;
+    let (path, saved) = load_weights(dir, dev)?;
     let data = varmap.data().lock().unwrap();
     let mut names: Vec<&String> = saved.keys().collect();
     names.sort();
@@ -149,22 +147,7 @@ pub fn load_into(dir: &Path, varmap: &VarMap, dev: &Device) -> Result<usize> {
         if name.starts_with(DETECTOR) && !data.contains_key(&full) {
             continue;
         }
-        let Some(var) = data.get(&full) else {
-            bail!(
-                "{}: tensor {name:?} has no variable {full:?} in this model",
-                path.display()
-            );
-        };
-        let t = &saved[*name];
-        if t.dims() != var.dims() {
-            bail!(
-                "{}: tensor {name:?} is {:?} but the model's {full:?} is {:?}",
-                path.display(),
-                t.dims(),
-                var.dims()
-            );
-        }
-        var.set(t)?;
+        set_var(&path, &data, name, &full, &saved[*name])?;
     }
     if names.is_empty() {
         bail!("{}: holds no tensor", path.display());
@@ -174,38 +157,64 @@ pub fn load_into(dir: &Path, varmap: &VarMap, dev: &Device) -> Result<usize> {
 
 /// Loads `dir`'s detector (`detector.*`) into the variables `prefix` + the
 /// rest of each name (a refit's semantic head), every one with its shape.
-pub fn load_detector_into(dir: &Path, varmap: &VarMap, prefix: &str) -> Result<usize> {
-    let path = dir.join(WEIGHTS);
-    let saved = candle_core::safetensors::load(&path, &Device::Cpu)
-        .with_context(|| format!("loading {}", path.display()))?;
+pub fn load_detector_into(
+    dir: &Path,
+    varmap: &VarMap,
+    dev: &Device,
+    prefix: &str,
+) -> Result<usize> {
+    let (path, saved) = load_weights(dir, dev)?;
     let data = varmap.data().lock().unwrap();
     let mut n = 0;
     for (name, t) in &saved {
-        let Some(rest) = name.strip_prefix(DETECTOR) else {
-            continue;
-        };
-        let full = format!("{prefix}{rest}");
-        let var = data.get(&full).with_context(|| {
-            format!(
-                "{}: detector tensor {name:?} has no variable {full:?}",
-                path.display()
-            )
-        })?;
-        if t.dims() != var.dims() {
-            bail!(
-                "{}: detector tensor {name:?} is {:?} but {full:?} is {:?}",
-                path.display(),
-                t.dims(),
-                var.dims()
-            );
+        if let Some(rest) = name.strip_prefix(DETECTOR) {
+            set_var(&path, &data, name, &format!("{prefix}{rest}"), t)?;
+            n += 1;
         }
-        var.set(&t.to_device(var.device())?)?;
-        n += 1;
     }
     if n == 0 {
         bail!("{}: holds no detector tensor", path.display());
     }
     Ok(n)
+}
+
+/// `dir/encoder.safetensors`: its path and tensors.
+fn load_weights(
+    dir: &Path,
+    dev: &Device,
+) -> Result<(
+    PathBuf,
+    std::collections::HashMap<String, candle_core::Tensor>,
+)> {
+    let path = dir.join(WEIGHTS);
+    let saved = candle_core::safetensors::load(&path, dev)
+        .with_context(|| format!("loading {}", path.display()))?;
+    Ok((path, saved))
+}
+
+/// Sets the variable `full` to the file's tensor `name`, which must have its shape.
+fn set_var(
+    path: &Path,
+    data: &std::collections::HashMap<String, candle_core::Var>,
+    name: &str,
+    full: &str,
+    t: &candle_core::Tensor,
+) -> Result<()> {
+    let Some(var) = data.get(full) else {
+        bail!(
+            "{}: tensor {name:?} has no variable {full:?} in this model",
+            path.display()
+        );
+    };
+    if t.dims() != var.dims() {
+        bail!(
+            "{}: tensor {name:?} is {:?} but the model's {full:?} is {:?}",
+            path.display(),
+            t.dims(),
+            var.dims()
+        );
+    }
+    Ok(var.set(t)?)
 }
 
 #[cfg(test)]

@@ -821,7 +821,7 @@ pub fn pretrain_encoder(
         Some(dir) => {
             super::load_into(dir, &varmap, &dev)?;
             if cfg.refit.is_some() {
-                super::load_detector_into(dir, &varmap, "semantic_head.")?;
+                super::load_detector_into(dir, &varmap, &dev, "semantic_head.")?;
             }
             Adam::new_filtered(&varmap, cfg.lr, |name| !name.starts_with("visual."))?
         }
