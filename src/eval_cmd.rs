@@ -4,6 +4,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use eval::{AgentSpec, EvalConfig, SplitSource};
 use render::envs::particle::ParticleTask;
+use render::tasks::oracle::Teacher;
 use std::path::PathBuf;
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -16,6 +17,9 @@ pub enum ScriptedAgent {
     /// ObjectNav's reactive teacher: searches by the free space around it,
     /// with no map, then goes to the target it saw (PointNav: the oracle).
     Wanderer,
+    /// ObjectNav's scout: the reactive search whose every turn the frame
+    /// and its own last turn explain (no coin; PointNav: the oracle).
+    Scout,
     /// Uniformly random actions.
     Random,
 }
@@ -155,9 +159,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
     };
     let agent = match args.agent {
-        Some(ScriptedAgent::Oracle) => AgentSpec::Oracle,
-        Some(ScriptedAgent::Explorer) => AgentSpec::Explorer,
-        Some(ScriptedAgent::Wanderer) => AgentSpec::Wanderer,
+        Some(ScriptedAgent::Oracle) => AgentSpec::Teacher(Teacher::Oracle),
+        Some(ScriptedAgent::Explorer) => AgentSpec::Teacher(Teacher::Explorer),
+        Some(ScriptedAgent::Wanderer) => AgentSpec::Teacher(Teacher::Wanderer),
+        Some(ScriptedAgent::Scout) => AgentSpec::Teacher(Teacher::Scout),
         Some(ScriptedAgent::Random) => AgentSpec::Random,
         None => AgentSpec::Checkpoints(args.checkpoint),
     };

@@ -19,8 +19,10 @@ pub struct BehaviourConfig {
     /// Who acts and labels every row's `oracle_action`: `"oracle"` (the
     /// privileged shortest-path oracle, the default), `"explorer"`
     /// (ObjectNav: the exploring teacher, which acts only on what has been
-    /// in view; PointNav: the oracle) or `"wanderer"` (ObjectNav: the
-    /// reactive search, which needs no map until the target shows).
+    /// in view; PointNav: the oracle), `"wanderer"` (ObjectNav: the
+    /// reactive search, which needs no map until the target shows) or
+    /// `"scout"` (ObjectNav: the reactive search whose every turn the frame
+    /// explains, with no coin).
     #[serde(skip_serializing_if = "is_oracle")]
     pub teacher: Teacher,
     /// Probability of a random (non-End) action instead of the expert's.

@@ -375,11 +375,7 @@ impl OracleAgent {
 
 impl Agent for OracleAgent {
     fn name(&self) -> &str {
-        match self.teacher {
-            Teacher::Oracle => "oracle",
-            Teacher::Explorer => "explorer",
-            Teacher::Wanderer => "wanderer",
-        }
+        self.teacher.name()
     }
 
     fn begin_episode(&mut self, env: usize) -> Result<()> {

@@ -22,14 +22,10 @@ use train::models::{InputKind, ModelConfig};
 pub enum AgentSpec {
     /// One or more checkpoint folders of the same model (e.g. 3 seeds).
     Checkpoints(Vec<PathBuf>),
-    /// The drift-aware scripted oracle.
-    Oracle,
-    /// ObjectNav's exploring teacher (`render::tasks::oracle::explorer_action`;
-    /// PointNav: the oracle).
-    Explorer,
-    /// ObjectNav's reactive teacher (`render::tasks::oracle::wanderer_action`;
-    /// PointNav: the oracle).
-    Wanderer,
+    /// A scripted teacher (`render::tasks::oracle::Teacher`): the
+    /// drift-aware oracle, or one of ObjectNav's searching teachers
+    /// (PointNav: the oracle; particle envs: their scripted controllers).
+    Teacher(Teacher),
     /// Uniformly random actions.
     Random,
 }
@@ -82,7 +78,7 @@ pub struct EvalConfig {
 impl Default for EvalConfig {
     fn default() -> Self {
         EvalConfig {
-            agent: AgentSpec::Oracle,
+            agent: AgentSpec::Teacher(Teacher::Oracle),
             splits: SplitSource::Particle { drifts: Vec::new() },
             episodes: None,
             replay: ReplayOptions::default(),
@@ -315,9 +311,7 @@ pub(crate) fn prepare(cfg: &EvalConfig) -> Result<Prepared> {
         }
     }
     let model = match (&cfg.agent, loaded.first()) {
-        (AgentSpec::Oracle, _) => "oracle".to_string(),
-        (AgentSpec::Explorer, _) => "explorer".to_string(),
-        (AgentSpec::Wanderer, _) => "wanderer".to_string(),
+        (AgentSpec::Teacher(t), _) => t.name().to_string(),
         (AgentSpec::Random, _) => "random".to_string(),
         (_, Some(l)) => l.model.clone(),
         (_, None) => unreachable!("checked above"),
@@ -399,9 +393,7 @@ pub(crate) fn prepare(cfg: &EvalConfig) -> Result<Prepared> {
         ));
     }
     match &cfg.agent {
-        AgentSpec::Oracle => agents.push(Box::new(OracleAgent::default())),
-        AgentSpec::Explorer => agents.push(Box::new(OracleAgent::new(Teacher::Explorer))),
-        AgentSpec::Wanderer => agents.push(Box::new(OracleAgent::new(Teacher::Wanderer))),
+        AgentSpec::Teacher(t) => agents.push(Box::new(OracleAgent::new(*t))),
         AgentSpec::Random => agents.push(Box::new(RandomAgent {
             num_actions: match &splits {
                 Splits::Nav { .. } => render::sim::NUM_ACTIONS,

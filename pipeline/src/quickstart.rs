@@ -9,6 +9,7 @@
 //! an interrupted one, and `--from STAGE` redoes a stage and those after it.
 
 use anyhow::{bail, Context, Result};
+use render::tasks::oracle::Teacher;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -306,7 +307,7 @@ fn eval_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
             "aap_demo",
             AgentSpec::Checkpoints(vec![RunDir::new(o.out.join("train")).checkpoint()]),
         ),
-        ("oracle_demo", AgentSpec::Oracle),
+        ("oracle_demo", AgentSpec::Teacher(Teacher::Oracle)),
     ] {
         evaluate(
             &EvalConfig {
@@ -394,7 +395,7 @@ fn shipped_stage(cfg: &QuickstartConfig, o: &QuickstartOptions) -> Result<()> {
             agents.push((n, AgentSpec::Checkpoints(vec![p])));
         }
     }
-    agents.push(("oracle".into(), AgentSpec::Oracle));
+    agents.push(("oracle".into(), AgentSpec::Teacher(Teacher::Oracle)));
     for (name, agent) in agents {
         let dir = root.join("eval").join(&name);
         if dir.join(eval::results::RESULTS_JSON).is_file() {

@@ -699,6 +699,12 @@ fn objectnav_wanderer_ignores_the_target_until_it_has_seen_it() {
     ignores_the_target_until_it_has_seen_it(render::tasks::oracle::wanderer_action);
 }
 
+/// And the scout's.
+#[test]
+fn objectnav_scout_ignores_the_target_until_it_has_seen_it() {
+    ignores_the_target_until_it_has_seen_it(render::tasks::oracle::scout_action);
+}
+
 fn ignores_the_target_until_it_has_seen_it(teacher: fn(&NavSim) -> usize) {
     let name = "train/house_1_000.glb";
     let a = assets(name);
@@ -830,8 +836,70 @@ fn objectnav_explorer_searches_and_succeeds_under_unseen_drift() {
 /// only to live rotations, and draws the same choices for the same episode.
 #[test]
 fn objectnav_wanderer_searches_by_free_space_and_succeeds_under_unseen_drift() {
-    use render::tasks::oracle::{explorer_action, wanderer_action};
     use render::tasks::wander::{free_along, CLEAR_AHEAD};
+    searches_without_a_map(render::tasks::oracle::wanderer_action, |sim, act| {
+        if act <= 2 {
+            assert!(
+                free_along(&sim.assets.grid, sim.pose, 0.0) >= CLEAR_AHEAD,
+                "walked at a wall"
+            );
+        }
+    });
+}
+
+/// The scout as well, and its choices are the ones the frame explains: it
+/// walks where the floor ahead is clear, a run of turns keeps one way, and
+/// a run ends only where the heading is open as far as it looks (doors).
+#[test]
+fn objectnav_scout_turns_one_way_until_the_heading_is_open() {
+    use render::tasks::wander::{free_along, CLEAR_AHEAD, LOOK};
+    let mut runs = 0;
+    searches_without_a_map(render::tasks::oracle::scout_action, |sim, act| {
+        let ahead = free_along(&sim.assets.grid, sim.pose, 0.0);
+        match (act <= 2, sim.turning()) {
+            (true, None) => assert!(ahead >= CLEAR_AHEAD, "walked at a wall"),
+            (true, Some((_, run))) => {
+                runs += 1;
+                assert!(
+                    ahead >= LOOK || run >= 360.0,
+                    "stopped turning after {run}° at {ahead} m of floor"
+                );
+            }
+            (false, _) => {}
+        }
+    });
+    assert!(runs > 0, "the scout never turned");
+}
+
+/// The scout's runs of turns keep one way: no turn undoes the last.
+#[test]
+fn objectnav_scout_never_turns_back() {
+    use render::tasks::oracle::scout_action;
+    let mut env = objectnav_env();
+    for spec in unseen_drift_objectnav_specs().into_iter().take(4) {
+        env.reset(&spec).unwrap();
+        loop {
+            let sim = env.sim().unwrap();
+            let last = sim.turning();
+            let searching = sim.exploration().seen_targets().is_empty();
+            let s = env.step(scout_action(env.sim().unwrap())).unwrap();
+            if s.info.episode.is_some() {
+                break;
+            }
+            let now = env.sim().unwrap().turning();
+            if let (true, Some((a, _)), Some((b, _))) = (searching, last, now) {
+                assert!(a * b >= 0.0, "turned {a}° then {b}° in episode {}", spec.id);
+            }
+        }
+    }
+}
+
+/// Runs `teacher` on the unseen-drift episodes: it succeeds in ≥ 70% of
+/// them, slower than the explorer (it has no map), never picks a dead
+/// action, replays the same actions for the same episode, and `check`
+/// sees each search step (before any target has shown) with its action.
+fn searches_without_a_map(teacher: fn(&NavSim) -> usize, mut check: impl FnMut(&NavSim, usize)) {
+    use render::tasks::oracle::explorer_action;
     let mut env = objectnav_env();
     let (mut wins, mut episodes, mut steps, mut explorer_steps) = (0, 0, 0, 0);
     for spec in unseen_drift_objectnav_specs() {
@@ -839,14 +907,11 @@ fn objectnav_wanderer_searches_by_free_space_and_succeeds_under_unseen_drift() {
         let mut acts = Vec::new();
         let (won, n) = loop {
             let sim = env.sim().unwrap();
-            let act = wanderer_action(sim);
-            assert_eq!(act, wanderer_action(sim), "one choice per state");
+            let act = teacher(sim);
+            assert_eq!(act, teacher(sim), "one choice per state");
             assert_eq!(spec.disabled & (1 << act), 0, "a dead action chosen");
-            if sim.exploration().seen_targets().is_empty() && act <= 2 {
-                assert!(
-                    free_along(&sim.assets.grid, sim.pose, 0.0) >= CLEAR_AHEAD,
-                    "walked at a wall"
-                );
+            if sim.exploration().seen_targets().is_empty() {
+                check(sim, act);
             }
             acts.push(act);
             let s = env.step(act).unwrap();
@@ -857,7 +922,7 @@ fn objectnav_wanderer_searches_by_free_space_and_succeeds_under_unseen_drift() {
         // The same episode again: the same actions.
         env.reset(&spec).unwrap();
         for &want in &acts {
-            let got = wanderer_action(env.sim().unwrap());
+            let got = teacher(env.sim().unwrap());
             assert_eq!(got, want, "episode {} replayed otherwise", spec.id);
             env.step(got).unwrap();
         }
@@ -866,7 +931,7 @@ fn objectnav_wanderer_searches_by_free_space_and_succeeds_under_unseen_drift() {
     }
     assert!(
         wins * 10 >= episodes * 7,
-        "the wanderer succeeded in {wins} of {episodes}"
+        "the teacher succeeded in {wins} of {episodes}"
     );
     assert!(
         steps > explorer_steps,

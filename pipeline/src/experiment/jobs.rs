@@ -8,6 +8,7 @@ use super::plan::{Job, JobKind};
 use super::{resolve, ExperimentConfig, ExperimentLog, ExperimentOptions, VARIANTS};
 use anyhow::{bail, Context, Result};
 use eval::evaluate::{evaluate, AgentSpec, EvalConfig, SplitSource};
+use render::tasks::oracle::Teacher;
 use serde::{Deserialize, Serialize};
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -255,7 +256,7 @@ fn execute(
                 }
             }
             let spec = if agent == "oracle" {
-                AgentSpec::Oracle
+                AgentSpec::Teacher(Teacher::Oracle)
             } else {
                 AgentSpec::Checkpoints(
                     cfg.seeds

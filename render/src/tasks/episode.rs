@@ -8,7 +8,9 @@ use super::metrics::{soft_spl, spl, EpisodeMetrics};
 use super::{category_index, SceneAssets, TaskConfig};
 use crate::camera::{Camera, Pose};
 use crate::nav::DistanceField;
-use crate::sim::{apply_action, Drift, EpisodeSpec, Goal, Motion, TaskKind, END, NUM_ACTIONS};
+use crate::sim::{
+    apply_action, Action, Drift, EpisodeSpec, Goal, Motion, TaskKind, END, NUM_ACTIONS,
+};
 use anyhow::{bail, Result};
 use rand::SeedableRng;
 use serde::Serialize;
@@ -60,6 +62,10 @@ pub struct NavSim {
     acted_at_goal: bool,
     /// Δs of the last action (zeros before the first).
     odometry: [f32; 3],
+    /// The run of rotations that ended the history so far: the degrees
+    /// the last one turned the agent (clockwise positive) and the sum of
+    /// their sizes; None when the last action was not a rotation.
+    turning: Option<(f32, f32)>,
     /// The `COVERAGE_CELL` squares visited so far (tracked only while
     /// `coverage_reward` pays for them).
     visited: std::collections::HashSet<(i32, i32)>,
@@ -124,10 +130,19 @@ impl NavSim {
             left_goal: 0,
             acted_at_goal: false,
             odometry: [0.0; 3],
+            turning: None,
             visited: [coverage_cell(spec.start.x, spec.start.z)].into(),
             done: false,
             spec,
         })
+    }
+
+    /// When the last action was a rotation: the degrees it turned the agent
+    /// (clockwise positive) and the total size of the run of rotations it
+    /// ended (the scout's memory of its own turn, which a student has in
+    /// its previous actions).
+    pub fn turning(&self) -> Option<(f32, f32)> {
+        self.turning
     }
 
     /// ObjectNav target category index (None for PointNav).
@@ -275,6 +290,13 @@ impl NavSim {
         self.path_length += motion.travelled;
         self.collisions += motion.collided as u32;
         self.odometry = motion.delta;
+        self.turning = match Action::from_index(action) {
+            Some(Action::Rotate(_)) => {
+                let run = self.turning.map_or(0.0, |t| t.1);
+                Some((motion.delta[2], run + motion.delta[2].abs()))
+            }
+            _ => None,
+        };
         let previous = self.distance;
         self.distance = self.field.at(self.pose.x, self.pose.z);
         let terminated = action == END;

@@ -113,6 +113,10 @@ pub enum Teacher {
     /// ObjectNav: the reactive search (`wanderer_action`), which needs no
     /// map until the target has shown. PointNav: the oracle.
     Wanderer,
+    /// ObjectNav: the reactive search whose every turn the frame explains
+    /// (`scout_action`: no coin, no heading out of view). PointNav: the
+    /// oracle.
+    Scout,
 }
 
 impl Teacher {
@@ -122,6 +126,17 @@ impl Teacher {
             Teacher::Oracle => oracle_action(sim),
             Teacher::Explorer => explorer_action(sim),
             Teacher::Wanderer => wanderer_action(sim),
+            Teacher::Scout => scout_action(sim),
+        }
+    }
+
+    /// The name configs and reports use (`"wanderer"`, ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            Teacher::Oracle => "oracle",
+            Teacher::Explorer => "explorer",
+            Teacher::Wanderer => "wanderer",
+            Teacher::Scout => "scout",
         }
     }
 }
@@ -136,6 +151,31 @@ impl Teacher {
 /// PointNav: the oracle.
 pub fn wanderer_action(sim: &NavSim) -> usize {
     use super::wander::{coin, search_turn};
+    reactive_search(sim, |turns| {
+        search_turn(
+            &sim.assets.grid,
+            sim.pose,
+            turns,
+            coin(sim.spec.noise_seed, sim.steps()),
+        )
+    })
+}
+
+/// ObjectNav's scout: the wanderer with a search a student can learn
+/// (`super::wander::scout_turn`: no coin, and every turn is explained by
+/// the frame and the agent's own last action), the same endgame once the
+/// target has shown. PointNav: the oracle.
+pub fn scout_action(sim: &NavSim) -> usize {
+    use super::wander::scout_turn;
+    reactive_search(sim, |turns| {
+        scout_turn(&sim.assets.grid, sim.pose, turns, sim.turning())
+    })
+}
+
+/// The reactive teachers' shared frame: the endgame once a target has
+/// shown; before, `turn` of the live rotations (each with the degrees it
+/// turns the agent under the drift) or, given None, the longest live move.
+fn reactive_search(sim: &NavSim, turn: impl Fn(&[(usize, f32)]) -> Option<usize>) -> usize {
     let Goal::Object { category } = &sim.spec.goal else {
         return oracle_action(sim);
     };
@@ -155,14 +195,9 @@ pub fn wanderer_action(sim: &NavSim) -> usize {
             (a, if d > 180.0 { d - 360.0 } else { d })
         })
         .collect();
-    let turn = search_turn(
-        &sim.assets.grid,
-        sim.pose,
-        &turns,
-        coin(sim.spec.noise_seed, sim.steps()),
-    );
     // Else the longest live move; with every move dead, a live turn.
-    turn.or_else(|| [2, 1, 0].into_iter().find(|&a| live(a)))
+    turn(&turns)
+        .or_else(|| [2, 1, 0].into_iter().find(|&a| live(a)))
         .or_else(|| turns.first().map(|t| t.0))
         .unwrap_or(END)
 }

@@ -16,7 +16,7 @@ use crate::nav::NavGrid;
 pub const CLEAR_AHEAD: f32 = 0.75;
 
 /// How far the free space of a heading is looked at.
-const LOOK: f32 = 3.0;
+pub const LOOK: f32 = 3.0;
 
 /// The share of clear steps on which it turns anyway.
 pub const TURN_ANYWAY: f64 = 0.1;
@@ -74,6 +74,54 @@ pub fn search_turn(grid: &NavGrid, pose: Pose, turns: &[(usize, f32)], coin: f64
             _ => Some(t),
         })
         .map(|t| t.0)
+}
+
+/// The smallest turn that way (clockwise when `cw`) among `turns`, if any;
+/// turns of under `MIN_TURN`° under the drift do not count.
+fn least_turn(turns: &[(usize, f32)], cw: bool) -> Option<(usize, f32)> {
+    turns
+        .iter()
+        .filter(|t| t.1.abs() >= MIN_TURN && (t.1 > 0.0) == cw)
+        .min_by(|x, y| x.1.abs().total_cmp(&y.1.abs()))
+        .copied()
+}
+
+/// Degrees a rotation must turn the agent, under the drift, to be a turn.
+const MIN_TURN: f32 = 5.0;
+
+/// The scout's turn (`oracle::scout_action`), or None to walk ahead: a
+/// search whose every choice the current frame and the agent's own last
+/// action explain, with no coin and no heading outside the frame. It
+/// walks while the floor ahead is clear (`CLEAR_AHEAD`); blocked, it
+/// turns by the smallest live turn towards the side whose heading at
+/// that turn holds more free floor (clockwise on ties), and once turning
+/// it keeps that way until the heading ahead is open as far as it looks
+/// (`LOOK`: doors and corridors, so that rooms are left without a coin).
+/// `turning` is `NavSim::turning`: a run of turns past 360° walks at
+/// `CLEAR_AHEAD`, past 720° walks at all (nothing else is left).
+pub fn scout_turn(
+    grid: &NavGrid,
+    pose: Pose,
+    turns: &[(usize, f32)],
+    turning: Option<(f32, f32)>,
+) -> Option<usize> {
+    let need = match turning {
+        None => CLEAR_AHEAD,
+        Some((_, run)) if run < 360.0 => LOOK,
+        Some((_, run)) if run < 720.0 => CLEAR_AHEAD,
+        Some(_) => return None,
+    };
+    if free_along(grid, pose, 0.0) >= need {
+        return None;
+    }
+    let (cw, ccw) = (least_turn(turns, true), least_turn(turns, false));
+    let clockwise = match (turning, cw, ccw) {
+        (Some((last, _)), _, _) if last.abs() >= MIN_TURN => last > 0.0,
+        (_, Some(r), Some(l)) => free_along(grid, pose, r.1) >= free_along(grid, pose, l.1),
+        (_, r, _) => r.is_some(),
+    };
+    let (first, other) = if clockwise { (cw, ccw) } else { (ccw, cw) };
+    first.or(other).map(|t| t.0)
 }
 
 /// The step's coin: a hash of the episode's noise seed and the step, so

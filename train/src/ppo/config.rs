@@ -51,8 +51,10 @@ pub struct PpoConfig {
     /// β decays linearly to 0 over this many env steps (0: constant β).
     pub imitation_steps: u64,
     /// Navigation: whose action a* is, `"oracle"` (privileged, the default),
-    /// `"explorer"` (ObjectNav: acts only on what has been in view) or
-    /// `"wanderer"` (ObjectNav: searches by the free space around it).
+    /// `"explorer"` (ObjectNav: acts only on what has been in view),
+    /// `"wanderer"` (ObjectNav: searches by the free space around it) or
+    /// `"scout"` (ObjectNav: the same search with every turn one the frame
+    /// explains).
     pub teacher: Teacher,
     /// Each minibatch's envs are split into this many shards, each replayed
     /// and differentiated on its own rayon task (`ppo::shards`), the loss
