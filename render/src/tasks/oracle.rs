@@ -113,9 +113,9 @@ pub enum Teacher {
     /// ObjectNav: the reactive search (`wanderer_action`), which needs no
     /// map until the target has shown. PointNav: the oracle.
     Wanderer,
-    /// ObjectNav: the reactive search whose every turn the frame explains
-    /// (`scout_action`: no coin, no heading out of view). PointNav: the
-    /// oracle.
+    /// ObjectNav: the reactive search whose every turn the frame and the
+    /// agent's last turn explain (`scout_action`: no coin, no heading
+    /// ranked out of view). PointNav: the oracle.
     Scout,
 }
 

@@ -6,7 +6,10 @@
 //! and on a per-step coin, not on a map of what has been seen, so a
 //! student without a map can imitate it: the exploring teacher's next
 //! frontier cell is a function of the whole episode, which a clone could
-//! not tell from its features (docs/RESULTS.md, issue 34).
+//! not tell from its features (docs/RESULTS.md, issue 34). The scout
+//! (`oracle::scout_action`, `scout_turn` here) is the same search with the
+//! coin and the out-of-frame ranking taken out: each of its choices is
+//! explained by the current frame and the agent's own last turn.
 
 use crate::camera::Pose;
 use crate::nav::NavGrid;
