@@ -108,6 +108,12 @@ impl NavSim {
         if !distance.is_finite() {
             bail!("{}: the goal cannot be reached from the start", name());
         }
+        // Only tracked when paid, as in `step`.
+        let visited = if cfg.coverage_reward > 0.0 {
+            [coverage_cell(spec.start.x, spec.start.z)].into()
+        } else {
+            Default::default()
+        };
         Ok(NavSim {
             rng: rand_chacha::ChaCha8Rng::seed_from_u64(spec.noise_seed),
             pose: spec.start,
@@ -131,7 +137,7 @@ impl NavSim {
             acted_at_goal: false,
             odometry: [0.0; 3],
             turning: None,
-            visited: [coverage_cell(spec.start.x, spec.start.z)].into(),
+            visited,
             done: false,
             spec,
         })
