@@ -122,8 +122,9 @@ pub struct PretrainEncoderArgs {
     /// Output folder: encoder.safetensors, encoder.json, MODEL_CARD.md, summary.json.
     #[arg(long)]
     pub out: PathBuf,
-    /// Pretext targets, comma-separated: depth, egomotion, semantic (the last needs
-    /// a dataset generated with `semantic = true`).
+    /// Pretext targets, comma-separated: depth, egomotion, semantic, free_space
+    /// (semantic needs a dataset generated with `semantic = true`, free_space one
+    /// with `free_space = true`).
     #[arg(long, value_delimiter = ',', default_value = "depth,egomotion")]
     pub targets: Vec<Target>,
     #[arg(long, default_value_t = 2000)]
@@ -223,19 +224,27 @@ pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
     let s = pretrain_encoder(&cfg, &command, true)?;
     let table = |val: &[train::encoder::pretrain::Score]| {
         println!(
-            "{:<10} {:>9} {:>9} {:>10} {:>6} {:>10} {:>9}",
-            "target", "val error", "mean", "explained", "AUC", "AUC large", "AUC near"
+            "{:<10} {:>9} {:>9} {:>10} {:>6} {:>10} {:>9} {:>12}",
+            "target",
+            "val error",
+            "mean",
+            "explained",
+            "AUC",
+            "AUC large",
+            "AUC near",
+            "AUC blocked"
         );
         for v in val {
             println!(
-                "{:<10} {:>9.4} {:>9.4} {:>9.1}% {:>6} {:>10} {:>9}",
-                format!("{:?}", v.target).to_lowercase(),
+                "{:<10} {:>9.4} {:>9.4} {:>9.1}% {:>6} {:>10} {:>9} {:>12}",
+                v.target.name(),
                 v.loss,
                 v.baseline_loss,
                 100.0 * v.explained,
                 v.auc.map_or("".to_string(), |a| format!("{a:.3}")),
                 v.auc_large.map_or("".to_string(), |a| format!("{a:.3}")),
-                v.auc_near.map_or("".to_string(), |a| format!("{a:.3}"))
+                v.auc_near.map_or("".to_string(), |a| format!("{a:.3}")),
+                v.auc_blocked.map_or("".to_string(), |a| format!("{a:.3}"))
             );
         }
     };

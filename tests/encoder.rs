@@ -233,6 +233,162 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
 }
 
 /// Semantic frames as a user makes them: ObjectNav shards with
+/// `free_space = true` shards store, per row, the free floor
+/// `wander::free_space` measures from the row's pose in its house's
+/// navigation grid, every collision of a move ahead is blocked ahead, and
+/// they validate; `--targets free_space` trains on them and scores
+/// "blocked ahead" by ROC AUC; shards without the column are refused,
+/// naming the folder and the setting.
+#[test]
+fn free_space_matches_the_grid_and_pretrains_the_free_space_target() {
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::{Float32Type, UInt8Type};
+    use dataset::reader::DatasetReader;
+    use dataset::schema::{col, FREE_SPACE_LEN};
+    use render::tasks::{wander, SceneAssets, TaskConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let objectnav = |seed: u64, free: bool| {
+        format!(
+            "seed = {seed}\nepisodes = 4\nepisodes_per_shard = 2\nmax_steps = 40\n\
+             task = \"objectnav\"\nscenes = [\"{ROOT}/assets/scenes/val\"]\n\
+             free_space = {free}\n[camera]\nwidth = 40\nheight = 40\npitch = 30.0\n\
+             [behaviour]\nteacher = \"scout\"\nepsilon = 0.3\n"
+        )
+    };
+    let train = common::dataset(d, "train", &objectnav(1, true));
+    let val = common::dataset(d, "val", &objectnav(2, true));
+    let report = common::ok_json(&["dataset", "validate", &s(&train), "--json"]);
+    assert_eq!(report["errors"], serde_json::json!([]), "{report}");
+
+    let reader = DatasetReader::open(&train).unwrap();
+    let cols = [
+        col::SCENE,
+        col::ACTION,
+        col::X,
+        col::Z,
+        col::YAW,
+        col::COLLISION,
+        col::FREE_SPACE,
+    ];
+    let mut houses: std::collections::HashMap<String, SceneAssets> = Default::default();
+    let (mut rows, mut blocked) = (0, 0);
+    for b in reader.batches(&cols).unwrap() {
+        let b = b.unwrap();
+        let scene = b.column(0).as_string::<i32>();
+        let action = b.column(1).as_primitive::<UInt8Type>();
+        let f32s = |i: usize| b.column(i).as_primitive::<Float32Type>().clone();
+        let (x, z, yaw) = (f32s(2), f32s(3), f32s(4));
+        let collision = b.column(5).as_boolean();
+        let free = b.column(6).as_fixed_size_list();
+        for r in 0..b.num_rows() {
+            let house = houses.entry(scene.value(r).to_string()).or_insert_with(|| {
+                SceneAssets::load(Path::new(scene.value(r)), &TaskConfig::default()).unwrap()
+            });
+            let pose = render::Pose::new(x.value(r), z.value(r), yaw.value(r));
+            let got: Vec<f32> = free
+                .value(r)
+                .as_primitive::<Float32Type>()
+                .values()
+                .to_vec();
+            assert_eq!(got.len(), FREE_SPACE_LEN);
+            assert_eq!(
+                got,
+                wander::free_space(&house.grid, pose).to_vec(),
+                "row {rows}"
+            );
+            blocked += (got[2] < wander::CLEAR_AHEAD) as usize;
+            if collision.value(r) && (action.value(r) as usize) < render::sim::MOVE_DISTANCES.len()
+            {
+                assert!(
+                    got[2] < wander::CLEAR_AHEAD,
+                    "a move ahead bumped at {got:?}"
+                );
+            }
+            rows += 1;
+        }
+    }
+    assert!(
+        rows > 40 && blocked > 0 && blocked < rows,
+        "{blocked} of {rows} blocked"
+    );
+
+    let pretrain_free = |data: &Path, out: &Path| {
+        aap(&[
+            "pretrain-encoder",
+            "--data",
+            &s(data),
+            "--val",
+            &s(&val),
+            "--out",
+            &s(out),
+            "--targets",
+            "free_space,depth",
+            "--steps",
+            "2",
+            "--eval-every",
+            "2",
+            "--batch",
+            "2",
+            "--window",
+            "2",
+            "--val-batches",
+            "2",
+            "--features",
+            "16",
+        ])
+    };
+    let out = d.join("enc");
+    let run = pretrain_free(&train, &out);
+    assert!(!run.status.success(), "depth was asked for but not stored");
+    let plain = common::dataset(
+        d,
+        "plain",
+        &objectnav(3, false).replace("free_space = false\n", "depth = true\n"),
+    );
+    let refused = pretrain_free(&plain, &d.join("enc_plain"));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && err.contains("plain") && err.contains("free_space = true"),
+        "{err}"
+    );
+    let out = d.join("enc_free");
+    common::assert_ok(&aap(&[
+        "pretrain-encoder",
+        "--data",
+        &s(&train),
+        "--val",
+        &s(&val),
+        "--out",
+        &s(&out),
+        "--targets",
+        "free_space",
+        "--steps",
+        "2",
+        "--eval-every",
+        "2",
+        "--batch",
+        "2",
+        "--window",
+        "2",
+        "--val-batches",
+        "2",
+        "--features",
+        "16",
+    ]));
+    let card = common::json(&out.join("encoder.json"));
+    let score = &card["val_scores"][0];
+    assert_eq!(score["target"], "free_space", "{card}");
+    assert!(score["baseline_loss"].as_f64().unwrap() > 0.0, "{card}");
+    let auc = score["auc_blocked"]
+        .as_f64()
+        .expect("free space is scored by AUC");
+    assert!((0.0..=1.0).contains(&auc), "{card}");
+    assert_eq!(card["detector_cells"], 0, "{card}");
+    let md = std::fs::read_to_string(out.join("MODEL_CARD.md")).unwrap();
+    assert!(md.contains("| 2 | free_space |"), "{md}");
+}
+
 /// `semantic = true` validate, read back as classes that agree with the
 /// simulator's success rule (an episode won by `End` shows its target in
 /// the frame it ended on), and train the encoder's `semantic` target; a
@@ -471,7 +627,7 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
     );
     let md = std::fs::read_to_string(refit.join("MODEL_CARD.md")).unwrap();
     assert!(
-        md.contains("a refit") && md.contains("| 0 | Semantic"),
+        md.contains("a refit") && md.contains("| 0 | semantic"),
         "{md}"
     );
     // Refused, by name: a detector of another shape, an encoder without one.

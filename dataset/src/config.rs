@@ -105,6 +105,10 @@ pub struct DatasetConfig {
     /// ObjectNav category index of the object there, 0 for anything else;
     /// default false), the encoder's `semantic` pretraining target.
     pub semantic: bool,
+    /// Also store `free_space` (metres of free floor along five headings
+    /// across the frame, up to 3 m, from the navigation grid; default
+    /// false), the encoder's `free_space` pretraining target.
+    pub free_space: bool,
     /// The behaviour policy that acts in the episodes.
     pub behaviour: BehaviourConfig,
 }
@@ -128,6 +132,7 @@ impl Default for DatasetConfig {
             encoding: FrameEncoding::Png,
             depth: false,
             semantic: false,
+            free_space: false,
             behaviour: BehaviourConfig::default(),
         }
     }
@@ -251,6 +256,7 @@ impl DatasetConfig {
             encoding: self.encoding,
             depth: self.depth,
             semantic: self.semantic,
+            free_space: self.free_space,
         }
     }
 

@@ -357,7 +357,12 @@ fn run_episodes(
             None => None,
         };
         for (k, sim) in env.sims().enumerate() {
-            before.push(sim.map(|s| (s.spec.clone(), s.pose, s.steps())));
+            before.push(sim.map(|s| {
+                let free = cfg
+                    .free_space
+                    .then(|| render::tasks::wander::free_space(&s.assets.grid, s.pose));
+                (s.spec.clone(), s.pose, s.steps(), free)
+            }));
             if let Some(s) = sim {
                 let b = behaviour
                     .entry(s.spec.id)
@@ -374,7 +379,7 @@ fn run_episodes(
         }
         let steps = env.step(&actions)?;
         for (k, step) in steps.into_iter().enumerate() {
-            let (Some(step), Some((spec, pose, t))) = (step, before[k].take()) else {
+            let (Some(step), Some((spec, pose, t, free_space))) = (step, before[k].take()) else {
                 continue;
             };
             let seen = obs[k]
@@ -407,6 +412,7 @@ fn run_episodes(
                 rgb: Vec::new(),
                 depth: None,
                 semantic: None,
+                free_space,
             };
             let done = step.done();
             episodes.entry(spec.id).or_default().push(RawStep {

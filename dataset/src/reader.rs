@@ -11,6 +11,7 @@ mod tests;
 pub(crate) mod testutil;
 mod windows;
 
+pub(crate) use windows::free_space_values;
 pub use windows::{WindowBatch, WindowConfig, Windows};
 
 use crate::manifest::{read_manifest, sha256_file, Manifest, ShardInfo};

@@ -45,6 +45,20 @@ pub fn png_column<'a>(frames: impl Iterator<Item = &'a [u8]>) -> ArrayRef {
     ))
 }
 
+/// A `free_space` column of the current version from its rows' values.
+pub fn free_space_column(rows: &[[f32; FREE_SPACE_LEN]]) -> ArrayRef {
+    let values = arrow_array::Float32Array::from(rows.concat());
+    let DataType::FixedSizeList(item, len) = free_space_type() else {
+        unreachable!("free_space is a fixed-size list")
+    };
+    Arc::new(arrow_array::FixedSizeListArray::new(
+        item,
+        len,
+        Arc::new(values),
+        None,
+    ))
+}
+
 /// The PNG bytes of a frame column of any readable version (an image
 /// struct's `bytes`, or version 2's plain `Binary`); `None` if it is neither.
 pub fn png_values(column: &dyn Array) -> Option<&BinaryArray> {
@@ -78,6 +92,29 @@ pub struct FrameSpec {
     /// bytes are what they were before the column existed.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub semantic: bool,
+    /// Also store `free_space`: metres of free floor along each of
+    /// `FREE_SPACE_HEADINGS` from the frame's pose, up to 3 m (the
+    /// encoder's `free_space` target). Absent from older specs, as `semantic`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub free_space: bool,
+}
+
+/// The headings of the `free_space` column (degrees clockwise of the
+/// agent's), as the reactive teachers measure them.
+pub use render::tasks::wander::FREE_SPACE_HEADINGS;
+
+/// The most a `free_space` value can be: how far the teachers look.
+pub const FREE_SPACE_MAX: f32 = render::tasks::wander::LOOK;
+
+/// Values per row of the `free_space` column.
+pub const FREE_SPACE_LEN: usize = FREE_SPACE_HEADINGS.len();
+
+/// The `free_space` column's type: a fixed-size list of metres.
+fn free_space_type() -> DataType {
+    DataType::FixedSizeList(
+        Arc::new(Field::new("item", DataType::Float32, false)),
+        FREE_SPACE_LEN as i32,
+    )
 }
 
 /// Column names, in schema order.
@@ -112,6 +149,7 @@ pub mod col {
     pub const RGB: &str = "rgb";
     pub const DEPTH: &str = "depth";
     pub const SEMANTIC: &str = "semantic";
+    pub const FREE_SPACE: &str = "free_space";
 }
 
 /// The arrow schema of a shard with these frames; metadata carries the
@@ -173,6 +211,9 @@ pub fn schema_of_version(frames: &FrameSpec, version: u32) -> Arc<Schema> {
     if frames.semantic {
         fields.push(png(col::SEMANTIC));
     }
+    if frames.free_space {
+        fields.push(f(col::FREE_SPACE, free_space_type()));
+    }
     let mut metadata = HashMap::from([
         ("aap.schema_version".to_string(), version.to_string()),
         (
@@ -200,6 +241,11 @@ fn huggingface_features(fields: &[Field], frames: &FrameSpec) -> Option<String> 
     for field in fields {
         let feature = match (field.name().as_str(), field.data_type()) {
             (col::RGB | col::DEPTH | col::SEMANTIC, _) => serde_json::json!({"_type": "Image"}),
+            (col::FREE_SPACE, _) => serde_json::json!({
+                "feature": {"dtype": "float32", "_type": "Value"},
+                "length": FREE_SPACE_LEN,
+                "_type": "Sequence",
+            }),
             (_, t) => serde_json::json!({"dtype": value_dtype(t), "_type": "Value"}),
         };
         features.insert(field.name().clone(), feature);
@@ -254,19 +300,22 @@ pub struct StepRow {
     pub depth: Option<Vec<u8>>,
     /// 8-bit PNG of semantic classes.
     pub semantic: Option<Vec<u8>>,
+    /// Free floor along `FREE_SPACE_HEADINGS`, metres.
+    pub free_space: Option<[f32; FREE_SPACE_LEN]>,
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn spec(encoding: FrameEncoding, depth: bool) -> FrameSpec {
+    pub(super) fn spec(encoding: FrameEncoding, depth: bool) -> FrameSpec {
         FrameSpec {
             width: 8,
             height: 8,
             encoding,
             depth,
             semantic: false,
+            free_space: false,
         }
     }
 
@@ -312,5 +361,30 @@ mod png_tests {
         let sliced = v3.slice(1, 2);
         assert_eq!(png_values(sliced.as_ref()).unwrap().value(0), b"bc");
         assert!(png_values(&arrow_array::UInt8Array::from(vec![1u8])).is_none());
+    }
+
+    #[test]
+    fn free_space_is_a_float_sequence_for_hugging_face_and_absent_unless_asked() {
+        let plain = super::tests::spec(FrameEncoding::Png, false);
+        assert!(schema(&plain).field_with_name(col::FREE_SPACE).is_err());
+        let with = FrameSpec {
+            free_space: true,
+            ..plain
+        };
+        let s = schema(&with);
+        assert_eq!(s.fields().last().unwrap().name(), col::FREE_SPACE);
+        let meta: serde_json::Value = serde_json::from_str(&s.metadata()["huggingface"]).unwrap();
+        let f = &meta["info"]["features"][col::FREE_SPACE];
+        assert_eq!(f["_type"], "Sequence");
+        assert_eq!(f["length"], FREE_SPACE_LEN);
+        assert_eq!(f["feature"]["dtype"], "float32");
+        // An old spec without the field reads as one without the column.
+        let old: FrameSpec =
+            serde_json::from_str(r#"{"width":8,"height":8,"encoding":"png","depth":false}"#)
+                .unwrap();
+        assert_eq!(old, plain);
+        assert!(!serde_json::to_string(&plain)
+            .unwrap()
+            .contains("free_space"));
     }
 }

@@ -11,7 +11,7 @@ use crate::manifest::{read_manifest, sha256_file, ShardInfo};
 use crate::reader::{
     check_schema, decode_depth, decode_rgb_into, decode_semantic, open_builder, DatasetReader,
 };
-use crate::schema::{col, FrameSpec};
+use crate::schema::{col, FrameSpec, FREE_SPACE_LEN, FREE_SPACE_MAX};
 use anyhow::{anyhow, Context, Result};
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, UInt32Type, UInt64Type, UInt8Type};
@@ -246,6 +246,9 @@ fn check_content(
     if frames.semantic {
         names.push(col::SEMANTIC);
     }
+    if frames.free_space {
+        names.push(col::FREE_SPACE);
+    }
     let idx: Vec<usize> = names
         .iter()
         .map(|n| builder.schema().index_of(n))
@@ -345,6 +348,12 @@ fn check_batch(
     } else {
         None
     };
+    let free_space = if frames.free_space {
+        let c = 4 + frames.depth as usize + frames.semantic as usize;
+        Some(crate::reader::free_space_values(b.column(c).as_ref())?)
+    } else {
+        None
+    };
     for r in 0..b.num_rows() {
         let row = Some(rep.rows);
         let (id, s) = (ep.value(r), step.value(r));
@@ -390,6 +399,17 @@ fn check_batch(
         if let Some(c) = semantic {
             if let Err(e) = decode_semantic(frames, c.value(r)) {
                 rep.issue(row, format!("episode {id} step {s}: semantic: {e:#}"));
+            }
+        }
+        if let Some(v) = free_space {
+            let v = &v[r * FREE_SPACE_LEN..(r + 1) * FREE_SPACE_LEN];
+            if let Some(m) = v.iter().find(|m| !(0.0..=FREE_SPACE_MAX).contains(*m)) {
+                rep.issue(
+                    row,
+                    format!(
+                        "episode {id} step {s}: free_space: {m} m is outside [0, {FREE_SPACE_MAX}]"
+                    ),
+                );
             }
         }
         rep.rows += 1;

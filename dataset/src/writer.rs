@@ -199,5 +199,13 @@ fn to_batch(schema: &SchemaRef, frames: &FrameSpec, rows: &[StepRow]) -> Result<
             .context("a row has no semantic frame but the dataset stores them")?;
         cols.push(crate::schema::png_column(semantic.into_iter()));
     }
+    if frames.free_space {
+        let values = rows
+            .iter()
+            .map(|r| r.free_space)
+            .collect::<Option<Vec<_>>>()
+            .context("a row has no free_space but the dataset stores it")?;
+        cols.push(crate::schema::free_space_column(&values));
+    }
     Ok(RecordBatch::try_new(schema.clone(), cols)?)
 }

@@ -159,6 +159,7 @@ fn pyarrow_and_duckdb_read_the_shards() {
         decode_rgb: true,
         decode_depth: false,
         decode_semantic: false,
+        read_free_space: false,
     };
     let n: usize = reader
         .windows(&cfg)

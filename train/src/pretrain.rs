@@ -212,6 +212,7 @@ fn baselines(reader: &DatasetReader, cfg: &PretrainConfig, a: usize) -> Result<B
         decode_rgb: false,
         decode_depth: false,
         decode_semantic: false,
+        read_free_space: false,
     };
     let (mut sum, mut n) = ([0f64; 3], 0usize);
     let (mut asum, mut an) = (vec![[0f64; 3]; a], vec![0usize; a]);
@@ -261,6 +262,7 @@ fn evaluate(
         decode_rgb: true,
         decode_depth: false,
         decode_semantic: false,
+        read_free_space: false,
     };
     let mut acc: std::collections::BTreeMap<String, (usize, f64, f64, f64)> = Default::default();
     let (mut total, mut count) = (0f64, 0usize);
@@ -400,6 +402,7 @@ pub fn pretrain(cfg: &PretrainConfig, progress: bool) -> Result<PretrainSummary>
             decode_rgb: true,
             decode_depth: false,
             decode_semantic: false,
+            read_free_space: false,
         })
     };
     let mut pass = 0u64;

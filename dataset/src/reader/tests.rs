@@ -86,6 +86,7 @@ fn check_windows(enc: FrameEncoding) {
         decode_rgb: true,
         decode_depth: false,
         decode_semantic: false,
+        read_free_space: false,
     };
     let spec = m.frames;
     let fb = (spec.width * spec.height * 3) as usize;
@@ -159,6 +160,7 @@ fn windows_decode_depth_in_metres() {
         decode_rgb: true,
         decode_depth: true,
         decode_semantic: false,
+        read_free_space: false,
     };
     let px = (m.frames.width * m.frames.height) as usize;
     let mut seen = 0;
@@ -196,6 +198,7 @@ fn windows_are_deterministic_per_seed() {
         decode_rgb: false,
         decode_depth: false,
         decode_semantic: false,
+        read_free_space: false,
     };
     let a = all_windows(&r, &cfg(1));
     assert_eq!(a, all_windows(&r, &cfg(1)));
@@ -356,4 +359,48 @@ fn semantic_frames_decode_and_bad_ones_are_refused() {
         );
         assert!(e.contains(why), "{e}");
     }
+}
+
+#[test]
+fn free_space_is_read_per_step_and_asked_of_datasets_that_store_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = crate::config::DatasetConfig {
+        free_space: true,
+        ..testutil::config(FrameEncoding::Png, false)
+    };
+    testutil::write_dataset(dir.path(), &cfg, &LENS);
+    let r = DatasetReader::open(dir.path()).unwrap();
+    assert!(r.frames().free_space);
+    let wc = WindowConfig {
+        len: 4,
+        batch: 3,
+        decode_rgb: false,
+        read_free_space: true,
+        ..Default::default()
+    };
+    let mut seen = 0;
+    for wb in all_windows(&r, &wc) {
+        let f = wb.free_space.as_ref().unwrap();
+        assert_eq!(f.len(), wb.batch * wc.len);
+        for w in 0..wb.batch {
+            for t in 0..wc.len {
+                let step = wb.start[w] + t as u32;
+                assert_eq!(
+                    f[w * wc.len + t],
+                    testutil::free_space(wb.episode_id[w], step)
+                );
+                seen += 1;
+            }
+        }
+    }
+    assert!(seen > 0);
+    // Without the column, asking for it names the folder and the setting.
+    let (plain, _) = dataset(FrameEncoding::Png);
+    let r = DatasetReader::open(plain.path()).unwrap();
+    let e = err_text(r.windows(&wc));
+    assert!(
+        e.contains("free_space was asked for") && e.contains("free_space = true"),
+        "{e}"
+    );
+    assert!(e.contains(&plain.path().display().to_string()), "{e}");
 }

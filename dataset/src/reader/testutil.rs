@@ -63,6 +63,12 @@ fn png_depth(spec: &FrameSpec, step: u32) -> Vec<u8> {
     out
 }
 
+/// The synthetic `free_space` of a step, inside [0, 3] m: heading k holds
+/// (episode mod 4) / 2 + step / 100 + k / 10.
+pub(crate) fn free_space(episode: u64, step: u32) -> [f32; schema::FREE_SPACE_LEN] {
+    std::array::from_fn(|k| (episode % 4) as f32 / 2.0 + step as f32 / 100.0 + k as f32 / 10.0)
+}
+
 /// One synthetic episode of `len` steps; drift and the last step's `done`/`success` vary with the id.
 pub(crate) fn episode(spec: &FrameSpec, id: u64, len: u32) -> Vec<StepRow> {
     (0..len)
@@ -96,6 +102,7 @@ pub(crate) fn episode(spec: &FrameSpec, id: u64, len: u32) -> Vec<StepRow> {
                 },
                 depth: spec.depth.then(|| png_depth(spec, t)),
                 semantic: None,
+                free_space: spec.free_space.then(|| free_space(id, t)),
             }
         })
         .collect()
@@ -165,6 +172,10 @@ pub(crate) fn to_batch(spec: &FrameSpec, rows: &[StepRow]) -> RecordBatch {
         cols.push(schema::png_column(
             rows.iter().map(|r| r.depth.as_deref().unwrap()),
         ));
+    }
+    if spec.free_space {
+        let v: Vec<_> = rows.iter().map(|r| r.free_space.unwrap()).collect();
+        cols.push(schema::free_space_column(&v));
     }
     RecordBatch::try_new(schema::schema(spec), cols).unwrap()
 }

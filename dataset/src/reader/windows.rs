@@ -11,7 +11,7 @@
 //! use a new seed per epoch. Same dataset + same config = same batches.
 
 use super::{decode_depth, decode_rgb_into, decode_semantic, Batches, DatasetReader, Located};
-use crate::schema::{col, FrameEncoding, FrameSpec};
+use crate::schema::{col, FrameEncoding, FrameSpec, FREE_SPACE_LEN};
 use anyhow::{anyhow, bail, Context, Result};
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, UInt32Type, UInt64Type, UInt8Type};
@@ -39,6 +39,9 @@ pub struct WindowConfig {
     /// Decode semantic frames into `WindowBatch::semantic` (the dataset
     /// must store them).
     pub decode_semantic: bool,
+    /// Read `free_space` into `WindowBatch::free_space` (the dataset must
+    /// store it).
+    pub read_free_space: bool,
 }
 
 impl Default for WindowConfig {
@@ -51,6 +54,7 @@ impl Default for WindowConfig {
             decode_rgb: true,
             decode_depth: false,
             decode_semantic: false,
+            read_free_space: false,
         }
     }
 }
@@ -90,6 +94,9 @@ pub struct WindowBatch {
     /// Semantic classes (1 + ObjectNav category, 0 elsewhere), laid out as
     /// `depth`; `None` unless `decode_semantic`.
     pub semantic: Option<Vec<u8>>,
+    /// Per step: metres of free floor along `schema::FREE_SPACE_HEADINGS`;
+    /// `None` unless `read_free_space`.
+    pub free_space: Option<Vec<[f32; FREE_SPACE_LEN]>>,
 }
 
 /// A buffered episode, frames still encoded (decoded only when windowed).
@@ -105,6 +112,7 @@ struct Episode {
     gps: Vec<[f32; 2]>,
     reward: Vec<f32>,
     done: Vec<bool>,
+    free_space: Vec<[f32; FREE_SPACE_LEN]>,
     frames: Vec<u8>,
     /// `frames[off[t]..off[t + 1]]` is step t's encoded frame.
     off: Vec<usize>,
@@ -197,6 +205,15 @@ impl Windows {
             }
             cols.push(col::SEMANTIC);
         }
+        if cfg.read_free_space {
+            if !reader.frames().free_space {
+                bail!(
+                    "{}: free_space was asked for but the dataset stores none (generate it with free_space = true)",
+                    reader.dir().display()
+                );
+            }
+            cols.push(col::FREE_SPACE);
+        }
         Ok(Windows {
             cfg: cfg.clone(),
             frames: reader.frames(),
@@ -288,6 +305,7 @@ impl Windows {
                     gps: Vec::new(),
                     reward: Vec::new(),
                     done: Vec::new(),
+                    free_space: Vec::new(),
                     frames: Vec::new(),
                     off: vec![0],
                     depth: Vec::new(),
@@ -305,6 +323,9 @@ impl Windows {
             ep.gps.push([typed.rho.value(r), typed.phi.value(r)]);
             ep.reward.push(typed.reward.value(r));
             ep.done.push(typed.done.value(r));
+            if let Some(f) = typed.free_space(r) {
+                ep.free_space.push(f);
+            }
             if let Some(f) = typed.frame(r) {
                 ep.frames.extend_from_slice(f);
                 ep.off.push(ep.frames.len());
@@ -357,6 +378,7 @@ impl Windows {
             rgb: None,
             depth: None,
             semantic: None,
+            free_space: self.cfg.read_free_space.then(Vec::new),
         };
         // Encoded frames of each picked window, decoded below in parallel.
         let mut jobs: Vec<Job> = Vec::new();
@@ -383,7 +405,10 @@ impl Windows {
             wb.delta.extend_from_slice(&ep.delta[r.clone()]);
             wb.gps.extend_from_slice(&ep.gps[r.clone()]);
             wb.reward.extend_from_slice(&ep.reward[r.clone()]);
-            wb.done.extend_from_slice(&ep.done[r]);
+            wb.done.extend_from_slice(&ep.done[r.clone()]);
+            if let Some(f) = wb.free_space.as_mut() {
+                f.extend_from_slice(&ep.free_space[r]);
+            }
             wb.batch += 1;
             if self.cfg.decode_rgb || self.cfg.decode_depth || self.cfg.decode_semantic {
                 // Copied out: the episode may leave the pool before decoding.
@@ -530,6 +555,8 @@ struct Cols<'a> {
     raw: Option<&'a arrow_array::FixedSizeBinaryArray>,
     depth: Option<&'a arrow_array::BinaryArray>,
     semantic: Option<&'a arrow_array::BinaryArray>,
+    /// `free_space`'s flat values, `FREE_SPACE_LEN` a row.
+    free_space: Option<&'a [f32]>,
 }
 
 impl<'a> Cols<'a> {
@@ -538,6 +565,7 @@ impl<'a> Cols<'a> {
         // The rgb column follows the fixed ones, then depth, then semantic.
         let depth_col = COLS.len() + usize::from(rgb);
         let semantic_col = depth_col + usize::from(cfg.decode_depth);
+        let free_space_col = semantic_col + usize::from(cfg.decode_semantic);
         let c = |i: usize| b.column(i).as_ref();
         let f32c = |i: usize| {
             c(i).as_primitive_opt::<Float32Type>()
@@ -603,6 +631,19 @@ impl<'a> Cols<'a> {
             } else {
                 None
             },
+            free_space: if cfg.read_free_space {
+                Some(free_space_values(c(free_space_col))?)
+            } else {
+                None
+            },
+        })
+    }
+
+    fn free_space(&self, r: usize) -> Option<[f32; FREE_SPACE_LEN]> {
+        self.free_space.map(|v| {
+            v[r * FREE_SPACE_LEN..(r + 1) * FREE_SPACE_LEN]
+                .try_into()
+                .expect("FREE_SPACE_LEN values a row")
         })
     }
 
@@ -611,4 +652,18 @@ impl<'a> Cols<'a> {
             .map(|a| a.value(r))
             .or_else(|| self.raw.map(|a| a.value(r)))
     }
+}
+
+/// The flat values of a `free_space` column, `FREE_SPACE_LEN` a row, row 0 first.
+pub(crate) fn free_space_values(a: &dyn Array) -> Result<&[f32]> {
+    let list = a
+        .as_fixed_size_list_opt()
+        .filter(|l| l.value_length() as usize == FREE_SPACE_LEN)
+        .ok_or_else(|| anyhow!("free_space is not a list of {FREE_SPACE_LEN} Float32"))?;
+    let values = list
+        .values()
+        .as_primitive_opt::<Float32Type>()
+        .ok_or_else(|| anyhow!("free_space is not a list of {FREE_SPACE_LEN} Float32"))?;
+    let start = list.offset() * FREE_SPACE_LEN;
+    Ok(&values.values()[start..start + list.len() * FREE_SPACE_LEN])
 }

@@ -1,6 +1,7 @@
 //! Validate/inspect tests on synthetic datasets written by `reader::testutil`.
 
 use super::*;
+use crate::config::DatasetConfig;
 use crate::manifest::Manifest;
 use crate::reader::testutil::{self, LENS};
 use crate::schema::FrameEncoding;
@@ -197,4 +198,33 @@ fn inspect_summarises_without_decoding_frames() {
     assert!(i.rgb_bytes_per_frame > 0.0 && i.rgb_uncompressed_bytes_per_frame > 20.0);
     assert!(i.depth_bytes_per_frame.is_none());
     serde_json::to_string(&i).unwrap();
+}
+
+#[test]
+fn free_space_out_of_range_is_found() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = DatasetConfig {
+        free_space: true,
+        ..testutil::config(FrameEncoding::Png, false)
+    };
+    let mut m = testutil::write_dataset(dir.path(), &cfg, &LENS);
+    assert!(validate(dir.path()).unwrap().ok());
+    let spec = cfg.frame_spec();
+    let mut e0 = testutil::episode(&spec, 0, LENS[0]);
+    e0[2].free_space.as_mut().unwrap()[1] = f32::NAN;
+    e0[4].free_space.as_mut().unwrap()[0] = -0.5;
+    let e1 = testutil::episode(&spec, 1, LENS[1]);
+    m.shards[0] = testutil::write_shard(dir.path(), &cfg, 0, &[e0, e1]);
+    testutil::relist(dir.path(), &mut m, 0);
+    let r = validate(dir.path()).unwrap();
+    let msgs = problems(&r);
+    assert!(
+        msgs.contains("shard-00000.parquet row 2: episode 0 step 2: free_space: NaN m"),
+        "{msgs}"
+    );
+    assert!(
+        msgs.contains("row 4: episode 0 step 4: free_space: -0.5 m is outside [0, 3]"),
+        "{msgs}"
+    );
+    assert_eq!(r.shards[0].errors.len(), 2, "{msgs}");
 }

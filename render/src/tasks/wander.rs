@@ -39,6 +39,18 @@ pub fn free_along(grid: &NavGrid, pose: Pose, rel: f32) -> f32 {
     LOOK
 }
 
+/// The headings, in degrees clockwise of the agent's, at which
+/// `free_space` measures free floor: across the cameras' 79° field of view,
+/// at the scale of the 30° turns.
+pub const FREE_SPACE_HEADINGS: [f32; 5] = [-30.0, -15.0, 0.0, 15.0, 30.0];
+
+/// `free_along` at each of `FREE_SPACE_HEADINGS`: what the reactive
+/// teachers read before they walk or turn, stored in shards
+/// (`free_space = true`) as a label an encoder can be trained to see.
+pub fn free_space(grid: &NavGrid, pose: Pose) -> [f32; FREE_SPACE_HEADINGS.len()] {
+    FREE_SPACE_HEADINGS.map(|rel| free_along(grid, pose, rel))
+}
+
 /// The search's turn among `turns` — (action, degrees clockwise it turns
 /// the agent, in (−180, 180]), the live rotations under the episode's
 /// drift — or None to walk ahead; `coin` in [0, 1) is the step's draw.

@@ -62,6 +62,7 @@ impl<'a> EpisodeStream<'a> {
             decode_rgb: true,
             decode_depth: false,
             decode_semantic: false,
+            read_free_space: false,
         })
     }
 

@@ -15,7 +15,13 @@
 //!   logits (`super::semantic`); validation also scores how well the head
 //!   tells each category is in the frame at all (ROC AUC). With
 //!   `semantic_near`, one more cell per category: a pixel of it within that
-//!   depth (for ObjectNav's `End`: visible and within reach).
+//!   depth (for ObjectNav's `End`: visible and within reach);
+//! - `free_space`: metres of free floor, up to 3 m, along five headings
+//!   across the frame (−30°, −15°, 0°, 15°, 30°; the shards' `free_space`
+//!   column, from the navigation grid), ÷ 3 m, from r_t alone: what the
+//!   reactive teachers read before they walk or turn. Validation also
+//!   scores "blocked ahead" (under 0.75 m free at 0°, where they stop
+//!   walking) by ROC AUC on the 0° output.
 //!
 //! Each target's loss is its error (MSE; BCE for `semantic`) divided by
 //! the error of predicting its training mean, so 1 means "learned nothing"
@@ -34,7 +40,7 @@
 
 pub use super::grids::{depth_grid, semantic_grid, CATEGORIES, SEMANTIC_GRID};
 use super::semantic::{
-    bce_of_prior, bce_with_logits, large_in_frame, mean_entropy, PresenceScores,
+    auc, bce_of_prior, bce_with_logits, large_in_frame, mean_entropy, PresenceScores,
 };
 use super::{EncoderCard, FORMAT_VERSION};
 use crate::checkpoint;
@@ -47,7 +53,9 @@ use crate::run_dir::{RunDir, Stage};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Module, Tensor, D};
 use dataset::reader::{DatasetReader, WindowBatch, WindowConfig};
+use dataset::schema::{FREE_SPACE_LEN, FREE_SPACE_MAX};
 use render::sim::END;
+use render::tasks::wander::CLEAR_AHEAD;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -58,6 +66,20 @@ pub enum Target {
     Depth,
     Egomotion,
     Semantic,
+    #[serde(rename = "free_space")]
+    FreeSpace,
+}
+
+impl Target {
+    /// The name `--targets` and the JSON use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Target::Depth => "depth",
+            Target::Egomotion => "egomotion",
+            Target::Semantic => "semantic",
+            Target::FreeSpace => "free_space",
+        }
+    }
 }
 
 impl std::str::FromStr for Target {
@@ -67,8 +89,9 @@ impl std::str::FromStr for Target {
             "depth" => Ok(Target::Depth),
             "egomotion" => Ok(Target::Egomotion),
             "semantic" => Ok(Target::Semantic),
+            "free_space" => Ok(Target::FreeSpace),
             o => Err(format!(
-                "unknown target {o:?}; known: depth, egomotion, semantic"
+                "unknown target {o:?}; known: depth, egomotion, semantic, free_space"
             )),
         }
     }
@@ -279,6 +302,10 @@ pub struct Score {
     /// for "the category lies within the near depth", mean over categories.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub auc_near: Option<f64>,
+    /// Free space only: the ROC AUC of "blocked ahead" (under
+    /// `CLEAR_AHEAD` free at 0°), scored by the 0° output.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub auc_blocked: Option<f64>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -342,6 +369,7 @@ struct PretextNet {
     depth: Option<Linear>,
     egomotion: Option<(Linear, Linear)>,
     semantic: Option<Linear>,
+    free_space: Option<Linear>,
 }
 
 impl PretextNet {
@@ -363,6 +391,11 @@ impl PretextNet {
             semantic: if cfg.has(Target::Semantic) {
                 let cells = cfg.semantic_cells();
                 Some(linear(f, CATEGORIES * cells, vb.pp("semantic_head"))?)
+            } else {
+                None
+            },
+            free_space: if cfg.has(Target::FreeSpace) {
+                Some(linear(f, FREE_SPACE_LEN, vb.pp("free_space_head"))?)
             } else {
                 None
             },
@@ -391,6 +424,8 @@ struct Batch {
     semantic: Option<Tensor>,
     /// `[B·L·12]`: the category covers `LARGE_PIXELS` or more (with `semantic`).
     large: Vec<bool>,
+    /// `[B·L, 5]` free floor per heading ÷ `FREE_SPACE_MAX`.
+    free_space: Option<Tensor>,
     /// `[B·(L−1), 3]` scaled Δs of each pair, and its mask (0 at `End`).
     egomotion: Tensor,
     egomotion_mask: Tensor,
@@ -425,6 +460,15 @@ fn to_batch(w: &WindowBatch, cfg: &EncoderPretrainConfig, dev: &Device) -> Resul
         (Some(c), true) => large_in_frame(c, wd, h),
         _ => vec![],
     };
+    let free_space = match (&w.free_space, cfg.has(Target::FreeSpace)) {
+        (Some(f), true) => Some(Tensor::from_vec(
+            f.iter().flatten().map(|m| m / FREE_SPACE_MAX).collect(),
+            (b * l, FREE_SPACE_LEN),
+            dev,
+        )?),
+        (None, true) => bail!("windows were read without free_space"),
+        _ => None,
+    };
     let (mut ego, mut mask) = (Vec::new(), Vec::new());
     for win in 0..b {
         for t in 0..l - 1 {
@@ -446,6 +490,7 @@ fn to_batch(w: &WindowBatch, cfg: &EncoderPretrainConfig, dev: &Device) -> Resul
         depth,
         semantic,
         large,
+        free_space,
         egomotion: Tensor::from_vec(ego, (pairs, 3), dev)?,
         egomotion_mask: Tensor::from_vec(mask, pairs, dev)?,
     })
@@ -466,6 +511,11 @@ struct Baselines {
     egomotion_mse: f64,
     #[serde(default = "one")]
     semantic_mse: f64,
+    /// Per heading, `[5]`, and the MSE of predicting it.
+    #[serde(default)]
+    free_space: Option<Vec<f32>>,
+    #[serde(default = "one")]
+    free_space_mse: f64,
 }
 
 fn one() -> f64 {
@@ -479,8 +529,19 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
     let (mut esum, mut esq, mut en) = ([0f64; 3], [0f64; 3], 0f64);
     let s2 = CATEGORIES * cfg.semantic_cells();
     let (mut ssum, mut sn) = (vec![0f64; s2], 0f64);
+    let (mut fsum, mut fsq, mut fn_) = ([0f64; FREE_SPACE_LEN], [0f64; FREE_SPACE_LEN], 0f64);
     for w in train.windows(&wcfg)?.take(64) {
         let w = w?;
+        if let (Some(f), true) = (&w.free_space, cfg.has(Target::FreeSpace)) {
+            for row in f {
+                for (k, m) in row.iter().enumerate() {
+                    let v = (m / FREE_SPACE_MAX) as f64;
+                    fsum[k] += v;
+                    fsq[k] += v * v;
+                }
+                fn_ += 1.0;
+            }
+        }
         if let (Some(d), true) = (&w.depth, cfg.has(Target::Depth)) {
             let grid = depth_grid(d, w.width as usize, w.height as usize, cfg.depth_grid);
             for frame in grid.chunks_exact(g2) {
@@ -524,6 +585,7 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
     if cfg.has(Target::Depth) && dn == 0.0
         || cfg.has(Target::Egomotion) && en == 0.0
         || cfg.has(Target::Semantic) && sn == 0.0
+        || cfg.has(Target::FreeSpace) && fn_ == 0.0
     {
         bail!(
             "{}: no training windows of {} steps",
@@ -551,6 +613,14 @@ fn baselines(train: &DatasetReader, cfg: &EncoderPretrainConfig) -> Result<Basel
         depth_mse: if dn > 0.0 { var(&dsum, &dsq, dn) } else { 1.0 },
         egomotion_mse: if en > 0.0 { var(&esum, &esq, en) } else { 1.0 },
         semantic_mse: if sn > 0.0 { entropy.max(1e-9) } else { 1.0 },
+        free_space: cfg
+            .has(Target::FreeSpace)
+            .then(|| fsum.iter().map(|s| (s / fn_) as f32).collect()),
+        free_space_mse: if fn_ > 0.0 {
+            var(&fsum, &fsq, fn_)
+        } else {
+            1.0
+        },
     })
 }
 
@@ -563,6 +633,7 @@ fn window_config(cfg: &EncoderPretrainConfig, seed: u64, rgb: bool) -> WindowCon
         decode_rgb: rgb,
         decode_depth: cfg.has(Target::Depth) || cfg.semantic_near.is_some(),
         decode_semantic: cfg.has(Target::Semantic),
+        read_free_space: cfg.has(Target::FreeSpace),
     }
 }
 
@@ -571,15 +642,21 @@ fn losses(net: &PretextNet, batch: &Batch) -> Result<Vec<(Target, Tensor)>> {
     Ok(outputs(net, batch)?.0)
 }
 
-/// Per-target errors, and the semantic head's logits `[B·L, 12·G²]` when it has one.
-type Outputs = (Vec<(Target, Tensor)>, Option<Tensor>);
+/// Per-target errors, the semantic head's logits `[B·L, 12·G²]` and the
+/// free-space head's outputs `[B·L, 5]`, where the net has them.
+type Outputs = (Vec<(Target, Tensor)>, Option<Tensor>, Option<Tensor>);
 
 /// `losses` and the semantic logits.
 fn outputs(net: &PretextNet, batch: &Batch) -> Result<Outputs> {
     let r = net.cnn.cnn(&batch.frames)?;
     let r = if net.frozen { r.detach() } else { r };
     let mut out = Vec::new();
-    let mut logits = None;
+    let (mut logits, mut free) = (None, None);
+    if let (Some(head), Some(target)) = (&net.free_space, &batch.free_space) {
+        let pred = head.forward(&r)?;
+        out.push((Target::FreeSpace, (&pred - target)?.sqr()?.mean_all()?));
+        free = Some(pred);
+    }
     if let (Some(head), Some(target)) = (&net.depth, &batch.depth) {
         let pred = head.forward(&r)?;
         out.push((Target::Depth, (pred - target)?.sqr()?.mean_all()?));
@@ -601,7 +678,7 @@ fn outputs(net: &PretextNet, batch: &Batch) -> Result<Outputs> {
         let n = m.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
         out.push((Target::Egomotion, ((se * m)?.sum_all()? / n)?));
     }
-    Ok((out, logits))
+    Ok((out, logits, free))
 }
 
 fn baseline_of(base: &Baselines, t: Target) -> f64 {
@@ -609,6 +686,7 @@ fn baseline_of(base: &Baselines, t: Target) -> f64 {
         Target::Depth => base.depth_mse,
         Target::Egomotion => base.egomotion_mse,
         Target::Semantic => base.semantic_mse,
+        Target::FreeSpace => base.free_space_mse,
     }
 }
 
@@ -621,12 +699,23 @@ fn evaluate(
 ) -> Result<Vec<Score>> {
     let mut acc: std::collections::BTreeMap<Target, (f64, f64, usize)> = Default::default();
     let mut presence = PresenceScores::default();
+    // (−predicted free metres ahead, blocked ahead) per frame.
+    let mut blocked: Vec<(f32, bool)> = Vec::new();
     for w in val
         .windows(&window_config(cfg, 12345, true))?
         .take(cfg.val_batches)
     {
         let batch = to_batch(&w?, cfg, dev)?;
-        let (ls, logits) = outputs(net, &batch)?;
+        let (ls, logits, free) = outputs(net, &batch)?;
+        if let (Some(p), Some(y)) = (free, &batch.free_space) {
+            let ahead = FREE_SPACE_LEN / 2;
+            let (p, y) = (p.to_vec2::<f32>()?, y.to_vec2::<f32>()?);
+            blocked.extend(
+                p.iter()
+                    .zip(&y)
+                    .map(|(p, y)| (-p[ahead], y[ahead] * FREE_SPACE_MAX < CLEAR_AHEAD)),
+            );
+        }
         for (t, l) in ls {
             let e = acc.entry(t).or_default();
             e.0 += l.to_scalar::<f32>()? as f64;
@@ -668,6 +757,9 @@ fn evaluate(
                 auc_near: (target == Target::Semantic)
                     .then(|| presence.mean_auc_near())
                     .flatten(),
+                auc_blocked: (target == Target::FreeSpace)
+                    .then(|| auc(&blocked))
+                    .flatten(),
             }
         })
         .collect())
@@ -688,6 +780,7 @@ fn baseline_on(batch: &Batch, base: &Baselines, t: Target) -> Result<f64> {
     };
     Ok(match t {
         Target::Depth => per_cell(batch.depth.as_ref(), base.depth.as_ref())?,
+        Target::FreeSpace => per_cell(batch.free_space.as_ref(), base.free_space.as_ref())?,
         Target::Semantic => {
             let y = batch.semantic.as_ref().context("semantic target batch")?;
             let prior = base.semantic.as_ref().context("semantic baseline")?;
@@ -1061,11 +1154,7 @@ fn model_card(
         card.data.display(),
         card.val.display()
     );
-    let names: Vec<String> = card
-        .targets
-        .iter()
-        .map(|t| format!("{t:?}").to_lowercase())
-        .collect();
+    let names: Vec<String> = card.targets.iter().map(|t| t.name().to_string()).collect();
     s += &format!(
         "- targets: {} (see `train/src/encoder/pretrain.rs`)\n",
         names.join(", ")
@@ -1083,7 +1172,7 @@ fn model_card(
             src.data.display(),
             src.targets
                 .iter()
-                .map(|t| format!("{t:?}").to_lowercase())
+                .map(|t| t.name())
                 .collect::<Vec<_>>()
                 .join(", ")
         );
@@ -1094,7 +1183,7 @@ fn model_card(
             r.wall_seconds
         );
     }
-    s += "\n## Validation (held-out houses)\n\nThe error is the MSE (BCE in nats for semantic); AUC: semantic's mean ROC AUC of \"the category is in the frame\" (large: over 16 pixels of it, against none; near: the near cell, for a pixel of it within the near depth).\n\n| step | target | error | predict the training mean | explained | AUC | AUC, large | AUC, near |\n|---|---|---|---|---|---|---|---|\n";
+    s += "\n## Validation (held-out houses)\n\nThe error is the MSE (BCE in nats for semantic); AUC: semantic's mean ROC AUC of \"the category is in the frame\" (large: over 16 pixels of it, against none; near: the near cell, for a pixel of it within the near depth); AUC, blocked: free space's ROC AUC of \"under 0.75 m free ahead\".\n\n| step | target | error | predict the training mean | explained | AUC | AUC, large | AUC, near | AUC, blocked |\n|---|---|---|---|---|---|---|---|---|\n";
     let start = start_val.map(|v| (0, v));
     for (step, val) in start
         .into_iter()
@@ -1102,15 +1191,16 @@ fn model_card(
     {
         for v in val {
             s += &format!(
-                "| {} | {:?} | {:.4} | {:.4} | {:.1}% | {} | {} | {} |\n",
+                "| {} | {} | {:.4} | {:.4} | {:.1}% | {} | {} | {} | {} |\n",
                 step,
-                v.target,
+                v.target.name(),
                 v.loss,
                 v.baseline_loss,
                 100.0 * v.explained,
                 v.auc.map_or("".to_string(), |a| format!("{a:.3}")),
                 v.auc_large.map_or("".to_string(), |a| format!("{a:.3}")),
-                v.auc_near.map_or("".to_string(), |a| format!("{a:.3}"))
+                v.auc_near.map_or("".to_string(), |a| format!("{a:.3}")),
+                v.auc_blocked.map_or("".to_string(), |a| format!("{a:.3}"))
             );
         }
     }

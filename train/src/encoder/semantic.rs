@@ -146,7 +146,7 @@ impl PresenceScores {
 }
 
 /// ROC AUC by the rank-sum (Mann–Whitney U), ties counted half.
-fn auc(frames: &[(f32, bool)]) -> Option<f64> {
+pub(super) fn auc(frames: &[(f32, bool)]) -> Option<f64> {
     let mut v: Vec<(f32, bool)> = frames.to_vec();
     v.sort_by(|a, b| a.0.total_cmp(&b.0));
     let pos = v.iter().filter(|f| f.1).count();
