@@ -6,6 +6,7 @@
 //! pretrains its own on targets the renderer gives for free.
 
 mod grids;
+mod model_card;
 pub mod pretrain;
 mod semantic;
 
