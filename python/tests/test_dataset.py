@@ -64,12 +64,15 @@ def test_hugging_face_datasets_decodes_frames_as_images(tmp_path, run_aap, monke
     d = tmp_path / "shards"
     run_aap("dataset", "generate", "--config", os.path.join(ROOT, "assets", "configs", "dataset.toml"),
             "--set", "episodes=2", "--set", "episodes_per_shard=1", "--set", "max_steps=10",
-            "--set", "depth=true", "--out", d)
+            "--set", "depth=true", "--set", "free_space=true", "--out", d)
     files = sorted(str(p) for p in d.glob("shard-*.parquet"))
     hf = datasets.load_dataset("parquet", data_files=files, split="train", cache_dir=str(tmp_path / "cache"))
     assert isinstance(hf.features["rgb"], datasets.Image)
     assert isinstance(hf.features["depth"], datasets.Image)
     assert hf.features["action"].dtype == "uint8"
+    # free_space: five float32 a row, as pyarrow reads them.
+    free = hf.features["free_space"]
+    assert free.length == 5 and free.feature.dtype == "float32"
     ours = aap.Dataset(d)
     t = ours.table()
     assert hf.column_names == t.column_names and len(hf) == t.num_rows
@@ -80,5 +83,7 @@ def test_hugging_face_datasets_decodes_frames_as_images(tmp_path, run_aap, monke
     assert row["rgb"].size == (w, h)
     want = ours.decode_rgb(first.column("rgb").to_pylist()[:1])[0]
     np.testing.assert_array_equal(np.asarray(row["rgb"].convert("RGB")), want)
+    np.testing.assert_allclose(row["free_space"], first.column("free_space")[0].as_py())
+    assert all(0.0 <= m <= 3.0 for m in row["free_space"])
     depth = np.asarray(row["depth"])
     assert depth.shape == (h, w) and depth.max() > 0
