@@ -562,7 +562,7 @@ struct Cols<'a> {
 impl<'a> Cols<'a> {
     fn new(b: &'a RecordBatch, cfg: &WindowConfig, enc: FrameEncoding) -> Result<Cols<'a>> {
         let rgb = cfg.decode_rgb;
-        // The rgb column follows the fixed ones, then depth, then semantic.
+        // The rgb column follows the fixed ones, then depth, semantic and free_space.
         let depth_col = COLS.len() + usize::from(rgb);
         let semantic_col = depth_col + usize::from(cfg.decode_depth);
         let free_space_col = semantic_col + usize::from(cfg.decode_semantic);
@@ -664,6 +664,9 @@ pub(crate) fn free_space_values(a: &dyn Array) -> Result<&[f32]> {
         .values()
         .as_primitive_opt::<Float32Type>()
         .ok_or_else(|| anyhow!("free_space is not a list of {FREE_SPACE_LEN} Float32"))?;
-    let start = list.offset() * FREE_SPACE_LEN;
-    Ok(&values.values()[start..start + list.len() * FREE_SPACE_LEN])
+    // A sliced list slices its values too (its own offset is always 0).
+    values
+        .values()
+        .get(..list.len() * FREE_SPACE_LEN)
+        .ok_or_else(|| anyhow!("free_space holds fewer values than its rows need"))
 }

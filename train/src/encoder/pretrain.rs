@@ -53,7 +53,7 @@ use crate::run_dir::{RunDir, Stage};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Module, Tensor, D};
 use dataset::reader::{DatasetReader, WindowBatch, WindowConfig};
-use dataset::schema::{FREE_SPACE_LEN, FREE_SPACE_MAX};
+use dataset::schema::{FREE_SPACE_HEADINGS, FREE_SPACE_LEN, FREE_SPACE_MAX};
 use render::sim::END;
 use render::tasks::wander::CLEAR_AHEAD;
 use serde::{Deserialize, Serialize};
@@ -646,7 +646,7 @@ fn losses(net: &PretextNet, batch: &Batch) -> Result<Vec<(Target, Tensor)>> {
 /// free-space head's outputs `[B·L, 5]`, where the net has them.
 type Outputs = (Vec<(Target, Tensor)>, Option<Tensor>, Option<Tensor>);
 
-/// `losses` and the semantic logits.
+/// `losses` and the heads' outputs `evaluate` scores beyond the loss.
 fn outputs(net: &PretextNet, batch: &Batch) -> Result<Outputs> {
     let r = net.cnn.cnn(&batch.frames)?;
     let r = if net.frozen { r.detach() } else { r };
@@ -708,7 +708,10 @@ fn evaluate(
         let batch = to_batch(&w?, cfg, dev)?;
         let (ls, logits, free) = outputs(net, &batch)?;
         if let (Some(p), Some(y)) = (free, &batch.free_space) {
-            let ahead = FREE_SPACE_LEN / 2;
+            let ahead = FREE_SPACE_HEADINGS
+                .iter()
+                .position(|&h| h == 0.0)
+                .expect("free_space has the heading ahead");
             let (p, y) = (p.to_vec2::<f32>()?, y.to_vec2::<f32>()?);
             blocked.extend(
                 p.iter()
