@@ -235,16 +235,13 @@ pub fn run_encoder(a: PretrainEncoderArgs) -> Result<()> {
             "AUC blocked"
         );
         for v in val {
+            let [auc, large, near, blocked] = v.auc_cells();
             println!(
-                "{:<10} {:>9.4} {:>9.4} {:>9.1}% {:>6} {:>10} {:>9} {:>12}",
+                "{:<10} {:>9.4} {:>9.4} {:>9.1}% {auc:>6} {large:>10} {near:>9} {blocked:>12}",
                 v.target.name(),
                 v.loss,
                 v.baseline_loss,
                 100.0 * v.explained,
-                v.auc.map_or("".to_string(), |a| format!("{a:.3}")),
-                v.auc_large.map_or("".to_string(), |a| format!("{a:.3}")),
-                v.auc_near.map_or("".to_string(), |a| format!("{a:.3}")),
-                v.auc_blocked.map_or("".to_string(), |a| format!("{a:.3}"))
             );
         }
     };

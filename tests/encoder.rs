@@ -297,11 +297,12 @@ fn free_space_matches_the_grid_and_pretrains_the_free_space_target() {
                 wander::free_space(&house.grid, pose).to_vec(),
                 "row {rows}"
             );
-            blocked += (got[2] < wander::CLEAR_AHEAD) as usize;
+            let ahead = got[wander::FREE_SPACE_AHEAD];
+            blocked += (ahead < wander::CLEAR_AHEAD) as usize;
             if collision.value(r) && (action.value(r) as usize) < render::sim::MOVE_DISTANCES.len()
             {
                 assert!(
-                    got[2] < wander::CLEAR_AHEAD,
+                    ahead < wander::CLEAR_AHEAD,
                     "a move ahead bumped at {got:?}"
                 );
             }
@@ -313,7 +314,7 @@ fn free_space_matches_the_grid_and_pretrains_the_free_space_target() {
         "{blocked} of {rows} blocked"
     );
 
-    let pretrain_free = |data: &Path, out: &Path| {
+    let pretrain_free = |data: &Path, out: &Path, targets: &str| {
         aap(&[
             "pretrain-encoder",
             "--data",
@@ -323,7 +324,7 @@ fn free_space_matches_the_grid_and_pretrains_the_free_space_target() {
             "--out",
             &s(out),
             "--targets",
-            "free_space,depth",
+            targets,
             "--steps",
             "2",
             "--eval-every",
@@ -338,44 +339,21 @@ fn free_space_matches_the_grid_and_pretrains_the_free_space_target() {
             "16",
         ])
     };
-    let out = d.join("enc");
-    let run = pretrain_free(&train, &out);
+    let run = pretrain_free(&train, &d.join("enc"), "free_space,depth");
     assert!(!run.status.success(), "depth was asked for but not stored");
     let plain = common::dataset(
         d,
         "plain",
         &objectnav(3, false).replace("free_space = false\n", "depth = true\n"),
     );
-    let refused = pretrain_free(&plain, &d.join("enc_plain"));
+    let refused = pretrain_free(&plain, &d.join("enc_plain"), "free_space,depth");
     let err = String::from_utf8_lossy(&refused.stderr);
     assert!(
         !refused.status.success() && err.contains("plain") && err.contains("free_space = true"),
         "{err}"
     );
     let out = d.join("enc_free");
-    common::assert_ok(&aap(&[
-        "pretrain-encoder",
-        "--data",
-        &s(&train),
-        "--val",
-        &s(&val),
-        "--out",
-        &s(&out),
-        "--targets",
-        "free_space",
-        "--steps",
-        "2",
-        "--eval-every",
-        "2",
-        "--batch",
-        "2",
-        "--window",
-        "2",
-        "--val-batches",
-        "2",
-        "--features",
-        "16",
-    ]));
+    common::assert_ok(&pretrain_free(&train, &out, "free_space"));
     let card = common::json(&out.join("encoder.json"));
     let score = &card["val_scores"][0];
     assert_eq!(score["target"], "free_space", "{card}");

@@ -101,7 +101,7 @@ pub struct FrameSpec {
 
 /// The headings of the `free_space` column (degrees clockwise of the
 /// agent's), as the reactive teachers measure them.
-pub use render::tasks::wander::FREE_SPACE_HEADINGS;
+pub use render::tasks::wander::{FREE_SPACE_AHEAD, FREE_SPACE_HEADINGS};
 
 /// The most a `free_space` value can be: how far the teachers look.
 pub const FREE_SPACE_MAX: f32 = render::tasks::wander::LOOK;

@@ -44,6 +44,10 @@ pub fn free_along(grid: &NavGrid, pose: Pose, rel: f32) -> f32 {
 /// at the scale of the 30° turns.
 pub const FREE_SPACE_HEADINGS: [f32; 5] = [-30.0, -15.0, 0.0, 15.0, 30.0];
 
+/// The index of 0° (straight ahead) in `FREE_SPACE_HEADINGS`.
+pub const FREE_SPACE_AHEAD: usize = 2;
+const _: () = assert!(FREE_SPACE_HEADINGS[FREE_SPACE_AHEAD] == 0.0);
+
 /// `free_along` at each of `FREE_SPACE_HEADINGS`: what the reactive
 /// teachers read before they walk or turn, stored in shards
 /// (`free_space = true`) as a label an encoder can be trained to see.

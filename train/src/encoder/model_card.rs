@@ -68,17 +68,14 @@ pub(super) fn model_card(
         .chain(records.iter().map(|r| (r.step, &r.val[..])))
     {
         for v in val {
+            let [auc, large, near, blocked] = v.auc_cells();
             s += &format!(
-                "| {} | {} | {:.4} | {:.4} | {:.1}% | {} | {} | {} | {} |\n",
+                "| {} | {} | {:.4} | {:.4} | {:.1}% | {auc} | {large} | {near} | {blocked} |\n",
                 step,
                 v.target.name(),
                 v.loss,
                 v.baseline_loss,
                 100.0 * v.explained,
-                v.auc.map_or("".to_string(), |a| format!("{a:.3}")),
-                v.auc_large.map_or("".to_string(), |a| format!("{a:.3}")),
-                v.auc_near.map_or("".to_string(), |a| format!("{a:.3}")),
-                v.auc_blocked.map_or("".to_string(), |a| format!("{a:.3}"))
             );
         }
     }

@@ -53,7 +53,7 @@ use crate::run_dir::{RunDir, Stage};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Module, Tensor, D};
 use dataset::reader::{DatasetReader, WindowBatch, WindowConfig};
-use dataset::schema::{FREE_SPACE_HEADINGS, FREE_SPACE_LEN, FREE_SPACE_MAX};
+use dataset::schema::{FREE_SPACE_AHEAD, FREE_SPACE_LEN, FREE_SPACE_MAX};
 use render::sim::END;
 use render::tasks::wander::CLEAR_AHEAD;
 use serde::{Deserialize, Serialize};
@@ -306,6 +306,15 @@ pub struct Score {
     /// `CLEAR_AHEAD` free at 0°), scored by the 0° output.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub auc_blocked: Option<f64>,
+}
+
+impl Score {
+    /// `auc`, `auc_large`, `auc_near` and `auc_blocked` to three decimals,
+    /// empty where the target has none: the AUC columns of the tables.
+    pub fn auc_cells(&self) -> [String; 4] {
+        [self.auc, self.auc_large, self.auc_near, self.auc_blocked]
+            .map(|a| a.map_or(String::new(), |a| format!("{a:.3}")))
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -708,10 +717,7 @@ fn evaluate(
         let batch = to_batch(&w?, cfg, dev)?;
         let (ls, logits, free) = outputs(net, &batch)?;
         if let (Some(p), Some(y)) = (free, &batch.free_space) {
-            let ahead = FREE_SPACE_HEADINGS
-                .iter()
-                .position(|&h| h == 0.0)
-                .expect("free_space has the heading ahead");
+            let ahead = FREE_SPACE_AHEAD;
             let (p, y) = (p.to_vec2::<f32>()?, y.to_vec2::<f32>()?);
             blocked.extend(
                 p.iter()
