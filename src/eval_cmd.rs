@@ -57,6 +57,11 @@ pub struct EvalArgs {
     /// (the paper samples; this shows what the policy ranks first).
     #[arg(long, conflicts_with = "agent")]
     pub greedy: bool,
+    /// Checkpoints sample from softmax(logits / T): below 1 they keep to
+    /// what they rank first more often, without `--greedy`'s fixed loops.
+    /// Recorded as `temperature` in results.json.
+    #[arg(value_parser = crate::finite_f32, long, default_value_t = 1.0, allow_hyphen_values = true, conflicts_with_all = ["agent", "greedy"])]
+    pub temperature: f32,
     /// A diagnostic for ObjectNav checkpoints on a frozen encoder with a
     /// near cell: the detector's logits replaced by the ground truth of each
     /// frame (the renderer's semantic and depth frames), its near cell at
@@ -194,6 +199,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             ParticleTaskArg::ObjectPush => ParticleTask::ObjectPush,
         },
         greedy: args.greedy,
+        temperature: args.temperature,
         oracle_detector: args.oracle_detector,
         oracle_stop: args.oracle_stop,
         progress: true,

@@ -498,6 +498,54 @@ fn greedy_eval_ignores_the_sampling_seed() {
     assert!(s0["std_note"].as_str().unwrap().contains("sampled"));
 }
 
+/// `--temperature` divides the logits before sampling: near 0 it acts as
+/// `--greedy` does, at 1 it is the default, elsewhere it changes the
+/// actions; it is recorded, and 0 or a negative value is refused.
+#[test]
+fn temperature_scales_the_sampled_logits() {
+    let dir = tempfile::tempdir().unwrap();
+    let sp = s(&splits(dir.path()));
+    let ckpt = checkpoint(
+        &dir.path().join("aap"),
+        "aap",
+        &ModelConfig::tiny(64, 64),
+        1,
+    );
+    let args = |name: &str, extra: &[&str]| -> Vec<String> {
+        let mut a: Vec<String> = ["eval", "--checkpoint", &ckpt, "--splits", &sp]
+            .iter()
+            .map(|x| x.to_string())
+            .collect();
+        a.extend(["--split", "test_dr_+90", "--episodes", "3", "--seed", "0"].map(String::from));
+        a.extend(["--out".to_string(), s(&dir.path().join(name))]);
+        a.extend(extra.iter().map(|x| x.to_string()));
+        a
+    };
+    let run = |name: &str, extra: &[&str]| -> serde_json::Value {
+        let a = args(name, extra);
+        ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+        serde_json::from_slice(&std::fs::read(dir.path().join(name).join("results.json")).unwrap())
+            .unwrap()
+    };
+    let greedy = run("greedy", &["--greedy"]);
+    let cold = run("cold", &["--temperature", "1e-6"]);
+    assert_eq!(greedy["splits"], cold["splits"], "T → 0 is not the argmax");
+    assert_eq!(cold["temperature"].as_f64().map(|t| t as f32), Some(1e-6));
+    assert!(cold["std_note"].as_str().unwrap().contains("logits / "));
+    let unit = run("unit", &["--temperature", "1"]);
+    let default = run("default", &[]);
+    assert_eq!(unit, default, "T = 1 is not the default");
+    assert!(default.get("temperature").is_none());
+    let hot = run("hot", &["--temperature", "5"]);
+    assert_ne!(hot["splits"], default["splits"], "T = 5 sampled as T = 1");
+    for bad in ["0", "-1"] {
+        let a = args("bad", &["--temperature", bad]);
+        let e = fails(&a.iter().map(String::as_str).collect::<Vec<_>>());
+        assert!(e.contains("--temperature"), "{e}");
+    }
+    assert!(!dir.path().join("bad").join("results.json").exists());
+}
+
 #[test]
 fn export_ships_only_the_policy_with_a_card_read_from_its_own_results() {
     let dir = tempfile::tempdir().unwrap();

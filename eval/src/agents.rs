@@ -117,8 +117,8 @@ pub fn argmax(logits: &[f32]) -> Result<usize> {
         .fold(0, |best, (i, &l)| if l > logits[best] { i } else { best }))
 }
 
-/// A trained (or untrained) model acting by sampling from its logits (or,
-/// `greedy`, taking the most likely action).
+/// A trained (or untrained) model acting by sampling from its logits
+/// (divided by a `temperature`), or, `greedy`, taking the most likely action.
 pub struct PolicyAgent {
     name: String,
     policy: Box<dyn Policy>,
@@ -126,6 +126,7 @@ pub struct PolicyAgent {
     state: RecState,
     device: Device,
     greedy: bool,
+    temperature: f32,
     oracle_detector: Option<OracleDetector>,
     oracle_stop: bool,
 }
@@ -160,6 +161,7 @@ impl PolicyAgent {
             state,
             device: train::device::current(),
             greedy: false,
+            temperature: 1.0,
             oracle_detector: None,
             oracle_stop: false,
         })
@@ -259,6 +261,17 @@ impl PolicyAgent {
         self
     }
 
+    /// Sample from `softmax(logits / t)`: below 1 the policy keeps to
+    /// what it ranks first more often (0 would be `greedy`), above 1 it
+    /// spreads out. Refused unless finite and > 0.
+    pub fn temperature(mut self, t: f32) -> Result<PolicyAgent> {
+        if !(t.is_finite() && t > 0.0) {
+            bail!("--temperature must be finite and > 0, got {t}");
+        }
+        self.temperature = t;
+        Ok(self)
+    }
+
     pub fn config(&self) -> &ModelConfig {
         &self.config
     }
@@ -305,6 +318,10 @@ impl Agent for PolicyAgent {
         // ended (2.9 GB for 8 visual AAP episodes, and twice the time).
         self.state = next.detach();
         let mut logits = out.logits.to_vec2::<f32>()?;
+        if self.temperature != 1.0 {
+            let t = self.temperature;
+            logits.iter_mut().flatten().for_each(|l| *l /= t);
+        }
         let stop = match (self.oracle_stop, self.config.end_action, view) {
             (true, Some(end), View::Nav { sims, .. }) => {
                 for l in &mut logits {

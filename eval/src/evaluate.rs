@@ -62,6 +62,9 @@ pub struct EvalConfig {
     pub scripted_particle_task: ParticleTask,
     /// Checkpoints act by the argmax of their logits, not by sampling.
     pub greedy: bool,
+    /// Checkpoints sample from `softmax(logits / temperature)` (default 1,
+    /// the policy's own distribution; ignored when `greedy`).
+    pub temperature: f32,
     /// ObjectNav checkpoints read the ground truth of each frame instead
     /// of their frozen detector's logits, its near cell at this depth in
     /// metres (`agents::PolicyAgent::oracle_detector`): a diagnostic of
@@ -86,6 +89,7 @@ impl Default for EvalConfig {
             scripted_pitch: None,
             scripted_particle_task: ParticleTask::PointNav,
             greedy: false,
+            temperature: 1.0,
             oracle_detector: None,
             oracle_stop: false,
             progress: false,
@@ -388,6 +392,7 @@ pub(crate) fn prepare(cfg: &EvalConfig) -> Result<Prepared> {
         agents.push(Box::new(
             PolicyAgent::new(&l.model, l.policy, l.config, cfg.replay.envs.max(1))?
                 .greedy(cfg.greedy)
+                .temperature(cfg.temperature)?
                 .oracle_detector(cfg.oracle_detector)?
                 .oracle_stop(cfg.oracle_stop)?,
         ));
@@ -573,10 +578,16 @@ pub(crate) fn assemble(
         soft_spl_note: SOFT_SPL_NOTE.into(),
         oracle_detector: cfg.oracle_detector,
         oracle_stop: cfg.oracle_stop,
+        temperature: (!cfg.greedy && cfg.temperature != 1.0).then_some(cfg.temperature),
         std_note: match &cfg.agent {
             AgentSpec::Checkpoints(_) if cfg.greedy => format!(
                 "Mean ± sample std (n - 1) over {runs_per_agent} checkpoint(s); greedy: each \
                  action the argmax of the logits"
+            ),
+            AgentSpec::Checkpoints(_) if cfg.temperature != 1.0 => format!(
+                "Mean ± sample std (n - 1) over {runs_per_agent} checkpoint(s); actions sampled \
+                 from softmax(logits / {}) with a generator per (seed, split, episode)",
+                cfg.temperature
             ),
             AgentSpec::Checkpoints(_) => format!(
                 "Mean ± sample std (n - 1) over {runs_per_agent} checkpoint(s); actions sampled \

@@ -133,6 +133,7 @@ mod tests {
             soft_spl_note: String::new(),
             oracle_detector: None,
             oracle_stop: false,
+            temperature: None,
             std_note: String::new(),
             splits: splits
                 .into_iter()

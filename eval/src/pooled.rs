@@ -248,6 +248,7 @@ mod tests {
             soft_spl_note: String::new(),
             oracle_detector: None,
             oracle_stop: false,
+            temperature: None,
             std_note: String::new(),
             splits: vec![
                 split("test_dr_+90", Some(0.0), Some(90.0), 0, &[1, 2]),

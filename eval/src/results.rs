@@ -116,6 +116,10 @@ pub struct EvalResults {
     /// succeed), so SR scores the search alone; a diagnostic.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub oracle_stop: bool,
+    /// `--temperature`: actions were sampled from `softmax(logits / t)`
+    /// (absent: t = 1, the policy's own distribution).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temperature: Option<f32>,
     pub splits: Vec<SplitResult>,
     pub probe: Option<Probe>,
     /// Environment steps taken (all checkpoints).

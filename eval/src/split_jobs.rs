@@ -26,6 +26,9 @@ struct PartKey {
     specs_sha256: String,
     seed: u64,
     greedy: bool,
+    /// Parts written before the setting existed sampled at 1.
+    #[serde(default = "unit_temperature")]
+    temperature: f32,
     #[serde(default)]
     oracle_detector: Option<f32>,
     #[serde(default)]
@@ -33,6 +36,10 @@ struct PartKey {
     trajectories: usize,
     probe_step: u32,
     probe_episodes: usize,
+}
+
+fn unit_temperature() -> f32 {
+    1.0
 }
 
 #[derive(Serialize, Deserialize)]
@@ -67,6 +74,7 @@ fn keys(cfg: &EvalConfig, p: &Prepared) -> Result<Vec<PartKey>> {
             specs_sha256: p.specs_sha256(j),
             seed: cfg.replay.seed,
             greedy: cfg.greedy,
+            temperature: cfg.temperature,
             oracle_detector: cfg.oracle_detector,
             oracle_stop: cfg.oracle_stop,
             trajectories: cfg.replay.trajectories,

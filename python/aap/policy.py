@@ -15,7 +15,8 @@ class Policy:
 
     The checkpoint folder is any `aap train` / `aap bc` / `aap export`
     output (`model.json`, `model.safetensors`, `env.json`). Actions are
-    sampled from the policy's softmax as `aap eval` does, seeded by `seed`;
+    sampled from the policy's softmax as `aap eval` does, seeded by `seed`,
+    from `softmax(logits / temperature)` (`aap eval --temperature`);
     `greedy=True` takes the most likely action.
     """
 
@@ -24,9 +25,15 @@ class Policy:
         self.path = path
 
     @classmethod
-    def load(cls, checkpoint: str | os.PathLike, greedy: bool = False, seed: int = 0) -> "Policy":
+    def load(
+        cls,
+        checkpoint: str | os.PathLike,
+        greedy: bool = False,
+        seed: int = 0,
+        temperature: float = 1.0,
+    ) -> "Policy":
         path = os.fspath(checkpoint)
-        return cls(_core.Policy.load(path, greedy=greedy, seed=seed), path)
+        return cls(_core.Policy.load(path, greedy=greedy, seed=seed, temperature=temperature), path)
 
     @property
     def model(self) -> str:

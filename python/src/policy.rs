@@ -58,10 +58,16 @@ fn array_f32(d: &Bound<'_, PyDict>, key: &str, len: usize) -> PyResult<Vec<f32>>
 #[pymethods]
 impl Policy {
     /// `greedy`: act by the argmax of the logits (else sample, as `aap
-    /// eval` does); `seed` seeds the sampling.
+    /// eval` does, from `softmax(logits / temperature)`); `seed` seeds the
+    /// sampling.
     #[staticmethod]
-    #[pyo3(signature = (checkpoint, greedy=false, seed=0))]
-    fn load(checkpoint: std::path::PathBuf, greedy: bool, seed: u64) -> PyResult<Policy> {
+    #[pyo3(signature = (checkpoint, greedy=false, seed=0, temperature=1.0))]
+    fn load(
+        checkpoint: std::path::PathBuf,
+        greedy: bool,
+        seed: u64,
+        temperature: f32,
+    ) -> PyResult<Policy> {
         let dev = candle_core::Device::Cpu;
         let loaded = train::checkpoint::load_policy(&checkpoint, &dev).map_err(err)?;
         let cfg = loaded.meta.config.clone();
@@ -84,7 +90,9 @@ impl Policy {
         let model = loaded.meta.model.clone();
         let agent = PolicyAgent::new(&model, loaded.policy, cfg, 1)
             .map_err(err)?
-            .greedy(greedy);
+            .greedy(greedy)
+            .temperature(temperature)
+            .map_err(|e| bad(format!("{e:#}")))?;
         let mut p = Policy {
             agent,
             kind,

@@ -55,6 +55,28 @@ def test_sampling_is_seeded_and_reset_clears_the_memory():
     assert episode(5) != episode(6)
 
 
+def test_a_cold_temperature_acts_as_greedy_and_zero_is_refused():
+    env = aap.NavEnv(scenes=TEST)
+    ckpt = aap.shipped("aap_pointnav")
+
+    def episode(policy):
+        obs, _ = env.reset(seed=3)
+        policy.reset(seed=1)
+        out = []
+        for _ in range(40):
+            a = policy.act(obs)
+            out.append(a)
+            obs, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                break
+        return out
+
+    assert episode(aap.Policy.load(ckpt, temperature=1e-6)) == episode(aap.Policy.load(ckpt, greedy=True))
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="temperature"):
+            aap.Policy.load(ckpt, temperature=bad)
+
+
 def test_bad_observations_are_refused_by_name():
     policy = aap.Policy.load(aap.shipped("embclip_pointnav"))
     good = {"rgb": np.zeros((64, 64, 3), np.uint8), "gps_compass": np.zeros(2, np.float32)}
