@@ -1,5 +1,5 @@
 //! A pretrained frame encoder: the policy's CNN trained offline on rendered
-//! shards (`aap pretrain-encoder`, `pretrain.rs`), saved as safetensors
+//! shards (`aap pretrain-encoder`, `pretrain/`), saved as safetensors
 //! with a JSON card and a model card, and loaded into any model's `visual.`
 //! CNN, frozen by default (`FrameEncoder::Pretrained`). The paper freezes a
 //! CLIP ResNet-50; no such weights can be fetched here, so the project

@@ -34,7 +34,7 @@ pub(super) fn model_card(
     );
     let names: Vec<String> = card.targets.iter().map(|t| t.name().to_string()).collect();
     s += &format!(
-        "- targets: {} (see `train/src/encoder/pretrain.rs`)\n",
+        "- targets: {} (see `train/src/encoder/pretrain/`)\n",
         names.join(", ")
     );
     if let Some(m) = card.semantic_near {
