@@ -51,7 +51,8 @@ pub fn run(a: PretrainArgs) -> Result<()> {
             a.model
         );
     }
-    let frames = dataset::reader::DatasetReader::open(&a.data)?.frames();
+    let data = dataset::reader::DatasetReader::open(&a.data)?;
+    let frames = data.frames();
     let mut model = ModelConfig {
         input: train::models::InputKind::Visual {
             width: frames.width as usize,
@@ -71,6 +72,8 @@ pub fn run(a: PretrainArgs) -> Result<()> {
                 frames.height
             );
         }
+        let whose = format!("--data {}'s camera", a.data.display());
+        card.check_camera(e, &data.manifest().config.camera, &whose)?;
         card.apply(&mut model, false);
     }
     let cfg = PretrainConfig {

@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{aap, ok, s, tensors, ROOT};
+use common::{aap, fails, ok, s, tensors, ROOT};
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
@@ -75,6 +75,12 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
         serde_json::from_slice(&std::fs::read(a.join("encoder.json")).unwrap()).unwrap();
     assert_eq!(card["features"], 16);
     assert_eq!(card["steps"], 4);
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(train.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        card["camera"], manifest["config"]["camera"],
+        "the card records the camera of its training frames"
+    );
     assert_eq!(
         card["conv_geometry"],
         serde_json::json!([[4, 2], [4, 2], [4, 2]])
@@ -197,6 +203,50 @@ fn pretrained_encoder_resumes_trains_frozen_under_ppo_and_evaluates() {
         "{meta}"
     );
     assert_eq!(meta["config"]["conv_geometry"], card["conv_geometry"]);
+
+    // The same CNN under a camera 30° down sees frames it never saw:
+    // refused by `aap train` (env.camera) and `aap pretrain` (the data's),
+    // naming the encoder and the field, before anything is written.
+    let pitched = d.join("enc_pitched_card");
+    std::fs::create_dir_all(&pitched).unwrap();
+    for f in ["encoder.safetensors", "MODEL_CARD.md"] {
+        std::fs::copy(a.join(f), pitched.join(f)).unwrap();
+    }
+    let mut down = card.clone();
+    down["camera"]["pitch"] = serde_json::json!(30.0);
+    std::fs::write(pitched.join("encoder.json"), down.to_string()).unwrap();
+    let cfg_down = d.join("train_down.toml");
+    std::fs::write(
+        &cfg_down,
+        common::tiny_visual_train_config(1, &format!("[encoder]\npath = \"{}\"\n", s(&pitched))),
+    )
+    .unwrap();
+    let run_down = d.join("run_down");
+    let e = fails(&["train", "--config", &s(&cfg_down), "--out", &s(&run_down)]);
+    assert!(
+        e.contains("enc_pitched_card") && e.contains("camera.pitch = 30"),
+        "{e}"
+    );
+    assert!(!run_down.join("checkpoint").exists());
+    let fwd = d.join("fwd_down");
+    let e = fails(&[
+        "pretrain",
+        "--data",
+        &s(&train),
+        "--val",
+        &s(&val),
+        "--encoder",
+        &s(&pitched),
+        "--steps",
+        "1",
+        "--out",
+        &s(&fwd),
+    ]);
+    assert!(
+        e.contains("enc_pitched_card") && e.contains("--data"),
+        "{e}"
+    );
+    assert!(!fwd.join("checkpoint").exists());
 
     // The checkpoint holds the CNN: evaluation needs nothing else.
     let splits = d.join("splits");
@@ -483,7 +533,9 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
         std::fs::write(
             &cfg,
             common::tiny_visual_train_config(1, &format!("[encoder]\npath = \"{}\"\n", s(enc)))
-                .replace("task = \"pointnav\"", "task = \"objectnav\""),
+                .replace("task = \"pointnav\"", "task = \"objectnav\"")
+                // The encoder's frames: ObjectNav's camera, 30° down.
+                .replace("height = 40\n", "height = 40\npitch = 30.0\n"),
         )
         .unwrap();
         cfg

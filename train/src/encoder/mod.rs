@@ -59,6 +59,11 @@ pub struct EncoderCard {
     /// `semantic_near` of its pretraining); None: grid cells only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub semantic_near: Option<f32>,
+    /// The camera of its training frames (their dataset's `[camera]`);
+    /// a policy's camera must look as it did (`check_camera`). None: a
+    /// card written before it was recorded, taken on trust.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<render::camera::Camera>,
     /// A refit (`aap pretrain-encoder --refit`): the card of the encoder
     /// whose CNN this is, unchanged; only the detector was trained on `data`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -70,6 +75,36 @@ fn default_conv_geometry() -> [[usize; 2]; 3] {
 }
 
 impl EncoderCard {
+    /// Refuses a camera that sees other frames than the encoder was
+    /// trained on: another pitch, field of view or eye height (a CNN
+    /// trained looking down reads a level frame as nonsense, and back).
+    /// `whose` names that camera in the error ("env.camera").
+    pub fn check_camera(
+        &self,
+        dir: &Path,
+        camera: &render::camera::Camera,
+        whose: &str,
+    ) -> Result<()> {
+        let Some(c) = &self.camera else {
+            return Ok(());
+        };
+        for (field, card, other) in [
+            ("pitch", c.pitch, camera.pitch),
+            ("hfov", c.hfov, camera.hfov),
+            ("eye_height", c.eye_height, camera.eye_height),
+        ] {
+            if (card - other).abs() > 1e-4 {
+                bail!(
+                    "encoder {}: trained on frames with camera.{field} = {card}, but {whose} has \
+                     {field} = {other}; use the camera of its frames or pretrain an encoder on \
+                     this camera's",
+                    dir.display()
+                );
+            }
+        }
+        Ok(())
+    }
+
     /// A model config with this CNN: the size and channels of the card,
     /// `FrameEncoder::Pretrained` (frozen unless `fine_tune`).
     pub fn apply(&self, cfg: &mut ModelConfig, fine_tune: bool) {
@@ -221,6 +256,42 @@ fn set_var(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_policy_camera_must_look_as_the_encoders_frames_did() {
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/encoders/frame64");
+        let mut card = read_card(&shipped).unwrap();
+        let level = card.camera.expect("the shipped card records its camera");
+        assert_eq!(level.pitch, 0.0);
+        card.check_camera(&shipped, &level, "env.camera").unwrap();
+        let down = render::camera::Camera {
+            pitch: 30.0,
+            ..level
+        };
+        let e = card
+            .check_camera(&shipped, &down, "env.camera")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("frame64") && e.contains("camera.pitch = 0") && e.contains("pitch = 30"),
+            "{e}"
+        );
+        let wide = render::camera::Camera {
+            hfov: 90.0,
+            ..level
+        };
+        assert!(format!(
+            "{:#}",
+            card.check_camera(&shipped, &wide, "env.camera")
+                .unwrap_err()
+        )
+        .contains("hfov"));
+        // Resolution is the card's width and height, checked elsewhere.
+        let small = render::camera::Camera { width: 32, ..level };
+        card.check_camera(&shipped, &small, "env.camera").unwrap();
+        card.camera = None;
+        card.check_camera(&shipped, &down, "env.camera").unwrap();
+    }
 
     #[test]
     fn a_card_without_conv_geometry_reads_as_the_default_and_a_bad_one_is_refused() {

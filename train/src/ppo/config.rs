@@ -389,6 +389,8 @@ impl TrainConfig {
                     camera.height
                 );
             }
+            card.check_camera(&e.path, camera, "env.camera")
+                .context("[encoder]")?;
             card.apply(&mut base, e.fine_tune);
         }
         let Some(over) = &self.model_config else {
@@ -483,6 +485,21 @@ mod tests {
             }
         }
         assert!(n >= 5, "only {n} training configs found");
+    }
+
+    #[test]
+    fn an_encoder_is_refused_on_a_camera_it_was_not_trained_on() {
+        let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+        let p = Path::new(root).join("assets/configs/train_pointnav_frozen.toml");
+        let enc = format!("encoder.path={root}/assets/encoders/frame64");
+        let cfg = TrainConfig::load_with(&p, &[enc.clone()]).unwrap();
+        cfg.model_config().unwrap();
+        let down = TrainConfig::load_with(&p, &[enc, "env.camera.pitch=30.0".into()]);
+        let e = format!("{:#}", down.unwrap_err());
+        assert!(
+            e.contains("frame64") && e.contains("env.camera.pitch"),
+            "{e}"
+        );
     }
 
     #[test]

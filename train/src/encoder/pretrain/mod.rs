@@ -160,6 +160,7 @@ pub fn pretrain_encoder(
             0
         },
         semantic_near: cfg.semantic_near,
+        camera: Some(train.manifest().config.camera),
         refit_of: match (&cfg.refit, &probed) {
             (Some(_), Some(p)) => Some(Box::new(p.clone())),
             _ => None,
