@@ -492,7 +492,7 @@ mod tests {
         let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
         let p = Path::new(root).join("assets/configs/train_pointnav_frozen.toml");
         let enc = format!("encoder.path={root}/assets/encoders/frame64");
-        let cfg = TrainConfig::load_with(&p, &[enc.clone()]).unwrap();
+        let cfg = TrainConfig::load_with(&p, std::slice::from_ref(&enc)).unwrap();
         cfg.model_config().unwrap();
         let down = TrainConfig::load_with(&p, &[enc, "env.camera.pitch=30.0".into()]);
         let e = format!("{:#}", down.unwrap_err());
