@@ -350,4 +350,15 @@ fn objectnav_behaviour_cloning_learns_the_oracle_and_refuses_the_other_task() {
         !d.join("mixed").exists(),
         "a refused clone wrote its folder"
     );
+    // The same task seen by a level camera is another view: refused too.
+    let level_toml =
+        dataset_toml(4, 0.3).replace("max_steps = 24", "max_steps = 24\ntask = \"objectnav\"");
+    let level = common::dataset(d, "level", &level_toml);
+    let o = bc(&cfg, &level, &train, &d.join("level_clone"), "5", "1e-3");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && e.contains("config.camera.pitch is 0") && e.contains("level"),
+        "{e}"
+    );
+    assert!(!d.join("level_clone").exists());
 }

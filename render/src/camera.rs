@@ -71,6 +71,19 @@ impl Camera {
         }
     }
 
+    /// The first of pitch, hfov and eye height in which `other` looks
+    /// otherwise than `self` (name, ours, theirs): frames of the two are
+    /// not the same view of a house, whatever their resolution.
+    pub fn view_mismatch(&self, other: &Camera) -> Option<(&'static str, f32, f32)> {
+        [
+            ("pitch", self.pitch, other.pitch),
+            ("hfov", self.hfov, other.hfov),
+            ("eye_height", self.eye_height, other.eye_height),
+        ]
+        .into_iter()
+        .find(|(_, a, b)| (a - b).abs() > 1e-4)
+    }
+
     pub fn with_size(width: u32, height: u32) -> Self {
         Camera {
             width,
@@ -146,6 +159,23 @@ impl Camera {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_view_mismatch_names_the_first_field_and_ignores_resolution() {
+        let level = Camera::with_size(64, 64);
+        assert_eq!(level.view_mismatch(&Camera::with_size(32, 32)), None);
+        let down = Camera {
+            pitch: 30.0,
+            hfov: 90.0,
+            ..level
+        };
+        assert_eq!(level.view_mismatch(&down), Some(("pitch", 0.0, 30.0)));
+        let tall = Camera {
+            eye_height: 1.2,
+            ..level
+        };
+        assert_eq!(level.view_mismatch(&tall), Some(("eye_height", 1.5, 1.2)));
+    }
 
     #[test]
     fn yaw_is_clockwise_from_minus_z() {

@@ -250,6 +250,15 @@ pub fn behaviour_clone(cfg: &BcConfig, progress: bool) -> Result<BcSummary> {
                 r.dir().display()
             );
         }
+        if let EnvConfig::Nav { camera, .. } = &cfg.env {
+            if let Some((field, ours, theirs)) = camera.view_mismatch(&r.manifest().config.camera) {
+                bail!(
+                    "{}: manifest.json config.camera.{field} is {theirs} but the training \
+                     config's env.camera.{field} is {ours}: its frames are another view",
+                    r.dir().display()
+                );
+            }
+        }
         let f = r.frames();
         if (f.width as usize, f.height as usize) != (width, height) {
             bail!(

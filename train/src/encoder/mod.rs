@@ -88,19 +88,13 @@ impl EncoderCard {
         let Some(c) = &self.camera else {
             return Ok(());
         };
-        for (field, card, other) in [
-            ("pitch", c.pitch, camera.pitch),
-            ("hfov", c.hfov, camera.hfov),
-            ("eye_height", c.eye_height, camera.eye_height),
-        ] {
-            if (card - other).abs() > 1e-4 {
-                bail!(
-                    "encoder {}: trained on frames with camera.{field} = {card}, but {whose} has \
-                     {field} = {other}; use the camera of its frames or pretrain an encoder on \
-                     this camera's",
-                    dir.display()
-                );
-            }
+        if let Some((field, card, other)) = c.view_mismatch(camera) {
+            bail!(
+                "encoder {}: trained on frames with camera.{field} = {card}, but {whose} has \
+                 {field} = {other}; use the camera of its frames or pretrain an encoder on \
+                 this camera's",
+                dir.display()
+            );
         }
         Ok(())
     }
