@@ -683,6 +683,41 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
         err.contains("--refit") && err.contains("no detector"),
         "{err}"
     );
+    // A refit keeps its CNN, so frames of another view are refused too.
+    let tilted = d.join("near_tilted");
+    std::fs::create_dir_all(&tilted).unwrap();
+    for f in std::fs::read_dir(&near).unwrap() {
+        let f = f.unwrap().path();
+        if f.is_file() {
+            std::fs::copy(&f, tilted.join(f.file_name().unwrap())).unwrap();
+        }
+    }
+    let mut tc = common::json(&tilted.join("encoder.json"));
+    let pitch = tc["camera"]["pitch"].as_f64().unwrap();
+    tc["camera"]["pitch"] = serde_json::json!(pitch + 15.0);
+    std::fs::write(tilted.join("encoder.json"), tc.to_string()).unwrap();
+    let err = common::fails(&[
+        "pretrain-encoder",
+        "--data",
+        &s(&train_d),
+        "--val",
+        &s(&train_d),
+        "--out",
+        &s(&d.join("refit_tilted")),
+        "--targets",
+        "semantic",
+        "--semantic-grid",
+        "2",
+        "--semantic-near",
+        "1.5",
+        "--refit",
+        &s(&tilted),
+    ]);
+    assert!(!d.join("refit_tilted").exists());
+    assert!(
+        err.contains("near_tilted") && err.contains("camera.pitch") && err.contains("--data"),
+        "{err}"
+    );
     // An ObjectNav policy on it reads all five cells of its target.
     let run_near = train_objectnav_on(&near, "run_objectnav_near", &[]);
     let meta = common::json(&run_near.join("checkpoint/model.json"));

@@ -187,6 +187,12 @@ pub fn pretrain_encoder(
             );
         }
     }
+    // A refit's card keeps its CNN, so its frames must be that CNN's view
+    // (a probe may read any camera's frames: that is what it measures).
+    if let (Some(p), Some(dir)) = (&probed, &cfg.refit) {
+        let whose = format!("--data {}'s camera", cfg.data.display());
+        p.check_camera(dir, &train.manifest().config.camera, &whose)?;
+    }
     std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
     let (mut varmap, vb) = nn::seeded_var_builder(cfg.seed, &dev);
     let net = PretextNet::new(vb, cfg, &card)?;
