@@ -463,29 +463,53 @@ fn eval_errors_name_the_file_or_field() {
     assert!(e.contains("results.json"), "{e}");
 }
 
+/// A tiny untrained checkpoint and the splits of `dir`, for the sampling
+/// tests: (checkpoint, splits).
+fn sampling_fixture(dir: &Path) -> (String, String) {
+    let sp = s(&splits(dir));
+    let ckpt = checkpoint(&dir.join("aap"), "aap", &ModelConfig::tiny(64, 64), 1);
+    (ckpt, sp)
+}
+
+/// `aap eval` of 3 episodes of `test_dr_+90` into `dir/name`, with `extra`.
+fn eval_args(
+    fix: &(String, String),
+    dir: &Path,
+    name: &str,
+    seed: &str,
+    extra: &[&str],
+) -> Vec<String> {
+    let (ckpt, sp) = fix;
+    let mut a = vec!["eval", "--checkpoint", ckpt, "--splits", sp];
+    a.extend(["--split", "test_dr_+90", "--episodes", "3", "--seed", seed]);
+    let out = s(&dir.join(name));
+    a.extend(["--out", &out]);
+    a.extend(extra);
+    a.iter().map(|x| x.to_string()).collect()
+}
+
+/// Runs `eval_args` and reads its results.json.
+fn eval_results(
+    fix: &(String, String),
+    dir: &Path,
+    name: &str,
+    seed: &str,
+    extra: &[&str],
+) -> serde_json::Value {
+    let a = eval_args(fix, dir, name, seed, extra);
+    ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    serde_json::from_slice(&std::fs::read(dir.join(name).join("results.json")).unwrap()).unwrap()
+}
+
 /// `--greedy` takes the argmax: the sampling seed no longer matters, and
 /// the report says how actions were chosen.
 #[test]
 fn greedy_eval_ignores_the_sampling_seed() {
     let dir = tempfile::tempdir().unwrap();
-    let sp = s(&splits(dir.path()));
-    let ckpt = checkpoint(
-        &dir.path().join("aap"),
-        "aap",
-        &ModelConfig::tiny(64, 64),
-        1,
-    );
-    let run = |name: &str, seed: &str, greedy: bool| -> serde_json::Value {
-        let out = s(&dir.path().join(name));
-        let mut a = vec!["eval", "--checkpoint", &ckpt, "--splits", &sp];
-        a.extend(["--split", "test_dr_+90", "--episodes", "3", "--seed", seed]);
-        a.extend(["--out", &out]);
-        if greedy {
-            a.push("--greedy");
-        }
-        ok(&a);
-        serde_json::from_slice(&std::fs::read(dir.path().join(name).join("results.json")).unwrap())
-            .unwrap()
+    let fix = sampling_fixture(dir.path());
+    let run = |name: &str, seed: &str, greedy: bool| {
+        let extra: &[&str] = if greedy { &["--greedy"] } else { &[] };
+        eval_results(&fix, dir.path(), name, seed, extra)
     };
     let (g0, g1) = (run("g0", "0", true), run("g1", "1", true));
     assert_eq!(
@@ -504,29 +528,8 @@ fn greedy_eval_ignores_the_sampling_seed() {
 #[test]
 fn temperature_scales_the_sampled_logits() {
     let dir = tempfile::tempdir().unwrap();
-    let sp = s(&splits(dir.path()));
-    let ckpt = checkpoint(
-        &dir.path().join("aap"),
-        "aap",
-        &ModelConfig::tiny(64, 64),
-        1,
-    );
-    let args = |name: &str, extra: &[&str]| -> Vec<String> {
-        let mut a: Vec<String> = ["eval", "--checkpoint", &ckpt, "--splits", &sp]
-            .iter()
-            .map(|x| x.to_string())
-            .collect();
-        a.extend(["--split", "test_dr_+90", "--episodes", "3", "--seed", "0"].map(String::from));
-        a.extend(["--out".to_string(), s(&dir.path().join(name))]);
-        a.extend(extra.iter().map(|x| x.to_string()));
-        a
-    };
-    let run = |name: &str, extra: &[&str]| -> serde_json::Value {
-        let a = args(name, extra);
-        ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
-        serde_json::from_slice(&std::fs::read(dir.path().join(name).join("results.json")).unwrap())
-            .unwrap()
-    };
+    let fix = sampling_fixture(dir.path());
+    let run = |name: &str, extra: &[&str]| eval_results(&fix, dir.path(), name, "0", extra);
     let greedy = run("greedy", &["--greedy"]);
     let cold = run("cold", &["--temperature", "1e-6"]);
     assert_eq!(greedy["splits"], cold["splits"], "T → 0 is not the argmax");
@@ -539,7 +542,7 @@ fn temperature_scales_the_sampled_logits() {
     let hot = run("hot", &["--temperature", "5"]);
     assert_ne!(hot["splits"], default["splits"], "T = 5 sampled as T = 1");
     for bad in ["0", "-1"] {
-        let a = args("bad", &["--temperature", bad]);
+        let a = eval_args(&fix, dir.path(), "bad", "0", &["--temperature", bad]);
         let e = fails(&a.iter().map(String::as_str).collect::<Vec<_>>());
         assert!(e.contains("--temperature"), "{e}");
     }

@@ -35,21 +35,26 @@ def test_actions_equal_aap_eval_on_the_same_episode(name, run_aap, splits, tmp_p
     assert info["success"] == traj["success"]
 
 
+def _actions(env, policy, env_seed, policy_seed, steps=40):
+    """The policy's actions in one episode of `env` (at most `steps`)."""
+    obs, _ = env.reset(seed=env_seed)
+    policy.reset(seed=policy_seed)
+    out = []
+    for _ in range(steps):
+        a = policy.act(obs)
+        out.append(a)
+        obs, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            break
+    return out
+
+
 def test_sampling_is_seeded_and_reset_clears_the_memory():
     env = aap.NavEnv(scenes=TEST)
     policy = aap.Policy.load(aap.shipped("aap_pointnav"), seed=5)
 
     def episode(seed):
-        obs, _ = env.reset(seed=11)
-        policy.reset(seed=seed)
-        out = []
-        for _ in range(40):
-            a = policy.act(obs)
-            out.append(a)
-            obs, _, term, trunc, _ = env.step(a)
-            if term or trunc:
-                break
-        return out
+        return _actions(env, policy, 11, seed)
 
     assert episode(5) == episode(5)
     assert episode(5) != episode(6)
@@ -60,16 +65,7 @@ def test_a_cold_temperature_acts_as_greedy_and_zero_is_refused():
     ckpt = aap.shipped("aap_pointnav")
 
     def episode(policy):
-        obs, _ = env.reset(seed=3)
-        policy.reset(seed=1)
-        out = []
-        for _ in range(40):
-            a = policy.act(obs)
-            out.append(a)
-            obs, _, term, trunc, _ = env.step(a)
-            if term or trunc:
-                break
-        return out
+        return _actions(env, policy, 3, 1)
 
     assert episode(aap.Policy.load(ckpt, temperature=1e-6)) == episode(aap.Policy.load(ckpt, greedy=True))
     for bad in (0.0, -1.0, float("nan")):
