@@ -5,7 +5,7 @@ use crate::agents::{Agent, OracleAgent, PolicyAgent, RandomAgent};
 use crate::probe::{self, ProbeSample};
 use crate::replay::{self, NavContext, ReplayOptions, SplitRun};
 use crate::results::{EnvKind, EvalResults, SplitResult, FORMAT_VERSION, SOFT_SPL_NOTE};
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use render::camera::Camera;
 use render::envs::particle::{ParticleConfig, ParticleSpec, ParticleTask};
@@ -15,7 +15,7 @@ use render::tasks::TaskConfig;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use train::envcfg::EnvConfig;
-use train::models::{InputKind, ModelConfig};
+use train::models::ModelConfig;
 
 /// Who is evaluated.
 #[derive(Clone, Debug)]
@@ -106,39 +106,9 @@ struct Loaded {
     env: EnvConfig,
 }
 
-/// The environment a checkpoint evaluates in: its `env.json`, else the
-/// defaults for its input (a camera of the model's size, hfov 79; or the
-/// particle task its state width implies).
-fn env_of(dir: &Path, cfg: &ModelConfig) -> Result<EnvConfig> {
-    if let Some(e) = EnvConfig::load(dir)? {
-        return Ok(e);
-    }
-    Ok(match cfg.input {
-        InputKind::Visual { width, height } => EnvConfig::Nav {
-            task: TaskConfig::default(),
-            camera: Camera::with_size(width as u32, height as u32),
-        },
-        InputKind::State { dim } => {
-            let task = [ParticleTask::PointNav, ParticleTask::ObjectPush]
-                .into_iter()
-                .find(|t| t.obs_dim() == dim)
-                .with_context(|| {
-                    format!(
-                        "{}: a state model of width {dim} and no env.json: which particle task?",
-                        dir.display()
-                    )
-                })?;
-            EnvConfig::Particle {
-                task,
-                config: ParticleConfig::default(),
-            }
-        }
-    })
-}
-
 fn load(dir: &Path) -> Result<Loaded> {
     let l = train::checkpoint::load_policy(dir, &train::device::current())?;
-    let env = env_of(dir, &l.meta.config)?;
+    let env = EnvConfig::of_checkpoint(dir, &l.meta.config)?;
     Ok(Loaded {
         dir: dir.to_path_buf(),
         model: l.meta.model,
