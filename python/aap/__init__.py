@@ -5,9 +5,9 @@ PointNav / ObjectNav in procedural houses, the particle PointNav /
 ObjectPush), the parquet datasets, and trained policies.
 
     import gymnasium as gym, aap
-    env = gym.make("aap/PointNav-v0")
-    obs, info = env.reset(seed=0)
     policy = aap.Policy.load(aap.shipped("aap_pointnav"))
+    env = gym.make("aap/PointNav-v0", **policy.env_kwargs)   # its camera
+    obs, info = env.reset(seed=0)
     action = policy.act(obs)
 """
 

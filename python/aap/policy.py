@@ -40,6 +40,18 @@ class Policy:
         """The model's name: "aap", "embclip", ..."""
         return self._core.model
 
+    @property
+    def env_kwargs(self) -> dict:
+        """The env it was trained in, as keyword arguments: for a navigation
+        policy `task`, `width`, `height`, `hfov`, `pitch` (its camera looks
+        down this many degrees) and `max_steps`, so
+        `aap.NavEnv(scenes, **policy.env_kwargs)` or
+        `gym.make("aap/PointNav-v0", **policy.env_kwargs)` renders the frames
+        it was trained on; for a particle policy `task` and `max_steps`
+        (`ParticleEnv`). A camera the Python envs cannot build (another
+        eye height, near or far plane) raises `ValueError` naming it."""
+        return dict(self._core.env_kwargs)
+
     def reset(self, seed: int | None = None) -> None:
         """Call at every episode's start."""
         self._core.reset(seed)

@@ -10,10 +10,11 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use render::camera::Camera;
 use render::envs::nav::NavObs;
 use render::envs::particle::{ParticleConfig, ParticleTask};
 use train::envcfg::EnvConfig;
-use train::models::InputKind;
+use train::models::{GoalKind, InputKind};
 
 enum Kind {
     Nav {
@@ -36,6 +37,57 @@ pub struct Policy {
     model: String,
     /// The last action's effect a particle observation does not carry.
     odometry: [f32; 4],
+    /// An error only where the Python envs cannot build its camera.
+    env_kwargs: Result<EnvKwargs, String>,
+}
+
+/// The keyword arguments of the Python env class this policy was trained in.
+enum EnvKwargs {
+    Nav {
+        task: &'static str,
+        camera: Camera,
+        max_steps: u32,
+    },
+    Particle {
+        task: &'static str,
+        max_steps: u32,
+    },
+}
+
+/// What the Python envs can set, from the checkpoint's env; a camera they
+/// cannot build (another eye height, near or far plane) is refused by name.
+fn env_kwargs(env: &EnvConfig, goal: &GoalKind) -> Result<EnvKwargs, String> {
+    Ok(match env {
+        EnvConfig::Nav { task, camera } => {
+            let d = Camera::default();
+            for (field, got, want) in [
+                ("eye_height", camera.eye_height, d.eye_height),
+                ("near", camera.near, d.near),
+                ("far", camera.far, d.far),
+            ] {
+                if got != want {
+                    return Err(format!(
+                        "env.json camera.{field} = {got}: the Python envs render at {want}"
+                    ));
+                }
+            }
+            EnvKwargs::Nav {
+                task: match goal {
+                    GoalKind::ObjectNav { .. } => "objectnav",
+                    _ => "pointnav",
+                },
+                camera: *camera,
+                max_steps: task.max_steps,
+            }
+        }
+        EnvConfig::Particle { task, config } => EnvKwargs::Particle {
+            task: match task {
+                ParticleTask::PointNav => "pointnav",
+                ParticleTask::ObjectPush => "objectpush",
+            },
+            max_steps: config.max_steps,
+        },
+    })
 }
 
 fn array_f32(d: &Bound<'_, PyDict>, key: &str, len: usize) -> PyResult<Vec<f32>> {
@@ -71,22 +123,23 @@ impl Policy {
         let dev = candle_core::Device::Cpu;
         let loaded = train::checkpoint::load_policy(&checkpoint, &dev).map_err(err)?;
         let cfg = loaded.meta.config.clone();
-        let env = EnvConfig::load(&checkpoint).map_err(err)?;
-        let kind = match (cfg.input, env) {
+        let env = EnvConfig::of_checkpoint(&checkpoint, &cfg).map_err(err)?;
+        let kind = match (cfg.input, &env) {
             (InputKind::Visual { width, height }, _) => Kind::Nav { width, height },
-            (InputKind::State { dim }, Some(EnvConfig::Particle { task, config })) => {
-                Kind::Particle { task, config, dim }
-            }
-            (InputKind::State { dim }, _) => Kind::Particle {
-                task: if dim == ParticleTask::PointNav.obs_dim() {
-                    ParticleTask::PointNav
-                } else {
-                    ParticleTask::ObjectPush
-                },
-                config: ParticleConfig::default(),
+            (InputKind::State { dim }, EnvConfig::Particle { task, config }) => Kind::Particle {
+                task: *task,
+                config: config.clone(),
                 dim,
             },
+            (InputKind::State { .. }, EnvConfig::Nav { .. }) => {
+                return Err(bad(format!(
+                    "{}: a state model with a visual env.json",
+                    checkpoint.display()
+                )))
+            }
         };
+        let env_kwargs =
+            env_kwargs(&env, &cfg.goal).map_err(|e| format!("{}: {e}", checkpoint.display()));
         let model = loaded.meta.model.clone();
         let agent = PolicyAgent::new(&model, loaded.policy, cfg, 1)
             .map_err(err)?
@@ -99,6 +152,7 @@ impl Policy {
             rng: ChaCha8Rng::seed_from_u64(seed),
             model,
             odometry: [0.0; 4],
+            env_kwargs,
         };
         p.reset(None)?;
         Ok(p)
@@ -205,5 +259,32 @@ impl Policy {
     #[getter]
     fn model(&self) -> &str {
         &self.model
+    }
+
+    /// The env it was trained in, as keyword arguments of `NavEnv` /
+    /// `NavVectorEnv` (task, width, height, hfov, pitch, max_steps) or of
+    /// `ParticleEnv` (task, max_steps).
+    #[getter]
+    fn env_kwargs<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        match self.env_kwargs.as_ref().map_err(|e| bad(e.clone()))? {
+            EnvKwargs::Nav {
+                task,
+                camera,
+                max_steps,
+            } => {
+                d.set_item("task", task)?;
+                d.set_item("width", camera.width)?;
+                d.set_item("height", camera.height)?;
+                d.set_item("hfov", camera.hfov)?;
+                d.set_item("pitch", camera.pitch)?;
+                d.set_item("max_steps", max_steps)?;
+            }
+            EnvKwargs::Particle { task, max_steps } => {
+                d.set_item("task", task)?;
+                d.set_item("max_steps", max_steps)?;
+            }
+        }
+        Ok(d)
     }
 }

@@ -3,6 +3,7 @@ on the same episode, reproducible sampling, clear errors."""
 
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -21,7 +22,7 @@ def test_actions_equal_aap_eval_on_the_same_episode(name, run_aap, splits, tmp_p
     traj = json.load(open(tmp_path / "results.json"))["splits"][0]["trajectories"][0]
     policy = aap.Policy.load(ckpt, greedy=True)
     assert policy.model == name.split("_")[0]
-    env = aap.NavEnv(scenes=TEST)
+    env = aap.NavEnv(scenes=TEST, **policy.env_kwargs)
     obs, _ = env.reset(options={"spec": traj["spec"]})
     policy.reset()
     actions = []
@@ -83,3 +84,31 @@ def test_bad_observations_are_refused_by_name():
         policy.act({"rgb": good["rgb"]})
     with pytest.raises(RuntimeError, match="model.json"):
         aap.Policy.load(ROOT)
+
+
+@pytest.mark.parametrize("name", ["aap_pointnav", "embclip_pointnav", "aap_objectnav", "aap_particle_pointnav"])
+def test_env_kwargs_are_the_checkpoints_env(name):
+    ckpt = aap.shipped(name)
+    env = json.load(open(os.path.join(ckpt, "env.json")))
+    kw = aap.Policy.load(ckpt).env_kwargs
+    if env["family"] == "nav":
+        cam = env["camera"]
+        assert kw == {"task": "objectnav" if "objectnav" in name else "pointnav", "width": cam["width"],
+                      "height": cam["height"], "hfov": cam["hfov"], "pitch": cam["pitch"],
+                      "max_steps": env["task"]["max_steps"]}
+        obs, _ = aap.NavEnv(scenes=TEST, **kw).reset(seed=0)
+        assert obs["rgb"].shape == (cam["height"], cam["width"], 3)
+    else:
+        assert kw == {"task": "pointnav", "max_steps": env["config"]["max_steps"]}
+        aap.ParticleEnv(**kw).reset(seed=0)
+
+
+def test_a_camera_the_python_envs_cannot_build_is_refused_by_name(tmp_path):
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(aap.shipped("embclip_pointnav"), ckpt)
+    env = json.load(open(ckpt / "env.json"))
+    env["camera"]["eye_height"] = 1.2
+    json.dump(env, open(ckpt / "env.json", "w"))
+    policy = aap.Policy.load(ckpt)  # it still acts on frames from elsewhere
+    with pytest.raises(ValueError, match="eye_height"):
+        policy.env_kwargs
