@@ -661,24 +661,17 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
         "{md}"
     );
     // Refused, by name: a detector of another shape, an encoder without one.
-    let refit_refused = |encoder: &str| {
-        common::fails(&[
-            "pretrain-encoder",
-            "--data",
-            &s(&train_d),
-            "--val",
-            &s(&train_d),
-            "--out",
-            &s(&d.join("refit_bad")),
-            "--targets",
-            "semantic",
-            "--refit",
-            encoder,
-        ])
+    let refit_refused = |encoder: &str, out: &str, extra: &[&str]| {
+        let (data, out) = (s(&train_d), s(&d.join(out)));
+        let mut a = vec!["pretrain-encoder", "--data", &data, "--val", &data];
+        a.extend(["--out", &out, "--targets", "semantic"]);
+        a.extend(extra);
+        a.extend(["--refit", encoder]);
+        common::fails(&a)
     };
-    let err = refit_refused(&s(&near));
+    let err = refit_refused(&s(&near), "refit_bad", &[]);
     assert!(err.contains("--semantic-near 1.5"), "{err}");
-    let err = refit_refused(&format!("{ROOT}/assets/encoders/frame64"));
+    let err = refit_refused(&format!("{ROOT}/assets/encoders/frame64"), "refit_bad", &[]);
     assert!(
         err.contains("--refit") && err.contains("no detector"),
         "{err}"
@@ -696,23 +689,8 @@ fn semantic_frames_agree_with_success_and_pretrain_the_semantic_target() {
     let pitch = tc["camera"]["pitch"].as_f64().unwrap();
     tc["camera"]["pitch"] = serde_json::json!(pitch + 15.0);
     std::fs::write(tilted.join("encoder.json"), tc.to_string()).unwrap();
-    let err = common::fails(&[
-        "pretrain-encoder",
-        "--data",
-        &s(&train_d),
-        "--val",
-        &s(&train_d),
-        "--out",
-        &s(&d.join("refit_tilted")),
-        "--targets",
-        "semantic",
-        "--semantic-grid",
-        "2",
-        "--semantic-near",
-        "1.5",
-        "--refit",
-        &s(&tilted),
-    ]);
+    let grid = ["--semantic-grid", "2", "--semantic-near", "1.5"];
+    let err = refit_refused(&s(&tilted), "refit_tilted", &grid);
     assert!(!d.join("refit_tilted").exists());
     assert!(
         err.contains("near_tilted") && err.contains("camera.pitch") && err.contains("--data"),
